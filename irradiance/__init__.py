@@ -1,0 +1,20 @@
+"""irradiance: HDR data and its forward models.
+
+Stacks of exposures and their metadata, response curves applied forwards and
+backwards, merging into radiance maps, HDR file formats and GPU encodings,
+light-probe mappings, photometry and a simulated camera. See DESIGN.md for the
+layers: this package imports nothing from ``fitting`` or ``render``.
+"""
+
+from ._errors import InputError as InputError
+from ._atomic import atomic_output as atomic_output, atomic_directory as atomic_directory
+from ._data import sample_data as sample_data
+
+# --- HDR files (hdrio.py) ---------------------------------------------------
+# --- encodings (encodings.py: imported as a module) -------------------------
+# --- brackets (stack.py) ----------------------------------------------------
+# --- response curves (response.py) ------------------------------------------
+# --- merging (merge.py) -----------------------------------------------------
+# --- photometry (photometry.py) ---------------------------------------------
+# --- simulated camera (camera.py: imported as a module) ---------------------
+# --- light probes (probe.py: imported as a module) --------------------------
