@@ -14,6 +14,7 @@ from ._data import sample_data as sample_data
 # --- encodings (encodings.py: imported as a module) -------------------------
 # --- brackets (stack.py) ----------------------------------------------------
 from .stack import Stack as Stack, ShotMetadata as ShotMetadata
+from .loading import load_stack as load_stack
 # --- response curves (response.py) ------------------------------------------
 from .response import Response as Response, emor_basis as emor_basis
 from .response import load_dorf as load_dorf, dorf_curves as dorf_curves
