@@ -49,9 +49,8 @@ import re
 import warnings
 import zlib
 from concurrent.futures import ThreadPoolExecutor
-from fractions import Fraction
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -88,7 +87,7 @@ _HOW_TO_GIVE_TIMES = (
 _NUMBER = re.compile(r"^[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?$")
 
 
-def parse_exposure_time(value: float | int | str | Fraction, *, name: str = "time") -> float:
+def parse_exposure_time(value: float | int | str, *, name: str = "time") -> float:
     """One exposure time in seconds from a number or a string (``"0.25"``, ``"1/1024"``, ``"2.5e-3"``).
 
     Raises :class:`InputError` (naming ``name``) if it cannot be parsed or is not
@@ -273,7 +272,8 @@ def read_exif_metadata(path: str | os.PathLike) -> ShotMetadata:
 
 
 # --------------------------------------------------------------------------------------------
-# Image readers: each returns (array (H, W, C) uint8/uint16 or float32, default bit depth)
+# Image readers: each returns (array (H, W, C) uint8/uint16 or float32, default bit depth,
+# whether the last channel is alpha: load_stack drops it and warns, in the calling thread)
 # --------------------------------------------------------------------------------------------
 def _cannot_read(path: Path, exc: BaseException | str) -> InputError:
     return InputError(
@@ -283,13 +283,9 @@ def _cannot_read(path: Path, exc: BaseException | str) -> InputError:
     )
 
 
-def _drop_alpha(path: Path, array: np.ndarray) -> np.ndarray:
-    warnings.warn(f"{path}: dropping the alpha channel (brackets use colour only)", UserWarning,
-                  stacklevel=4)
-    return array[..., :-1]
 
 
-def _read_pillow(path: Path) -> tuple[np.ndarray, int]:
+def _read_pillow(path: Path) -> tuple[np.ndarray, int, bool]:
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -320,12 +316,10 @@ def _read_pillow(path: Path) -> tuple[np.ndarray, int]:
         array = array.astype(np.uint16)
     if array.ndim == 2:
         array = array[..., None]
-    if mode in ("LA", "RGBA"):
-        array = _drop_alpha(path, array)
-    return np.ascontiguousarray(array), (8 if array.dtype == np.uint8 else 16)
+    return array, (8 if array.dtype == np.uint8 else 16), mode in ("LA", "RGBA")
 
 
-def _read_tiff(path: Path) -> tuple[np.ndarray, int]:
+def _read_tiff(path: Path) -> tuple[np.ndarray, int, bool]:
     import tifffile
 
     try:
@@ -351,13 +345,11 @@ def _read_tiff(path: Path) -> tuple[np.ndarray, int]:
     elif axes != "YXS":
         raise InputError(f"{path}: TIFF with axes {series.axes!r} (several pages or planes?); "
                          "give one single-image TIFF per exposure")
-    if array.shape[-1] in (2, 4) and len(extrasamples):
-        array = _drop_alpha(path, array)
     default_bits = bits if array.dtype == np.uint16 and 8 < bits < 16 else array.dtype.itemsize * 8
-    return np.ascontiguousarray(array), default_bits
+    return array, default_bits, bool(array.shape[-1] in (2, 4) and len(extrasamples))
 
 
-def _read_ldr(path: Path) -> tuple[np.ndarray, int]:
+def _read_ldr(path: Path) -> tuple[np.ndarray, int, bool]:
     suffix = path.suffix.lower()
     if suffix in (".tif", ".tiff"):
         return _read_tiff(path)
@@ -373,10 +365,11 @@ def _read_ldr(path: Path) -> tuple[np.ndarray, int]:
 # 16-bit PNG (Pillow reduces 16-bit colour PNGs to 8 bits)
 # --------------------------------------------------------------------------------------------
 _PNG_CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}  # colour type -> samples per pixel
-_ADAM7 = ((0, 0, 8, 8), (0, 4, 8, 8), (4, 0, 8, 4), (0, 2, 4, 4), (2, 0, 4, 2), (0, 1, 2, 2), (1, 0, 2, 1))
+# Adam7 passes as (first column, first row, column step, row step), PNG spec §8.2.
+_ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2))
 
 
-def _read_png16(path: Path) -> tuple[np.ndarray, int]:
+def _read_png16(path: Path) -> tuple[np.ndarray, int, bool]:
     """Decode a 16-bit PNG (PNG spec, ISO/IEC 15948): chunks, zlib, per-row filters, Adam7."""
     data = path.read_bytes()
     pos, ihdr, idat, sbit = 8, None, [], None
@@ -433,9 +426,7 @@ def _read_png16(path: Path) -> tuple[np.ndarray, int]:
         significant = max(sbit[: min(len(sbit), 3 if channels >= 3 else 1)])
         if 8 < significant < 16 and image.max(initial=0) < (1 << significant):
             default_bits = int(significant)  # only trust sBIT when the data are right-aligned
-    if channels in (2, 4):
-        image = _drop_alpha(path, image)
-    return np.ascontiguousarray(image), default_bits
+    return image, default_bits, channels in (2, 4)
 
 
 def _png_unfilter(filters: np.ndarray, scan: np.ndarray) -> np.ndarray:
@@ -481,40 +472,40 @@ def _png_unfilter(filters: np.ndarray, scan: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # RAW
 # --------------------------------------------------------------------------------------------
-def _read_raw(path: Path, demosaic: bool) -> tuple[np.ndarray, int]:
+def _read_raw(path: Path, demosaic: bool) -> tuple[np.ndarray, int, bool]:
     """Linear float32 in [0, 1] from a RAW file: (counts − black) / (white − black) per CFA colour."""
     import rawpy
 
     try:
-        raw = rawpy.imread(str(path))
-    except Exception as exc:  # rawpy.LibRawFileUnsupportedError, LibRawIOError, ...
-        raise InputError(
-            f"rawpy cannot open RAW file {path} ({type(exc).__name__}: {exc}); check the file is "
-            "complete, or convert it to DNG or 16-bit TIFF"
-        ) from None
-    with raw:
-        white_levels = np.asarray(raw.camera_white_level_per_channel or [raw.white_level] * 4, np.float64)
-        if np.any(white_levels <= 0):
-            white_levels = np.full(4, float(raw.white_level))
-        black_levels = np.asarray(raw.black_level_per_channel, np.float64)
-        bit_depth = max(1, min(16, int(white_levels.max()).bit_length()))
-        if demosaic:
-            try:
+        with rawpy.imread(str(path)) as raw:
+            white_levels = np.asarray(raw.camera_white_level_per_channel or [raw.white_level] * 4,
+                                      np.float64)
+            if np.any(white_levels <= 0):
+                white_levels = np.full(4, float(raw.white_level))
+            black_levels = np.asarray(raw.black_level_per_channel, np.float64)
+            bit_depth = max(1, min(16, int(white_levels.max()).bit_length()))
+            if demosaic:
                 rgb = raw.postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16, use_camera_wb=True,
                                       user_flip=0, output_color=rawpy.ColorSpace.sRGB)
-            except Exception as exc:
-                raise InputError(f"rawpy cannot demosaic {path}: {exc}; try raw_demosaic=False") from None
-            return (rgb.astype(np.float32) / np.float32(65535.0)), bit_depth
-        counts = raw.raw_image_visible.astype(np.float32)
-        if counts.ndim == 3:  # already three planes (linear DNG)
-            lo = np.float32(black_levels[:counts.shape[-1]])
-            hi = np.float32(white_levels[:counts.shape[-1]])
-            return np.clip((counts - lo) / (hi - lo), 0, 1).astype(np.float32), bit_depth
-        colours = raw.raw_colors_visible
-        desc = raw.color_desc.decode("ascii", "replace")
-        if raw.raw_pattern is None or np.asarray(raw.raw_pattern).shape != (2, 2):
-            raise InputError(f"{path}: CFA pattern is not 2 × 2 Bayer (e.g. X-Trans); load it with "
-                             "raw_demosaic=True")
+                return (rgb.astype(np.float32) / np.float32(65535.0)), bit_depth, False
+            counts = raw.raw_image_visible.astype(np.float32)  # a copy: raw's buffers die with it
+            if counts.ndim == 3:  # already three planes (linear DNG)
+                lo = np.float32(black_levels[:counts.shape[-1]])
+                hi = np.float32(white_levels[:counts.shape[-1]])
+                return np.clip((counts - lo) / (hi - lo), 0, 1).astype(np.float32), bit_depth, False
+            colours = raw.raw_colors_visible.copy()
+            desc = raw.color_desc.decode("ascii", "replace")
+            pattern = raw.raw_pattern
+    except InputError:
+        raise
+    except Exception as exc:  # rawpy.LibRawFileUnsupportedError, LibRawIOError (truncated data), ...
+        raise InputError(
+            f"rawpy cannot read RAW file {path} ({type(exc).__name__}: {exc}); check that the file is "
+            "complete and from a camera LibRaw supports, or convert it to DNG or 16-bit TIFF"
+        ) from None
+    if pattern is None or np.asarray(pattern).shape != (2, 2):
+        raise InputError(f"{path}: CFA pattern is not 2 × 2 Bayer (e.g. X-Trans); load it with "
+                         "raw_demosaic=True")
     h, w = (counts.shape[0] // 2) * 2, (counts.shape[1] // 2) * 2
     lo = black_levels[colours[:h, :w]].astype(np.float32)
     span = (white_levels - black_levels)[colours[:h, :w]].astype(np.float32)
@@ -527,7 +518,7 @@ def _read_raw(path: Path, demosaic: bool) -> tuple[np.ndarray, int]:
         if not members:
             raise InputError(f"{path}: CFA colours {desc!r} lack {name}; load it with raw_demosaic=True")
         out[..., ci] = sum(members) / np.float32(len(members))
-    return out, bit_depth
+    return out, bit_depth, False
 
 
 # --------------------------------------------------------------------------------------------
@@ -664,11 +655,16 @@ def load_stack(source, times=None, *, bit_depth: int | None = None, min_exposure
     linear = all(is_raw)
 
     def read(path: Path):
-        array, bits = _read_raw(path, raw_demosaic) if linear else _read_ldr(path)
-        return array, bits, read_exif_metadata(path)
+        array, bits, alpha = _read_raw(path, raw_demosaic) if linear else _read_ldr(path)
+        return array, bits, alpha, read_exif_metadata(path)
 
     with ThreadPoolExecutor(max_workers=max(1, min(workers or 4, n))) as pool:
-        results = list(pool.map(read, files))
+        decoded = list(pool.map(read, files))
+    with_alpha = [p.name for p, (_, _, alpha, _) in zip(files, decoded) if alpha]
+    if with_alpha:
+        warnings.warn(f"dropping the alpha channel of {', '.join(with_alpha)} (brackets use colour only)",
+                      UserWarning, stacklevel=2)
+    results = [(array[..., :-1] if alpha else array, bits, meta) for array, bits, alpha, meta in decoded]
     first_path, (first, first_bits, _) = files[0], results[0]
     for path, (array, bits, _) in zip(files[1:], results[1:]):
         if array.dtype != first.dtype:
