@@ -331,6 +331,9 @@ def _read_tiff(path: Path) -> tuple[np.ndarray, int, bool]:
             extrasamples = getattr(page, "extrasamples", ())
             bits = int(page.bitspersample)
     except Exception as exc:  # tifffile raises TiffFileError, ValueError, struct.error, ...
+        if "imagecodecs" in str(exc):
+            raise InputError(f"{path}: {exc} to decode this TIFF's compression; pip install imagecodecs "
+                             "(a sonda dependency) or re-save the TIFF uncompressed") from None
         raise _cannot_read(path, exc) from None
     if array.dtype.kind == "f":
         raise InputError(f"{path} holds floating-point data (an HDR image); read it with "

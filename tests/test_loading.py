@@ -261,6 +261,10 @@ def test_tiff_8_and_16_bit(tmp_path, rng, planar):
         stack = load_stack(paths, times=[0.5, 1])
         assert stack.images.dtype == dtype and stack.bit_depth == np.dtype(dtype).itemsize * 8
         np.testing.assert_array_equal(stack.images, images)
+    # OpenCV writes LZW-compressed TIFFs (the common case, decoded through imagecodecs).
+    images = _bracket(rng, n=2, h=9, w=7, dtype=np.uint16)
+    stack = load_stack(_write_cv2(tmp_path / "lzw", images, ext=".tif"), times=[1, 2])
+    np.testing.assert_array_equal(stack.images, images)
     gray = _bracket(rng, n=2, h=9, w=7, c=1, dtype=np.uint16) >> 4  # 12-bit data
     for i, im in enumerate(gray):
         tifffile.imwrite(tmp_path / f"gray_{i}.tif", im[..., 0])
