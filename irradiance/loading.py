@@ -8,7 +8,8 @@ Formats
 -------
 - PNG 8 and 16 bit (16-bit PNGs through a small decoder of our own, because
   Pillow truncates 16-bit colour PNGs to 8 bits), JPEG (8 bit), TIFF 8 and 16
-  bit (tifffile). Grayscale images give C = 1; an alpha channel is dropped with
+  bit (tifffile, with imagecodecs for LZW/PackBits/JPEG compression). Grayscale
+  images give C = 1; an alpha channel is dropped with
   a warning. Pixel data are used as stored: the EXIF Orientation tag is not applied.
 - RAW (``.dng .cr2 .nef .arw …``) through rawpy, as linear float32 in [0, 1]:
   black level subtracted and divided by (white level − black level) per CFA
@@ -281,8 +282,6 @@ def _cannot_read(path: Path, exc: BaseException | str) -> InputError:
         f"{path.suffix.lstrip('.').upper() or 'image'} file (re-export or re-copy it) or remove it "
         "from the bracket"
     )
-
-
 
 
 def _read_pillow(path: Path) -> tuple[np.ndarray, int, bool]:
@@ -626,7 +625,7 @@ def load_stack(source, times=None, *, bit_depth: int | None = None, min_exposure
             one camera-RGB pixel (half resolution, exactly linear); True uses
             LibRaw's linear demosaicing (full resolution, camera white balance,
             sRGB primaries).
-        workers: threads that decode files in parallel (default: up to 4).
+        workers: threads that decode files in parallel (default: the CPU count, at most 4).
 
     Returns:
         A :class:`~irradiance.Stack` sorted by exposure time, shortest first:
@@ -661,7 +660,8 @@ def load_stack(source, times=None, *, bit_depth: int | None = None, min_exposure
         array, bits, alpha = _read_raw(path, raw_demosaic) if linear else _read_ldr(path)
         return array, bits, alpha, read_exif_metadata(path)
 
-    with ThreadPoolExecutor(max_workers=max(1, min(workers or 4, n))) as pool:
+    workers = workers if workers is not None else min(4, os.cpu_count() or 1)
+    with ThreadPoolExecutor(max_workers=max(1, min(int(workers), n))) as pool:
         decoded = list(pool.map(read, files))
     with_alpha = [p.name for p, (_, _, alpha, _) in zip(files, decoded) if alpha]
     if with_alpha:
