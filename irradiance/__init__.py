@@ -11,6 +11,8 @@ from ._atomic import atomic_output as atomic_output, atomic_directory as atomic_
 from ._data import sample_data as sample_data
 
 # --- HDR files (hdrio.py) ---------------------------------------------------
+from .hdrio import read_hdr as read_hdr, write_hdr as write_hdr
+from .hdrio import read_exr_channels as read_exr_channels
 # --- encodings (encodings.py: imported as a module) -------------------------
 # --- brackets (stack.py) ----------------------------------------------------
 from .stack import Stack as Stack, ShotMetadata as ShotMetadata
