@@ -4,3 +4,24 @@ Headless and windowed contexts, meshes, cube maps, AO baking, shading, the HDR
 post chain, differential-rendering composites, stills and the preview window
 (``python -m render``).
 """
+
+from .context import (
+    RenderError as RenderError,
+    headless_context as headless_context,
+    open_headless as open_headless,
+    window_context as window_context,
+    StageTimer as StageTimer,
+)
+from .mesh import Mesh as Mesh, load_mesh as load_mesh, sphere_mesh as sphere_mesh, OrbitCamera as OrbitCamera
+from .environment import Environment as Environment, MAX_SH_ORDER as MAX_SH_ORDER
+from .post import PostSettings as PostSettings, PostChain as PostChain
+from .renderer import (
+    Material as Material,
+    Light as Light,
+    RenderSettings as RenderSettings,
+    Renderer as Renderer,
+    Frame as Frame,
+    SceneObject as SceneObject,
+    GroundPlane as GroundPlane,
+    read_texture as read_texture,
+)

@@ -1,0 +1,166 @@
+"""The light probe on the GPU: a float16 cube map, its GGX-prefiltered specular mips, SH lighting.
+
+* The probe becomes an OpenGL cube map (RGBA16F, GL face order and orientation,
+  faces from :func:`irradiance.probe.cube_faces`) with a box-filtered mip chain;
+  the background (skybox pass) reads its level 0.
+* Specular: the first factor of Karis's split sum ("Real Shading in Unreal
+  Engine 4", 2013, eq. 7-8), prefiltered once at load on the GPU, one shader
+  pass per face and mip: level ``i`` of ``levels`` holds roughness
+  ``i/(levels-1)`` (GGX, α = roughness²), ``samples`` Hammersley samples each,
+  with filtered importance sampling (Křivánek & Colbert 2008). The second
+  factor is a BRDF LUT (A, B with ∫ f cos = F0·A + B) integrated on the GPU at
+  load with the same sampler (Karis's Smith-Schlick k = α/2). The LUT was
+  chosen over Karis's analytic mobile fit because it is exact at roughness 0:
+  a mirror with F0 = 1 reflects the probe unchanged.
+* Diffuse: SH radiance coefficients ``L_k`` of order :data:`MAX_SH_ORDER`
+  projected from the probe (``fitting.project_sh``) and their irradiance
+  ``E_k = Â_l L_k`` (``fitting.irradiance_sh``, Ramamoorthi & Hanrahan 2001);
+  the shaders evaluate ``E(n) = Σ E_k Y_k(n)`` per pixel at the chosen order.
+
+Public: :class:`Environment`, :data:`MAX_SH_ORDER`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import moderngl
+
+from irradiance import InputError
+from irradiance._errors import check_finite
+from . import _adapters
+from .context import (Releasable, ResourceList, attach_cube_face, load_program, park_framebuffer,
+                      release_cube_face_target)
+
+MAX_SH_ORDER = 8
+
+
+class Environment(Releasable):
+    """A probe on the GPU. Build with :meth:`from_probe`; release with :meth:`release`.
+
+    Attributes: ``cube`` (RGBA16F cube map, mipmapped), ``specular`` (prefiltered
+    cube, ``levels`` mips), ``brdf_lut`` (RG16F), ``sh_radiance`` ((MAX+1)², 3)
+    float64 L_k, ``sh_irradiance`` E_k, ``cube_faces`` the float32 faces uploaded.
+    """
+
+    def __init__(self, ctx: moderngl.Context, faces: np.ndarray, sh_radiance: np.ndarray, *,
+                 levels: int = 6, samples: int = 128, lut_size: int = 64, lut_samples: int = 256):
+        faces = np.asarray(faces, dtype=np.float32)
+        if faces.ndim != 4 or faces.shape[0] != 6 or faces.shape[1] != faces.shape[2]:
+            raise InputError(f"cube faces must be (6, S, S, 3), got {faces.shape}")
+        check_finite("probe", faces)
+        self.ctx = ctx
+        self._res = ResourceList()
+        self.cube_faces = faces[..., :3]
+        size = faces.shape[1]
+        self.size = size
+        self.levels = int(max(1, min(levels, int(np.log2(size)) + 1)))
+        self.samples = int(samples)
+        rgba = np.concatenate([self.cube_faces, np.ones(faces.shape[:3] + (1,), np.float32)], -1)
+        self.cube = self._res.add(ctx.texture_cube((size, size), 4, rgba.astype("f2").tobytes(), dtype="f2"))
+        self.cube.build_mipmaps()
+        self.cube.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+        self.sh_radiance = np.asarray(sh_radiance, dtype=np.float64)
+        self.sh_irradiance = _adapters.irradiance_sh(self.sh_radiance)
+        self.specular = self._res.add(self._prefilter())
+        self.brdf_lut = self._res.add(self._integrate_brdf(lut_size, lut_samples))
+        self.timings_ms: dict[str, float] = {}
+
+    # -- construction -----------------------------------------------------------------
+
+    @classmethod
+    def from_probe(cls, ctx: moderngl.Context, image: np.ndarray, mapping: str = "equirect", *,
+                   cube_size: int = 128, levels: int = 6, samples: int = 128,
+                   sh_order: int = MAX_SH_ORDER, distance=None) -> "Environment":
+        """From a probe image in any :mod:`irradiance.probe` mapping (equirect, angular, mirrorball, cross)."""
+        from irradiance import probe
+
+        image = np.asarray(image, dtype=np.float32)
+        if image.ndim != 3 or image.shape[-1] < 3:
+            raise InputError(f"probe image must be (H, W, 3), got shape {image.shape}")
+        image = image[..., :3]
+        check_finite("probe", image)
+        faces = probe.cube_faces(image, mapping, cube_size, distance=distance)
+        coeffs = _adapters.project_sh(image, sh_order, mapping)
+        return cls(ctx, faces, coeffs, levels=levels, samples=samples)
+
+    @classmethod
+    def uniform(cls, ctx: moderngl.Context, radiance=(1.0, 1.0, 1.0), *, cube_size: int = 16,
+                **kwargs) -> "Environment":
+        """A constant environment (the white furnace): every direction has ``radiance``."""
+        rgb = np.broadcast_to(np.asarray(radiance, np.float32), (3,))
+        faces = np.broadcast_to(rgb, (6, cube_size, cube_size, 3)).copy()
+        coeffs = np.zeros(((MAX_SH_ORDER + 1) ** 2, 3))
+        coeffs[0] = rgb * np.sqrt(4 * np.pi)  # L_00 = ∫ L Y_00 = L · 4π / sqrt(4π)
+        return cls(ctx, faces, coeffs, **kwargs)
+
+    # -- GPU passes ----------------------------------------------------------------------
+
+    def _prefilter(self) -> moderngl.TextureCube:
+        ctx = self.ctx
+        size = self.size
+        spec = ctx.texture_cube((size, size), 4, dtype="f2")
+        spec.build_mipmaps()  # allocates every level; levels >= self.levels stay unused
+        spec.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+        prog = load_program(ctx, "prefilter", {"SAMPLE_COUNT": self.samples})
+        vao = ctx.vertex_array(prog, [])
+        self.cube.use(0)
+        prog["u_source"].value = 0
+        prog["u_source_size"].value = float(size)
+        import time
+
+        start = time.perf_counter()
+        for level in range(self.levels):
+            roughness = level / (self.levels - 1) if self.levels > 1 else 0.0
+            prog["u_roughness"].value = roughness
+            side = max(1, size >> level)
+            prog["u_target_size"].value = (float(side), float(side))
+            for face in range(6):
+                fbo = attach_cube_face(ctx, spec, face, level)
+                fbo.use()
+                prog["u_face"].value = face
+                ctx.disable(moderngl.DEPTH_TEST | moderngl.BLEND)
+                vao.render(moderngl.TRIANGLES, vertices=3)
+                release_cube_face_target(fbo)
+        ctx.finish()
+        self.prefilter_ms = (time.perf_counter() - start) * 1e3  # wall clock: a one-off load step
+        vao.release()
+        return spec
+
+    def _integrate_brdf(self, size: int, samples: int) -> moderngl.Texture:
+        ctx = self.ctx
+        lut = ctx.texture((size, size), 4, dtype="f2")
+        lut.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        lut.repeat_x = lut.repeat_y = False
+        prog = load_program(ctx, "brdf_lut", {"SAMPLE_COUNT": samples})
+        vao = ctx.vertex_array(prog, [])
+        fbo = ctx.framebuffer([lut])
+        fbo.use()
+        prog["u_size"].value = (float(size), float(size))
+        vao.render(moderngl.TRIANGLES, vertices=3)
+        park_framebuffer(ctx)
+        fbo.release()
+        vao.release()
+        return lut
+
+    # -- shader inputs -----------------------------------------------------------------
+
+    def irradiance_uniform(self, order: int) -> np.ndarray:
+        """E_k for k < (order+1)², float32 bytes-ready array."""
+        if not 0 <= order <= MAX_SH_ORDER:
+            raise InputError(f"SH order {order} must be in 0..{MAX_SH_ORDER}")
+        return self.sh_irradiance[: (order + 1) ** 2].astype("f4")
+
+    def radiance_uniform(self, order: int = 2) -> np.ndarray:
+        return self.sh_radiance[: (order + 1) ** 2].astype("f4")
+
+    def read_specular_face(self, face: int, level: int) -> np.ndarray:
+        """A prefiltered face at ``level`` as float32 (S, S, 3) (for tests and inspection)."""
+        side = max(1, self.size >> level)
+        fbo = attach_cube_face(self.ctx, self.specular, face, level)
+        data = np.frombuffer(fbo.read(components=4, dtype="f4"), np.float32).reshape(side, side, 4)
+        release_cube_face_target(fbo)
+        return data[..., :3].copy()
+
+    def release(self) -> None:
+        park_framebuffer(self.ctx)
+        self._res.release()

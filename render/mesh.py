@@ -1,0 +1,205 @@
+"""Triangle meshes (trimesh: OBJ, PLY, glTF, …), normalisation, a ground plane, an orbit camera.
+
+World frame: right-handed, +Y up, the camera looks down -Z (OpenGL). A loaded
+mesh is scaled so its largest bounding-box side is 1 and centred at the origin;
+with ``on_ground=True`` it is then lifted so that it rests on the plane y = 0.
+
+Public: :class:`Mesh`, :func:`load_mesh`, :func:`sphere_mesh`, :class:`OrbitCamera`,
+:func:`look_at`, :func:`perspective`, :func:`orthographic`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .context import RenderError
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Mesh:
+    """An indexed triangle mesh: ``positions`` (V,3), ``normals`` (V,3) unit, ``faces`` (F,3) uint32."""
+
+    positions: np.ndarray
+    normals: np.ndarray
+    faces: np.ndarray
+    name: str = "mesh"
+    normals_from_file: bool = False
+
+    @property
+    def vertex_count(self) -> int:
+        return int(self.positions.shape[0])
+
+    @property
+    def bounds(self) -> np.ndarray:
+        return np.stack([self.positions.min(0), self.positions.max(0)])
+
+    @property
+    def centre(self) -> np.ndarray:
+        return self.bounds.mean(0)
+
+    @property
+    def bounding_radius(self) -> float:
+        return float(np.linalg.norm(self.positions - self.centre, axis=1).max())
+
+    def digest(self) -> str:
+        """SHA-256 of the geometry (positions, normals, faces): the key of cached bakes."""
+        h = hashlib.sha256()
+        for a in (self.positions, self.normals, self.faces):
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()
+
+    def translated(self, offset) -> "Mesh":
+        return dataclasses.replace(self, positions=(self.positions + np.asarray(offset, "f4")).astype("f4"))
+
+
+def _finish(positions, normals, faces, name, from_file, *, normalise, on_ground) -> Mesh:
+    positions = np.asarray(positions, dtype=np.float64)
+    if normalise:
+        lo, hi = positions.min(0), positions.max(0)
+        extent = float((hi - lo).max())
+        if not extent > 0:
+            raise RenderError(f"mesh {name} is degenerate (zero extent); give a mesh with area")
+        positions = (positions - (lo + hi) / 2) / extent
+    if on_ground:
+        positions = positions - np.array([0.0, positions[:, 1].min(), 0.0])
+    n = np.asarray(normals, dtype=np.float64)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    n = np.where(length > 0, n / np.maximum(length, 1e-30), np.array([0.0, 1.0, 0.0]))
+    return Mesh(positions.astype("f4"), n.astype("f4"), np.asarray(faces, dtype=np.uint32),
+                name, from_file)
+
+
+def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: bool = True) -> Mesh:
+    """Load a mesh file through trimesh (OBJ, PLY, STL, OFF, glTF/GLB; a scene is concatenated).
+
+    Vertex normals come from the file when it has them, else they are computed
+    (area-weighted face normals, trimesh's ``vertex_normals``). ``normalise`` scales
+    the largest bounding-box side to 1 around the origin; ``on_ground`` then puts
+    the lowest point on y = 0.
+    """
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise RenderError(f"--mesh {path}: no such file; give an OBJ, PLY or glTF mesh")
+    try:
+        loaded = trimesh.load(path, force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many types for unreadable files
+        raise RenderError(f"--mesh {path}: trimesh cannot read it ({exc}); give an OBJ, PLY or glTF mesh") from None
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise RenderError(f"--mesh {path}: holds no triangles; give a triangle mesh")
+    # Drop unreferenced vertices and NaNs; keep the file's vertex order otherwise.
+    loaded.remove_unreferenced_vertices()
+    if not np.all(np.isfinite(loaded.vertices)):
+        raise RenderError(f"--mesh {path}: vertex positions hold NaN/Inf; repair the mesh")
+    from_file = "vertex_normals" in loaded._cache and loaded._cache["vertex_normals"] is not None
+    normals = np.asarray(loaded.vertex_normals)
+    return _finish(loaded.vertices, normals, loaded.faces, path.name, bool(from_file),
+                   normalise=normalise, on_ground=on_ground)
+
+
+def sphere_mesh(radius: float = 0.5, *, subdivisions: int = 4, centre=(0.0, 0.5, 0.0)) -> Mesh:
+    """An icosphere with exact normals (position - centre) / radius; by default resting on y = 0."""
+    import trimesh
+
+    ico = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
+    unit = np.asarray(ico.vertices, dtype=np.float64)
+    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    positions = unit * radius + np.asarray(centre, dtype=np.float64)
+    return Mesh(positions.astype("f4"), unit.astype("f4"), np.asarray(ico.faces, np.uint32),
+                f"sphere(r={radius})", True)
+
+
+# --- camera ---------------------------------------------------------------------
+
+
+def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
+    """World → eye matrix (row-major 4×4): the eye looks down its -Z towards ``target``."""
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    f = target - eye
+    f /= np.linalg.norm(f)
+    s = np.cross(f, up)
+    if np.linalg.norm(s) < 1e-9:  # looking along up: pick another up
+        s = np.cross(f, np.array([0.0, 0.0, 1.0]))
+    s /= np.linalg.norm(s)
+    u = np.cross(s, f)
+    m = np.eye(4)
+    m[0, :3], m[1, :3], m[2, :3] = s, u, -f
+    m[:3, 3] = -m[:3, :3] @ eye
+    return m
+
+
+def perspective(fov_y_deg: float, aspect: float, near: float, far: float) -> np.ndarray:
+    """OpenGL perspective projection (row-major), vertical field of view in degrees."""
+    f = 1.0 / math.tan(math.radians(fov_y_deg) / 2)
+    m = np.zeros((4, 4))
+    m[0, 0] = f / aspect
+    m[1, 1] = f
+    m[2, 2] = (far + near) / (near - far)
+    m[2, 3] = 2 * far * near / (near - far)
+    m[3, 2] = -1.0
+    return m
+
+
+def orthographic(half_width: float, half_height: float, near: float, far: float) -> np.ndarray:
+    """OpenGL orthographic projection (row-major) of the box |x|≤hw, |y|≤hh, -far≤z≤-near."""
+    m = np.eye(4)
+    m[0, 0] = 1.0 / half_width
+    m[1, 1] = 1.0 / half_height
+    m[2, 2] = -2.0 / (far - near)
+    m[2, 3] = -(far + near) / (far - near)
+    return m
+
+
+@dataclasses.dataclass
+class OrbitCamera:
+    """A camera orbiting ``target``: azimuth about +Y (0° looks from +Z towards -Z), elevation, distance.
+
+    ``eye = target + distance·(cos el · sin az, sin el, cos el · cos az)``.
+    """
+
+    azimuth: float = 0.0
+    elevation: float = 15.0
+    distance: float = 2.2
+    fov: float = 40.0
+    target: tuple[float, float, float] = (0.0, 0.4, 0.0)
+    near: float = 0.05
+    far: float = 100.0
+
+    @property
+    def eye(self) -> np.ndarray:
+        az, el = math.radians(self.azimuth), math.radians(self.elevation)
+        offset = np.array([math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az)])
+        return np.asarray(self.target, dtype=np.float64) + self.distance * offset
+
+    def view(self) -> np.ndarray:
+        return look_at(self.eye, self.target)
+
+    def projection(self, aspect: float) -> np.ndarray:
+        return perspective(self.fov, aspect, self.near, self.far)
+
+    def orbit(self, d_azimuth: float, d_elevation: float) -> None:
+        self.azimuth = (self.azimuth + d_azimuth) % 360.0
+        self.elevation = float(np.clip(self.elevation + d_elevation, -89.0, 89.0))
+
+    def zoom(self, factor: float) -> None:
+        self.distance = float(np.clip(self.distance * factor, 0.2, 50.0))
+
+    def ray_directions(self, size: tuple[int, int]) -> np.ndarray:
+        """World unit direction of each pixel centre, (H, W, 3), row 0 at the top of the image."""
+        w, h = size
+        aspect = w / h
+        t = math.tan(math.radians(self.fov) / 2)
+        x = ((np.arange(w) + 0.5) / w * 2 - 1) * t * aspect
+        y = (1 - (np.arange(h) + 0.5) / h * 2) * t
+        xx, yy = np.meshgrid(x, y)
+        d_eye = np.stack([xx, yy, -np.ones_like(xx)], -1)
+        rot = self.view()[:3, :3].T  # eye → world
+        d = d_eye @ rot.T
+        return d / np.linalg.norm(d, axis=-1, keepdims=True)

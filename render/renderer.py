@@ -1,0 +1,534 @@
+"""The scene renderer: objects, a ground plane and the probe into a linear RGBA16F target.
+
+One frame is: skybox (the probe's cube map, alpha 0) → ground plane (the
+local-scene proxy: SH irradiance of +Y times the baked contact-shadow AO, or
+shadowed transfer) → objects (diffuse = albedo/π · SH irradiance · AO, specular
+= split-sum prefiltered reflection with Schlick Fresnel, optional Blinn–Phong
+analytic lights; alpha 1 marks the object). Each part can be left out of a pass
+(``objects=``, ``plane=``, ``background=``), which is what differential
+rendering needs: the local scene with and without the object, in linear HDR,
+before the post chain. Supersampling (render at k× and box-filter down)
+replaces multisampling, which headless drivers do unreliably.
+
+Public: :class:`Material`, :class:`Light`, :class:`SceneObject`, :class:`GroundPlane`,
+:class:`RenderSettings`, :class:`Renderer`, :class:`Frame`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import moderngl
+import numpy as np
+
+from . import _adapters
+from .context import (Releasable, RenderError, ResourceList, StageTimer, attach_cube_face, load_program,
+                      mat_bytes, park_framebuffer, release_cube_face_target)
+from .environment import MAX_SH_ORDER, Environment
+from .mesh import Mesh, OrbitCamera, look_at, perspective
+from .post import PostChain, PostSettings
+
+_STRIDE = 19  # floats per vertex: position 3, normal 3, ao 1, bent normal 3, transfer 9
+_LAYOUT = (("in_position", 3), ("in_normal", 3), ("in_ao", 1), ("in_bent", 3),
+           ("in_t0", 3), ("in_t1", 3), ("in_t2", 3))
+MAX_LIGHTS = 8
+
+
+@dataclasses.dataclass(frozen=True)
+class Material:
+    """``albedo`` (linear RGB, diffuse reflectance), ``specular`` = Schlick's F0 (0: no specular lobe),
+    ``roughness`` in [0, 1] (GGX α = roughness²). The diffuse lobe is weighted by 1 − F0, so
+    ``specular=1, roughness=0`` is a perfect mirror and ``specular=0`` is Lambertian."""
+
+    albedo: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    specular: float = 0.0
+    roughness: float = 0.5
+    shininess: float = 64.0  # Blinn–Phong exponent for the analytic lights
+
+    def __post_init__(self):
+        a = np.asarray(self.albedo, dtype=np.float64)
+        if a.shape != (3,) or not np.all(np.isfinite(a)) or np.any(a < 0) or np.any(a > 1):
+            raise RenderError(f"albedo {self.albedo!r} must be three values in [0, 1]")
+        if not 0.0 <= self.specular <= 1.0:
+            raise RenderError(f"specular {self.specular!r} must be in [0, 1] (Schlick's F0)")
+        if not 0.0 <= self.roughness <= 1.0:
+            raise RenderError(f"roughness {self.roughness!r} must be in [0, 1]")
+
+    @classmethod
+    def diffuse(cls, albedo=(0.5, 0.5, 0.5)) -> "Material":
+        return cls(tuple(np.broadcast_to(np.asarray(albedo, float), (3,))), 0.0, 1.0)
+
+    @classmethod
+    def mirror(cls) -> "Material":
+        return cls((0.0, 0.0, 0.0), 1.0, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Light:
+    """An analytic light: ``kind="directional"`` (``vector`` points towards the light, ``radiance`` is
+    the irradiance at normal incidence) or ``"point"`` (``vector`` is the position, ``radiance`` the
+    intensity; falls off as 1/d²)."""
+
+    kind: str = "directional"
+    vector: tuple[float, float, float] = (0.3, 1.0, 0.5)
+    radiance: tuple[float, float, float] = (3.0, 3.0, 3.0)
+
+    def __post_init__(self):
+        if self.kind not in ("directional", "point"):
+            raise RenderError(f"light kind {self.kind!r} must be 'directional' or 'point'")
+
+    def packed(self) -> tuple[np.ndarray, np.ndarray]:
+        v = np.asarray(self.vector, np.float32)
+        if self.kind == "directional":
+            v = v / max(float(np.linalg.norm(v)), 1e-12)
+        return np.append(v, 0.0 if self.kind == "directional" else 1.0).astype("f4"), np.asarray(self.radiance, "f4")
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderSettings:
+    """What a frame computes. ``sh_order`` 0..8 (the diffuse SH irradiance order), ``ao`` uses the
+    object's bake (per-vertex AO, contact shadows), ``bent_normals`` looks the irradiance up along
+    the bent normal, ``prt`` uses the shadowed order-2 transfer instead, ``ibl`` the probe lighting
+    at all (off: analytic lights only), ``lights`` analytic lights, ``supersample`` k (render at
+    k×, box filter down), ``dynamic_env`` re-renders each object's reflection cube every frame."""
+
+    sh_order: int = 2
+    ao: bool = True
+    bent_normals: bool = False
+    prt: bool = False
+    ibl: bool = True
+    lights: tuple[Light, ...] = ()
+    supersample: int = 1
+    dynamic_env: bool = False
+    dynamic_env_size: int = 64
+    env_scale: float = 1.0
+
+    def __post_init__(self):
+        if not (isinstance(self.sh_order, int) and 0 <= self.sh_order <= MAX_SH_ORDER):
+            raise RenderError(f"SH order {self.sh_order!r} must be an integer in 0..{MAX_SH_ORDER}")
+        if not (isinstance(self.supersample, int) and 1 <= self.supersample <= 8):
+            raise RenderError(f"supersample {self.supersample!r} must be an integer in 1..8")
+        if len(self.lights) > MAX_LIGHTS:
+            raise RenderError(f"at most {MAX_LIGHTS} analytic lights, got {len(self.lights)}")
+        if not (math.isfinite(self.env_scale) and self.env_scale >= 0):
+            raise RenderError(f"env_scale {self.env_scale!r} must be finite and non-negative")
+
+
+def _sh_defines(order: int) -> dict:
+    norms = _adapters.sh_norms(order)
+    return {"SH_ORDER": order, "SH_NORMS": ", ".join(f"{v:.9e}" for v in norms)}
+
+
+class SceneObject(Releasable):
+    """A mesh on the GPU with its material, model matrix and optional AO bake (:class:`render.ao.AOBake`)."""
+
+    def __init__(self, ctx: moderngl.Context, mesh: Mesh, material: Material, model=None, ao=None):
+        self.ctx = ctx
+        self.mesh = mesh
+        self.material = material
+        self.model = np.eye(4) if model is None else np.asarray(model, np.float64)
+        self.visible = True
+        self._res = ResourceList()
+        self._vaos: dict[int, moderngl.VertexArray] = {}
+        self.ibo = self._res.add(ctx.buffer(np.ascontiguousarray(mesh.faces, np.uint32).tobytes()))
+        self.vbo = self._res.add(ctx.buffer(reserve=mesh.vertex_count * _STRIDE * 4))
+        self.dynamic_cube: moderngl.TextureCube | None = None
+        self.set_ao(ao)
+
+    def set_ao(self, ao) -> None:
+        """Attach an AO bake (or None) and refresh the vertex buffer."""
+        mesh = self.mesh
+        v = np.zeros((mesh.vertex_count, _STRIDE), np.float32)
+        v[:, 0:3] = mesh.positions
+        v[:, 3:6] = mesh.normals
+        v[:, 6] = 1.0
+        v[:, 7:10] = mesh.normals
+        if ao is not None:
+            if ao.vertex_ao.shape[0] != mesh.vertex_count:
+                raise RenderError(f"AO bake has {ao.vertex_ao.shape[0]} vertices, mesh {mesh.vertex_count}")
+            v[:, 6] = ao.vertex_ao
+            v[:, 7:10] = ao.bent_normals
+            v[:, 10:19] = ao.vertex_transfer[:, :9]
+        self.ao = ao
+        self.vbo.write(v.tobytes())
+
+    @property
+    def centre(self) -> np.ndarray:
+        return (self.model @ np.append(self.mesh.centre, 1.0))[:3]
+
+    def vertex_array(self, program: moderngl.Program) -> moderngl.VertexArray:
+        key = program.glo
+        vao = self._vaos.get(key)
+        if vao is None:
+            fmt, names = [], []
+            for name, n in _LAYOUT:
+                if name in program:
+                    fmt.append(f"{n}f")
+                    names.append(name)
+                else:
+                    fmt.append(f"{4 * n}x")
+            vao = self._res.add(self.ctx.vertex_array(program, [(self.vbo, " ".join(fmt), *names)], self.ibo))
+            self._vaos[key] = vao
+        return vao
+
+    def release(self) -> None:
+        self._vaos.clear()
+        if self.dynamic_cube is not None:
+            self.dynamic_cube.release()
+            self.dynamic_cube = None
+        self._res.release()
+
+
+class GroundPlane(Releasable):
+    """The square ``|x|, |z| ≤ half_size`` of the plane y = 0 with a diffuse ``albedo``.
+
+    Contact shadows come from an AO bake's plane texture (``set_ao``)."""
+
+    def __init__(self, ctx: moderngl.Context, half_size: float = 3.0, albedo=(0.5, 0.5, 0.5)):
+        self.ctx = ctx
+        self.half_size = float(half_size)
+        self.albedo = tuple(float(a) for a in np.broadcast_to(np.asarray(albedo, float), (3,)))
+        self.visible = True
+        self._res = ResourceList()
+        quad = np.array([[-1, -1], [1, -1], [-1, 1], [1, 1]], np.float32)
+        self.vbo = self._res.add(ctx.buffer(quad.tobytes()))
+        self._vaos: dict[int, moderngl.VertexArray] = {}
+        one = np.ones((1, 1), np.float32)
+        self.ao_texture = self._res.add(ctx.texture((1, 1), 1, one.tobytes(), dtype="f4"))
+        self.ao_extent = 1.0
+        self.transfer_textures: list[moderngl.Texture] = []
+        self.ao = None
+
+    def set_ao(self, ao) -> None:
+        """Use the plane AO texture and transfer of an AO bake (None: no contact shadows)."""
+        self.ao_texture.release()
+        for t in self.transfer_textures:
+            t.release()
+        self.transfer_textures = []
+        self.ao = ao
+        if ao is None:
+            self.ao_texture = self.ctx.texture((1, 1), 1, np.ones(1, np.float32).tobytes(), dtype="f4")
+            self.ao_extent = 1.0
+            return
+        r = ao.plane_ao.shape[0]
+        self.ao_texture = self.ctx.texture((r, r), 1, np.ascontiguousarray(ao.plane_ao, np.float32).tobytes(), dtype="f4")
+        self.ao_extent = float(ao.plane_extent)
+        for i in range(3):
+            part = np.ascontiguousarray(ao.plane_transfer[..., 3 * i:3 * i + 3], np.float32)
+            self.transfer_textures.append(self.ctx.texture((r, r), 3, part.tobytes(), dtype="f4"))
+        for t in [self.ao_texture, *self.transfer_textures]:
+            t.filter = (moderngl.LINEAR, moderngl.LINEAR)
+            t.repeat_x = t.repeat_y = False
+
+    def vertex_array(self, program: moderngl.Program) -> moderngl.VertexArray:
+        vao = self._vaos.get(program.glo)
+        if vao is None:
+            vao = self._res.add(self.ctx.vertex_array(program, [(self.vbo, "2f", "in_xz")]))
+            self._vaos[program.glo] = vao
+        return vao
+
+    def release(self) -> None:
+        self._vaos.clear()
+        self.ao_texture.release()
+        for t in self.transfer_textures:
+            t.release()
+        self.transfer_textures = []
+        self._res.release()
+
+
+@dataclasses.dataclass
+class Frame:
+    """One rendered frame: ``image`` uint8 sRGB (H, W, 3), ``hdr`` float32 linear RGBA (H, W, 4) before the
+    post chain (alpha: object coverage), ``timings_ms`` per stage."""
+
+    image: np.ndarray
+    hdr: np.ndarray | None
+    timings_ms: dict[str, float]
+
+
+class Renderer(Releasable):
+    """Draws objects and a ground plane under an :class:`~render.environment.Environment`.
+
+    ``renderer.add_object(mesh, material, ao=bake)``, ``renderer.set_plane(...)``, then
+    ``render_hdr(camera, (W, H))`` for the linear scene, or ``render(...)`` for the whole chain.
+    """
+
+    def __init__(self, ctx: moderngl.Context, environment: Environment, *, timer: str | None = "gpu"):
+        self.ctx = ctx
+        self.environment = environment
+        self.objects: list[SceneObject] = []
+        self.plane: GroundPlane | None = None
+        self.timer = StageTimer(ctx, timer)
+        self._targets: dict[tuple, tuple] = {}
+        self._posts: dict[tuple, PostChain] = {}
+        self._res = ResourceList()
+        self._skybox = load_program(ctx, "skybox")
+        self._skybox_vao = self._res.add(ctx.vertex_array(self._skybox, []))
+
+    # -- scene -----------------------------------------------------------------------------
+
+    def add_object(self, mesh: Mesh, material: Material = Material(), *, model=None, ao=None) -> SceneObject:
+        obj = SceneObject(self.ctx, mesh, material, model, ao)
+        self.objects.append(obj)
+        return obj
+
+    def set_plane(self, half_size: float | None = 3.0, albedo=(0.5, 0.5, 0.5), ao=None) -> GroundPlane | None:
+        """A ground plane y = 0 (``half_size=None`` removes it)."""
+        if self.plane is not None:
+            self.plane.release()
+            self.plane = None
+        if half_size is not None:
+            self.plane = GroundPlane(self.ctx, half_size, albedo)
+            self.plane.set_ao(ao)
+        return self.plane
+
+    # -- targets ---------------------------------------------------------------------------
+
+    def _target(self, size: tuple[int, int]):
+        key = tuple(size)
+        t = self._targets.get(key)
+        if t is None:
+            color = self.ctx.texture(key, 4, dtype="f2")
+            depth = self.ctx.depth_renderbuffer(key)
+            fbo = self.ctx.framebuffer([color], depth)
+            t = self._targets[key] = (color, depth, fbo)
+        return t
+
+    # -- drawing ---------------------------------------------------------------------------
+
+    def _draw_scene(self, fbo, view: np.ndarray, proj: np.ndarray, eye: np.ndarray, settings: RenderSettings, *,
+                    objects=True, plane=True, background=True, exclude=None, aov: str | None = None,
+                    env_override: dict | None = None) -> None:
+        ctx = self.ctx
+        env = self.environment
+        fbo.use()
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        ctx.disable(moderngl.BLEND | moderngl.CULL_FACE)
+        if background and aov is None:
+            ctx.disable(moderngl.DEPTH_TEST)
+            rot = view.copy()
+            rot[:3, 3] = 0.0
+            inv = np.linalg.inv(proj @ rot)
+            env.cube.use(0)
+            self._skybox["u_env"].value = 0
+            self._skybox["u_inv_view_proj_rot"].write(mat_bytes(inv))
+            self._skybox["u_env_scale"].value = settings.env_scale
+            self._skybox_vao.render(moderngl.TRIANGLES, vertices=3)
+        ctx.enable(moderngl.DEPTH_TEST)
+        view_proj = proj @ view
+        sh_order = settings.sh_order
+        lights = settings.lights if not aov else ()
+        if plane and self.plane is not None and self.plane.visible:
+            p = self.plane
+            defines = {} if not settings.ibl else _sh_defines(sh_order)
+            if settings.prt and p.ao is not None and settings.ibl:
+                defines["USE_PRT"] = 1
+            if aov:
+                defines["OUTPUT_NORMAL"] = 1
+            prog = load_program(ctx, "plane", defines)
+            self._set(prog, "u_view_proj", mat_bytes(view_proj))
+            self._set(prog, "u_half_size", p.half_size)
+            self._set(prog, "u_albedo", p.albedo)
+            self._set(prog, "u_ao_amount", 1.0 if settings.ao and p.ao is not None else 0.0)
+            self._set(prog, "u_env_scale", settings.env_scale if settings.ibl else 0.0)
+            self._set(prog, "u_ao_extent", p.ao_extent)
+            p.ao_texture.use(1)
+            self._set(prog, "u_ao", 1)
+            if "u_sh" in prog:
+                prog["u_sh"].write(env.irradiance_uniform(sh_order).tobytes())
+            if "u_sh_radiance" in prog:
+                prog["u_sh_radiance"].write(env.radiance_uniform(2).tobytes())
+                for i, t in enumerate(p.transfer_textures):
+                    t.use(2 + i)
+                    self._set(prog, f"u_transfer{i}", 2 + i)
+            p.vertex_array(prog).render(moderngl.TRIANGLE_STRIP)
+        if not objects:
+            return
+        for obj in self.objects:
+            if not obj.visible or obj is exclude:
+                continue
+            m = obj.material
+            defines = {"LIGHT_COUNT": len(lights)}
+            if settings.ibl:
+                defines["USE_IBL"] = 1
+                defines.update(_sh_defines(sh_order))
+                if m.specular > 0:
+                    defines["USE_SPECULAR"] = 1
+                if obj.ao is not None:
+                    if settings.prt:
+                        defines["USE_PRT"] = 1
+                    elif settings.bent_normals:
+                        defines["USE_BENT_NORMALS"] = 1
+            if aov:
+                defines["OUTPUT_NORMAL"] = 1
+            prog = load_program(ctx, "scene", defines)
+            normal_matrix = np.linalg.inv(obj.model[:3, :3]).T
+            self._set(prog, "u_model", mat_bytes(obj.model))
+            self._set(prog, "u_normal_matrix", mat_bytes(normal_matrix))
+            self._set(prog, "u_view_proj", mat_bytes(view_proj))
+            self._set(prog, "u_eye", tuple(float(x) for x in eye))
+            self._set(prog, "u_albedo", tuple(float(a) for a in m.albedo))
+            self._set(prog, "u_specular", float(m.specular))
+            self._set(prog, "u_roughness", float(m.roughness))
+            self._set(prog, "u_ao_amount", 1.0 if settings.ao and obj.ao is not None else 0.0)
+            self._set(prog, "u_env_scale", settings.env_scale)
+            self._set(prog, "u_shininess", float(m.shininess))
+            if "u_sh" in prog:
+                prog["u_sh"].write(env.irradiance_uniform(sh_order).tobytes())
+            if "u_sh_radiance" in prog:
+                prog["u_sh_radiance"].write(env.radiance_uniform(2).tobytes())
+            if "u_env_specular" in prog:
+                cube, max_lod = env.specular, float(env.levels - 1)
+                if obj.dynamic_cube is not None and settings.dynamic_env:
+                    cube = obj.dynamic_cube
+                    max_lod = float(int(math.log2(cube.size[0])))
+                cube.use(1)
+                self._set(prog, "u_env_specular", 1)
+                self._set(prog, "u_specular_max_lod", max_lod)
+                env.brdf_lut.use(2)
+                self._set(prog, "u_brdf_lut", 2)
+            if lights:
+                pos = np.stack([l.packed()[0] for l in lights])
+                rad = np.stack([l.packed()[1] for l in lights])
+                prog["u_light_position"].write(pos.astype("f4").tobytes())
+                prog["u_light_radiance"].write(rad.astype("f4").tobytes())
+            obj.vertex_array(prog).render(moderngl.TRIANGLES)
+
+    @staticmethod
+    def _set(prog, name, value):
+        if name not in prog:
+            return
+        if isinstance(value, bytes):
+            prog[name].write(value)
+        else:
+            prog[name].value = value
+
+    # -- dynamic environment maps -----------------------------------------------------------
+
+    _CUBE_VIEWS = (((1, 0, 0), (0, -1, 0)), ((-1, 0, 0), (0, -1, 0)), ((0, 1, 0), (0, 0, 1)),
+                   ((0, -1, 0), (0, 0, -1)), ((0, 0, 1), (0, -1, 0)), ((0, 0, -1), (0, -1, 0)))
+
+    def update_dynamic_environment(self, obj: SceneObject, settings: RenderSettings) -> None:
+        """Render the local scene (background, plane, the other objects) into ``obj``'s reflection cube from
+        its centre, then box-filter its mips (roughness r reads mip r·log2(size): a cheap stand-in for the
+        GGX prefilter, which is too slow per frame on a software rasteriser)."""
+        ctx = self.ctx
+        size = settings.dynamic_env_size
+        if obj.dynamic_cube is None or obj.dynamic_cube.size[0] != size:
+            if obj.dynamic_cube is not None:
+                obj.dynamic_cube.release()
+            obj.dynamic_cube = ctx.texture_cube((size, size), 4, dtype="f2")
+            obj.dynamic_cube.build_mipmaps()
+            obj.dynamic_cube.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+        depth = ctx.depth_renderbuffer((size, size))
+        centre = obj.centre
+        proj = perspective(90.0, 1.0, 0.01, 100.0)
+        flat = dataclasses.replace(settings, dynamic_env=False, lights=settings.lights)
+        for face, (forward, up) in enumerate(self._CUBE_VIEWS):
+            fbo = attach_cube_face(ctx, obj.dynamic_cube, face, 0, depth=depth)
+            view = look_at(centre, centre + np.asarray(forward, float), up)
+            self._draw_scene(fbo, view, proj, centre, flat, exclude=obj)
+            release_cube_face_target(fbo)
+        depth.release()
+        obj.dynamic_cube.build_mipmaps()
+
+    # -- frames ------------------------------------------------------------------------------
+
+    def render_hdr_texture(self, camera: OrbitCamera, size: tuple[int, int], settings: RenderSettings = RenderSettings(),
+                           *, objects=True, plane=True, background=True, aov: str | None = None) -> moderngl.Texture:
+        """Render the linear scene into the RGBA16F target of ``size`` (supersampled, resolved); return it."""
+        w, h = _check_size(size)
+        k = settings.supersample
+        timer = self.timer
+        if settings.dynamic_env and objects and aov is None:
+            with timer.stage("dynamic_env"):
+                for obj in self.objects:
+                    if obj.visible and obj.material.specular > 0:
+                        self.update_dynamic_environment(obj, settings)
+        with timer.stage("scene"):
+            color, _, fbo = self._target((w * k, h * k))
+            self._draw_scene(fbo, camera.view(), camera.projection(w / h), camera.eye, settings,
+                             objects=objects, plane=plane, background=background, aov=aov)
+        if k == 1:
+            return color
+        with timer.stage("resolve"):
+            out, _, out_fbo = self._target((w, h))
+            prog = load_program(self.ctx, "resolve", {"FACTOR": k})
+            vao = self._resolve_vao(prog)
+            out_fbo.use()
+            self.ctx.disable(moderngl.DEPTH_TEST)
+            color.use(0)
+            prog["u_source"].value = 0
+            vao.render(moderngl.TRIANGLES, vertices=3)
+        return out
+
+    def _resolve_vao(self, prog):
+        key = ("resolve_vao", prog.glo)
+        vao = self._targets.get(key)
+        if vao is None:
+            vao = self._targets[key] = self.ctx.vertex_array(prog, [])
+        return vao
+
+    def render_hdr(self, camera: OrbitCamera, size: tuple[int, int], settings: RenderSettings = RenderSettings(),
+                   **passes) -> np.ndarray:
+        """The linear scene as float32 (H, W, 4), row 0 at the top; alpha is 1 on objects, 0 elsewhere.
+
+        ``objects``, ``plane``, ``background`` (bools) choose what the pass draws; ``aov="normal"``
+        writes world normals instead of radiance."""
+        tex = self.render_hdr_texture(camera, size, settings, **passes)
+        return read_texture(tex)
+
+    def render(self, camera: OrbitCamera, size: tuple[int, int], settings: RenderSettings = RenderSettings(),
+               post: PostSettings = PostSettings(), *, read_hdr: bool = True, dt: float = 0.0, **passes) -> Frame:
+        """The whole pipeline: scene → post chain → sRGB. Returns a :class:`Frame`."""
+        self.timer.begin_frame()
+        tex = self.render_hdr_texture(camera, size, settings, **passes)
+        chain = self._post_chain(tuple(tex.size))
+        chain.run(tex, post, dt=dt)
+        image = chain.read_output()
+        hdr = read_texture(tex) if read_hdr else None
+        return Frame(image, hdr, self.timer.ms)
+
+    def _post_chain(self, size) -> PostChain:
+        chain = self._posts.get(size)
+        if chain is None:
+            chain = self._posts[size] = PostChain(self.ctx, size, timer=self.timer)
+        return chain
+
+    def release(self) -> None:
+        park_framebuffer(self.ctx)
+        for obj in self.objects:
+            obj.release()
+        self.objects = []
+        if self.plane is not None:
+            self.plane.release()
+            self.plane = None
+        for chain in self._posts.values():
+            chain.release()
+        self._posts.clear()
+        for value in self._targets.values():
+            for obj in (value if isinstance(value, tuple) else (value,)):
+                obj.release()
+        self._targets.clear()
+        self._res.release()
+
+
+def read_texture(tex: moderngl.Texture) -> np.ndarray:
+    """A float texture as float32 (H, W, C), flipped so row 0 is the top of the image."""
+    w, h = tex.size
+    dtype = {"f2": np.float16, "f4": np.float32}.get(tex.dtype)
+    if dtype is None:
+        raise RenderError(f"read_texture reads float textures, got dtype {tex.dtype}")
+    data = np.frombuffer(tex.read(), dtype).astype(np.float32)  # half → float is exact
+    return data.reshape(h, w, tex.components)[::-1].copy()
+
+
+def _check_size(size) -> tuple[int, int]:
+    try:
+        w, h = (int(s) for s in size)
+    except (TypeError, ValueError):
+        raise RenderError(f"size {size!r} must be (width, height)") from None
+    if not (1 <= w <= 16384 and 1 <= h <= 16384):
+        raise RenderError(f"size {w}x{h} must be between 1x1 and 16384x16384")
+    return w, h

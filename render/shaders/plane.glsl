@@ -1,0 +1,58 @@
+// The ground plane y = 0 (the local-scene proxy of differential rendering): diffuse albedo under the SH
+// irradiance of the up direction, times the contact-shadow AO texture baked from the object (render.ao),
+// or with shadowed SH transfer (Sloan 2002) from three transfer textures when USE_PRT is defined.
+#if defined VERTEX_SHADER
+in vec2 in_xz;
+uniform mat4 u_view_proj;
+uniform float u_half_size;
+out vec3 v_world;
+void main() {
+    v_world = vec3(in_xz.x * u_half_size, 0.0, in_xz.y * u_half_size);
+    gl_Position = u_view_proj * vec4(v_world, 1.0);
+}
+#elif defined FRAGMENT_SHADER
+#include "_common.glsl"
+in vec3 v_world;
+out vec4 f_color;
+uniform vec3 u_albedo;
+uniform float u_ao_amount;
+uniform float u_env_scale;
+uniform float u_ao_extent;      // the AO texture covers |x|, |z| <= extent
+uniform sampler2D u_ao;         // r: AO
+#ifdef SH_ORDER
+uniform vec3 u_sh[SH_COUNT];
+#endif
+#ifdef USE_PRT
+uniform vec3 u_sh_radiance[9];
+uniform sampler2D u_transfer0;
+uniform sampler2D u_transfer1;
+uniform sampler2D u_transfer2;
+#endif
+void main() {
+#ifdef OUTPUT_NORMAL
+    f_color = vec4(0.0, 1.0, 0.0, 0.0);
+    return;
+#else
+    vec2 uv = (v_world.xz / u_ao_extent) * 0.5 + 0.5;
+    bool inside = all(greaterThanEqual(uv, vec2(0.0))) && all(lessThanEqual(uv, vec2(1.0)));
+#ifdef SH_ORDER
+    vec3 unshadowed = u_albedo / PI * max(sh_eval(u_sh, vec3(0.0, 1.0, 0.0)), vec3(0.0));
+#else
+    vec3 unshadowed = vec3(0.0);
+#endif
+    vec3 color = unshadowed;
+    if (inside) {
+#ifdef USE_PRT
+        vec3 a = texture(u_transfer0, uv).rgb, b = texture(u_transfer1, uv).rgb, c = texture(u_transfer2, uv).rgb;
+        float tk[9] = float[9](a.x, a.y, a.z, b.x, b.y, b.z, c.x, c.y, c.z);
+        vec3 shadowed = vec3(0.0);
+        for (int k = 0; k < 9; ++k) shadowed += tk[k] * u_sh_radiance[k];
+        color = mix(unshadowed, u_albedo * max(shadowed, vec3(0.0)), u_ao_amount);
+#else
+        color = unshadowed * mix(1.0, texture(u_ao, uv).r, u_ao_amount);
+#endif
+    }
+    f_color = vec4(color * u_env_scale, 0.0);
+#endif
+}
+#endif

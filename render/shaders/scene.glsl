@@ -1,0 +1,136 @@
+// Mesh shading under image-based lighting (and optional analytic lights).
+// References:
+//  [1] Ramamoorthi & Hanrahan 2001, "An Efficient Representation for Irradiance Environment Maps":
+//      E(n) = sum_k E_k Y_k(n) with E_k = A_l L_k (the coefficients arrive already convolved).
+//  [2] Karis 2013, "Real Shading in Unreal Engine 4": split-sum specular, prefiltered mips, BRDF LUT.
+//  [3] Schlick 1994, "An Inexpensive BRDF Model for Physically-based Rendering": Fresnel.
+//  [4] Sloan, Kautz & Snyder 2002, "Precomputed Radiance Transfer": diffuse shadowed transfer
+//      L_o = albedo * sum_k T_k L_k with T_k = (1/pi) int V(w) max(n.w, 0) Y_k(w) dw (order 2, 9 terms).
+//  [5] Blinn 1977, "Models of Light Reflection for Computer Synthesized Pictures": analytic lights.
+// Defines: SH_ORDER (0..8), SH_NORMS, USE_AO, USE_BENT_NORMALS, USE_PRT, USE_SPECULAR, USE_IBL,
+//          LIGHT_COUNT (0..8), OUTPUT_NORMAL (an AOV: world normal instead of radiance).
+#if defined VERTEX_SHADER
+in vec3 in_position;
+in vec3 in_normal;
+in float in_ao;
+in vec3 in_bent;
+in vec3 in_t0;
+in vec3 in_t1;
+in vec3 in_t2;
+uniform mat4 u_model;
+uniform mat3 u_normal_matrix;
+uniform mat4 u_view_proj;
+out vec3 v_world;
+out vec3 v_normal;
+out vec3 v_bent;
+out float v_ao;
+out vec3 v_t0;
+out vec3 v_t1;
+out vec3 v_t2;
+void main() {
+    vec4 w = u_model * vec4(in_position, 1.0);
+    v_world = w.xyz;
+    v_normal = u_normal_matrix * in_normal;
+    v_bent = u_normal_matrix * in_bent;
+    v_ao = in_ao;
+    v_t0 = in_t0; v_t1 = in_t1; v_t2 = in_t2;
+    gl_Position = u_view_proj * w;
+}
+#elif defined FRAGMENT_SHADER
+#include "_common.glsl"
+in vec3 v_world;
+in vec3 v_normal;
+in vec3 v_bent;
+in float v_ao;
+in vec3 v_t0;
+in vec3 v_t1;
+in vec3 v_t2;
+out vec4 f_color;
+uniform vec3 u_eye;
+uniform vec3 u_albedo;
+uniform float u_specular;      // Schlick F0 (0: no specular lobe)
+uniform float u_roughness;
+uniform float u_ao_amount;     // 1: baked AO on, 0: off (a uniform, so the preview toggles it freely)
+uniform float u_env_scale;
+#ifdef SH_ORDER
+uniform vec3 u_sh[SH_COUNT];   // irradiance coefficients E_k [1]
+#endif
+#ifdef USE_PRT
+uniform vec3 u_sh_radiance[9]; // radiance coefficients L_k, order 2 [4]
+#endif
+#ifdef USE_SPECULAR
+uniform samplerCube u_env_specular;
+uniform float u_specular_max_lod;
+uniform sampler2D u_brdf_lut;
+#endif
+#if LIGHT_COUNT > 0
+uniform vec4 u_light_position[LIGHT_COUNT];  // w = 0: direction towards the light; w = 1: a point
+uniform vec3 u_light_radiance[LIGHT_COUNT];  // irradiance at normal incidence (directional), or intensity
+uniform float u_shininess;
+#endif
+
+void main() {
+    vec3 n = normalize(v_normal);
+    vec3 v = normalize(u_eye - v_world);
+    if (dot(n, v) < 0.0 && !gl_FrontFacing) n = -n;  // open meshes: shade the side we see
+#ifdef OUTPUT_NORMAL
+    f_color = vec4(n, 1.0);
+    return;
+#else
+    float n_dot_v = clamp(dot(n, v), 1e-4, 1.0);
+    vec3 color = vec3(0.0);
+    float diffuse_weight = 1.0 - u_specular;   // energy the specular lobe takes at normal incidence
+#ifdef USE_IBL
+#if defined(USE_PRT)
+    // transfer packed 3 per attribute: T_0..T_8 as (t0.xyz, t1.xyz, t2.xyz)
+    float tk[9] = float[9](v_t0.x, v_t0.y, v_t0.z, v_t1.x, v_t1.y, v_t1.z, v_t2.x, v_t2.y, v_t2.z);
+    vec3 shadowed = vec3(0.0);
+    for (int k = 0; k < 9; ++k) shadowed += tk[k] * u_sh_radiance[k];
+#ifdef SH_ORDER
+    vec3 unshadowed = u_albedo / PI * max(sh_eval(u_sh, n), vec3(0.0));
+#else
+    vec3 unshadowed = vec3(0.0);
+#endif
+    color += diffuse_weight * mix(unshadowed, u_albedo * max(shadowed, vec3(0.0)), u_ao_amount) * u_env_scale;
+#elif defined(SH_ORDER)
+#ifdef USE_BENT_NORMALS
+    vec3 n_diffuse = normalize(mix(n, normalize(v_bent), u_ao_amount));
+#else
+    vec3 n_diffuse = n;
+#endif
+    vec3 irradiance = max(sh_eval(u_sh, n_diffuse), vec3(0.0));
+    float ao = mix(1.0, v_ao, u_ao_amount);
+    color += diffuse_weight * u_albedo / PI * irradiance * ao * u_env_scale;
+#endif
+#ifdef USE_SPECULAR
+    vec3 r = reflect(-v, n);
+    vec3 prefiltered = textureLod(u_env_specular, r, u_roughness * u_specular_max_lod).rgb;
+    vec2 ab = texture(u_brdf_lut, vec2(n_dot_v, u_roughness)).rg;
+    // Split sum [2]: (F0 A + B); with F0 = 1 and roughness 0 this is 1 (a perfect mirror).
+    vec3 specular = prefiltered * (u_specular * ab.x + ab.y * step(1e-6, u_specular));
+    color += specular * mix(1.0, v_ao, u_ao_amount * u_roughness) * u_env_scale;
+#endif
+#endif
+#if LIGHT_COUNT > 0
+    for (int i = 0; i < LIGHT_COUNT; ++i) {
+        vec3 l;
+        vec3 e = u_light_radiance[i];
+        if (u_light_position[i].w == 0.0) {
+            l = normalize(u_light_position[i].xyz);
+        } else {
+            vec3 to_light = u_light_position[i].xyz - v_world;
+            float d2 = max(dot(to_light, to_light), 1e-8);
+            l = to_light / sqrt(d2);
+            e /= d2;  // inverse square law
+        }
+        float n_dot_l = max(dot(n, l), 0.0);
+        vec3 h = normalize(l + v);
+        // Energy-normalised Blinn-Phong: (s + 8) / (8 pi) (n.h)^s  [5]
+        float spec = (u_shininess + 8.0) / (8.0 * PI) * pow(max(dot(n, h), 0.0), u_shininess);
+        color += (diffuse_weight * u_albedo / PI + u_specular * spec) * e * n_dot_l;
+    }
+#endif
+    f_color = vec4(color, 1.0);
+#endif
+}
+#endif

@@ -1,0 +1,15 @@
+// The environment behind the scene: the probe cube map at each pixel's view direction (level 0).
+#if defined VERTEX_SHADER
+#include "_fullscreen.glsl"
+#elif defined FRAGMENT_SHADER
+in vec2 v_uv;
+out vec4 f_color;
+uniform samplerCube u_env;
+uniform mat4 u_inv_view_proj_rot;   // inverse of projection * rotation-only view
+uniform float u_env_scale;
+void main() {
+    vec4 p = u_inv_view_proj_rot * vec4(v_uv * 2.0 - 1.0, 1.0, 1.0);
+    vec3 d = normalize(p.xyz / p.w);
+    f_color = vec4(textureLod(u_env, d, 0.0).rgb * u_env_scale, 0.0);  // alpha 0: not the object
+}
+#endif
