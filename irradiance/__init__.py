@@ -21,9 +21,11 @@ from .loading import load_stack as load_stack
 from .response import Response as Response, emor_basis as emor_basis
 from .response import load_dorf as load_dorf, dorf_curves as dorf_curves
 # --- merging (merge.py) -----------------------------------------------------
+from .merge import merge as merge, merge_weights as merge_weights
 # --- photometry (photometry.py) ---------------------------------------------
 from .photometry import luminance as luminance, log_average_luminance as log_average_luminance
 from .photometry import ev100 as ev100, reflected_meter_luminance as reflected_meter_luminance
 from .photometry import calibrate_absolute as calibrate_absolute
 # --- simulated camera (camera.py: imported as a module) ---------------------
+from . import camera as camera
 # --- light probes (probe.py: imported as a module) --------------------------
