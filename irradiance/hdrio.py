@@ -384,7 +384,8 @@ def _exr_compressions() -> dict:
     out = {}
     for name, value in OpenEXR.Compression.__members__.items():
         if name.endswith("_COMPRESSION"):
-            out[name[: -len("_COMPRESSION")].lower()] = value
+            key = name[: -len("_COMPRESSION")].lower()
+            out["none" if key == "no" else key] = value
     return out
 
 
@@ -418,8 +419,13 @@ def _open_exr_part(path: Path, head: bytes, part):
         expected = [p.header.get("channels") for p in header_file.parts]
         exr = OpenEXR.File(str(path), separate_channels=True)
     except Exception as err:  # the bindings raise RuntimeError/IndexError on damaged files
-        raise InputError(f"{path}: OpenEXR cannot read it ({err}); the file is damaged") from None
+        raise InputError(f"{path}: OpenEXR cannot read it ({err}); the file is damaged or truncated") from None
     parts = exr.parts
+    if len(parts) != len(expected) or not parts:
+        raise InputError(
+            f"{path}: the header lists {len(expected)} part(s) but only {len(parts)} could be read; "
+            "the file is truncated or corrupt — re-export or re-download it"
+        )
     names = [p.name() for p in parts]
     if isinstance(part, str):
         if part not in names:
@@ -629,5 +635,5 @@ def _tiff_writer(path: Path, image: np.ndarray, *, pixel_type: str = "float", co
     if n_channels == 1:
         data = data[..., 0]
     if n_channels == 4:
-        kwargs["extrasamples"] = ("unassoc",)
+        kwargs["extrasamples"] = ("unassalpha",)
     return lambda tmp: tifffile.imwrite(tmp, data, **kwargs)

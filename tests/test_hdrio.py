@@ -313,3 +313,270 @@ def test_failed_write_leaves_no_file(tmp_path, monkeypatch):
     with pytest.raises(OSError, match="disk full"):
         write_hdr(tmp_path / "t.tif", np.ones((2, 2, 3), np.float32))
     assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------- OpenEXR
+EXR_SAMPLES = {
+    # name: (channels, dtype, (h, w), compression, read_hdr shape)
+    "CMS_Test_Pattern.exr": (["B", "G", "R"], np.float16, (1267, 1274), "ZIPS", 3),
+    "piz_compressed.exr": (["B", "G", "R"], np.float16, (512, 1024), "PIZ", 3),
+    "Single_Channel.exr": (["R"], np.float16, (256, 256), "ZIPS", 1),
+    "Polarised.exr": (None, np.float32, (32, 32), "ZIP", 3),
+}
+
+
+@pytest.mark.parametrize("name", sorted(EXR_SAMPLES))
+def test_exr_samples_read_with_their_channels(data_dir, name):
+    import OpenEXR
+
+    names, dtype, shape, compression, n_out = EXR_SAMPLES[name]
+    path = data_dir / "exr" / name
+    channels = read_exr_channels(path)
+    if names is None:  # the spectral polarised render: RGBA + 4 Stokes × 8 wavelengths
+        assert len(channels) == 36 and {"R", "G", "B", "A", "S0.400,000000nm", "S3.680,000000nm"} <= set(channels)
+    else:
+        assert sorted(channels) == names
+    for array in channels.values():
+        assert array.dtype == dtype and array.shape == shape
+    with OpenEXR.File(str(path)) as direct:  # the bindings' own interleaved RGB(A) read
+        part = direct.parts[0]
+        assert compression in str(part.header["compression"])
+        if n_out == 3:
+            key = "RGB" if "RGB" in part.channels else "RGBA"
+            expected = part.channels[key].pixels[..., :3].astype(np.float32)
+        else:
+            expected = part.channels["R"].pixels[..., None].astype(np.float32)
+    image = read_hdr(path)
+    assert image.dtype == np.float32 and image.shape == shape + (n_out,)
+    np.testing.assert_array_equal(image, expected)
+
+
+def test_exr_channel_selection(data_dir):
+    path = data_dir / "exr/Polarised.exr"
+    rgba = read_hdr(path, channels=("R", "G", "B", "A"))
+    channels = read_exr_channels(path)
+    assert rgba.shape == (32, 32, 4)
+    np.testing.assert_array_equal(rgba[..., 3], channels["A"])
+    stokes = read_hdr(path, channels=["S0.400,000000nm"])
+    np.testing.assert_array_equal(stokes[..., 0], channels["S0.400,000000nm"])
+    with pytest.raises(InputError, match=r"no channel\(s\) \['Z'\]; its channels are \['A', 'B'"):
+        read_hdr(path, channels=("Z",))
+    with pytest.raises(InputError, match=r"part 3 out of range; the file has 1 part"):
+        read_exr_channels(path, part=3)
+    with pytest.raises(InputError, match=r"channels= applies to OpenEXR files only"):
+        read_hdr(data_dir / "probes/grace.hdr", channels=("R",))
+
+
+def test_exr_without_rgb_says_which_channels_and_how(tmp_path, rng):
+    import OpenEXR
+
+    bands = {f"S0.{nm}nm": rng.random((4, 6)).astype(np.float32) for nm in (400, 500, 600)}
+    expected = np.stack(list(bands.values()), axis=-1)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(header, dict(bands)) as f:  # the bindings replace the dict's arrays by Channels
+        f.write(str(tmp_path / "spectral.exr"))
+    with pytest.raises(
+        InputError, match=r"spectral\.exr has no R, G, B or Y channel; its channels are .*read_exr_channels"
+    ):
+        read_hdr(tmp_path / "spectral.exr")
+    got = read_hdr(tmp_path / "spectral.exr", channels=list(bands))
+    np.testing.assert_array_equal(got, expected)
+
+
+LOSSLESS = ["none", "rle", "zips", "zip", "piz", "zstd"]
+
+
+@pytest.mark.parametrize("pixel_type", ["half", "float"])
+@pytest.mark.parametrize("n_channels", [1, 3, 4])
+@pytest.mark.parametrize("compression", LOSSLESS)
+def test_exr_written_by_us_read_by_openexr(tmp_path, real_radiance, pixel_type, n_channels, compression):
+    import OpenEXR
+
+    image = real_radiance[:64, :96].copy()
+    image[0, 0] = -1.5  # EXR keeps the sign
+    if n_channels == 1:
+        image = image[..., :1]
+    elif n_channels == 4:
+        image = np.concatenate([image, np.linspace(0, 1, 64 * 96, dtype=np.float32).reshape(64, 96, 1)], -1)
+    path = write_hdr(tmp_path / "out.exr", image, pixel_type=pixel_type, compression=compression)
+    dtype = np.float16 if pixel_type == "half" else np.float32
+    names = {1: ["Y"], 3: ["R", "G", "B"], 4: ["R", "G", "B", "A"]}[n_channels]
+    with OpenEXR.File(str(path), separate_channels=True) as f:
+        part = f.parts[0]
+        stored = "no" if compression == "none" else compression
+        assert part.header["compression"].name == f"{stored.upper()}_COMPRESSION"
+        assert sorted(part.channels) == sorted(names)
+        for i, name in enumerate(names):
+            pixels = part.channels[name].pixels
+            assert pixels.dtype == dtype
+            # Lossless codec: exactly the stored type's value (half: IEEE rounding of float32).
+            np.testing.assert_array_equal(pixels, image[..., i].astype(dtype))
+
+
+@pytest.mark.parametrize("compression", ["pxr24", "b44", "b44a", "dwaa", "dwab"])
+def test_exr_lossy_compressions(tmp_path, real_radiance, compression):
+    image = real_radiance[:64, :128]
+    write_hdr(tmp_path / "lossy.exr", image, compression=compression)
+    back = read_hdr(tmp_path / "lossy.exr")
+    # Lossy codecs promise no bound; on this smooth indoor probe the mean relative
+    # error stays well under 2 % (measured: pxr24 ≈ 0, b44 ≈ 0.3 %, dwa ≈ 0.5 %).
+    rel = np.abs(back - image) / np.maximum(image, 1e-3)
+    assert rel.mean() < 0.02
+
+
+def test_exr_half_overflow_refused_float_accepted(tmp_path):
+    import OpenEXR
+
+    image = np.ones((2, 3, 3), np.float32)
+    image[1, 1, 1] = 1.0e5
+    with pytest.raises(InputError, match=r"1 value\(s\) exceed the half-float maximum 65504.*pixel_type='float'"):
+        write_hdr(tmp_path / "h.exr", image)
+    assert not (tmp_path / "h.exr").exists()
+    write_hdr(tmp_path / "h.exr", image, pixel_type="float")
+    with OpenEXR.File(str(tmp_path / "h.exr"), separate_channels=True) as f:
+        assert f.parts[0].channels["G"].pixels[1, 1] == np.float32(1.0e5)
+    image[1, 1, 1] = 65504.0  # the half maximum itself is finite
+    write_hdr(tmp_path / "edge.exr", image)
+    assert read_hdr(tmp_path / "edge.exr")[1, 1, 1] == 65504.0
+
+
+def test_exr_bad_options_and_files(tmp_path, data_dir):
+    image = np.ones((2, 3, 3), np.float32)
+    with pytest.raises(InputError, match=r"unknown EXR compression 'lzma'; choose one of .*piz"):
+        write_hdr(tmp_path / "c.exr", image, compression="lzma")
+    with pytest.raises(InputError, match=r"pixel_type must be 'half' or 'float'"):
+        write_hdr(tmp_path / "c.exr", image, pixel_type="double")
+    with pytest.raises(InputError, match=r"2 channels have no default names; pass channel_names"):
+        write_hdr(tmp_path / "c.exr", np.ones((2, 3, 2), np.float32))
+    write_hdr(tmp_path / "uv.exr", np.ones((2, 3, 2), np.float32), channel_names=("u", "v"))
+    assert sorted(read_exr_channels(tmp_path / "uv.exr")) == ["u", "v"]
+    png = next((data_dir / "memorial").glob("*.png")).read_bytes()
+    (tmp_path / "png.exr").write_bytes(png)
+    with pytest.raises(InputError, match=r"png\.exr is not a valid OpenEXR file \(it looks like a PNG file\)"):
+        read_hdr(tmp_path / "png.exr")
+    real = (data_dir / "exr/piz_compressed.exr").read_bytes()
+    (tmp_path / "trunc.exr").write_bytes(real[: len(real) // 2])
+    with pytest.raises(InputError, match=r"trunc\.exr: .*(truncated|damaged)"):
+        read_hdr(tmp_path / "trunc.exr")
+    (tmp_path / "hdr.exr").write_bytes(b"\x76\x2f\x31\x01" + bytes(20))
+    with pytest.raises(InputError, match=r"hdr\.exr: OpenEXR cannot read it"):
+        read_hdr(tmp_path / "hdr.exr")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["hdr.exr", "png.exr", "trunc.exr", "uv.exr"]
+
+
+# -------------------------------------------------------------------- PFM
+@pytest.mark.parametrize("byteorder", ["little", "big"])
+@pytest.mark.parametrize("n_channels", [1, 3])
+def test_pfm_round_trips(tmp_path, rng, byteorder, n_channels):
+    image = rng.normal(0, 100, size=(5, 7, n_channels)).astype(np.float32)
+    path = write_hdr(tmp_path / "x.pfm", image, byteorder=byteorder)
+    raw = path.read_bytes()
+    magic = b"PF" if n_channels == 3 else b"Pf"
+    scale = b"-1.0" if byteorder == "little" else b"1.0"
+    assert raw.startswith(magic + b"\n7 5\n" + scale + b"\n")
+    # Parsed independently: rows are stored bottom-up in the byte order the scale names.
+    body = np.frombuffer(raw[-5 * 7 * n_channels * 4 :], "<f4" if byteorder == "little" else ">f4")
+    np.testing.assert_array_equal(body.reshape(5, 7, n_channels)[::-1], image)
+    np.testing.assert_array_equal(read_hdr(path), image)
+    theirs = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(theirs[..., ::-1] if n_channels == 3 else theirs[..., None], image)
+
+
+def test_pfm_written_by_opencv_read_by_us(tmp_path, real_radiance):
+    image = real_radiance[:40, :60]
+    assert cv2.imwrite(str(tmp_path / "cv.pfm"), np.ascontiguousarray(image[..., ::-1]))
+    np.testing.assert_array_equal(read_hdr(tmp_path / "cv.pfm"), image)
+
+
+def test_pfm_scale_magnitude_divides_like_opencv(tmp_path):
+    values = np.arange(1, 13, dtype=np.float32).reshape(2, 2, 3)
+    (tmp_path / "s.pfm").write_bytes(b"PF\n2 2\n-2.0\n" + values.astype("<f4").tobytes())
+    theirs = cv2.imread(str(tmp_path / "s.pfm"), cv2.IMREAD_UNCHANGED)[..., ::-1]
+    np.testing.assert_array_equal(read_hdr(tmp_path / "s.pfm"), values[::-1] / 2)
+    np.testing.assert_array_equal(read_hdr(tmp_path / "s.pfm"), theirs)
+
+
+def test_pfm_bad_files(tmp_path):
+    good = write_hdr(tmp_path / "g.pfm", np.ones((4, 4, 3), np.float32)).read_bytes()
+    (tmp_path / "t.pfm").write_bytes(good[:-10])
+    with pytest.raises(InputError, match=r"t\.pfm: PFM pixel data is 182 bytes.*need 192; the file is truncated"):
+        read_hdr(tmp_path / "t.pfm")
+    (tmp_path / "m.pfm").write_bytes(b"P6\n4 4\n255\n" + bytes(48))
+    with pytest.raises(InputError, match=r"m\.pfm is not a valid PFM file"):
+        read_hdr(tmp_path / "m.pfm")
+    (tmp_path / "z.pfm").write_bytes(b"PF\n1 1\n0.0\n" + bytes(12))
+    with pytest.raises(InputError, match=r"scale 0.0 must be non-zero"):
+        read_hdr(tmp_path / "z.pfm")
+    (tmp_path / "h.pfm").write_bytes(b"PF\n1 x\n-1\n")
+    with pytest.raises(InputError, match=r"bad PFM header"):
+        read_hdr(tmp_path / "h.pfm")
+    with pytest.raises(InputError, match=r"\.pfm holds 1 or 3 channel\(s\), the image has 4"):
+        write_hdr(tmp_path / "a.pfm", np.ones((2, 2, 4), np.float32))
+    with pytest.raises(InputError, match=r"byteorder must be 'little' or 'big'"):
+        write_hdr(tmp_path / "b.pfm", np.ones((2, 2, 3), np.float32), byteorder="middle")
+    nan = np.ones((1, 1, 3), "<f4")
+    nan[0, 0, 1] = np.nan
+    (tmp_path / "n.pfm").write_bytes(b"PF\n1 1\n-1.0\n" + nan.tobytes())
+    with pytest.raises(InputError, match=r"n\.pfm: 1 pixels are NaN or Inf"):
+        read_hdr(tmp_path / "n.pfm")
+
+
+# ------------------------------------------------------------------- TIFF
+def test_float_tiff_written_by_us_read_by_tifffile_and_opencv(tmp_path, real_radiance):
+    import tifffile
+
+    image = real_radiance[:50, :70].copy()
+    image[0, 0, 0] = -2.0  # float TIFF keeps the sign
+    path = write_hdr(tmp_path / "map.tif", image)
+    with tifffile.TiffFile(path) as tif:
+        page = tif.pages[0]
+        assert page.dtype == np.float32 and page.samplesperpixel == 3  # 3 × 32 = 96-bit pixels
+        assert page.sampleformat == 3  # IEEE floating point
+        np.testing.assert_array_equal(page.asarray(), image)
+    np.testing.assert_array_equal(cv2.imread(str(path), cv2.IMREAD_UNCHANGED)[..., ::-1], image)
+    np.testing.assert_array_equal(read_hdr(path), image)
+
+
+def test_tiff_variants(tmp_path, rng):
+    import tifffile
+
+    image = rng.random((6, 5, 3)).astype(np.float32) * 1000
+    write_hdr(tmp_path / "z.tiff", image, compression="zlib")
+    assert tifffile.TiffFile(tmp_path / "z.tiff").pages[0].compression == 8  # ADOBE_DEFLATE
+    np.testing.assert_array_equal(tifffile.imread(tmp_path / "z.tiff"), image)
+    write_hdr(tmp_path / "h.tif", image, pixel_type="half")
+    np.testing.assert_array_equal(tifffile.imread(tmp_path / "h.tif"), image.astype(np.float16))
+    np.testing.assert_array_equal(read_hdr(tmp_path / "h.tif"), image.astype(np.float16).astype(np.float32))
+    rgba = np.concatenate([image, np.ones((6, 5, 1), np.float32)], -1)
+    write_hdr(tmp_path / "a.tif", rgba)
+    np.testing.assert_array_equal(tifffile.imread(tmp_path / "a.tif"), rgba)
+    np.testing.assert_array_equal(read_hdr(tmp_path / "a.tif"), image)  # alpha dropped
+    write_hdr(tmp_path / "g.tif", image[..., :1])
+    np.testing.assert_array_equal(tifffile.imread(tmp_path / "g.tif"), image[..., 0])
+    np.testing.assert_array_equal(read_hdr(tmp_path / "g.tif"), image[..., :1])
+    tifffile.imwrite(tmp_path / "planar.tif", np.moveaxis(image, -1, 0), photometric="rgb", planarconfig="separate")
+    np.testing.assert_array_equal(read_hdr(tmp_path / "planar.tif"), image)
+
+
+def test_tiff_bad_files(tmp_path, data_dir):
+    import tifffile
+
+    tifffile.imwrite(tmp_path / "u16.tif", np.ones((4, 4, 3), np.uint16), photometric="rgb")
+    with pytest.raises(InputError, match=r"u16\.tif is a uint16 TIFF: integer codes, not linear radiance"):
+        read_hdr(tmp_path / "u16.tif")
+    good = write_hdr(tmp_path / "g.tif", np.ones((64, 64, 3), np.float32)).read_bytes()
+    (tmp_path / "t.tif").write_bytes(good[:200])
+    with pytest.raises(InputError, match=r"t\.tif: cannot read the TIFF"):
+        read_hdr(tmp_path / "t.tif")
+    (tmp_path / "hdr.tif").write_bytes((data_dir / "probes/grace.hdr").read_bytes())
+    with pytest.raises(InputError, match=r"hdr\.tif is not a valid TIFF file \(it looks like a Radiance RGBE file\)"):
+        read_hdr(tmp_path / "hdr.tif")
+    with pytest.raises(InputError, match=r"unknown TIFF compression 'jpeg'"):
+        write_hdr(tmp_path / "j.tif", np.ones((2, 2, 3), np.float32), compression="jpeg")
+    with pytest.raises(InputError, match=r"exceeds the half-float maximum 65504"):
+        write_hdr(tmp_path / "j.tif", np.full((2, 2, 3), 7e4, np.float32), pixel_type="half")
+
+
+def test_public_api_is_reexported():
+    assert irradiance.read_hdr is read_hdr and irradiance.write_hdr is write_hdr
+    assert irradiance.read_exr_channels is read_exr_channels
