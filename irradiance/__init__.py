@@ -29,3 +29,4 @@ from .photometry import calibrate_absolute as calibrate_absolute
 # --- simulated camera (camera.py: imported as a module) ---------------------
 from . import camera as camera
 # --- light probes (probe.py: imported as a module) --------------------------
+from . import probe as probe
