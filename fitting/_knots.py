@@ -1,0 +1,146 @@
+"""Curve bases over code values: per-code unknowns, linear hats and cubic B-splines.
+
+A response ``g(z)`` over ``levels = 2**bit_depth`` codes is written as
+``g(z) = Σ_k φ_k(z) c_k`` with ``K`` coefficients ``c``:
+
+- ``"code"``: one unknown per code (``K = levels``, ``φ_k(z) = [z = k]``), the
+  original Debevec & Malik (1997) parametrisation, used for 8-bit data;
+- ``"linear"``: ``K`` knots evenly spaced over ``[0, levels − 1]``, piecewise
+  linear interpolation (2 non-zero ``φ`` per code), ``c`` the knot values;
+- ``"cubic"``: uniform cubic B-spline with ``K`` control points (4 non-zero
+  ``φ`` per code), knots spaced ``h = (levels − 1)/(K − 3)`` and the first
+  control point one spacing before code 0 (de Boor, *A Practical Guide to
+  Splines*, 1978, ch. IX).
+
+All three are partitions of unity (``Σ_k φ_k(z) = 1``), so adding a constant to
+``c`` adds it to ``g``: the gauge of the Debevec–Malik problem stays one
+constant, fixed by the anchor.
+
+The smoothness penalty is a second difference of ``c`` divided by the squared
+knot spacing measured in *8-bit code units* (``s = 255 · spacing/(levels − 1)``),
+so for 8-bit per-code unknowns it is exactly Debevec & Malik's
+``g(z−1) − 2g(z) + g(z+1)`` and λ keeps its meaning across bit depths and knot
+counts. For the cubic B-spline ``(c_{k−1} − 2c_k + c_{k+1})/h²`` is the curve's
+second derivative at knot ``k`` exactly; for linear hats it is the second
+difference of the knot values.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+KINDS = ("code", "linear", "cubic")
+
+
+@dataclasses.dataclass(frozen=True)
+class Basis:
+    """A curve basis over ``levels`` codes with ``size`` coefficients (see module doc)."""
+
+    kind: str
+    levels: int
+    size: int
+
+    @property
+    def nonzeros(self) -> int:
+        """Non-zero basis functions at one code (1, 2 or 4)."""
+        return {"code": 1, "linear": 2, "cubic": 4}[self.kind]
+
+    @property
+    def spacing(self) -> float:
+        """Knot spacing in codes."""
+        if self.kind == "code":
+            return 1.0
+        if self.kind == "linear":
+            return (self.levels - 1) / (self.size - 1)
+        return (self.levels - 1) / (self.size - 3)
+
+    def knot_codes(self) -> np.ndarray:
+        """Code position of each coefficient (the knot of a hat, the centre of a B-spline)."""
+        k = np.arange(self.size, dtype=np.float64)
+        if self.kind == "cubic":
+            return (k - 1.0) * self.spacing
+        return k * self.spacing
+
+    def entries(self, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Non-zero ``(index, value)`` of ``φ(z)`` for integer or float codes, shapes ``codes.shape + (m,)``."""
+        return basis_entries(np, self, codes)
+
+    def matrix(self) -> np.ndarray:
+        """Dense ``(levels, K)`` matrix ``Φ`` with ``g = Φ c`` at every code."""
+        idx, val = self.entries(np.arange(self.levels))
+        out = np.zeros((self.levels, self.size))
+        np.add.at(out, (np.arange(self.levels)[:, None].repeat(idx.shape[1], 1), idx), val)
+        return out
+
+    def smoothness_operator(self, weight_of_code) -> np.ndarray:
+        """``R`` (K, K) with ``cᵀ R c = Σ_k s · w(u_k)² (Δ²c_k / s²)²`` over interior knots.
+
+        ``s`` is the knot spacing in 8-bit code units and ``w`` the data weight
+        at the knot (Debevec & Malik 1997, Eq. 3 weights the smoothness term by
+        ``w(z)`` too); the factor ``s`` makes the sum a Riemann sum of
+        ``∫ w² g''²`` that does not change with the knot count.
+        """
+        s = 255.0 * self.spacing / (self.levels - 1)
+        k = np.arange(1, self.size - 1)
+        u = np.clip(self.knot_codes()[k], 0, self.levels - 1)
+        w = np.asarray(weight_of_code(u), dtype=np.float64)
+        d = np.zeros((k.size, self.size))
+        d[np.arange(k.size), k - 1] = 1.0
+        d[np.arange(k.size), k] = -2.0
+        d[np.arange(k.size), k + 1] = 1.0
+        d /= s * s
+        return (d * (s * w * w)[:, None]).T @ d
+
+
+def make_basis(levels: int, knots: int | None, kind: str | None = None) -> Basis:
+    """Choose the basis: per-code for ``knots`` None (or ``levels``) up to 256 levels, else splines."""
+    if kind is not None and kind not in KINDS:
+        from irradiance import InputError
+
+        raise InputError(f"interpolation={kind!r}; choose one of {', '.join(KINDS[1:])}")
+    if knots is None:
+        if levels <= 256 and kind in (None, "code"):
+            return Basis("code", levels, levels)
+        knots = 64
+    knots = int(knots)
+    if kind in (None, "code"):
+        kind = "code" if knots == levels and levels <= 4096 else "linear"
+    minimum = 4 if kind == "cubic" else 2
+    if not minimum <= knots <= levels:
+        from irradiance import InputError
+
+        raise InputError(f"knots={knots}; give {minimum}..{levels} knots for {levels} code values")
+    if kind == "code":
+        return Basis("code", levels, levels)
+    return Basis(kind, levels, knots)
+
+
+def basis_entries(xp, basis: Basis, codes):
+    """``(idx, val)`` of the non-zero ``φ_k(z)``; ``xp`` is numpy or jax.numpy (float codes differentiable)."""
+    if basis.kind == "code":
+        z = xp.clip(xp.round(codes), 0, basis.levels - 1).astype(np.int32)
+        return z[..., None], xp.ones(z.shape + (1,), dtype=np.float64 if xp is np else None)
+    h = basis.spacing
+    if basis.kind == "linear":
+        u = xp.clip(codes / h, 0.0, basis.size - 1.0)
+        left = xp.clip(xp.floor(u), 0, basis.size - 2)
+        t = u - left
+        left = left.astype(np.int32)
+        idx = xp.stack([left, left + 1], axis=-1)
+        val = xp.stack([1.0 - t, t], axis=-1)
+        return idx, val
+    # uniform cubic B-spline: segment s covers codes [s·h, (s+1)·h], control points s..s+3
+    u = xp.clip(codes / h, 0.0, basis.size - 3.0)
+    seg = xp.clip(xp.floor(u), 0, basis.size - 4)
+    t = u - seg
+    seg = seg.astype(np.int32)
+    t2 = t * t
+    t3 = t2 * t
+    val = xp.stack([(1 - t) ** 3 / 6.0,
+                    (3 * t3 - 6 * t2 + 4) / 6.0,
+                    (-3 * t3 + 3 * t2 + 3 * t + 1) / 6.0,
+                    t3 / 6.0], axis=-1)
+    idx = xp.stack([seg, seg + 1, seg + 2, seg + 3], axis=-1)
+    return idx, val

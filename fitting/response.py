@@ -1,0 +1,263 @@
+"""Recover a camera response from an exposure bracket: :func:`recover_response`.
+
+Models (``model=``):
+
+- ``"debevec"``: Debevec & Malik (1997), non-parametric ``g`` at every code
+  (8-bit) or on ``knots`` spline knots (10–16-bit, RAW), with second-difference
+  smoothness λ; one exact linear solve after eliminating the per-pixel
+  irradiances (:mod:`fitting._debevec`). Optionally monotone.
+- ``"gamma"``: ``g(z) = γ ln(z/z_mid)``: linear in γ, one linear solve.
+- ``"polynomial"``: Mitsunaga & Nayar (1999): ``f⁻¹(b) = Σ_n c_n bⁿ``, fitted
+  with Levenberg–Marquardt (Optimistix); refines the exposure ratios too.
+- ``"emor"``: Grossberg & Nayar (2004) inverse EMoR ``f⁻¹ = g0 + Σ_k c_k h_k``
+  with ``components`` K coefficients, Levenberg–Marquardt.
+- ``"auto"``: choose the model, its order and λ by K-fold cross-validation over
+  held-out pixels with the one-standard-error rule (:mod:`fitting._selection`).
+
+All solves run in float64 (``jax.enable_x64`` locally) whatever the caller's
+setting; results are NumPy. The recovered :class:`irradiance.Response` carries
+``diagnostics``: per-channel residuals (RMS and median, ln units and stops),
+the number of pixels and equations used, the condition number of the solved
+system, the timings (with compile time shown separately) and, for
+``"auto"``, every candidate's validation error.
+
+Gauge: ``g(z_mid) = 0`` exactly, ``z_mid = levels // 2``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from irradiance import InputError, Response, Stack
+from irradiance._errors import check_finite
+
+from . import _debevec, _knots, _sampling
+from ._debevec import SolveError, hat_weight
+
+__all__ = ["recover_response", "DEFAULT_SMOOTHNESS", "SolveError"]
+
+#: Default λ of the normalised objective (module doc of :mod:`fitting._debevec`).
+#: Chosen on simulated DoRF brackets (experiments/bench_response.py): small
+#: enough not to bias curved toes/shoulders, large enough to bridge gaps between
+#: observed codes. Debevec & Malik's λ is this times the number of equations.
+DEFAULT_SMOOTHNESS = 0.01
+
+MODELS = ("debevec", "gamma", "polynomial", "emor", "auto")
+
+
+class _Timer:
+    def __init__(self):
+        self.times: dict[str, float] = {}
+
+    def __call__(self, name: str):
+        timer = self
+
+        class _Span:
+            def __enter__(self_inner):
+                self_inner.t0 = time.perf_counter()
+
+            def __exit__(self_inner, *exc):
+                timer.times[name] = timer.times.get(name, 0.0) + time.perf_counter() - self_inner.t0
+
+        return _Span()
+
+
+def _check_stack(stack) -> Stack:
+    if not isinstance(stack, Stack):
+        raise InputError(f"stack must be an irradiance.Stack; got {type(stack).__name__} "
+                         "(load one with irradiance.load_stack)")
+    if stack.count < 2:
+        raise InputError(f"the bracket has {stack.count} exposure; calibration needs at least 2 "
+                         "differently exposed images")
+    return stack
+
+
+def _check_smoothness(smoothness) -> float:
+    try:
+        lam = float(smoothness)
+    except (TypeError, ValueError):
+        raise InputError(f"smoothness={smoothness!r}; give a number λ ≥ 0") from None
+    if not math.isfinite(lam) or lam < 0:
+        raise InputError(f"smoothness={smoothness!r}; give a finite λ ≥ 0 (e.g. {DEFAULT_SMOOTHNESS})")
+    return lam
+
+
+class Prepared:
+    """The data a solve works on: chosen pixels' codes, weights and the basis (NumPy)."""
+
+    def __init__(self, stack: Stack, samples, seed: int, knots, interpolation):
+        self.stack = stack
+        codes, levels = _sampling.pixel_codes(stack)
+        self.levels = levels
+        self.log_times = np.log(stack.times)
+        self.lo, self.hi = _sampling.valid_range(codes, levels)
+        valid = _sampling.valid_entries(codes, self.lo, self.hi)
+        self.pixels = _sampling.select_pixels(codes, valid, levels, samples, seed)
+        if self.pixels.size == 0:
+            raise InputError(
+                "no pixel of the bracket is well exposed (codes strictly between the end codes) "
+                "in two or more exposures; add exposures that overlap"
+            )
+        self.codes = codes[self.pixels]                                  # (P, J, C)
+        self.total_pixels = codes.shape[0]
+        valid = valid[self.pixels]
+        usable = _sampling.usable_mask(valid)                             # (P, C)
+        w2 = hat_weight(np, np.arange(levels, dtype=np.float64), levels) ** 2   # ω = w² per code
+        self.omega = np.where(valid & usable[:, None, :], w2[self.codes], 0.0)   # (P, J, C)
+        self.basis = _knots.make_basis(levels, knots, interpolation)
+        self.channels = stack.channels
+        anchor_idx, anchor_val = self.basis.entries(np.array([levels // 2]))
+        self.anchor = np.zeros(self.basis.size)
+        np.add.at(self.anchor, anchor_idx[0], anchor_val[0])
+        self.R = self.basis.smoothness_operator(lambda u: hat_weight(np, u, levels))
+
+    @property
+    def channel_count(self) -> int:
+        return self.codes.shape[2]
+
+    def entries(self, ch: int, rows=None):
+        z = self.codes[:, :, ch] if rows is None else self.codes[rows, :, ch]
+        idx, val = self.basis.entries(z)
+        om = self.omega[:, :, ch] if rows is None else self.omega[rows, :, ch]
+        return idx.astype(np.int32), val.astype(np.float64), om
+
+    def normal_equations(self, ch: int, rows=None, log_times=None) -> "_debevec.NormalEquations":
+        idx, val, om = self.entries(ch, rows)
+        lt = self.log_times if log_times is None else log_times
+        return _debevec.assemble(idx, val, om, lt, self.basis.size)
+
+
+def _residual_stats(g: np.ndarray, codes: np.ndarray, omega: np.ndarray, log_times: np.ndarray) -> dict:
+    """Per-pixel-eliminated residuals ``r_ij = g(Z_ij) − t_j − x_i`` over equations with ω > 0."""
+    y = g[codes] - log_times[None, :]
+    W = omega.sum(axis=1)
+    ok = W > 0
+    x = np.where(ok, (omega * y).sum(axis=1) / np.where(ok, W, 1.0), 0.0)
+    r = (y - x[:, None])[omega > 0]
+    wr = omega[omega > 0]
+    rms = float(np.sqrt((wr * r * r).sum() / max(wr.sum(), 1e-300))) if r.size else 0.0
+    med = float(np.median(np.abs(r))) if r.size else 0.0
+    return {"weighted_rms_ln": rms, "median_abs_ln": med, "median_abs_stops": med / math.log(2.0),
+            "equations": int(r.size)}
+
+
+def _finish(prep: Prepared, curves: np.ndarray, model: str, parameters: dict, smoothness,
+            diagnostics: dict, timer: _Timer, log_times=None) -> Response:
+    lt = prep.log_times if log_times is None else log_times
+    per_channel = {}
+    for ch, name in enumerate(prep.channels):
+        per_channel[name] = _residual_stats(curves[:, ch], prep.codes[:, :, ch], prep.omega[:, :, ch], lt)
+    diagnostics = dict(diagnostics)
+    diagnostics["residuals"] = per_channel
+    diagnostics["pixels_used"] = int(prep.pixels.size)
+    diagnostics["pixels_total"] = int(prep.total_pixels)
+    diagnostics["effective_samples"] = int(np.count_nonzero(prep.omega.sum(axis=1) > 0))
+    diagnostics["basis"] = {"kind": prep.basis.kind, "size": prep.basis.size}
+    diagnostics["timings_s"] = {k: round(v, 6) for k, v in timer.times.items()}
+    curves = curves - curves[prep.levels // 2][None, :]   # exact anchor g(z_mid) = 0
+    return Response(curves, prep.stack.bit_depth, prep.channels, model, parameters,
+                    smoothness, diagnostics)
+
+
+def _debevec_fit(prep: Prepared, smoothness: float, monotone: bool, timer: _Timer,
+                 log_times=None) -> tuple[np.ndarray, list, list]:
+    """Per-channel coefficients, condition numbers, cached normal equations."""
+    coefs, conds, eqs = [], [], []
+    for ch in range(prep.channel_count):
+        with timer("assemble"):
+            eq = prep.normal_equations(ch, log_times=log_times)
+        with timer("solve"):
+            if monotone:
+                from ._monotone import solve_monotone
+
+                c = solve_monotone(eq, prep.R, smoothness, prep.anchor, prep.basis)
+            else:
+                c = _debevec.solve_normal(eq, prep.R, smoothness, prep.anchor)
+        with timer("diagnose"):
+            conds.append(_debevec.condition_number(eq, prep.R, smoothness, prep.anchor))
+        coefs.append(c)
+        eqs.append(eq)
+    return np.stack(coefs, axis=1), conds, eqs
+
+
+def recover_response(stack: Stack, *, model: str = "debevec", smoothness: float | None = None,
+                     samples: int | str = "all", seed: int = 0, monotone: bool = False,
+                     knots: int | None = None, interpolation: str | None = None,
+                     refine_exposures: bool = False, degree: int | None = None,
+                     components: int | None = None, folds: int = 5) -> Response:
+    """Recover the response ``g(z) = ln(E·Δt)`` of the camera that took ``stack``.
+
+    Args:
+        stack: the bracket (:class:`irradiance.Stack`), ≥ 2 exposures; 8–16-bit
+            codes, or linear RAW-like data (quantised to its bit depth).
+        model: ``"debevec"`` (default), ``"gamma"``, ``"polynomial"``,
+            ``"emor"`` or ``"auto"`` (module doc).
+        smoothness: λ of the normalised Debevec–Malik objective
+            (:mod:`fitting._debevec`; default :data:`DEFAULT_SMOOTHNESS`). For
+            ``"auto"``, None searches a grid of λ.
+        samples: ``"all"`` usable pixels (default), or a number of pixels
+            chosen by stratified seeded sampling (:mod:`fitting._sampling`).
+        seed: seed of the sampling and of the cross-validation folds.
+        monotone: constrain ``g`` to be non-decreasing (Debevec model;
+            active-set solve, :mod:`fitting._monotone`).
+        knots: number of spline coefficients for ``"debevec"``; None means one
+            unknown per code up to 8 bits and 64 knots above.
+        interpolation: ``"linear"`` or ``"cubic"`` (B-spline) between knots.
+        refine_exposures: also estimate the true exposure times (ratios) when
+            the given ones are nominal; the shortest exposure is held fixed
+            (:mod:`fitting._exposures`). The refined times are in
+            ``parameters["exposure_times"]``.
+        degree: polynomial degree N for ``"polynomial"`` (default 4).
+        components: EMoR coefficients K for ``"emor"`` (default 5).
+        folds: cross-validation folds for ``"auto"``.
+
+    Returns:
+        :class:`irradiance.Response` with ``g(z_mid) = 0`` and diagnostics.
+
+    Raises:
+        InputError: bad stack or options. SolveError: the data cannot determine
+        the curve (the message says what to change).
+    """
+    stack = _check_stack(stack)
+    if model not in MODELS:
+        raise InputError(f"model={model!r}; choose one of {', '.join(MODELS)}")
+    seed = int(seed)
+    timer = _Timer()
+    with timer("prepare"):
+        prep = Prepared(stack, samples, seed, knots, interpolation)
+    if model == "auto":
+        from ._selection import select_model
+
+        return select_model(prep, smoothness=smoothness, folds=folds, seed=seed, timer=timer,
+                            finish=_finish, refine_exposures=refine_exposures)
+    if model in ("gamma", "polynomial", "emor"):
+        from . import _parametric
+
+        return _parametric.fit(prep, model, timer=timer, finish=_finish, degree=degree,
+                               components=components, refine_exposures=refine_exposures)
+    lam = DEFAULT_SMOOTHNESS if smoothness is None else _check_smoothness(smoothness)
+    return fit_debevec(prep, lam, monotone=monotone, refine_exposures=refine_exposures, timer=timer)
+
+
+def fit_debevec(prep: Prepared, lam: float, *, monotone: bool = False, refine_exposures: bool = False,
+                timer: _Timer | None = None) -> Response:
+    timer = timer or _Timer()
+    parameters: dict[str, Any] = {"knots": prep.basis.size, "interpolation": prep.basis.kind}
+    log_times = None
+    diagnostics: dict[str, Any] = {}
+    if refine_exposures:
+        from ._exposures import refine_debevec
+
+        with timer("refine_exposures"):
+            log_times, info = refine_debevec(prep, lam)
+        parameters["exposure_times"] = np.exp(log_times).tolist()
+        diagnostics["exposure_refinement"] = info
+    coefs, conds, _ = _debevec_fit(prep, lam, monotone, timer, log_times=log_times)
+    curves = prep.basis.matrix() @ coefs
+    diagnostics["condition_number"] = dict(zip(prep.channels, conds))
+    diagnostics["monotone"] = bool(monotone)
+    return _finish(prep, curves, "debevec", parameters, lam, diagnostics, timer, log_times)
