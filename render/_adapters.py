@@ -61,7 +61,9 @@ def sh_basis(dirs: np.ndarray, order: int) -> np.ndarray:
         from fitting.sh import sh_basis as real  # type: ignore[attr-defined]
     except ImportError:
         return _sh_basis_local(dirs, order)
-    return np.asarray(real(np.asarray(dirs, dtype=np.float64), order), dtype=np.float64)
+    d = np.asarray(dirs, dtype=np.float64)
+    flat = np.asarray(real(d.reshape(-1, 3), order), dtype=np.float64)
+    return flat.reshape(d.shape[:-1] + (flat.shape[-1],))
 
 
 def clamped_cosine_sh(order: int) -> np.ndarray:
@@ -83,7 +85,7 @@ def clamped_cosine_sh(order: int) -> np.ndarray:
 def project_sh(envmap: np.ndarray, order: int, mapping: str) -> np.ndarray:
     """L_k = Σ_pixels L(ω) Y_k(ω) Ω(pixel), ((order+1)², 3)."""
     try:
-        from fitting import project_sh as real  # type: ignore[attr-defined]
+        from fitting.sh import project_sh as real  # type: ignore[attr-defined]
     except ImportError:
         from irradiance import probe
 
@@ -99,7 +101,7 @@ def project_sh(envmap: np.ndarray, order: int, mapping: str) -> np.ndarray:
 def irradiance_sh(coeffs: np.ndarray) -> np.ndarray:
     """E_k = Â_l L_k: the irradiance E(n) = Σ E_k Y_k(n) of radiance coefficients L_k."""
     try:
-        from fitting import irradiance_sh as real  # type: ignore[attr-defined]
+        from fitting.sh import irradiance_sh as real  # type: ignore[attr-defined]
     except ImportError:
         coeffs = np.asarray(coeffs, dtype=np.float64)
         order = int(round(math.sqrt(coeffs.shape[0]))) - 1

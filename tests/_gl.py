@@ -1,0 +1,36 @@
+"""The one place render tests get an OpenGL context: headless EGL (Mesa llvmpipe works).
+
+Import the fixtures into a test module with ``from tests._gl import gl_context, ...``
+(or ``from _gl import ...``). The fixture asserts that no GL error is pending
+before and after each test and releases what it compiled.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from render.context import headless_context, release_programs
+
+
+@pytest.fixture(scope="module")
+def gl_module_context():
+    ctx = headless_context()
+    yield ctx
+    release_programs(ctx)
+    ctx.release()
+
+
+@pytest.fixture
+def gl_context(gl_module_context):
+    ctx = gl_module_context
+    assert ctx.error == "GL_NO_ERROR"
+    yield ctx
+    assert ctx.error == "GL_NO_ERROR"
+
+
+@pytest.fixture(autouse=False)
+def sonda_cache(tmp_path, monkeypatch):
+    """Point the bake cache at a temporary folder."""
+    folder = tmp_path / "cache"
+    monkeypatch.setenv("SONDA_CACHE", str(folder))
+    return folder
