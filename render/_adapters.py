@@ -1,17 +1,16 @@
-"""Private bridge to ``fitting`` (SH) and ``irradiance.hdrio`` (HDR files).
+"""Private bridge to ``fitting.sh`` (SH basis, projection, irradiance).
 
 Each function calls the real implementation when its module is importable and
 falls back to a small local one only while that module has not landed. The
 fallbacks follow the conventions of DESIGN.md (real orthonormal SH, index
 ``k = l(l+1)+m``, no Condon–Shortley phase, band 1 = (y, z, x)·0.488603) and are
-to be deleted once ``fitting.sh``/``irradiance.hdrio`` are in main.
+to be deleted once ``fitting.sh`` is committed to main (today it may be in the
+working tree only).
 """
 
 from __future__ import annotations
 
 import math
-from pathlib import Path
-
 import numpy as np
 
 
@@ -109,60 +108,3 @@ def irradiance_sh(coeffs: np.ndarray) -> np.ndarray:
         per_k = np.concatenate([np.full(2 * l + 1, a[l]) for l in range(order + 1)])
         return coeffs * per_k[:, None]
     return np.asarray(real(coeffs), dtype=np.float64)
-
-
-def read_hdr(path: str | Path) -> np.ndarray:
-    """An HDR image as float32 (H, W, 3)."""
-    try:
-        from irradiance import read_hdr as real  # type: ignore[attr-defined]
-    except ImportError:
-        return _read_hdr_local(Path(path))
-    return np.asarray(real(path), dtype=np.float32)[..., :3]
-
-
-def _read_hdr_local(path: Path) -> np.ndarray:
-    from irradiance import InputError
-
-    if not path.is_file():
-        raise InputError(f"--probe {path}: no such file")
-    if path.suffix.lower() == ".exr":
-        import OpenEXR
-
-        with OpenEXR.File(str(path)) as f:
-            ch = f.channels()
-            if "RGB" in ch:
-                return np.asarray(ch["RGB"].pixels, dtype=np.float32)
-            return np.stack([np.asarray(ch[c].pixels, np.float32) for c in "RGB"], -1)
-    if path.suffix.lower() in (".hdr", ".pic"):
-        from irradiance import _rgbe
-
-        data = path.read_bytes()
-        end = data.find(b"\n\n")
-        header = data[:end].decode("latin-1")
-        pos = end + 2
-        line_end = data.find(b"\n", pos)
-        dims = data[pos:line_end].split()
-        h, w = int(dims[1]), int(dims[3])
-        buf = np.frombuffer(data, dtype=np.uint8)
-        rgbe = _rgbe.decode_pixels(buf, line_end + 1, h, w)
-        rgb = _rgbe.rgbe_to_float(rgbe.reshape(h, w, 4))
-        if "-Y" not in dims[0].decode():
-            raise InputError(f"{path}: unsupported RGBE orientation {dims[0].decode()}")
-        del header
-        return np.asarray(rgb, np.float32)
-    raise InputError(f"{path}: unsupported HDR format; give .hdr or .exr")
-
-
-def write_hdr(path: str | Path, image: np.ndarray) -> None:
-    """Write a linear float image (OpenEXR for .exr)."""
-    try:
-        from irradiance import write_hdr as real  # type: ignore[attr-defined]
-    except ImportError:
-        import OpenEXR
-
-        img = np.ascontiguousarray(np.asarray(image, dtype=np.float32)[..., :3])
-        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-        with OpenEXR.File(header, {"RGB": img}) as f:
-            f.write(str(path))
-        return
-    real(path, image)

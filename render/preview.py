@@ -1,0 +1,196 @@
+"""The preview window: orbit with the mouse, zoom with the wheel, keys toggle the pipeline.
+
+Keys: G glare · A ambient occlusion · T tone mapping · P shadowed transfer ·
+S next SH order (0..8) · + / − exposure ±½ EV · R reset the camera · Esc / Q quit.
+The frame time (and each stage's GPU time) is shown in the window title and as a
+bar along the top edge (one pixel-high segment per stage, 1 px per ms).
+Temporal adaptation of the tone-mapping luminance is on.
+
+Runs under Xvfb with Mesa (the tests do, with ``frames=`` and ``screenshot=``).
+"""
+
+from __future__ import annotations
+
+import time
+
+import moderngl
+import numpy as np
+
+from .mesh import OrbitCamera
+from .post import PostSettings
+from .renderer import RenderSettings, Renderer
+
+_STAGE_COLOURS = [(0.9, 0.3, 0.2), (0.2, 0.7, 0.3), (0.2, 0.4, 0.9), (0.9, 0.8, 0.2),
+                  (0.7, 0.3, 0.8), (0.2, 0.8, 0.8), (0.9, 0.5, 0.1), (0.6, 0.6, 0.6), (1.0, 1.0, 1.0)]
+
+
+class PreviewState:
+    """What the keys change; ``handle_key`` is the mapping (tested without a window)."""
+
+    def __init__(self, settings: RenderSettings, post: PostSettings, camera: OrbitCamera):
+        self.settings = settings
+        self.post = post
+        self.camera = camera
+        self.home = OrbitCamera(**{f: getattr(camera, f) for f in camera.__dataclass_fields__})
+        self.quit = False
+
+    def handle_key(self, name: str) -> None:
+        import dataclasses as dc
+
+        s, p = self.settings, self.post
+        if name == "g":
+            self.post = dc.replace(p, glare=not p.glare)
+        elif name == "a":
+            self.settings = dc.replace(s, ao=not s.ao)
+        elif name == "t":
+            self.post = dc.replace(p, tonemap=not p.tonemap)
+        elif name == "p":
+            self.settings = dc.replace(s, prt=not s.prt)
+        elif name == "s":
+            self.settings = dc.replace(s, sh_order=(s.sh_order + 1) % 9)
+        elif name in ("+", "="):
+            self.post = dc.replace(p, exposure_ev=p.exposure_ev + 0.5)
+        elif name == "-":
+            self.post = dc.replace(p, exposure_ev=p.exposure_ev - 0.5)
+        elif name == "r":
+            self.camera = OrbitCamera(**{f: getattr(self.home, f) for f in self.home.__dataclass_fields__})
+        elif name in ("escape", "q"):
+            self.quit = True
+
+    def title(self, frame_ms: float, stages: dict[str, float]) -> str:
+        s, p = self.settings, self.post
+        flags = (f"SH {s.sh_order} | AO {'on' if s.ao else 'off'}{' PRT' if s.prt else ''} | "
+                 f"glare {'on' if p.glare else 'off'} | tonemap {'on' if p.tonemap else 'off'} | "
+                 f"EV {p.exposure_ev:+.1f}")
+        stage_text = " ".join(f"{k} {v:.1f}" for k, v in stages.items() if np.isfinite(v))
+        return f"sonda preview | {frame_ms:.1f} ms ({1000.0 / max(frame_ms, 1e-3):.1f} fps) | {flags} | {stage_text}"
+
+
+_KEYS = {"G": "g", "A": "a", "T": "t", "P": "p", "S": "s", "R": "r", "Q": "q", "ESCAPE": "escape",
+         "EQUAL": "=", "KP_ADD": "+", "MINUS": "-", "KP_SUBTRACT": "-"}
+
+
+def run_preview(renderer_factory, *, size=(800, 600), settings=RenderSettings(), post=PostSettings(adaptation=True),
+                camera: OrbitCamera | None = None, frames: int | None = None, screenshot=None,
+                visible: bool = True) -> dict:
+    """Open the window and loop. ``renderer_factory(ctx) -> (Renderer, releasables)`` builds the scene on the
+    window's context. ``frames``: stop after that many; ``screenshot``: save the last frame (PNG).
+    Returns a summary (frames drawn, mean frame time)."""
+    import glfw
+
+    from .context import window_context
+
+    state = PreviewState(settings, post, camera or OrbitCamera())
+    drag = {"on": False, "x": 0.0, "y": 0.0}
+    with window_context(size, "sonda preview", visible=visible) as (window, ctx):
+        renderer, extras = renderer_factory(ctx)
+        try:
+            def on_key(win, key, scancode, action, mods):
+                if action != glfw.PRESS:
+                    return
+                for name, value in _KEYS.items():
+                    if key == getattr(glfw, f"KEY_{name}"):
+                        state.handle_key(value)
+
+            def on_button(win, button, action, mods):
+                if button == glfw.MOUSE_BUTTON_LEFT:
+                    drag["on"] = action == glfw.PRESS
+                    drag["x"], drag["y"] = glfw.get_cursor_pos(win)
+
+            def on_move(win, x, y):
+                if drag["on"]:
+                    state.camera.orbit(-(x - drag["x"]) * 0.4, (y - drag["y"]) * 0.4)
+                    drag["x"], drag["y"] = x, y
+
+            def on_scroll(win, dx, dy):
+                state.camera.zoom(0.9 ** dy)
+
+            glfw.set_key_callback(window, on_key)
+            glfw.set_mouse_button_callback(window, on_button)
+            glfw.set_cursor_pos_callback(window, on_move)
+            glfw.set_scroll_callback(window, on_scroll)
+            bar = _Bar(ctx)
+            drawn, total, last = 0, 0.0, time.perf_counter()
+            frame_ms = 0.0
+            image = None
+            while not glfw.window_should_close(window) and not state.quit:
+                now = time.perf_counter()
+                dt, last = now - last, now
+                w, h = glfw.get_framebuffer_size(window)
+                if w == 0 or h == 0:
+                    glfw.wait_events()
+                    continue
+                renderer.timer.begin_frame()
+                tex = renderer.render_hdr_texture(state.camera, (w, h), state.settings)
+                chain = renderer._post_chain((w, h))
+                out = chain.run(tex, state.post, dt=dt)
+                stages = renderer.timer.ms
+                screen = ctx.detect_framebuffer()
+                screen.use()
+                ctx.viewport = (0, 0, w, h)
+                bar.draw(out, stages, (w, h))
+                if screenshot is not None and frames is not None and drawn == frames - 1:
+                    image = np.frombuffer(screen.read(components=3, viewport=(0, 0, w, h)), np.uint8)
+                    image = image.reshape(h, w, 3)[::-1].copy()
+                glfw.swap_buffers(window)
+                glfw.poll_events()
+                ctx.finish()
+                frame_ms = (time.perf_counter() - now) * 1e3
+                glfw.set_window_title(window, state.title(frame_ms, stages))
+                drawn += 1
+                total += frame_ms
+                if frames is not None and drawn >= frames:
+                    break
+            bar.release()
+            if screenshot is not None and image is not None:
+                from PIL import Image
+
+                from irradiance import atomic_output
+
+                with atomic_output(screenshot, overwrite=True) as tmp:
+                    Image.fromarray(image, "RGB").save(tmp, format="PNG")
+            return {"frames": drawn, "mean_frame_ms": total / max(drawn, 1), "title": state.title(frame_ms, stages)
+                    if drawn else "", "settings": state.settings, "post": state.post}
+        finally:
+            renderer.release()
+            for obj in extras:
+                obj.release()
+
+
+class _Bar:
+    """Blit the post chain's output to the window and draw the per-stage time bar on top."""
+
+    _VS = """#version 330 core
+    out vec2 v_uv;
+    void main() { vec2 p = vec2(float((gl_VertexID << 1) & 2), float(gl_VertexID & 2));
+                  v_uv = p; gl_Position = vec4(p * 2.0 - 1.0, 0.0, 1.0); }"""
+    _FS = """#version 330 core
+    in vec2 v_uv; out vec4 f_color;
+    uniform sampler2D u_image; uniform float u_edges[10]; uniform vec3 u_colours[9]; uniform vec2 u_size;
+    void main() {
+        vec3 c = texture(u_image, v_uv).rgb;
+        float x = gl_FragCoord.x, y = u_size.y - gl_FragCoord.y;
+        if (y < 6.0) for (int i = 0; i < 9; ++i) if (x >= u_edges[i] && x < u_edges[i + 1]) c = u_colours[i];
+        f_color = vec4(c, 1.0);
+    }"""
+
+    def __init__(self, ctx: moderngl.Context):
+        self.ctx = ctx
+        self.prog = ctx.program(vertex_shader=self._VS, fragment_shader=self._FS)
+        self.vao = ctx.vertex_array(self.prog, [])
+
+    def draw(self, image: moderngl.Texture, stages: dict[str, float], size) -> None:
+        ms = [v if np.isfinite(v) else 0.0 for v in list(stages.values())[:9]]
+        edges = np.concatenate([[0.0], np.cumsum(ms)]) * 1.0  # 1 px per ms
+        edges = np.pad(edges, (0, 10 - len(edges)), constant_values=edges[-1])
+        self.ctx.disable(moderngl.DEPTH_TEST | moderngl.BLEND)
+        image.use(0)
+        self.prog["u_image"].value = 0
+        self.prog["u_edges"].write(edges.astype("f4").tobytes())
+        self.prog["u_colours"].write(np.asarray(_STAGE_COLOURS, "f4").tobytes())
+        self.prog["u_size"].value = (float(size[0]), float(size[1]))
+        self.vao.render(moderngl.TRIANGLES, vertices=3)
+
+    def release(self) -> None:
+        self.vao.release()
+        self.prog.release()
