@@ -14,6 +14,7 @@ from ._data import sample_data as sample_data
 from .hdrio import read_hdr as read_hdr, write_hdr as write_hdr
 from .hdrio import read_exr_channels as read_exr_channels
 # --- encodings (encodings.py: imported as a module) -------------------------
+from . import encodings as encodings
 # --- brackets (stack.py) ----------------------------------------------------
 from .stack import Stack as Stack, ShotMetadata as ShotMetadata
 from .loading import load_stack as load_stack
