@@ -2,8 +2,9 @@
 
 Stages (each switchable in :class:`PostSettings`, each timed by :class:`~render.context.StageTimer`):
 
-1. ``luminance``: log(δ + L_w) of the scene into a 256×256 R32F target whose mip
-   chain reduces it on the GPU to the log-average (Reinhard et al. 2002, eq. 1);
+1. ``luminance``: log(δ + L_w) of the scene summed over blocks into a 256×256
+   RG32F target (sum, count) whose mip chain reduces it on the GPU to the exact
+   log-average over all scene pixels (Reinhard et al. 2002, eq. 1);
    ``adapt``: a 1×1 target follows it with L_a ← L_a + (L̄_w − L_a)(1 − e^(−Δt/τ))
    (temporal adaptation, preview only; stills use the current frame).
 2. ``downsample`` + ``bright``: half resolution with the soft-knee bright pass in
@@ -77,7 +78,7 @@ class PostChain(Releasable):
         }
         self._vaos = {k: r.add(ctx.vertex_array(p, [])) for k, p in self._progs.items()}
         # log-luminance reduction target
-        self.loglum = r.add(ctx.texture((_LUMINANCE_SIZE,) * 2, 1, dtype="f4"))
+        self.loglum = r.add(ctx.texture((_LUMINANCE_SIZE,) * 2, 2, dtype="f4"))
         self.loglum.build_mipmaps()
         self.loglum_top = int(math.log2(_LUMINANCE_SIZE))
         self.loglum.filter = (moderngl.LINEAR_MIPMAP_NEAREST, moderngl.LINEAR)
@@ -122,6 +123,7 @@ class PostChain(Releasable):
                 p = self._progs["loglum"]
                 p["u_source"].value = 0
                 p["u_delta"].value = settings.delta
+                p["u_target_size"].value = _LUMINANCE_SIZE
                 self._vaos["loglum"].render(moderngl.TRIANGLES, vertices=3)
                 self.loglum.build_mipmaps()
             with timer.stage("adapt"):

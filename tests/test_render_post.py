@@ -1,0 +1,92 @@
+"""The HDR post chain: Reinhard 2002 against its formula, GPU log-average, exposure, glare, switches."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from _gl import gl_context, gl_module_context  # noqa: F401  (fixtures)
+from render import PostChain, PostSettings, StageTimer
+
+pytestmark = pytest.mark.gl
+
+
+def _srgb(c):
+    c = np.clip(c, 0, 1)
+    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * c ** (1 / 2.4) - 0.055)
+
+
+def _run(ctx, hdr, settings, timer=None):
+    h, w = hdr.shape[:2]
+    rgba = np.concatenate([hdr, np.ones((h, w, 1), np.float32)], -1)[::-1]  # GL rows bottom first
+    tex = ctx.texture((w, h), 4, np.ascontiguousarray(rgba, np.float16).tobytes(), dtype="f2")
+    with PostChain(ctx, (w, h), timer=timer) as chain:
+        chain.run(tex, settings)
+        out = chain.read_output()
+        lum = chain.adapted_luminance() if settings.tonemap else None
+    tex.release()
+    return out, lum
+
+
+def test_reinhard_matches_formula(gl_context, rng):
+    # A scene of random luminances; L_avg = exp(mean log(δ + L_w)) over every pixel (Reinhard eq. 1).
+    hdr = np.repeat(rng.uniform(0.05, 8.0, size=(48, 80, 1)), 3, axis=2).astype(np.float32)
+    hdr = hdr.astype(np.float16).astype(np.float32)  # what the RGBA16F texture holds
+    s = PostSettings(glare=False, key=0.18, white=2.0)
+    out, lum = _run(gl_context, hdr, s)
+    lw = hdr[..., 0] * (0.2126 + 0.7152 + 0.0722)
+    l_avg = np.exp(np.mean(np.log(s.delta + lw)))
+    assert lum == pytest.approx(l_avg, rel=1e-4)  # float32 sums and mip averages of 3840 logs
+    l = s.key / l_avg * lw
+    ld = l * (1 + l / s.white ** 2) / (1 + l)
+    expected = np.round(_srgb(hdr * (ld / lw)[..., None]) * 255)
+    # 8-bit quantisation: GL rounds to nearest, so ±1 code
+    assert np.abs(out.astype(int) - expected).max() <= 1
+
+
+def test_log_average_of_a_large_scene(gl_context, rng):
+    # Bigger than the 256² reduction target and not a multiple of it: blocks still partition the scene.
+    hdr = np.repeat(rng.uniform(0.01, 50.0, size=(300, 517, 1)), 3, axis=2).astype(np.float16).astype(np.float32)
+    _, lum = _run(gl_context, hdr, PostSettings(glare=False))
+    expected = np.exp(np.mean(np.log(1e-4 + hdr[..., 0])))
+    assert lum == pytest.approx(expected, rel=1e-4)
+
+
+def test_exposure_without_tonemap_doubles(gl_context):
+    hdr = np.full((16, 16, 3), 0.2, np.float32)
+    one, _ = _run(gl_context, hdr, PostSettings(glare=False, tonemap=False, exposure_ev=1.0))
+    expected = np.round(_srgb(0.4) * 255)
+    assert np.all(np.abs(one.astype(int) - expected) <= 1)
+
+
+def test_glare_spreads_a_bright_spot_and_switches_off(gl_context):
+    hdr = np.full((128, 128, 3), 0.05, np.float32)
+    hdr[62:66, 62:66] = 200.0
+    timer = StageTimer(gl_context, "gpu")
+    on, _ = _run(gl_context, hdr, PostSettings(glare=True, tonemap=False), timer)
+    assert {"bright", "downsample", "blur", "tonemap"} <= set(timer.ms)
+    off, _ = _run(gl_context, hdr, PostSettings(glare=False, tonemap=False))
+    gain = on.astype(float) - off.astype(float)
+    near, mid, far = gain[54:58, 62:66].mean(), gain[30:34, 62:66].mean(), gain[0:4, 0:4].mean()
+    # glare falls off with distance from the spot (Gaussians of growing radius, weights decreasing)
+    assert near > mid > far >= 0, (near, mid, far)
+    assert near > 20
+    # with glare off the background is the exposed scene itself
+    np.testing.assert_array_equal(off[:50, :50], np.round(_srgb(0.05) * 255).astype(np.uint8))
+
+
+def test_timer_modes(gl_context):
+    hdr = np.full((32, 32, 3), 1.0, np.float32)
+    timer = StageTimer(gl_context, "wall")
+    _run(gl_context, hdr, PostSettings(), timer)
+    assert set(timer.ms) >= {"luminance", "adapt", "bright", "downsample", "blur", "tonemap"}
+    assert all(v >= 0 for v in timer.ms.values())
+
+
+def test_bad_settings_are_rejected():
+    from render import RenderError
+
+    with pytest.raises(RenderError, match="key"):
+        PostSettings(key=0.0)
+    with pytest.raises(RenderError, match="glare_weights"):
+        PostSettings(glare_weights=(1.0, 1.0))
