@@ -57,18 +57,21 @@ class ScanlineError(Exception):
 def float_to_rgbe(rgb: np.ndarray) -> np.ndarray:
     """(..., 3) float, finite, ≥ 0, < 2^127 → (..., 4) uint8 (Ward's float2rgbe).
 
-    The caller validates; this function only computes.
+    The caller validates; this function only computes. ``frexp`` is read off the
+    float32 bits: for a normal ``v``, ``e = biased exponent - 126``; subnormal
+    ``v`` are below the 1e-32 threshold anyway.
     """
-    rgb = np.asarray(rgb, dtype=np.float32)
-    v = rgb.max(axis=-1)
+    rgb = np.ascontiguousarray(rgb, dtype=np.float32)
+    v = np.maximum(np.maximum(rgb[..., 0], rgb[..., 1]), rgb[..., 2])  # ≫ faster than max(axis=-1)
     nonzero = v >= RGBE_ZERO_THRESHOLD
-    _, e = np.frexp(np.where(nonzero, v, np.float32(1.0)))
-    e = e.astype(np.int32)
-    # c · 2^(8-e) is exact in float32 (a power-of-two scale, result < 256), so
-    # floor() reproduces the C cast (unsigned char)(c * v) bit for bit.
-    mant = np.floor(np.ldexp(rgb, (8 - e)[..., None]))
+    e = ((v.view(np.uint32) >> 23) & 0xFF).astype(np.int32) - 126
+    e = np.where(nonzero, e, 0)
+    # 2^(8-e) built from its bits (biased exponent 135 - e ∈ [8, 240]). c · 2^(8-e)
+    # is exact in float32 and < 256, so the truncating cast equals the C cast
+    # (unsigned char)(c * f) of Ward's code bit for bit.
+    scale = ((135 - e).astype(np.uint32) << 23).view(np.float32)
     out = np.empty(rgb.shape[:-1] + (4,), dtype=np.uint8)
-    out[..., :3] = np.where(nonzero[..., None], mant, 0).astype(np.uint8)
+    out[..., :3] = (rgb * np.where(nonzero, scale, np.float32(0.0))[..., None]).astype(np.uint8)
     out[..., 3] = np.where(nonzero, e + 128, 0).astype(np.uint8)
     return out
 
@@ -135,9 +138,10 @@ def _decode_new_rle_fast(buf: np.ndarray, start: int, n_scanlines: int, length: 
     # Position n (one zero byte of padding) absorbs parses that run off the data.
     codes = np.arange(256)
     run_lut = np.where(codes > 128, codes - 128, np.where(codes == 0, total + 1, codes)).astype(np.int32)
-    adv_lut = np.where(codes > 128, 2, 1 + codes).astype(np.int64)
+    index_type = np.int32 if n < 2**31 - 1024 else np.int64  # halves the step tables
+    adv_lut = np.where(codes > 128, 2, 1 + codes).astype(index_type)
     padded = np.append(buf, np.uint8(0))
-    pos = np.minimum(cand + 4, n)
+    pos = np.minimum(cand + 4, n).astype(index_type)
     count = np.zeros(cand.size, np.int32)
     positions, counts = [], []
     while True:
@@ -302,12 +306,11 @@ def encode_pixels(rgbe: np.ndarray) -> bytes:
         return np.ascontiguousarray(rgbe).tobytes()
     rows = np.ascontiguousarray(rgbe.transpose(0, 2, 1)).reshape(-1)  # (H·4·W): planes
     n = rows.size
-    idx = np.arange(n)
     new_run = np.ones(n, bool)
-    new_run[1:] = rows[1:] != rows[:-1]
-    new_run[idx % width == 0] = True  # runs never cross a plane
+    np.not_equal(rows[1:], rows[:-1], out=new_run[1:])
+    new_run.reshape(-1, width)[:, 0] = True  # runs never cross a plane
     run_start = np.flatnonzero(new_run)
-    run_len = np.diff(np.append(run_start, n))
+    run_len = np.diff(run_start, append=n)
     long_run = run_len >= _MIN_RUN
     plane_of = run_start // width
     # Segments: each long run alone; consecutive short runs of one plane merged as literals.
@@ -315,7 +318,7 @@ def encode_pixels(rgbe: np.ndarray) -> bytes:
     new_seg[1:] = long_run[1:] | long_run[:-1] | (plane_of[1:] != plane_of[:-1])
     seg_first = np.flatnonzero(new_seg)
     seg_start = run_start[seg_first]
-    seg_len = np.add.reduceat(run_len, seg_first)
+    seg_len = np.diff(seg_start, append=n)
     seg_repeat = long_run[seg_first]
     # Chunks: repeats of at most 127, literals of at most 128.
     cap = np.where(seg_repeat, _MAX_REPEAT, _MAX_LITERAL)
@@ -330,19 +333,20 @@ def encode_pixels(rgbe: np.ndarray) -> bytes:
     ch_off = np.cumsum(ch_size) - ch_size + 4 * (scanline + 1)
     total = int(ch_size.sum()) + 4 * height
     out = np.empty(total, np.uint8)
-    line_starts = np.cumsum(np.bincount(scanline, weights=ch_size, minlength=height)) + 4 * np.arange(
-        1, height + 1
-    )
-    line_starts = (np.concatenate([[0], line_starts[:-1]])).astype(np.int64)
+    first_chunk = np.searchsorted(scanline, np.arange(height))  # chunks are in file order
+    line_starts = ch_off[first_chunk] - 4
     out[line_starts] = 2
     out[line_starts + 1] = 2
     out[line_starts + 2] = width >> 8
     out[line_starts + 3] = width & 0xFF
     out[ch_off] = np.where(ch_repeat, 128 + ch_len, ch_len).astype(np.uint8)
-    rep = ch_repeat
-    out[ch_off[rep] + 1] = rows[ch_start[rep]]
-    lit = ~rep
-    lit_len = ch_len[lit]
-    rel = np.arange(int(lit_len.sum())) - np.repeat(np.cumsum(lit_len) - lit_len, lit_len)
-    out[np.repeat(ch_off[lit] + 1, lit_len) + rel] = rows[np.repeat(ch_start[lit], lit_len) + rel]
+    out[ch_off[ch_repeat] + 1] = rows[ch_start[ch_repeat]]
+    # Literal payloads, in order, are the input bytes of the literal chunks, in order.
+    source_literal = np.repeat(~ch_repeat, ch_len)
+    out_seg_literal = np.zeros(2 * ch_len.size, bool)
+    out_seg_literal[1::2] = ~ch_repeat
+    out_seg_len = np.ones(2 * ch_len.size, np.int64)
+    out_seg_len[1::2] = np.where(ch_repeat, 1, ch_len)
+    out_seg_len[2 * first_chunk] += 4  # the scanline header before a line's first chunk
+    out[np.repeat(out_seg_literal, out_seg_len)] = rows[source_literal]
     return out.tobytes()

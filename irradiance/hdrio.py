@@ -107,13 +107,14 @@ def _wrong_magic(path: Path, head: bytes, expected: str) -> InputError:
     )
 
 
-def _finite_or_raise(path: Path, image: np.ndarray, what: str = "pixels") -> np.ndarray:
+def _finite_or_raise(path: Path, image: np.ndarray) -> np.ndarray:
     finite = np.isfinite(image)
     if not finite.all():
         bad = int(image.size - np.count_nonzero(finite))
+        raw = " (or read its raw channels with read_exr_channels)" if path.suffix.lower() == ".exr" else ""
         raise InputError(
-            f"{path}: {bad} {what} are NaN or Inf; sonda refuses non-finite radiance — "
-            "repair the file (or read its raw channels with read_exr_channels)"
+            f"{path}: {bad} value(s) are NaN or Inf; sonda refuses non-finite radiance — "
+            f"repair or re-export the file{raw}"
         )
     return image
 

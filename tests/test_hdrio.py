@@ -383,6 +383,19 @@ def test_exr_without_rgb_says_which_channels_and_how(tmp_path, rng):
     np.testing.assert_array_equal(got, expected)
 
 
+def test_exr_with_nan_refused_by_read_hdr_kept_by_channel_reader(tmp_path):
+    import OpenEXR
+
+    red = np.ones((3, 4), np.float32)
+    red[1, 2] = np.nan
+    channels = {"R": red.copy(), "G": np.ones((3, 4), np.float32), "B": np.ones((3, 4), np.float32)}
+    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, channels) as f:
+        f.write(str(tmp_path / "nan.exr"))
+    with pytest.raises(InputError, match=r"nan\.exr: 1 value\(s\) are NaN or Inf.*read_exr_channels"):
+        read_hdr(tmp_path / "nan.exr")
+    assert np.isnan(read_exr_channels(tmp_path / "nan.exr")["R"][1, 2])
+
+
 LOSSLESS = ["none", "rle", "zips", "zip", "piz", "zstd"]
 
 
@@ -517,7 +530,7 @@ def test_pfm_bad_files(tmp_path):
     nan = np.ones((1, 1, 3), "<f4")
     nan[0, 0, 1] = np.nan
     (tmp_path / "n.pfm").write_bytes(b"PF\n1 1\n-1.0\n" + nan.tobytes())
-    with pytest.raises(InputError, match=r"n\.pfm: 1 pixels are NaN or Inf"):
+    with pytest.raises(InputError, match=r"n\.pfm: 1 value\(s\) are NaN or Inf; sonda refuses"):
         read_hdr(tmp_path / "n.pfm")
 
 
