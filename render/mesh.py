@@ -89,18 +89,26 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
     if not path.is_file():
         raise RenderError(f"--mesh {path}: no such file; give an OBJ, PLY or glTF mesh")
     try:
-        loaded = trimesh.load(path, force="mesh", process=False)
+        loaded = trimesh.load(path, process=False)
+        if isinstance(loaded, trimesh.Scene):  # glTF and friends: bake node transforms, concatenate
+            parts = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
+            loaded = trimesh.util.concatenate(parts) if parts else None
     except Exception as exc:  # trimesh raises many types for unreadable files
         raise RenderError(f"--mesh {path}: trimesh cannot read it ({exc}); give an OBJ, PLY or glTF mesh") from None
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise RenderError(f"--mesh {path}: holds no triangles; give a triangle mesh")
-    # Drop unreferenced vertices and NaNs; keep the file's vertex order otherwise.
-    loaded.remove_unreferenced_vertices()
-    if not np.all(np.isfinite(loaded.vertices)):
+    # Normals from the file live in trimesh's cache until the geometry changes: read them first.
+    from_file = "vertex_normals" in loaded._cache
+    normals = np.asarray(loaded.vertex_normals)  # the file's, else area-weighted face normals
+    vertices = np.asarray(loaded.vertices)
+    faces = np.asarray(loaded.faces)
+    used = np.zeros(len(vertices), bool)
+    used[faces.ravel()] = True  # drop unreferenced vertices, keep the file's order otherwise
+    remap = np.cumsum(used) - 1
+    vertices, normals, faces = vertices[used], normals[used], remap[faces]
+    if not np.all(np.isfinite(vertices)):
         raise RenderError(f"--mesh {path}: vertex positions hold NaN/Inf; repair the mesh")
-    from_file = "vertex_normals" in loaded._cache and loaded._cache["vertex_normals"] is not None
-    normals = np.asarray(loaded.vertex_normals)
-    return _finish(loaded.vertices, normals, loaded.faces, path.name, bool(from_file),
+    return _finish(vertices, normals, faces, path.name, bool(from_file),
                    normalise=normalise, on_ground=on_ground)
 
 
