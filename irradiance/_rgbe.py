@@ -142,18 +142,24 @@ def _decode_new_rle_fast(buf: np.ndarray, start: int, n_scanlines: int, length: 
     adv_lut = np.where(codes > 128, 2, 1 + codes).astype(index_type)
     padded = np.append(buf, np.uint8(0))
     pos = np.minimum(cand + 4, n).astype(index_type)
-    count = np.zeros(cand.size, np.int32)
-    positions, counts = [], []
+    # Step every parse one header at a time; only every 32 steps add up the
+    # pixels covered so far to see whether all candidates are done (fewer array
+    # operations a step). Parses that are done keep walking harmlessly: counts only grow.
+    positions = [pos]
+    count = np.zeros(cand.size, np.int64)
+    summed = 0
     while True:
-        positions.append(pos)
-        counts.append(count)
+        for _ in range(32):
+            pos = np.minimum(pos + adv_lut[padded[pos]], n)
+            positions.append(pos)
+        block = np.stack(positions[summed:-1])
+        count = count + run_lut[padded[block]].sum(axis=0, dtype=np.int64)
+        summed = len(positions) - 1
         if count.min() >= total:
             break
-        h = padded[pos]
-        count = count + run_lut[h]
-        pos = np.minimum(pos + adv_lut[h], n)
     pos_table = np.stack(positions)  # (steps + 1, candidates): header position before each step
-    count_table = np.stack(counts)  # pixels decoded before each step
+    count_table = np.zeros(pos_table.shape, np.int64)  # pixels decoded before each step
+    np.cumsum(run_lut[padded[pos_table[:-1]]], axis=0, out=count_table[1:])
     k_end = (count_table < total).sum(axis=0)  # steps each candidate takes to fill its scanline
     cols = np.arange(cand.size)
     finished = count_table[k_end, cols] == total
@@ -180,6 +186,8 @@ def _decode_new_rle_fast(buf: np.ndarray, start: int, n_scanlines: int, length: 
     # Output bytes that come from literals, in order, are the file's literal
     # payload bytes, in order; the other output bytes are the repeats' values.
     rep = h > 128
+    if int(heads[-1]) + (2 if rep[-1] else 1 + int(run[-1])) > n:  # the last run is cut short
+        return None
     out_literal = np.repeat(~rep, run)
     if out_literal.size != n_scanlines * total:
         return None

@@ -235,6 +235,14 @@ def test_rgbe_bad_files(tmp_path, data_dir):
         read_hdr(tmp_path / "empty.hdr")
 
 
+@pytest.mark.parametrize("cut", [1, 5, 40])
+def test_rgbe_cut_inside_the_last_run(tmp_path, rng, cut):
+    pixels = rng.integers(0, 256, size=(3, 20, 4), dtype=np.uint8)  # noise: literal runs
+    path = _rgbe_file(tmp_path / "cut.hdr", _rgbe.encode_pixels(pixels)[:-cut], "-Y 3 +X 20")
+    with pytest.raises(InputError, match=r"cut\.hdr: corrupt or truncated RGBE pixel data \(.*scanline 2"):
+        read_hdr(path)
+
+
 def test_rgbe_write_refuses_negative_and_huge(tmp_path):
     image = np.ones((4, 8, 3), np.float32)
     image[1, 2, 0] = -0.5
