@@ -227,11 +227,13 @@ def encode_logluv32(rgb) -> np.ndarray:
     Error (derived): decoding at the bin centre ``(Le + 0.5)/256`` puts
     ``log2 Y`` within ``1/512``: relative luminance error ``≤ 2^(1/512) - 1``
     = 0.135 %, the same at every level. Chromaticity ``u', v'`` within
-    ``0.5/410 = 1/820`` (below one just-noticeable difference). RGB channels
-    mix both: measured on random sRGB colours the error of each channel is
-    below 0.7 % of the pixel's largest channel (tests/test_encodings.py); a
-    saturated colour can decode slightly outside the gamut, and negative
-    components are clamped to 0 on decode.
+    ``0.5/410 = 1/820``. RGB channels mix both: the coarse 8-bit chroma
+    dominates: measured on a million random sRGB colours scaled by
+    ``e^U(-20, 20)``, each channel is within 2.1 % of the pixel's largest channel
+    (tests/test_encodings.py asserts 2.5 %). A saturated colour can decode
+    slightly outside the gamut; negative components are clamped to 0 on
+    decode, so the luminance bound holds for pixels decoded inside the gamut
+    (on the gamut edge the clamp cost up to 1.6 % of Y in the same measurement).
     """
     a = _radiance("encode_logluv32", rgb).astype(np.float64)
     _non_negative("encode_logluv32", a, "LogLuv 32 (as used here)")
