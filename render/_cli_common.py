@@ -143,6 +143,11 @@ def build_scene(ctx, args, *, progress=None):
     say = progress or (lambda msg: None)
     if not args.probe.is_file():
         raise InputError(f"--probe {args.probe}: no such file; give an HDR light probe (.hdr, .exr)")
+    from irradiance import probe as probe_mappings
+
+    if args.mapping not in probe_mappings.MAPPINGS:
+        raise InputError(f"--mapping {args.mapping!r}: unknown mapping; use one of "
+                         f"{', '.join(probe_mappings.MAPPINGS)}")
     if not 4 <= args.cube_size <= 4096:
         raise InputError(f"--cube-size {args.cube_size}: give a face size in 4..4096")
     if args.ao < 0:
