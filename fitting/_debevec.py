@@ -57,6 +57,8 @@ import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 
+from irradiance import InputError
+
 from ._knots import Basis, basis_entries
 
 __all__ = ["hat_weight", "assemble", "solve_normal", "debevec_curve", "NormalEquations"]
@@ -221,8 +223,12 @@ def assemble(idx: np.ndarray, val: np.ndarray, omega: np.ndarray, log_times: np.
     return NormalEquations(0.5 * (H + H.T), h, k, count)
 
 
-class SolveError(RuntimeError):
-    """A response solve failed (singular system): the message says why and what to change."""
+class SolveError(InputError):
+    """The bracket cannot determine the curve (singular system, no convergence).
+
+    An :class:`irradiance.InputError` (the CLIs print it as one ``error:``
+    line): the message says what to change in the data or the options.
+    """
 
 
 def _gauge_matrix(M, anchor):

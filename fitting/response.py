@@ -44,7 +44,7 @@ __all__ = ["recover_response", "DEFAULT_SMOOTHNESS", "SolveError"]
 #: Chosen on simulated DoRF brackets (experiments/bench_response.py): small
 #: enough not to bias curved toes/shoulders, large enough to bridge gaps between
 #: observed codes. Debevec & Malik's λ is this times the number of equations.
-DEFAULT_SMOOTHNESS = 0.01
+DEFAULT_SMOOTHNESS = 0.03
 
 MODELS = ("debevec", "gamma", "polynomial", "emor", "auto")
 
@@ -91,6 +91,8 @@ class Prepared:
 
     def __init__(self, stack: Stack, samples, seed: int, knots, interpolation):
         self.stack = stack
+        self.seed = int(seed)
+        self._stats: dict = {}
         codes, levels = _sampling.pixel_codes(stack)
         self.levels = levels
         self.log_times = np.log(stack.times)
@@ -126,9 +128,21 @@ class Prepared:
         return idx.astype(np.int32), val.astype(np.float64), om
 
     def normal_equations(self, ch: int, rows=None, log_times=None) -> "_debevec.NormalEquations":
-        idx, val, om = self.entries(ch, rows)
-        lt = self.log_times if log_times is None else log_times
-        return _debevec.assemble(idx, val, om, lt, self.basis.size)
+        return self.statistics(ch, None, rows, log_times)
+
+    def statistics(self, ch: int, basis=None, rows=None, log_times=None) -> "_debevec.NormalEquations":
+        """Eliminated statistics of channel ``ch`` over ``basis`` (default the solve's), cached."""
+        basis = self.basis if basis is None else basis
+        key = (ch, basis, None if rows is None else hash(np.asarray(rows).tobytes()),
+               None if log_times is None else hash(np.asarray(log_times).tobytes()))
+        if key not in self._stats:
+            z = self.codes[:, :, ch] if rows is None else self.codes[rows, :, ch]
+            om = self.omega[:, :, ch] if rows is None else self.omega[rows, :, ch]
+            idx, val = basis.entries(z)
+            lt = self.log_times if log_times is None else log_times
+            self._stats[key] = _debevec.assemble(idx.astype(np.int32), val.astype(np.float64), om,
+                                                 lt, basis.size)
+        return self._stats[key]
 
 
 def _residual_stats(g: np.ndarray, codes: np.ndarray, omega: np.ndarray, log_times: np.ndarray) -> dict:
@@ -157,6 +171,9 @@ def _finish(prep: Prepared, curves: np.ndarray, model: str, parameters: dict, sm
     diagnostics["pixels_total"] = int(prep.total_pixels)
     diagnostics["effective_samples"] = int(np.count_nonzero(prep.omega.sum(axis=1) > 0))
     diagnostics["basis"] = {"kind": prep.basis.kind, "size": prep.basis.size}
+    # usable codes (inclusive) after excluding end codes, noise floor and saturation
+    diagnostics["code_range"] = {name: [int(prep.lo[ch]) + 1, int(prep.hi[ch]) - 1]
+                                 for ch, name in enumerate(prep.channels)}
     diagnostics["timings_s"] = {k: round(v, 6) for k, v in timer.times.items()}
     curves = curves - curves[prep.levels // 2][None, :]   # exact anchor g(z_mid) = 0
     return Response(curves, prep.stack.bit_depth, prep.channels, model, parameters,

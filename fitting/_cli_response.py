@@ -1,0 +1,258 @@
+"""``python -m fitting calibrate`` and ``python -m fitting merge``.
+
+``calibrate INPUTS... --out DIR`` reads a bracket (a folder, image files or RAW
+files), recovers its response (:func:`fitting.recover_response`), merges it
+(:func:`irradiance.merge`) and writes, through a staging folder so that a
+failure leaves nothing in DIR:
+
+- ``DIR/response.json``: the :class:`irradiance.Response` document (schema
+  ``sonda.response`` v1: ``model``, ``parameters``, ``bit_depth``,
+  ``channels``, ``smoothness`` (λ), ``g`` per channel, ``diagnostics`` with the
+  residuals, pixels used, condition numbers, timings, the usable code range
+  ``code_range`` and the merged radiance's ``self_consistency``);
+- ``DIR/response.png``: the curves per channel over a sample of the data
+  (``g(Z) = ln E + ln Δt`` of merged pixels);
+- ``DIR/radiance.exr``: the merged radiance (half float, via
+  :func:`irradiance.write_hdr`).
+
+It prints a short summary, including the median self-consistency residual
+``|g(Z_ij) − ln Δt_j − ln E_i|`` per channel in stops over every equation the
+merge used. ``merge INPUTS... --response response.json --out radiance.exr``
+merges a bracket with a saved response.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from irradiance import InputError
+
+_MODELS = ("debevec", "gamma", "polynomial", "emor", "auto")
+
+
+def _samples(text: str):
+    if text == "all":
+        return "all"
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--samples {text!r}: give a number of pixels or 'all'") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"--samples {n}: give a positive number of pixels or 'all'")
+    return n
+
+
+def _nonnegative(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v) or v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: give a finite value ≥ 0")
+    return v
+
+
+def _add_inputs(p: argparse.ArgumentParser) -> None:
+    p.add_argument("inputs", nargs="+", metavar="INPUTS",
+                   help="a folder holding the bracket, or its image/RAW files")
+    t = p.add_mutually_exclusive_group()
+    t.add_argument("--times", nargs="+", metavar="T",
+                   help="exposure times in seconds, one per file (decimals or fractions such as 1/1024)")
+    t.add_argument("--times-file", metavar="F", help="file with one exposure time a line")
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("calibrate", help="recover a camera response from a bracket and merge it",
+                              description=__doc__.split("\n\n")[1])
+    _add_inputs(p)
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if needed)")
+    p.add_argument("--model", default="debevec", choices=_MODELS, help="response model (default debevec)")
+    p.add_argument("--smoothness", type=_nonnegative, default=None, metavar="λ",
+                   help="smoothness λ of the normalised Debevec–Malik objective (default 0.03)")
+    p.add_argument("--samples", type=_samples, default="all", metavar="N|all",
+                   help="pixels used by the solve (default: all usable pixels)")
+    p.add_argument("--seed", type=int, default=0, help="seed of sampling and cross-validation (default 0)")
+    p.add_argument("--knots", type=int, default=None, help="spline knots for 10–16-bit data (default 64)")
+    p.add_argument("--monotone", action="store_true", help="constrain the curve to be non-decreasing")
+    p.add_argument("--refine-exposures", action="store_true",
+                   help="also estimate the true exposure ratios (nominal EXIF times)")
+    p.add_argument("--force", action="store_true", help="replace existing files in DIR")
+    p.set_defaults(func=run_calibrate)
+
+    m = subparsers.add_parser("merge", help="merge a bracket with a saved response into radiance.exr")
+    _add_inputs(m)
+    m.add_argument("--response", required=True, metavar="JSON", help="response.json written by calibrate")
+    m.add_argument("--out", required=True, metavar="EXR", help="output radiance file (.exr, .hdr, .pfm, .tif)")
+    m.add_argument("--force", action="store_true", help="replace an existing output")
+    m.set_defaults(func=run_merge)
+
+
+def _load(args):
+    from irradiance import load_stack
+
+    source = args.inputs[0] if len(args.inputs) == 1 and Path(args.inputs[0]).is_dir() else args.inputs
+    if len(args.inputs) == 1 and not Path(args.inputs[0]).exists():
+        raise InputError(f"{args.inputs[0]} does not exist; give a folder or image files")
+    times = args.times if args.times is not None else args.times_file
+    return load_stack(source, times=times, min_exposures=2)
+
+
+def merge_codes(response) -> tuple[int, int] | tuple[None, None]:
+    """Usable code range for :func:`irradiance.merge` from the response's diagnostics (one range for all channels)."""
+    ranges = response.diagnostics.get("code_range")
+    if not isinstance(ranges, dict) or not ranges:
+        return None, None
+    lo = max(int(v[0]) for v in ranges.values())
+    hi = min(int(v[1]) for v in ranges.values())
+    return (lo, hi) if lo <= hi else (None, None)
+
+
+def self_consistency(stack, response, radiance, min_code, max_code) -> tuple[dict, dict]:
+    """Median ``|g(Z_ij) − ln Δt_j − ln E_i|`` in stops per channel over the equations the merge used.
+
+    Returns ``(median, weighted)``: the plain median over every (pixel,
+    exposure) whose code lies in ``[min_code, max_code]``, and the median
+    weighted by the merge's hat weights (the residual as the merge sees it).
+    """
+    from irradiance.merge import merge_weights
+
+    weights = merge_weights(response, "hat", min_code=min_code, max_code=max_code)
+    ln_e = np.log(radiance.astype(np.float64))
+    plain, weighted = {}, {}
+    for ch, name in enumerate(response.channels):
+        g = response.log_exposure[:, ch]
+        rs, ws = [], []
+        for j in range(stack.count):
+            z = stack.images[j, ..., ch]
+            w = weights[:, ch][z]
+            use = w > 0
+            rs.append(np.abs(g[z[use]] - stack.log_times[j] - ln_e[..., ch][use]))
+            ws.append(w[use])
+        r, w = np.concatenate(rs) / math.log(2.0), np.concatenate(ws)
+        if not r.size:
+            plain[name] = weighted[name] = None
+            continue
+        plain[name] = float(np.median(r))
+        order = np.argsort(r)
+        cum = np.cumsum(w[order])
+        weighted[name] = float(r[order][np.searchsorted(cum, 0.5 * cum[-1])])
+    return plain, weighted
+
+
+def plot_response(path: Path, response, stack, radiance, seed: int = 0) -> None:
+    """The curves ``g(z)`` per channel over a seeded sample of ``ln E + ln Δt`` of merged pixels."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(seed)
+    colours = {"R": "tab:red", "G": "tab:green", "B": "tab:blue"}
+    fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=100)
+    h, w, c = stack.shape
+    pick = rng.choice(h * w, size=min(h * w, 400), replace=False)
+    codes = np.arange(response.levels)
+    for ch, name in enumerate(response.channels):
+        colour = colours.get(name, None)
+        ln_e = np.log(radiance.reshape(-1, c)[pick, ch].astype(np.float64))
+        for j in range(stack.count):
+            z = stack.images[j].reshape(-1, c)[pick, ch]
+            ax.scatter(z, ln_e + stack.log_times[j], s=1, alpha=0.15, color=colour, linewidths=0)
+        ax.plot(codes, response.log_exposure[:, ch], color=colour, lw=1.5, label=f"g ({name})")
+    ax.set_xlabel("code value z")
+    ax.set_ylabel("g(z) = ln(E·Δt)")
+    ax.set_title(f"response ({response.model}), λ = {response.smoothness}")
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def run_calibrate(args) -> int:
+    from tqdm import tqdm
+
+    import irradiance
+    from irradiance import atomic_directory
+
+    from .response import recover_response
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out} is a file; give a folder")
+    if not args.force:
+        for name in ("response.json", "response.png", "radiance.exr"):
+            if (out / name).exists():
+                raise InputError(f"{out / name} already exists; pass --force to replace it")
+    t0 = time.perf_counter()
+    steps = tqdm(total=4, desc="calibrate", unit="step", file=sys.stderr, leave=False,
+                 disable=not sys.stderr.isatty())
+    with atomic_directory(out, overwrite=args.force) as staging:
+        steps.set_postfix_str("loading")
+        stack = _load(args)
+        steps.update()
+        steps.set_postfix_str("recovering the response")
+        response = recover_response(stack, model=args.model, smoothness=args.smoothness,
+                                    samples=args.samples, seed=args.seed, monotone=args.monotone,
+                                    knots=args.knots, refine_exposures=args.refine_exposures)
+        steps.update()
+        steps.set_postfix_str("merging")
+        if "exposure_times" in response.parameters:
+            stack = stack.with_times(response.parameters["exposure_times"])
+        if stack.linear:
+            radiance = irradiance.merge(stack)
+            consistency, weighted = {}, {}
+        else:
+            lo, hi = merge_codes(response)
+            radiance = irradiance.merge(stack, response, min_code=lo, max_code=hi)
+            consistency, weighted = self_consistency(stack, response, radiance, lo, hi)
+        steps.update()
+        steps.set_postfix_str("writing")
+        diagnostics = dict(response.diagnostics)
+        diagnostics["self_consistency_median_stops"] = consistency
+        diagnostics["self_consistency_weighted_median_stops"] = weighted
+        diagnostics["wall_time_s"] = round(time.perf_counter() - t0, 3)
+        response = type(response)(response.log_exposure, response.bit_depth, response.channels,
+                                  response.model, response.parameters, response.smoothness, diagnostics)
+        response.save(staging / "response.json")
+        plot_response(staging / "response.png", response, stack, radiance, seed=args.seed)
+        irradiance.write_hdr(staging / "radiance.exr", radiance)
+        steps.update()
+    steps.close()
+    residuals = response.diagnostics.get("residuals", {})
+    print(f"calibrated {stack.count} exposures of {stack.shape[1]}×{stack.shape[0]} "
+          f"({stack.bit_depth}-bit, {stack.times[0]:g}…{stack.times[-1]:g} s): model {response.model}, "
+          f"λ = {response.smoothness}, {response.diagnostics.get('pixels_used')} pixels")
+    for name in response.channels:
+        fit = residuals.get(name, {}).get("median_abs_stops")
+        sc, sw = consistency.get(name), weighted.get(name)
+        print(f"  {name}: fit residual median {fit:.4f} stops"
+              + (f"; merged self-consistency |g(Z) − ln Δt − ln E| median {sc:.4f} stops"
+                 f" (hat-weighted {sw:.4f})" if sc is not None else ""))
+    print(f"wrote {out / 'response.json'}, {out / 'response.png'}, {out / 'radiance.exr'} "
+          f"in {time.perf_counter() - t0:.2f} s")
+    return 0
+
+
+def run_merge(args) -> int:
+    import irradiance
+    from irradiance import Response
+
+    from irradiance._atomic import check_destination
+
+    check_destination(args.out, overwrite=args.force)
+    response = Response.load(args.response)
+    stack = _load(args)
+    if stack.linear:
+        radiance = irradiance.merge(stack)
+    else:
+        lo, hi = merge_codes(response)
+        radiance = irradiance.merge(stack, response, min_code=lo, max_code=hi)
+    irradiance.write_hdr(args.out, radiance, overwrite=args.force)
+    print(f"merged {stack.count} exposures into {args.out} ({radiance.shape[1]}×{radiance.shape[0]})")
+    return 0

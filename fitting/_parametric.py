@@ -1,0 +1,286 @@
+"""Parametric response models fitted through the eliminated Debevec–Malik statistics.
+
+Every model gives ``g_θ(z) = ln f⁻¹_θ(b)`` at the normalised brightness
+``b = z/(levels − 1)`` (code 0 at half a code, as in :mod:`irradiance.response`):
+
+- ``gamma``: ``f⁻¹(b) = b^γ``, so ``g = γ ln b`` — linear in γ: one lineax solve.
+- ``polynomial``: Mitsunaga & Nayar (1999, Eq. 4) ``f⁻¹(b) = Σ_{n=1..N} c_n bⁿ``
+  with ``Σ c_n = 1`` (their ``f⁻¹(1) = 1``; ``c_0 = 0``), Levenberg–Marquardt.
+- ``emor``: the inverse EMoR of Grossberg & Nayar (2004, §5)
+  ``f⁻¹(b) = g0(b) + Σ_{k=1..K} c_k h_k(b)`` (``irradiance/data/invemor.txt``),
+  Levenberg–Marquardt. (Coefficients of the *inverse* basis: not those of
+  :meth:`irradiance.Response.emor`, which takes the forward basis.)
+
+**Why the fits are cheap.** Eliminating the per-pixel ``ln E_i`` leaves the
+data term as a quadratic in the curve values (:mod:`fitting._debevec`):
+``E(g) = gᵀHg − 2hᵀg + κ`` with ``H`` (K×K) over a fine basis (one unknown per
+code up to 10 bits, else 1024 linear knots). With ``H = VΛVᵀ`` it is the least
+squares ``|A g − b|² + const`` with ``A = Λ^½Vᵀ``, ``b = Λ^{-½}Vᵀh`` — K
+residuals instead of one per pixel and exposure — so Gauss–Newton/LM on any
+model costs ``O(K²)`` per step whatever the number of pixels, and
+cross-validation folds are differences of statistics.
+
+**Exposure refinement** (Mitsunaga & Nayar 1999 §4 refine the ratios
+together with the polynomial): the statistics are assembled over ``(g, t)``
+jointly (``t = ln Δt`` as unknowns, :func:`fitting._exposures.joint_statistics`)
+and ``t = t_nominal + N δ`` where the columns of ``N`` span the ratio changes
+that keep the shortest exposure fixed and do not rescale the log-time axis
+(the exponential ambiguity ``f⁻¹ → (f⁻¹)^γ, t → γt`` of Grossberg & Nayar
+2003 cannot be resolved from the images).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+from irradiance import InputError
+
+from ._debevec import SolveError
+
+MAX_DEGREE = 10
+MAX_COMPONENTS = 25
+_EPS = 1e-6  # floor of f⁻¹ before the log: keeps g finite where a trial curve dips to 0
+
+
+# ----------------------------------------------------------------------------
+# Model curves
+# ----------------------------------------------------------------------------
+def brightness(codes: np.ndarray, levels: int) -> np.ndarray:
+    """``b = z/(levels − 1)`` with code 0 moved to half a code (irradiance.response convention)."""
+    b = np.asarray(codes, dtype=np.float64) / (levels - 1)
+    return np.where(np.asarray(codes) <= 0, 0.5 / (levels - 1), b)
+
+
+@functools.lru_cache(maxsize=1)
+def inverse_emor() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(B, g0, H)`` of the inverse EMoR: brightness grid (1024,), mean inverse curve, (25, 1024) basis."""
+    from irradiance._data import PACKAGE_DATA
+
+    path = Path(PACKAGE_DATA) / "invemor.txt"
+    blocks: dict[str, list[float]] = {}
+    current = None
+    for line in path.read_text().splitlines():
+        if "=" in line:
+            current, line = (s.strip() for s in line.split("=", 1))
+            blocks[current] = []
+        if current is not None and line.strip():
+            blocks[current].extend(float(v) for v in line.split())
+    names = ["B", "g0"] + [f"hinv({k})" for k in range(1, 26)]
+    if any(len(blocks.get(n, [])) != 1024 for n in names):
+        raise InputError(f"{path}: expected blocks {names[:3]}… of 1024 numbers; reinstall sonda")
+    return (np.array(blocks["B"]), np.array(blocks["g0"]),
+            np.array([blocks[f"hinv({k})"] for k in range(1, 26)]))
+
+
+def _emor_tables(b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    grid, g0, h = inverse_emor()
+    return np.interp(b, grid, g0), np.stack([np.interp(b, grid, hk) for hk in h])
+
+
+def model_tables(model: str, b: np.ndarray) -> np.ndarray:
+    """Per-model constant tables over brightness samples ``b`` (NumPy), rows stacked."""
+    if model == "gamma":
+        return np.log(b)[None]
+    if model == "polynomial":
+        return np.stack([b ** n for n in range(1, MAX_DEGREE + 1)])
+    g0, h = _emor_tables(b)
+    return np.concatenate([g0[None], h])
+
+
+def model_curve(model: str, theta, mask, tables, xp=jnp):
+    """``g_θ`` over the samples of ``tables``; ``mask`` switches parameters on (padding keeps one compile)."""
+    if model == "gamma":
+        return theta[0] * tables[0]
+    if model == "polynomial":
+        c_high = theta * mask                              # c_2 … c_N (padded to MAX_DEGREE − 1)
+        c = xp.concatenate([(1.0 - c_high.sum())[None], c_high])
+        f = c @ tables
+    else:
+        f = tables[0] + (theta * mask) @ tables[1:]
+    return xp.log(xp.maximum(f, _EPS))
+
+
+def initial_theta(model: str) -> np.ndarray:
+    if model == "gamma":
+        return np.array([2.2])
+    if model == "polynomial":
+        return np.zeros(MAX_DEGREE - 1)
+    return np.zeros(MAX_COMPONENTS)
+
+
+def parameter_mask(model: str, order: int) -> np.ndarray:
+    if model == "gamma":
+        return np.ones(1)
+    if model == "polynomial":
+        return (np.arange(2, MAX_DEGREE + 1) <= order).astype(np.float64)
+    return (np.arange(1, MAX_COMPONENTS + 1) <= order).astype(np.float64)
+
+
+def parameter_count(model: str, order: int) -> int:
+    return 1 if model == "gamma" else (order - 1 if model == "polynomial" else order)
+
+
+def check_order(model: str, degree, components) -> int:
+    if model == "polynomial":
+        n = 4 if degree is None else degree
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_DEGREE:
+            raise InputError(f"degree={degree!r}; give a polynomial degree 1..{MAX_DEGREE}")
+        return int(n)
+    if model == "emor":
+        k = 5 if components is None else components
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k <= MAX_COMPONENTS:
+            raise InputError(f"components={components!r}; give 0..{MAX_COMPONENTS} EMoR coefficients")
+        return int(k)
+    return 1
+
+
+def parameters_of(model: str, theta: np.ndarray, order: int) -> dict:
+    theta = np.asarray(theta, dtype=np.float64)
+    if model == "gamma":
+        return {"gamma": float(theta[0])}
+    if model == "polynomial":
+        high = theta[: order - 1]
+        return {"coefficients": [0.0, float(1.0 - high.sum()), *map(float, high)], "degree": order}
+    return {"basis": "invemor", "coefficients": [float(v) for v in theta[:order]], "components": order}
+
+
+# ----------------------------------------------------------------------------
+# Least-squares form of the eliminated statistics
+# ----------------------------------------------------------------------------
+def least_squares_form(H: np.ndarray, h: np.ndarray, count: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(A, b)`` with ``|A g − b|² = (gᵀHg − 2hᵀg)/N + const`` (eigen-decomposition, module doc)."""
+    n = max(count, 1.0)
+    lam, vec = np.linalg.eigh(0.5 * (H + H.T) / n)
+    keep = lam > lam.max(initial=0.0) * 1e-13
+    root = np.sqrt(lam[keep])
+    A = root[:, None] * vec[:, keep].T
+    b = (vec[:, keep].T @ (h / n)) / root
+    return A, b
+
+
+@functools.partial(jax.jit, static_argnames=("model",))
+def _lm_fit(theta0, mask, tables, basis_at, A, b, t_nom, t_basis, *, model: str):
+    """Levenberg–Marquardt on ``r = A·[Φ g_θ ; t_nom + N δ] − b`` (Optimistix, implicit adjoint)."""
+    k = theta0.shape[0]
+
+    def residual(y, args):
+        theta, delta = y[:k], y[k:]
+        g = basis_at @ model_curve(model, theta, mask, tables)
+        v = jnp.concatenate([g, t_nom + t_basis @ delta])
+        return A @ v - b
+
+    y0 = jnp.concatenate([theta0, jnp.zeros(t_basis.shape[1], theta0.dtype)])
+    solver = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12)
+    sol = optx.least_squares(residual, solver, y0, max_steps=400, throw=False)
+    r = residual(sol.value, None)
+    return sol.value, sol.result == optx.RESULTS.successful, jnp.sum(r * r), sol.stats["num_steps"]
+
+
+@jax.jit
+def _linear_fit(M, v0, A, b):
+    """One lineax solve of the linear least squares ``min_p |A (M p + v0) − b|²`` (QR, no normal equations)."""
+    op = lx.MatrixLinearOperator(A @ M)
+    sol = lx.linear_solve(op, b - A @ v0, solver=lx.QR(), throw=False)
+    r = A @ (M @ sol.value + v0) - b
+    return sol.value, sol.result == lx.RESULTS.successful, jnp.sum(r * r)
+
+
+def fit_statistics(model: str, order: int, A: np.ndarray, b: np.ndarray, tables: np.ndarray,
+                   basis_at: np.ndarray, t_nom: np.ndarray | None = None,
+                   t_basis: np.ndarray | None = None, theta0: np.ndarray | None = None):
+    """Fit one channel's model to least-squares statistics ``(A, b)``; returns ``(θ, δ, loss, steps)``.
+
+    ``basis_at`` maps the model's samples to the statistics' coefficients
+    (identity for per-code statistics). ``t_nom``/``t_basis`` are given when
+    the exposure times are refined (``A`` then spans ``[g; t]``).
+    """
+    t_nom = np.zeros(0) if t_nom is None else np.asarray(t_nom, np.float64)
+    t_basis = np.zeros((t_nom.size, 0)) if t_basis is None else np.asarray(t_basis, np.float64)
+    mask = parameter_mask(model, order)
+    with jax.enable_x64(True):
+        if model == "gamma":  # linear in (γ, δ): one solve
+            phi = basis_at @ tables[0]
+            kg, kt = phi.size, t_nom.size
+            M = np.zeros((kg + kt, 1 + t_basis.shape[1]))
+            M[:kg, 0] = phi
+            M[kg:, 1:] = t_basis
+            v0 = np.concatenate([np.zeros(kg), t_nom])
+            p, ok, loss = _linear_fit(jnp.asarray(M), jnp.asarray(v0), jnp.asarray(A), jnp.asarray(b))
+            p, ok, loss, steps = np.asarray(p), bool(ok), float(loss), 1
+            theta, delta = p[:1], p[1:]
+        else:
+            theta0 = initial_theta(model) if theta0 is None else theta0
+            y, ok, loss, steps = _lm_fit(jnp.asarray(theta0, jnp.float64), jnp.asarray(mask),
+                                         jnp.asarray(tables), jnp.asarray(basis_at), jnp.asarray(A),
+                                         jnp.asarray(b), jnp.asarray(t_nom), jnp.asarray(t_basis),
+                                         model=model)
+            y, ok, loss, steps = np.asarray(y), bool(ok), float(loss), int(steps)
+            theta, delta = y[: theta0.size], y[theta0.size:]
+    if not ok or not np.all(np.isfinite(theta)):
+        raise SolveError(
+            f"the {model} fit did not converge (Optimistix result not successful); try model='debevec', "
+            "a lower degree/fewer components, or more exposures"
+        )
+    return theta, delta, loss, steps
+
+
+def fine_basis(levels: int):
+    """The basis parametric statistics are assembled on: per code up to 10 bits, else 1024 knots."""
+    from ._knots import Basis
+
+    return Basis("code", levels, levels) if levels <= 1024 else Basis("linear", levels, 1024)
+
+
+def fit(prep, model: str, *, timer, finish, degree=None, components=None, refine_exposures=False):
+    """Fit ``model`` to every channel of a :class:`fitting.response.Prepared` bracket."""
+    from . import _exposures
+
+    order = check_order(model, degree, components)
+    basis = fine_basis(prep.levels)
+    knots_b = brightness(np.clip(basis.knot_codes(), 0, prep.levels - 1), prep.levels)
+    tables = model_tables(model, knots_b)
+    basis_at = np.eye(basis.size)
+    thetas, losses, steps_all = [], [], []
+    diagnostics: dict = {}
+    t_nom = prep.log_times
+    log_times = None
+    with timer("assemble"):
+        if refine_exposures:
+            stats = [_exposures.joint_statistics(prep, ch, basis) for ch in range(prep.channel_count)]
+        else:
+            stats = [prep.statistics(ch, basis) for ch in range(prep.channel_count)]
+    t_basis = _exposures.ratio_basis(t_nom) if refine_exposures else None
+    deltas = []
+    with timer("solve"):
+        for ch, eq in enumerate(stats):
+            A, b = least_squares_form(eq.H, eq.h, eq.count)
+            theta, delta, loss, steps = fit_statistics(
+                model, order, A, b, tables, basis_at,
+                t_nom if refine_exposures else None, t_basis)
+            thetas.append(theta)
+            deltas.append(delta)
+            losses.append(loss)
+            steps_all.append(steps)
+    if refine_exposures:
+        delta = np.mean(deltas, axis=0)  # one camera: the channels share the times
+        log_times = t_nom + t_basis @ delta
+        diagnostics["exposure_refinement"] = _exposures.describe(t_nom, log_times)
+    codes_b = brightness(np.arange(prep.levels), prep.levels)
+    all_tables = model_tables(model, codes_b)
+    curves = np.stack([np.asarray(model_curve(model, np.asarray(th), parameter_mask(model, order),
+                                              all_tables, xp=np)) for th in thetas], axis=1)
+    per = [parameters_of(model, th, order) for th in thetas]
+    parameters = {"channels": dict(zip(prep.channels, per))}
+    if refine_exposures:
+        parameters["exposure_times"] = np.exp(log_times).tolist()
+    diagnostics["solver_steps"] = dict(zip(prep.channels, steps_all))
+    diagnostics["objective"] = dict(zip(prep.channels, losses))
+    return finish(prep, curves, model, parameters, None, diagnostics, timer, log_times)
