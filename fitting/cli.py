@@ -15,6 +15,7 @@ import sys
 from irradiance import InputError
 
 _SUBCOMMAND_MODULES: list[str] = [
+    "fitting._cli_response",
 ]
 
 
