@@ -1,0 +1,171 @@
+"""Render-target size against frame rate and per-stage time, for the full pipeline (the dissertation's table).
+
+For each size (320×240 … 1920×1080) the bunny on a ground plane under a probe is
+rendered with everything on: SH order 2 diffuse with baked AO, GGX-prefiltered
+specular, contact shadows, supersampling off (k = 1), the post chain with glare
+and the Reinhard tone map. After ``--warmup`` frames, ``--frames`` frames are
+timed: wall-clock frame time (with ``ctx.finish()``, so it includes all GPU
+work) gives fps; each stage is timed with GPU timer queries (GL_TIME_ELAPSED) and,
+separately, with wall clock around the stage (``ctx.finish()`` before and after;
+on a software rasteriser such as llvmpipe GPU time *is* CPU time, and its timer
+queries measure only part of the work, so both are reported).
+
+Writes ``experiments/results/render_targets.md`` (table + machine info, GL_RENDERER)
+and ``render_targets.png``. Usage::
+
+    python experiments/render_targets.py [--frames 3] [--warmup 1] [--sizes 320x240,640x480] [--tag llvmpipe]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+SIZES = ((320, 240), (640, 480), (800, 600), (1024, 768), (1280, 720), (1920, 1080))
+STAGES = ("scene", "luminance", "adapt", "bright", "downsample", "blur", "tonemap")
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def measure(sizes, frames: int, warmup: int, probe_name: str, mesh_name: str):
+    import irradiance
+    from irradiance import read_hdr
+    from render import Environment, Material, OrbitCamera, PostSettings, Renderer, RenderSettings, load_mesh
+    from render.ao import AOSettings, bake_ao
+    from render.context import StageTimer, open_headless
+
+    image = read_hdr(irradiance.sample_data("equirect", probe_name))[..., :3]
+    mesh = load_mesh(irradiance.sample_data("meshes", mesh_name))
+    rows = []
+    with open_headless() as ctx:
+        info = dict(ctx.info)
+        env = Environment.from_probe(ctx, image, "equirect", cube_size=128)
+        bake = bake_ao(ctx, mesh, AOSettings(directions=64), cache=True)
+        renderer = Renderer(ctx, env, timer="gpu")
+        renderer.add_object(mesh, Material((0.6, 0.6, 0.6), 0.04, 0.3), ao=bake)
+        renderer.set_plane(3.0, 0.5, ao=bake)
+        camera = OrbitCamera(azimuth=30, elevation=15, distance=2.4)
+        settings = RenderSettings(sh_order=2, ao=True, supersample=1)
+        post = PostSettings(glare=True, tonemap=True)
+        for w, h in sizes:
+            for _ in range(warmup):
+                renderer.render(camera, (w, h), settings, post, read_hdr=False)
+            frame_ms, gpu = [], {s: [] for s in STAGES}
+            for _ in range(frames):
+                ctx.finish()
+                t0 = time.perf_counter()
+                frame = renderer.render(camera, (w, h), settings, post, read_hdr=False)
+                ctx.finish()
+                frame_ms.append((time.perf_counter() - t0) * 1e3)
+                for s in STAGES:
+                    gpu[s].append(frame.timings_ms.get(s, float("nan")))
+            # the same frames with wall-clock stage timing (serialised)
+            renderer.timer = StageTimer(ctx, "wall")
+            for post_chain in renderer._posts.values():
+                post_chain.timer = renderer.timer
+            wall = {s: [] for s in STAGES}
+            for _ in range(frames):
+                frame = renderer.render(camera, (w, h), settings, post, read_hdr=False)
+                for s in STAGES:
+                    wall[s].append(frame.timings_ms.get(s, float("nan")))
+            renderer.timer = StageTimer(ctx, "gpu")
+            for post_chain in renderer._posts.values():
+                post_chain.timer = renderer.timer
+            row = {"size": f"{w}x{h}", "frame_ms": float(np.median(frame_ms))}
+            row["fps"] = 1000.0 / row["frame_ms"]
+            for s in STAGES:
+                row[f"gpu_{s}"] = float(np.nanmedian(gpu[s])) if np.isfinite(gpu[s]).any() else float("nan")
+                row[f"wall_{s}"] = float(np.nanmedian(wall[s]))
+            rows.append(row)
+            print(f"{row['size']:>10s}  {row['frame_ms']:8.1f} ms  {row['fps']:6.2f} fps  "
+                  + "  ".join(f"{s} {row[f'wall_{s}']:.1f}" for s in STAGES), flush=True)
+        renderer.release()
+        env.release()
+    return rows, info
+
+
+def write_table(rows, info, args, path: Path) -> None:
+    lines = [
+        f"# Render-target size vs frame time ({args.tag})",
+        "",
+        f"- GL_RENDERER: `{info.get('GL_RENDERER')}`; GL_VERSION: `{info.get('GL_VERSION')}`; "
+        f"GL_VENDOR: `{info.get('GL_VENDOR')}`",
+        f"- CPU: `{platform.processor() or platform.machine()}`, {os.cpu_count()} cores; "
+        f"Python {platform.python_version()}; {datetime.date.today().isoformat()}",
+        f"- Scene: {args.mesh} on a ground plane under {args.probe} (cube 128², 6 GGX mips), SH order 2, "
+        "baked AO (64 directions), specular F0 0.04 roughness 0.3, glare on (4 levels), Reinhard tone map; "
+        f"no supersampling. Median of {args.frames} frames after {args.warmup} warm-up.",
+        "- `frame` is wall-clock per frame (scene, post chain and the 8-bit readback), "
+        "with `ctx.finish()`; stage columns are wall clock per stage (serialised with `ctx.finish()`), "
+        "GPU timer-query times in parentheses (llvmpipe's queries cover only part of its work).",
+        "- Command: `python experiments/render_targets.py " + " ".join(args.argv) + "`",
+        "",
+        "| size | frame ms | fps | " + " | ".join(STAGES) + " |",
+        "|---|---:|---:|" + "---:|" * len(STAGES),
+    ]
+    for r in rows:
+        cells = []
+        for s in STAGES:
+            g = r[f"gpu_{s}"]
+            cells.append(f"{r[f'wall_{s}']:.1f} ({g:.1f})" if np.isfinite(g) else f"{r[f'wall_{s}']:.1f}")
+        lines.append(f"| {r['size']} | {r['frame_ms']:.1f} | {r['fps']:.2f} | " + " | ".join(cells) + " |")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def plot(rows, args, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pixels = [int(r["size"].split("x")[0]) * int(r["size"].split("x")[1]) / 1e6 for r in rows]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    a.plot(pixels, [r["fps"] for r in rows], "o-")
+    a.set_xlabel("render target (megapixels)")
+    a.set_ylabel("frames per second")
+    a.set_title(f"full pipeline, {args.tag}")
+    for r, x in zip(rows, pixels):
+        a.annotate(r["size"], (x, r["fps"]), fontsize=7)
+    bottom = np.zeros(len(rows))
+    for s in STAGES:
+        v = np.array([r[f"wall_{s}"] for r in rows])
+        b.bar(range(len(rows)), v, bottom=bottom, label=s)
+        bottom += v
+    b.set_xticks(range(len(rows)), [r["size"] for r in rows], rotation=30, fontsize=8)
+    b.set_ylabel("ms per stage (wall clock)")
+    b.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    import sys
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=3)
+    parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--sizes", help="comma-separated WxH list (default: the dissertation's six)")
+    parser.add_argument("--probe", default="pedestrian_overpass_1k.hdr")
+    parser.add_argument("--mesh", default="bunny.obj")
+    parser.add_argument("--tag", default="llvmpipe", help="suffix for the result files (e.g. the GPU)")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
+    sizes = SIZES if not args.sizes else tuple(tuple(int(v) for v in s.split("x")) for s in args.sizes.split(","))
+    rows, info = measure(sizes, args.frames, args.warmup, args.probe, args.mesh)
+    args.out.mkdir(parents=True, exist_ok=True)
+    suffix = "" if args.tag == "llvmpipe" else f"_{args.tag}"
+    write_table(rows, info, args, args.out / f"render_targets{suffix}.md")
+    plot(rows, args, args.out / f"render_targets{suffix}.png")
+    print(f"wrote {args.out / f'render_targets{suffix}.md'} and .png")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
