@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from . import _rgbe
-from ._atomic import atomic_output
+from ._atomic import atomic_output, check_destination
 from ._errors import InputError
 
 __all__ = ["read_hdr", "write_hdr", "read_exr_channels", "EXR_COMPRESSIONS"]
@@ -178,10 +178,10 @@ def write_hdr(path: str | os.PathLike, image, *, overwrite: bool = False, **opti
     Options by format:
 
     * ``.hdr``/``.pic``: none. RGB only (C = 3), values ≥ 0 and < 2^127
-      (≈ 1.7e38); negative values are refused (RGBE has no sign). Largest
-      channel of each pixel exact to < 2^-7 relative (truncating encoder, like
-      Ward's ``float2rgbe`` and OpenCV); values whose pixel maximum is below
-      1e-32 are stored as 0.
+      (≈ 1.7e38); negative values are refused (RGBE has no sign). The largest
+      channel of each pixel is kept to < 1/129 relative, the others to
+      < 2^-7 of it (truncating encoder, byte-identical to Ward's ``float2rgbe``
+      and OpenCV's writer); pixels whose maximum is below 1e-32 are stored as 0.
     * ``.exr``: ``pixel_type="half"`` (default) or ``"float"``;
       ``compression="zip"`` (default) or any name in :data:`EXR_COMPRESSIONS`;
       ``channel_names`` (default ``Y``, ``R G B`` or ``R G B A`` for C = 1, 3, 4).
@@ -203,6 +203,7 @@ def write_hdr(path: str | os.PathLike, image, *, overwrite: bool = False, **opti
             f"valid options: {', '.join(allowed) if allowed else 'none'}"
         )
     image = _validate_image(path, image, _WRITE_CHANNELS[fmt])
+    check_destination(path, overwrite=overwrite)  # before encoding; atomic_output checks again
     if fmt == "rgbe":
         payload = _encode_rgbe(path, image)
         writer = lambda tmp: tmp.write_bytes(payload)  # noqa: E731
