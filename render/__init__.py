@@ -25,3 +25,10 @@ from .renderer import (
     GroundPlane as GroundPlane,
     read_texture as read_texture,
 )
+from .ao import (
+    AOSettings as AOSettings,
+    AOBake as AOBake,
+    bake_ao as bake_ao,
+    sphere_directions as sphere_directions,
+    plane_occlusion_sphere as plane_occlusion_sphere,
+)

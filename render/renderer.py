@@ -330,7 +330,8 @@ class Renderer(Releasable):
             self._set(prog, "u_view_proj", mat_bytes(view_proj))
             self._set(prog, "u_half_size", p.half_size)
             self._set(prog, "u_albedo", p.albedo)
-            self._set(prog, "u_ao_amount", 1.0 if settings.ao and p.ao is not None else 0.0)
+            # the plane's contact shadows are the objects' (baked from them): no objects, no shadows
+            self._set(prog, "u_ao_amount", 1.0 if settings.ao and p.ao is not None and objects else 0.0)
             self._set(prog, "u_env_scale", settings.env_scale if settings.ibl else 0.0)
             self._set(prog, "u_ao_extent", p.ao_extent)
             p.ao_texture.use(1)
@@ -478,6 +479,22 @@ class Renderer(Releasable):
         writes world normals instead of radiance."""
         tex = self.render_hdr_texture(camera, size, settings, **passes)
         return read_texture(tex)
+
+    def render_passes(self, camera: OrbitCamera, size: tuple[int, int],
+                      settings: RenderSettings = RenderSettings()) -> dict[str, np.ndarray]:
+        """The linear passes differential rendering (Debevec 1998) composes, float32 (H, W, 3) each:
+
+        ``full``: background, plane and objects; ``local_with``: plane and objects without the
+        background (0 where neither is seen); ``local_without``: the plane alone (the object's
+        shadow and reflections absent); ``object_mask``: (H, W) coverage of the objects in [0, 1]
+        (fractional at supersampled edges); ``plane_mask``: coverage of the plane.
+        """
+        full = self.render_hdr(camera, size, settings)
+        with_obj = self.render_hdr(camera, size, settings, background=False)
+        without = self.render_hdr(camera, size, settings, objects=False, background=False)
+        plane_cov = self.render_hdr(camera, size, settings, objects=False, background=False, aov="normal")
+        return {"full": full[..., :3], "local_with": with_obj[..., :3], "local_without": without[..., :3],
+                "object_mask": full[..., 3], "plane_mask": np.clip(plane_cov[..., 1], 0.0, 1.0)}
 
     def render(self, camera: OrbitCamera, size: tuple[int, int], settings: RenderSettings = RenderSettings(),
                post: PostSettings = PostSettings(), *, read_hdr: bool = True, dt: float = 0.0, **passes) -> Frame:

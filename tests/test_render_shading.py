@@ -219,3 +219,44 @@ def test_sh_adapter_matches_scipy(rng):
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     # fitting.sh computes in float32 when x64 is off: 1e-5 absolute on values of order 1
     np.testing.assert_allclose(_adapters.sh_basis(d, 8), _scipy_sh(d, 8), atol=1e-5)
+
+
+def test_dynamic_environment_reflects_the_ground_plane(gl_context):
+    # A mirror sphere above a red plane under a white sky: with the dynamic cube map its lower half
+    # reflects the red plane (albedo/π · π = albedo under radiance 1); with the static probe it reflects
+    # the probe's white ground.
+    with Environment.uniform(gl_context, 1.0) as env, Renderer(gl_context, env) as r:
+        r.add_object(sphere_mesh(0.4, subdivisions=4, centre=(0.0, 0.6, 0.0)), Material.mirror())
+        r.set_plane(5.0, (0.8, 0.1, 0.1))
+        cam = OrbitCamera(azimuth=0, elevation=0, distance=3.0, fov=30, target=(0.0, 0.6, 0.0))
+        static = r.render_hdr(cam, (64, 64), RenderSettings())
+        dynamic = r.render_hdr(cam, (64, 64), RenderSettings(dynamic_env=True, dynamic_env_size=32))
+    lower = (slice(38, 44), slice(30, 34))  # below the sphere's equator, on the sphere
+    assert np.all(static[lower][..., 3] == 1) and np.all(dynamic[lower][..., 3] == 1)
+    np.testing.assert_allclose(static[lower][..., :3], 1.0, rtol=2e-2)
+    np.testing.assert_allclose(dynamic[lower][..., :3], np.broadcast_to([0.8, 0.1, 0.1], (6, 4, 3)), rtol=3e-2)
+    upper = (slice(20, 26), slice(30, 34))  # the upper half still reflects the sky
+    np.testing.assert_allclose(dynamic[upper][..., :3], 1.0, rtol=2e-2)
+
+
+def test_render_passes_for_differential_rendering(gl_context):
+    from render.ao import AOSettings, bake_ao
+
+    mesh = sphere_mesh(0.5, subdivisions=3)
+    bake = bake_ao(gl_context, mesh, AOSettings(directions=64, resolution=128, plane_resolution=32), cache=False)
+    with Environment.uniform(gl_context, 1.0) as env, Renderer(gl_context, env) as r:
+        r.add_object(mesh, Material.diffuse(0.5), ao=bake)
+        r.set_plane(2.0, 0.5, ao=bake)
+        cam = OrbitCamera(azimuth=0, elevation=35, distance=3.0, fov=45, target=(0.0, 0.3, 0.0))
+        p = r.render_passes(cam, (64, 48), RenderSettings(supersample=2))
+    obj = p["object_mask"]
+    assert obj.max() == 1.0 and 0 < np.mean(obj) < 0.5
+    assert np.any((obj > 0) & (obj < 1))  # supersampled edges are fractional
+    plane_only = (p["plane_mask"] == 1) & (obj == 0)
+    # without the object the plane is unshadowed (0.5); with it, its AO darkens the plane near contact
+    np.testing.assert_allclose(p["local_without"][plane_only], 0.5, rtol=1e-3)
+    diff = p["local_with"] - p["local_without"]
+    assert diff[plane_only].min() < -0.1 and diff[plane_only].max() <= 1e-3
+    # the full pass equals local_with wherever the plane or object is seen
+    seen = (p["plane_mask"] == 1) | (obj == 1)
+    np.testing.assert_allclose(p["full"][seen], p["local_with"][seen], atol=1e-6)
