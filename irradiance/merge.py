@@ -13,20 +13,26 @@ weights from a shot + read noise model (Granados et al. 2010).
 How it runs
 -----------
 For code stacks every term depends on one exposure's code only, so each
-exposure ``i`` gets two lookup tables over its codes and channels,
-``w[z, c]`` and ``w[z, c] · (g[z, c] − ln Δt_i)`` (float32, interleaved as
-pairs), and the merge is one pass of table lookups and sums. That pass is a
-single jitted XLA kernel (:func:`_merge_codes_kernel`): XLA fuses the N
-gathers, the sums, the division and the ``exp`` into one loop over the pixels,
-split over the CPU cores, that reads each code once and writes each output
-once; the stack is handed over without a copy (the flattened array is viewed
-from its first 64-byte aligned element that starts a pixel, so XLA can alias
-it; the few elements before are merged by NumPy). Measured on the 2-core
-development machine for 12 MP × 7 exposures (``experiments/bench_merge.py``):
-the fused XLA kernel ≈ 0.2–0.5 s against ≈ 1.0 s for the best NumPy version
-(row chunks of ``np.take`` on complex64 pair tables with flattened channel
-offsets and float accumulators, two threads), so the XLA kernel is kept.
-A kernel is compiled once per stack shape.
+exposure ``i`` gets a lookup table over its codes and channels of pairs
+``(w[z, c], w[z, c] · (g[z, c] − ln Δt_i))`` (float32, channel-major,
+``(N, C·levels, 2)``), and the merge is one pass of table lookups and sums.
+That pass is a single jitted XLA kernel (:func:`_kernel`): XLA fuses the N
+gathers, the sums, the division and the ``exp`` into one loop over the
+elements, split over the CPU cores, that reads each code once and writes each
+output once; no intermediate array is made. The stack is handed to XLA without
+a copy (viewed from its first 64-byte aligned element that starts a pixel, so
+XLA can alias it; the few elements before it are merged by NumPy) and the
+result is handed back without a copy (:class:`_HostBuffer`). The loop is
+scalar (XLA does not vectorise gathers), about 1 ns per lookup per core, so it
+runs at a few times the memory-bandwidth floor rather than at it.
+
+Measured on the shared 2-core development machine for 12 MP × 7 exposures
+(``python experiments/bench_merge.py``, warm medians, noisy): the XLA kernel
+0.2–0.5 s; the best NumPy version (row chunks, ``np.take`` on complex64 pair
+tables with flattened channel offsets, float accumulators, two threads)
+1.0–1.9 s, so the XLA kernel is kept; OpenCV's ``MergeDebevec`` 2.3–8 s. A
+kernel is compiled once per stack shape (≈ 0.3 s); new responses, weights or
+times reuse it.
 
 Pixels without a usable exposure
 --------------------------------
@@ -199,14 +205,28 @@ def _tables(stack: Stack, response: Response, weights: np.ndarray, lo: int, hi: 
 # ----------------------------------------------------------------------------
 # The fused kernel
 # ----------------------------------------------------------------------------
-@functools.lru_cache(maxsize=None)
-def _kernel(n: int, m: int, channels: int, levels: int, start: int, with_mask: bool, lo: int, hi: int):
-    """Jitted merge of ``n`` exposures of ``m`` elements each, from element ``start`` on.
+def _exposure_codes(codes, n: int, m: int, start: int):
+    """Exposure ``i``'s codes for output elements ``0 … m − 1`` from the aligned view ``codes``.
 
-    ``codes`` is the stack flattened from element ``start`` (so that its first
-    element is 64-byte aligned and starts a pixel); exposure ``i`` of output
-    element ``p ≥ start`` is ``codes[i·m + p − start]``. Compiled once per
-    shape; tables are arguments, so new responses or times do not retrace.
+    Element ``p ≥ start`` of exposure ``i`` is ``codes[i·m + p − start]``. For
+    ``p < start`` exposures ``i ≥ 1`` read the previous exposure's tail and
+    exposure 0 reads zeros (padding): valid codes, so the lookups stay in
+    bounds; those few outputs are recomputed by NumPy afterwards.
+    """
+    import jax.numpy as jnp
+
+    first = codes[0:m - start]
+    out = [jnp.pad(first, (start, 0)) if start else first]
+    out += [codes[i * m - start:(i + 1) * m - start] for i in range(1, n)]
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def _kernel(n: int, m: int, channels: int, levels: int, start: int):
+    """Jitted merge of ``n`` exposures of ``m`` elements each (one fused XLA loop).
+
+    Compiled once per shape; the tables are arguments, so new responses, weights
+    or times do not retrace.
     """
     import jax
     import jax.numpy as jnp
@@ -214,22 +234,52 @@ def _kernel(n: int, m: int, channels: int, levels: int, start: int, with_mask: b
     def kernel(codes, tables):
         offsets = jnp.arange(channels, dtype=jnp.int32) * levels
         acc = None
-        exposures = []
-        for i in range(n):
-            z = codes[i * m:(i + 1) * m - start].reshape(-1, channels)
-            exposures.append(z)
-            pair = tables[i].at[z.astype(jnp.int32) + offsets].get(mode="promise_in_bounds")
+        for i, z in enumerate(_exposure_codes(codes, n, m, start)):
+            index = z.reshape(-1, channels).astype(jnp.int32) + offsets
+            pair = tables[i].at[index].get(mode="promise_in_bounds")  # codes < levels: Stack checks
             acc = pair if acc is None else acc + pair
-        radiance = jnp.exp(acc[..., 1] / acc[..., 0])
-        if not with_mask:
-            return radiance
+        return jnp.exp(acc[..., 1] / acc[..., 0])
+
+    return jax.jit(kernel)
+
+
+@functools.lru_cache(maxsize=None)
+def _mask_kernel(n: int, m: int, start: int):
+    """Jitted mask (module doc) from the codes alone: usable ⇔ some code in [lo, hi].
+
+    A separate kernel: returned from the merge kernel as a second output it
+    would make XLA materialise the gathered tables instead of fusing them.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    def kernel(codes, lo, hi):
+        exposures = _exposure_codes(codes, n, m, start)
         usable = functools.reduce(jnp.logical_or, [(z >= lo) & (z <= hi) for z in exposures])
         mask = jnp.where(usable, MASK_VALID,
                          jnp.where(exposures[0] > hi, MASK_SATURATED,
                                    jnp.where(exposures[-1] < lo, MASK_BLACK, MASK_CLIPPED_BOTH)))
-        return radiance, mask.astype(jnp.uint8)
+        return mask.astype(jnp.uint8)
 
     return jax.jit(kernel)
+
+
+class _HostBuffer:
+    """A CPU ``jax.Array``'s buffer as a writable NumPy array, without a copy.
+
+    ``np.asarray(jax_array)`` is read-only; copying a 24 MP × 3 float32 result
+    costs about as much as a fifth of the merge. The array is a fresh output of
+    our kernel that nothing else references; the wrapper (the NumPy array's
+    ``base``) keeps it alive.
+    """
+
+    def __init__(self, array) -> None:
+        array.block_until_ready()
+        self._array = array
+        self.__array_interface__ = {
+            "shape": tuple(array.shape), "typestr": np.dtype(array.dtype).str,
+            "data": (array.unsafe_buffer_pointer(), False), "version": 3,
+        }
 
 
 def _reference_merge_numpy(codes: np.ndarray, tables: np.ndarray, lo: int, hi: int):
@@ -252,26 +302,26 @@ def _merge_codes(images: np.ndarray, tables: np.ndarray, lo: int, hi: int, with_
     m = h * w * channels
     flat = np.ascontiguousarray(images).reshape(-1)
     levels = tables.shape[1] // channels
-    start = 0
+    start = 0  # first element that is 64-byte aligned and starts a pixel
     while start < m and ((flat.ctypes.data + start * flat.itemsize) % _ALIGN or start % channels):
         start += 1
-    radiance = np.empty(m, dtype=np.float32)
-    mask = np.empty(m, dtype=np.uint8) if with_mask else None
-    if start < m:
+    if start >= m:  # a tiny image: NumPy alone
+        radiance, mask = _reference_merge_numpy(flat.reshape(n, -1, channels), tables, lo, hi)
+    else:
         cpu = jax.devices("cpu")[0]
-        codes = jax.device_put(flat[start:], cpu)  # aliases the NumPy buffer when aligned
-        result = _kernel(n, m, channels, levels, start, with_mask, lo, hi)(codes, jax.device_put(tables, cpu))
+        codes = jax.device_put(flat[start:], cpu)  # aliases the NumPy buffer (aligned)
+        result = _kernel(n, m, channels, levels, start)(codes, jax.device_put(tables, cpu))
+        radiance = np.asarray(_HostBuffer(result)).reshape(-1)
+        mask = None
         if with_mask:
-            radiance[start:] = np.asarray(result[0]).reshape(-1)
-            mask[start:] = np.asarray(result[1]).reshape(-1)
-        else:
-            radiance[start:] = np.asarray(result).reshape(-1)
-    if start:
-        head = flat.reshape(n, m)[:, :start].reshape(n, -1, channels)
-        r, mk = _reference_merge_numpy(head, tables, lo, hi)
-        radiance[:start] = r.reshape(-1)
-        if with_mask:
-            mask[:start] = mk.reshape(-1)
+            mask = np.asarray(_HostBuffer(_mask_kernel(n, m, start)(codes, np.int32(lo), np.int32(hi))))
+            mask = mask.reshape(-1)
+        if start:
+            head = flat.reshape(n, m)[:, :start].reshape(n, -1, channels)
+            r, mk = _reference_merge_numpy(head, tables, lo, hi)
+            radiance[:start] = r.reshape(-1)
+            if with_mask:
+                mask[:start] = mk.reshape(-1)
     radiance = radiance.reshape(h, w, channels)
     return (radiance, mask.reshape(h, w, channels)) if with_mask else radiance
 

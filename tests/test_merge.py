@@ -40,6 +40,7 @@ def test_merge_agrees_with_a_reference_loop(scene, weighting):
     usable = np.isfinite(expected)
     assert usable.mean() > 0.99
     assert radiance.dtype == np.float32 and radiance.shape == scene.shape
+    assert radiance.flags.writeable  # handed back from XLA without a copy, but an ordinary array
     # float32 tables and sums: |ln E| ≲ 20, so ~1e-6 absolute error; 1e-5 leaves a margin
     np.testing.assert_allclose(np.log(radiance[usable]), expected[usable], atol=1e-5, rtol=0)
 
@@ -147,6 +148,15 @@ def test_sixteen_bit_stack_against_the_reference():
     radiance = merge(stack, response, weighting="gaussian")
     expected = reference_merge(stack, response, merge_weights(response, "gaussian"))
     np.testing.assert_allclose(np.log(radiance), expected, atol=1e-5, rtol=0)
+
+
+def test_single_exposure_and_tiny_images():
+    response = Response.srgb()
+    one = Stack(np.array([[[[0, 128, 255]]]], dtype=np.uint8), [0.5])
+    radiance, mask = merge(one, response, return_mask=True)
+    assert list(mask[0, 0]) == [MASK_BLACK, MASK_VALID, MASK_SATURATED]
+    np.testing.assert_allclose(np.log(radiance[0, 0]), response.log_exposure[[0, 128, 255], 0] - np.log(0.5),
+                               atol=1e-6)
 
 
 def test_one_channel_response_serves_every_channel():
