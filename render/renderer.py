@@ -252,6 +252,8 @@ class Renderer(Releasable):
 
     ``renderer.add_object(mesh, material, ao=bake)``, ``renderer.set_plane(...)``, then
     ``render_hdr(camera, (W, H))`` for the linear scene, or ``render(...)`` for the whole chain.
+    A camera is anything with ``view()`` (4×4 world → eye), ``projection(aspect)`` and ``eye``
+    (:class:`~render.mesh.OrbitCamera` is one; a photograph's calibrated pose can be another).
     """
 
     def __init__(self, ctx: moderngl.Context, environment: Environment, *, timer: str | None = "gpu"):
@@ -506,6 +508,25 @@ class Renderer(Releasable):
         image = chain.read_output()
         hdr = read_texture(tex) if read_hdr else None
         return Frame(image, hdr, self.timer.ms)
+
+    def post_process(self, hdr: np.ndarray, post: PostSettings = PostSettings(), *, dt: float = 0.0) -> np.ndarray:
+        """Run the post chain on a linear image (H, W, 3|4) made elsewhere (e.g. a composite); uint8 sRGB out."""
+        hdr = np.asarray(hdr, np.float32)
+        if hdr.ndim != 3 or hdr.shape[2] not in (3, 4):
+            raise RenderError(f"post_process needs an (H, W, 3) linear image, got {hdr.shape}")
+        if not np.all(np.isfinite(hdr)):
+            raise RenderError("post_process: the image holds NaN/Inf; fix the composite first")
+        h, w = hdr.shape[:2]
+        rgba = np.ones((h, w, 4), np.float32)
+        rgba[..., :3] = hdr[..., :3]
+        tex = self.ctx.texture((w, h), 4, np.ascontiguousarray(rgba[::-1], np.float16).tobytes(), dtype="f2")
+        try:
+            self.timer.begin_frame()
+            chain = self._post_chain((w, h))
+            chain.run(tex, post, dt=dt)
+            return chain.read_output()
+        finally:
+            tex.release()
 
     def _post_chain(self, size) -> PostChain:
         chain = self._posts.get(size)

@@ -90,3 +90,13 @@ def test_bad_settings_are_rejected():
         PostSettings(key=0.0)
     with pytest.raises(RenderError, match="glare_weights"):
         PostSettings(glare_weights=(1.0, 1.0))
+
+
+def test_post_process_of_an_array_matches_the_texture_path(gl_context, rng):
+    from render import Environment, Renderer
+
+    hdr = rng.uniform(0.0, 3.0, size=(24, 40, 3)).astype(np.float16).astype(np.float32)
+    with Environment.uniform(gl_context, 1.0) as env, Renderer(gl_context, env) as r:
+        out = r.post_process(hdr, PostSettings(glare=False))
+    direct, _ = _run(gl_context, hdr, PostSettings(glare=False))
+    np.testing.assert_array_equal(out, direct)

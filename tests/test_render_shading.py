@@ -260,3 +260,16 @@ def test_render_passes_for_differential_rendering(gl_context):
     # the full pass equals local_with wherever the plane or object is seen
     seen = (p["plane_mask"] == 1) | (obj == 1)
     np.testing.assert_allclose(p["full"][seen], p["local_with"][seen], atol=1e-6)
+
+
+def test_analytic_point_light_falls_off_with_distance(gl_context):
+    from render import Light
+
+    faces = np.zeros((6, 4, 4, 3), np.float32)
+    with Environment(gl_context, faces, np.zeros((81, 3))) as env:
+        with _sphere_scene(gl_context, env, Material.diffuse(0.5)) as r:
+            cam = OrbitCamera(azimuth=0, elevation=0, distance=3.0, fov=30, target=(0.0, 0.0, 0.0))
+            light = Light("point", (0.0, 0.0, 2.5), (4.0, 4.0, 4.0))
+            hdr = r.render_hdr(cam, (65, 65), RenderSettings(ibl=False, lights=(light,)))
+    # the sphere's nearest point (0, 0, 0.5) faces the light at distance 2: albedo/π · I / d² · 1
+    assert hdr[32, 32, 0] == pytest.approx(0.5 / np.pi * 4.0 / 4.0, rel=1e-2)

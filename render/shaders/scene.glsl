@@ -7,7 +7,7 @@
 //  [4] Sloan, Kautz & Snyder 2002, "Precomputed Radiance Transfer": diffuse shadowed transfer
 //      L_o = albedo * sum_k T_k L_k with T_k = (1/pi) int V(w) max(n.w, 0) Y_k(w) dw (order 2, 9 terms).
 //  [5] Blinn 1977, "Models of Light Reflection for Computer Synthesized Pictures": analytic lights.
-// Defines: SH_ORDER (0..8), SH_NORMS, USE_AO, USE_BENT_NORMALS, USE_PRT, USE_SPECULAR, USE_IBL,
+// Defines: SH_ORDER (0..8), SH_NORMS, USE_BENT_NORMALS, USE_PRT, USE_SPECULAR, USE_IBL,
 //          LIGHT_COUNT (0..8), OUTPUT_NORMAL (an AOV: world normal instead of radiance).
 #if defined VERTEX_SHADER
 in vec3 in_position;
@@ -108,6 +108,8 @@ void main() {
     vec2 ab = texture(u_brdf_lut, vec2(n_dot_v, u_roughness)).rg;
     // Split sum [2]: (F0 A + B); with F0 = 1 and roughness 0 this is 1 (a perfect mirror).
     vec3 specular = prefiltered * (u_specular * ab.x + ab.y * step(1e-6, u_specular));
+    // Specular occlusion: a heuristic, AO applied in proportion to roughness (a mirror's reflection
+    // direction is mostly unoccluded where AO is low; a rough lobe sees the occluders as diffuse does).
     color += specular * mix(1.0, v_ao, u_ao_amount * u_roughness) * u_env_scale;
 #endif
 #endif
