@@ -1,13 +1,15 @@
 """How fast irradiance reads and writes HDR files, against OpenCV on the same files.
 
-    python experiments/bench_hdrio.py [--repeats 7]
+    python experiments/bench_hdrio.py [--repeats 7] [--clock wall|cpu]
 
 Prints one table (best of the repeats, milliseconds): for each bundled 1024×512
 Poly Haven RGBE map, read_hdr vs cv2.imread and write_hdr vs cv2.imwrite, then
 the other formats' read/write times on the same image. OpenCV is a test-only
 peer (not a sonda dependency); the column is left empty without it. Best-of
 rather than median because the machine is shared: the minimum is the least
-disturbed run.
+disturbed run. ``--clock cpu`` times with ``time.process_time`` instead (CPU
+seconds of this process: steadier when other jobs share the cores; both
+decoders are single-threaded).
 """
 
 from __future__ import annotations
@@ -23,19 +25,27 @@ import irradiance
 from irradiance import read_hdr, write_hdr
 
 
+CLOCK = {"wall": time.perf_counter, "cpu": time.process_time}
+clock = time.perf_counter
+
+
 def _best_ms(fn, repeats: int) -> float:
     best = float("inf")
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = clock()
         fn()
-        best = min(best, time.perf_counter() - start)
+        best = min(best, clock() - start)
     return best * 1e3
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--clock", choices=sorted(CLOCK), default="wall")
     args = parser.parse_args()
+    global clock
+    clock = CLOCK[args.clock]
+    print(f"best of {args.repeats}, {args.clock} clock, milliseconds")
     try:
         import cv2
     except ImportError:
