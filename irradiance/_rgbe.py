@@ -85,6 +85,26 @@ def rgbe_to_float(rgbe: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------- decoding
+def decode_image(buf: np.ndarray, start: int, n_scanlines: int, length: int) -> np.ndarray:
+    """Decode the pixel block of a Radiance file → (n_scanlines, length, 3) float32.
+
+    Same values as ``rgbe_to_float(decode_pixels(...))``; on the common
+    new-style RLE path it converts straight from the decoded byte planes
+    (no byte transpose, contiguous multiplies: ~3x faster than the generic path).
+    """
+    rle_possible = 8 <= length <= 0x7FFF
+    if rle_possible and buf.size >= start + 4 and _is_rle_header(buf, start, length, strict=False):
+        planes = _decode_new_rle_planes(buf, start, n_scanlines, length)
+        if planes is not None:
+            scale = _SCALE_LUT[planes[:, 3, :]]
+            image = np.empty((n_scanlines, length, 3), np.float32)
+            for c in range(3):
+                np.multiply(planes[:, c, :], scale, out=image[:, :, c])
+            return image
+        return rgbe_to_float(_decode_sequential(buf, start, n_scanlines, length))
+    return rgbe_to_float(_decode_flat_or_old(buf, start, n_scanlines, length))
+
+
 def decode_pixels(buf: np.ndarray, start: int, n_scanlines: int, length: int) -> np.ndarray:
     """Decode the pixel block of a Radiance file → (n_scanlines, length, 4) uint8.
 
@@ -111,7 +131,14 @@ def _is_rle_header(buf: np.ndarray, pos: int, length: int, *, strict: bool) -> b
 
 
 def _decode_new_rle_fast(buf: np.ndarray, start: int, n_scanlines: int, length: int):
-    """All scanlines parsed in lock step; None if the quick assumptions do not hold.
+    """Like :func:`_decode_new_rle_planes`, as (n_scanlines, length, 4) pixels."""
+    planes = _decode_new_rle_planes(buf, start, n_scanlines, length)
+    return None if planes is None else np.ascontiguousarray(planes.transpose(0, 2, 1))
+
+
+def _decode_new_rle_planes(buf: np.ndarray, start: int, n_scanlines: int, length: int):
+    """All scanlines parsed in lock step → (n_scanlines, 4, length) byte planes, or None
+    if the quick assumptions do not hold.
 
     Scanline starts are found as the byte pattern ``2 2 hi lo``; every candidate
     (the true starts plus the odd coincidence inside pixel data) is parsed at
@@ -204,8 +231,7 @@ def _decode_new_rle_fast(buf: np.ndarray, start: int, n_scanlines: int, length: 
     planes = np.empty(n_scanlines * total, np.uint8)
     planes[out_literal] = buf[start : start + file_literal.size][file_literal]
     planes[~out_literal] = np.repeat(buf[heads[rep] + 1], run[rep])
-    planes = planes.reshape(n_scanlines, 4, length)
-    return np.ascontiguousarray(planes.transpose(0, 2, 1))
+    return planes.reshape(n_scanlines, 4, length)
 
 
 def _decode_sequential(buf: np.ndarray, start: int, n_scanlines: int, length: int) -> np.ndarray:

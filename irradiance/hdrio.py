@@ -313,12 +313,11 @@ def _read_rgbe(path: Path, head: bytes) -> np.ndarray:
     if n_scanlines == 0 or length == 0:
         raise InputError(f"{path}: image size is {n_scanlines} x {length}; the file is empty")
     try:
-        pixels = _rgbe.decode_pixels(buf, res_end + 1, n_scanlines, length)
+        image = _rgbe.decode_image(buf, res_end + 1, n_scanlines, length)
     except _rgbe.ScanlineError as err:
         raise InputError(
             f"{path}: corrupt or truncated RGBE pixel data ({err}); re-export or re-download the file"
         ) from None
-    image = _rgbe.rgbe_to_float(pixels)
     image = _orient(image, sign1, axis1, sign2)
     if exposure != 1.0:
         image /= np.float32(exposure)
