@@ -12,13 +12,15 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from irradiance import InputError, encodings as enc
 
-SETTINGS = settings(max_examples=200, deadline=None)
+# Modest example counts keep the file to seconds; no deadline or speed health check,
+# because the test machine is shared and timing there says nothing about the code.
+SETTINGS = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 # float32 rounding of a computation done in float64 and cast at the end: a few ulp.
 F32 = 4 * 2.0**-24
