@@ -2,8 +2,9 @@
 
 Keys: G glare · A ambient occlusion · T tone mapping · P shadowed transfer ·
 S next SH order (0..8) · + / − exposure ±½ EV · R reset the camera · Esc / Q quit.
-The frame time (and each stage's GPU time) is shown in the window title and as a
-bar along the top edge (one pixel-high segment per stage, 1 px per ms).
+The frame time (and each stage's GPU time) is shown in the window title, as a bar
+along the top edge (a coloured segment per stage, 1 px per ms) and as on-screen text
+("12.3 ms") drawn by the blit shader from a 3×5 pixel font.
 Temporal adaptation of the tone-mapping luminance is on.
 
 Runs under Xvfb with Mesa (the tests do, with ``frames=`` and ``screenshot=``).
@@ -128,7 +129,7 @@ def run_preview(renderer_factory, *, size=(800, 600), settings=RenderSettings(),
                 screen = ctx.detect_framebuffer()
                 screen.use()
                 ctx.viewport = (0, 0, w, h)
-                bar.draw(out, stages, (w, h))
+                bar.draw(out, stages, (w, h), f"{frame_ms:.1f} ms" if drawn else "")
                 if screenshot is not None and frames is not None and drawn == frames - 1:
                     image = np.frombuffer(screen.read(components=3, viewport=(0, 0, w, h)), np.uint8)
                     image = image.reshape(h, w, 3)[::-1].copy()
@@ -157,8 +158,27 @@ def run_preview(renderer_factory, *, size=(800, 600), settings=RenderSettings(),
                 obj.release()
 
 
+# 3×5 pixel glyphs, rows top to bottom, bit 14 = top-left.
+_GLYPH_ROWS = {
+    "0": "111 101 101 101 111", "1": "010 110 010 010 111", "2": "111 001 111 100 111",
+    "3": "111 001 111 001 111", "4": "101 101 111 001 001", "5": "111 100 111 001 111",
+    "6": "111 100 111 101 111", "7": "111 001 001 001 001", "8": "111 101 111 101 111",
+    "9": "111 101 111 001 111", ".": "000 000 000 000 010", " ": "000 000 000 000 000",
+    "m": "000 000 110 111 101", "s": "000 011 110 011 110", "f": "011 100 110 100 100",
+    "p": "000 110 101 110 100", "/": "001 001 010 100 100",
+}
+GLYPHS = {c: int(rows.replace(" ", ""), 2) for c, rows in _GLYPH_ROWS.items()}
+_MAX_TEXT = 24
+
+
+def encode_text(text: str) -> list[int]:
+    """Glyph bit patterns of ``text`` (unknown characters become blanks), padded to the shader's length."""
+    codes = [GLYPHS.get(c, 0) for c in text[:_MAX_TEXT]]
+    return codes + [0] * (_MAX_TEXT - len(codes))
+
+
 class _Bar:
-    """Blit the post chain's output to the window and draw the per-stage time bar on top."""
+    """Blit the post chain's output to the window; draw the per-stage time bar and the frame-time text."""
 
     _VS = """#version 330 core
     out vec2 v_uv;
@@ -167,10 +187,19 @@ class _Bar:
     _FS = """#version 330 core
     in vec2 v_uv; out vec4 f_color;
     uniform sampler2D u_image; uniform float u_edges[10]; uniform vec3 u_colours[9]; uniform vec2 u_size;
+    uniform int u_text[24]; uniform int u_text_length;
     void main() {
         vec3 c = texture(u_image, v_uv).rgb;
-        float x = gl_FragCoord.x, y = u_size.y - gl_FragCoord.y;
+        float x = gl_FragCoord.x, y = u_size.y - gl_FragCoord.y;   // y down from the top edge
         if (y < 6.0) for (int i = 0; i < 9; ++i) if (x >= u_edges[i] && x < u_edges[i + 1]) c = u_colours[i];
+        // text: glyph cells of 8 x 12 px (3 x 5 pixels scaled 2x) from (4, 8), on a dark box
+        ivec2 p = ivec2(int(x) - 4, int(y) - 8);
+        if (p.x >= -2 && p.y >= -2 && p.x < 8 * u_text_length && p.y < 12) {
+            c *= 0.25;
+            int cell = p.x / 8, gx = (p.x % 8) / 2, gy = p.y / 2;
+            if (p.x >= 0 && p.y >= 0 && gx < 3 && gy < 5 && ((u_text[cell] >> (14 - (gy * 3 + gx))) & 1) == 1)
+                c = vec3(1.0);
+        }
         f_color = vec4(c, 1.0);
     }"""
 
@@ -179,7 +208,7 @@ class _Bar:
         self.prog = ctx.program(vertex_shader=self._VS, fragment_shader=self._FS)
         self.vao = ctx.vertex_array(self.prog, [])
 
-    def draw(self, image: moderngl.Texture, stages: dict[str, float], size) -> None:
+    def draw(self, image: moderngl.Texture, stages: dict[str, float], size, text: str = "") -> None:
         ms = [v if np.isfinite(v) else 0.0 for v in list(stages.values())[:9]]
         edges = np.concatenate([[0.0], np.cumsum(ms)]) * 1.0  # 1 px per ms
         edges = np.pad(edges, (0, 10 - len(edges)), constant_values=edges[-1])
@@ -189,6 +218,8 @@ class _Bar:
         self.prog["u_edges"].write(edges.astype("f4").tobytes())
         self.prog["u_colours"].write(np.asarray(_STAGE_COLOURS, "f4").tobytes())
         self.prog["u_size"].value = (float(size[0]), float(size[1]))
+        self.prog["u_text"].write(np.asarray(encode_text(text), "i4").tobytes())
+        self.prog["u_text_length"].value = min(len(text), _MAX_TEXT)
         self.vao.render(moderngl.TRIANGLES, vertices=3)
 
     def release(self) -> None:

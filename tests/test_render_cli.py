@@ -129,3 +129,13 @@ def test_preview_window_under_xvfb(tmp_path, data_dir):
     # the sphere in the middle differs from the background at the edge, and the frame-time bar is drawn
     assert np.abs(image[36, 48].astype(int) - image[36, 2].astype(int)).sum() > 10
     assert image.std() > 5
+    # the frame-time text ("… ms", white 3×5-pixel glyphs at 2×) is drawn below the bar
+    assert np.all(image[8:18, 4:60] == 255, axis=-1).sum() > 20
+
+
+def test_preview_font_encodes_the_frame_time():
+    from render.preview import GLYPHS, encode_text
+
+    codes = encode_text("12.5 ms")
+    assert codes[:7] == [GLYPHS[c] for c in "12.5 ms"] and len(codes) == 24
+    assert GLYPHS["8"] == 0b111101111101111 and GLYPHS[" "] == 0
