@@ -100,3 +100,26 @@ def test_post_process_of_an_array_matches_the_texture_path(gl_context, rng):
         out = r.post_process(hdr, PostSettings(glare=False))
     direct, _ = _run(gl_context, hdr, PostSettings(glare=False))
     np.testing.assert_array_equal(out, direct)
+
+
+def test_temporal_adaptation_follows_exponential_decay(gl_context):
+    # L_a <- L_a + (L_avg - L_a)(1 - exp(-dt/tau)): one step from a dark to a bright scene.
+    dark = np.full((16, 16, 3), 0.1, np.float32)
+    bright = np.full((16, 16, 3), 2.0, np.float32)
+    settings = PostSettings(glare=False, adaptation=True, adaptation_tau=0.5)
+    textures = []
+    for img in (dark, bright):
+        rgba = np.concatenate([img, np.ones((16, 16, 1), np.float32)], -1)
+        textures.append(gl_context.texture((16, 16), 4, rgba.astype(np.float16).tobytes(), dtype="f2"))
+    with PostChain(gl_context, (16, 16)) as chain:
+        chain.run(textures[0], settings, dt=0.1)  # first frame: starts at the scene's own value
+        first = chain.adapted_luminance()
+        chain.run(textures[1], settings, dt=0.1)
+        second = chain.adapted_luminance()
+    for t in textures:
+        t.release()
+    y = 0.2126 + 0.7152 + 0.0722  # luminance of a grey pixel of value 1
+    l_dark, l_bright = 1e-4 + 0.1 * y, 1e-4 + 2.0 * y  # exp(mean log(δ + L)) of a constant scene
+    assert first == pytest.approx(l_dark, rel=1e-3)
+    expected = l_dark + (l_bright - l_dark) * (1 - np.exp(-0.1 / 0.5))
+    assert second == pytest.approx(expected, rel=1e-3)
