@@ -8,4 +8,25 @@ chose, and every Optimistix/Lineax result code is checked.
 
 # --- response recovery (response.py and _response_*.py) ---------------------
 # --- spherical harmonics (sh.py) --------------------------------------------
+from .sh import (
+    clamped_cosine_coefficients as clamped_cosine_coefficients,
+    eval_sh as eval_sh,
+    fit_sh as fit_sh,
+    irradiance_sh as irradiance_sh,
+    project_sh as project_sh,
+    sh_basis as sh_basis,
+    window_sh as window_sh,
+)
 # --- lighting fits (lighting.py) --------------------------------------------
+from .lighting import (
+    DirectionalLight as DirectionalLight,
+    InverseLighting as InverseLighting,
+    LightingFit as LightingFit,
+    brute_force_irradiance as brute_force_irradiance,
+    extract_lights as extract_lights,
+    fit_lighting as fit_lighting,
+    inverse_lighting as inverse_lighting,
+    inverse_lighting_jax as inverse_lighting_jax,
+    irradiance_error as irradiance_error,
+    normal_grid as normal_grid,
+)

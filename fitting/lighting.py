@@ -1,0 +1,551 @@
+"""Lighting from light probes and photographs: the model a scene needs, and how good it is.
+
+* :func:`brute_force_irradiance` — the reference ``E(n) = Σ_i L(ω_i) max(0, n·ω_i) Ω_i``
+  over every valid probe pixel (exact pixel solid angles from :mod:`irradiance.probe`).
+* :func:`irradiance_error` — the error measure every choice reports (below).
+* :func:`fit_lighting` — SH of a fixed order, or ``order="auto"``: the smallest
+  order whose irradiance meets a tolerance; optionally ``lights=K | "auto"``
+  directional lights (a sun, lamps) plus a low-order SH remainder, chosen when it
+  needs fewer parameters for the same error. Every candidate's error is kept.
+* :func:`extract_lights` — the dominant light(s) of a probe: direction seeded by
+  the ``l = 1`` band, located at the radiance peak, colour and power from the
+  pixels above the local background, then refined by least squares.
+* :func:`inverse_lighting` / :func:`inverse_lighting_jax` — SH lighting from an
+  HDR photograph of a diffuse object with known normals (Ramamoorthi & Hanrahan
+  2001, "A signal-processing framework for inverse rendering", §4: Lambertian
+  reflection is ``B = ρ/π · E`` and only the bands with ``Â_l ≠ 0`` are seen).
+
+Error measure (``irradiance_error``): on a grid of normals (default the 32 × 16
+lat-long pixel centres, :func:`normal_grid`), with Rec. 709 luminance
+``E_Y = 0.2126 E_R + 0.7152 E_G + 0.0722 E_B``:
+``mean = mean_n |E_Y,model − E_Y,ref| / mean_n E_Y,ref`` and
+``max = max_n |E_Y,model − E_Y,ref| / mean_n E_Y,ref``.
+
+Parameter counts (what "cheaper" means): SH of order L has ``3 (L+1)²`` numbers;
+a directional light has 5 (2 for its direction, 3 for its RGB irradiance).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+from irradiance import InputError, probe
+from irradiance._errors import check_finite
+
+from .sh import (
+    _basis,
+    _check_order,
+    _probe_samples,
+    band_of_index,
+    clamped_cosine_coefficients,
+    eval_sh,
+    irradiance_sh,
+    project_weighted,
+    window_sh,
+    WINDOWS,
+)
+
+__all__ = [
+    "LUMINANCE_WEIGHTS",
+    "normal_grid",
+    "brute_force_irradiance",
+    "irradiance_error",
+    "DirectionalLight",
+    "LightingCandidate",
+    "LightingFit",
+    "extract_lights",
+    "fit_lighting",
+    "InverseLighting",
+    "inverse_lighting",
+    "inverse_lighting_jax",
+]
+
+LUMINANCE_WEIGHTS = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709 / sRGB primaries
+_PIXEL_BLOCK = 8192
+
+
+def normal_grid(width: int = 32, height: int = 16) -> np.ndarray:
+    """Unit normals at the pixel centres of a ``height × width`` lat-long, ``(H·W, 3)`` float64."""
+    if width != 2 * height:
+        raise InputError(f"normal grid {width}x{height} must be 2:1 (a lat-long grid)")
+    return probe.directions(height, width, "equirect").reshape(-1, 3)
+
+
+# --------------------------------------------------------------------------- brute force
+@jax.jit
+def _brute_force(normals, d_blocks, w_blocks):
+    def step(acc, block):
+        d, w = block
+        return acc + jnp.maximum(normals @ d.T, 0.0) @ w, None
+
+    init = jnp.zeros((normals.shape[0], w_blocks.shape[-1]), w_blocks.dtype)
+    return jax.lax.scan(step, init, (d_blocks, w_blocks))[0]
+
+
+def _brute_force_samples(dirs, weighted, normals):
+    n, channels = weighted.shape
+    blocks = max(1, -(-n // _PIXEL_BLOCK))
+    blocks = 1 << (blocks - 1).bit_length()  # bucketed: few shapes, few compilations
+    pad = blocks * _PIXEL_BLOCK - n
+    d = np.concatenate([dirs, np.tile([[0.0, 0.0, 1.0]], (pad, 1))]).astype(np.float32)
+    w = np.concatenate([weighted, np.zeros((pad, channels))]).astype(np.float32)
+    out = _brute_force(jnp.asarray(normals, jnp.float32), jnp.asarray(d.reshape(blocks, _PIXEL_BLOCK, 3)),
+                       jnp.asarray(w.reshape(blocks, _PIXEL_BLOCK, channels)))
+    return np.asarray(out, np.float64)
+
+
+def brute_force_irradiance(envmap, normals=None, mapping: str = "equirect", *, distance=None, mask=None) -> np.ndarray:
+    """Reference irradiance ``E(n) = Σ_i L(ω_i) max(0, n·ω_i) Ω_i`` at unit normals ``(M, 3)``.
+
+    The sum runs over every valid pixel of the probe with its exact solid angle,
+    the discrete form of ``E(n) = ∫ L(ω) max(0, n·ω) dω`` (W m⁻² for radiance in
+    W m⁻² sr⁻¹; not divided by π). ``normals`` default: :func:`normal_grid`.
+    JAX, a jitted scan over pixel blocks of one (M × block) matrix product each,
+    float32 with float32 accumulation (relative error ~1e-6). Returns ``(M, C)`` float64.
+    """
+    normals = normal_grid() if normals is None else np.asarray(normals, np.float64)
+    if normals.ndim != 2 or normals.shape[1] != 3:
+        raise InputError(f"normals have shape {normals.shape}; expected (M, 3)")
+    dirs, omega, radiance = _probe_samples(envmap, mapping, distance, mask)
+    return _brute_force_samples(dirs, radiance * omega[:, None], normals)
+
+
+def irradiance_error(model, reference) -> dict:
+    """``{"mean", "max"}``: luminance errors relative to the mean reference luminance (module docstring)."""
+    model = np.asarray(model, np.float64)
+    reference = np.asarray(reference, np.float64)
+    weights = LUMINANCE_WEIGHTS if reference.shape[-1] == 3 else np.full(reference.shape[-1], 1 / reference.shape[-1])
+    ref_y, model_y = reference @ weights, model @ weights
+    scale = float(np.mean(ref_y))
+    if not scale > 0:
+        raise InputError("the reference irradiance is not positive: is the probe black?")
+    diff = np.abs(model_y - ref_y)
+    return {"mean": float(np.mean(diff) / scale), "max": float(np.max(diff) / scale)}
+
+
+# --------------------------------------------------------------------------- models
+@dataclasses.dataclass(frozen=True)
+class DirectionalLight:
+    """A distant light: unit ``direction`` (towards the light, world frame) and
+    ``irradiance`` (RGB, W m⁻²: what it delivers to a surface facing it), plus the
+    ``solid_angle`` (sr) of the probe pixels it was extracted from."""
+
+    direction: np.ndarray
+    irradiance: np.ndarray
+    solid_angle: float = 0.0
+
+    def evaluate(self, normals: np.ndarray) -> np.ndarray:
+        """``E(n) = irradiance · max(0, n·direction)``, ``(M, C)``."""
+        return np.maximum(np.asarray(normals) @ self.direction, 0.0)[:, None] * self.irradiance[None, :]
+
+
+@dataclasses.dataclass(frozen=True)
+class LightingCandidate:
+    """One model tried: ``order`` of the SH part, ``lights`` count, parameters, errors."""
+
+    order: int
+    lights: int
+    parameters: int
+    error: dict
+    meets_tolerance: bool
+    refined: bool = False  # light directions refined by Levenberg–Marquardt
+
+
+@dataclasses.dataclass(frozen=True)
+class LightingFit:
+    """The chosen lighting model.
+
+    ``coefficients``: radiance SH ``((order+1)², C)`` (the remainder when there are
+    lights); ``irradiance``: its irradiance coefficients ``E_lm = Â_l L_lm`` (not
+    divided by π); ``lights``: directional lights; ``error``: the chosen model's
+    irradiance error against brute force on ``normal_grid()``;
+    ``candidates``: every model tried, in the order tried.
+    """
+
+    order: int
+    coefficients: np.ndarray
+    irradiance: np.ndarray
+    lights: tuple
+    window: str
+    error: dict
+    candidates: tuple
+    tolerance: float | None
+    parameters: int
+
+    def irradiance_at(self, normals) -> np.ndarray:
+        """Model irradiance ``E(n)`` ``(M, C)``: SH part plus the lights."""
+        normals = np.asarray(normals, np.float64)
+        e = eval_sh(self.irradiance, normals.astype(np.float32)).astype(np.float64)
+        for light in self.lights:
+            e = e + light.evaluate(normals)
+        return e
+
+    def radiance_at(self, directions) -> np.ndarray:
+        """SH radiance (the lights are deltas and do not show), ``(M, C)``."""
+        return eval_sh(self.coefficients, np.asarray(directions, np.float32)).astype(np.float64)
+
+
+def _sh_parameters(order: int, channels: int) -> int:
+    return channels * (order + 1) ** 2
+
+
+# --------------------------------------------------------------------------- light extraction
+def _luminance(x: np.ndarray) -> np.ndarray:
+    return x @ LUMINANCE_WEIGHTS if x.shape[-1] == 3 else x.mean(-1)
+
+
+def _extract_one(dirs, omega, radiance, radius_deg):
+    """Find the brightest compact source, return (light, radiance with it removed)."""
+    lum = _luminance(radiance)
+    c1 = project_weighted(dirs, (lum * omega)[:, None], 1)[:, 0]
+    seed = np.array([c1[3], c1[1], c1[2]])  # band 1 is (y, z, x)·0.4886: the mean direction
+    seed = seed / max(np.linalg.norm(seed), 1e-30)
+    candidates = dirs @ seed > 0.0 if np.linalg.norm(c1[1:]) > 0 else np.ones(len(dirs), bool)
+    peak = int(np.argmax(np.where(candidates, lum, -np.inf)))
+    cos_peak = dirs @ dirs[peak]
+    core = cos_peak > math.cos(math.radians(radius_deg))
+    ring = (cos_peak <= math.cos(math.radians(radius_deg))) & (cos_peak > math.cos(math.radians(2 * radius_deg)))
+    background = np.median(radiance[ring], axis=0) if np.any(ring) else np.zeros(radiance.shape[1])
+    excess = np.maximum(radiance[core] - background, 0.0)
+    power = (excess * omega[core, None]).sum(0)  # W m⁻² at normal incidence
+    weight = _luminance(excess) * omega[core]
+    direction = (dirs[core] * weight[:, None]).sum(0)
+    direction = direction / max(np.linalg.norm(direction), 1e-30)
+    remainder = radiance.copy()
+    remainder[core] = np.minimum(radiance[core], background)
+    light = DirectionalLight(direction=direction, irradiance=power, solid_angle=float(omega[core].sum()))
+    return light, remainder
+
+
+def _even_bands_mask(order: int) -> np.ndarray:
+    return clamped_cosine_coefficients(order)[band_of_index(order)] != 0
+
+
+def _light_design(angles, normals, order):
+    """Columns of the irradiance model: K clamped cosines, then the SH bands with Â_l ≠ 0."""
+    theta, phi = angles[:, 0], angles[:, 1]
+    dirs = jnp.stack([jnp.sin(theta) * jnp.sin(phi), jnp.cos(theta), -jnp.sin(theta) * jnp.cos(phi)], -1)
+    cosines = jnp.maximum(normals @ dirs.T, 0.0)  # (M, K)
+    basis = _basis(normals, order)[:, np.nonzero(_even_bands_mask(order))[0]]
+    return jnp.concatenate([cosines, basis], axis=1)
+
+
+@functools.partial(jax.jit, static_argnums=(3,))
+def _light_model_solve(angles, normals, target, order):
+    """Linear part for fixed light directions: one lineax Cholesky solve per channel.
+
+    Returns (light irradiances (K, C), SH irradiance coefficients, solve ok).
+    """
+    design = _light_design(angles, normals, order)
+    gram = design.T @ design
+    gram = gram + 1e-12 * jnp.trace(gram) * jnp.eye(gram.shape[0])  # keeps a light ≈ SH column PD
+    operator = lx.MatrixLinearOperator(gram, lx.positive_semidefinite_tag)
+    sol = jax.vmap(lambda b: lx.linear_solve(operator, b, lx.Cholesky(), throw=False), in_axes=1)(design.T @ target)
+    value = sol.value.T
+    k = angles.shape[0]
+    return value[:k], value[k:], jnp.all(sol.result == lx.RESULTS.successful)
+
+
+def _light_model_residual_static(params, data, *, order):
+    """Residual of the full model (angles, light colours, SH irradiance) for Levenberg–Marquardt."""
+    normals, target = data
+    angles, linear = params
+    return _light_design(angles, normals, order) @ linear - target
+
+
+def _angles_of(direction):
+    theta = math.acos(max(-1.0, min(1.0, float(direction[1]))))
+    phi = math.atan2(float(direction[0]), -float(direction[2]))
+    return theta, phi
+
+
+def _remainder_model(lights, rest_coeffs_full, angles_target, order, refine):
+    """Lights (extracted) + remainder SH of ``order``: colours and irradiance bands by
+    one linear solve on the brute-force irradiance, optionally directions by LM too."""
+    normals, target = angles_target
+    scale = float(np.mean(target))
+    angles0 = np.array([_angles_of(l.direction) for l in lights])
+    with jax.enable_x64(True):
+        t = jnp.asarray(target / scale)
+        n = jnp.asarray(normals)
+        colours, even, ok = _light_model_solve(jnp.asarray(angles0), n, t, order)
+        if not bool(ok):
+            raise RuntimeError("extract_lights: the linear light/remainder solve failed")
+        angles = jnp.asarray(angles0)
+        if refine:
+            params0 = (angles, jnp.concatenate([colours, even], 0))
+            residual = functools.partial(_light_model_residual_static, order=order)
+            sol = optx.least_squares(residual, optx.LevenbergMarquardt(rtol=1e-8, atol=1e-10), params0,
+                                     args=(n, t), max_steps=100, throw=False)
+            if sol.result not in (optx.RESULTS.successful, optx.RESULTS.nonlinear_max_steps_reached):
+                raise RuntimeError(f"extract_lights: direction refinement failed ({sol.result})")
+            angles, linear = sol.value
+            colours, even = linear[: len(lights)], linear[len(lights):]
+        angles = np.asarray(angles)
+        colours, even = np.asarray(colours) * scale, np.asarray(even) * scale
+    refined = []
+    for light, (theta, phi), colour in zip(lights, angles, colours):
+        d = np.array([math.sin(theta) * math.sin(phi), math.cos(theta), -math.sin(theta) * math.cos(phi)])
+        refined.append(DirectionalLight(direction=d, irradiance=colour, solid_angle=light.solid_angle))
+    # Radiance coefficients of the remainder: irradiance bands divided by Â_l; the
+    # odd bands l > 1 (invisible to irradiance) keep their projected values.
+    a = clamped_cosine_coefficients(order)[band_of_index(order)]
+    coeffs = rest_coeffs_full[: (order + 1) ** 2].copy()
+    mask_even = _even_bands_mask(order)
+    coeffs[mask_even] = even / a[mask_even, None]
+    return tuple(refined), coeffs
+
+
+def _extract_sequence(dirs, omega, radiance, count, radius_deg):
+    """Lights 1..count and the remaining radiance after each (a prefix is the smaller fit)."""
+    lights, rests = [], []
+    rest = radiance
+    for _ in range(int(count)):
+        light, rest = _extract_one(dirs, omega, rest, radius_deg)
+        lights.append(light)
+        rests.append(rest)
+    return lights, rests
+
+
+def extract_lights(envmap, count: int, mapping: str = "equirect", *, remainder_order: int = 2, distance=None,
+                   mask=None, radius_deg: float = 4.0, refine: bool = True, fit_normals=None):
+    """The ``count`` dominant lights of a probe and the SH remainder of what is left.
+
+    For each light in turn: the seed is the mean direction of the remaining
+    radiance, read from its ``l = 1`` band (``(L_11, L_1−1, L_10)`` ∝ ``(x, y, z)``);
+    the light sits at the brightest pixel in that hemisphere; the pixels within
+    ``radius_deg`` of it give, above the median of the surrounding ring (the
+    local background), its power ``Σ (L − L_bg) Ω`` (RGB irradiance at normal
+    incidence) and its power-weighted direction; those pixels are set to the
+    background, and the next light is sought in what is left.
+
+    Then the light colours and the remainder's irradiance bands (``Â_l ≠ 0``, up
+    to ``remainder_order``) are solved by linear least squares (one lineax
+    solve, float64) on the brute-force irradiance at ``fit_normals`` (default a
+    64 × 32 grid, offset from the 32 × 16 error grid); with ``refine`` the
+    directions are refined jointly with them by Levenberg–Marquardt
+    (optimistix). The odd bands ``l > 1`` of the remainder (invisible to
+    irradiance) are its projection.
+
+    Returns ``(lights, remainder_radiance_coefficients)``.
+    """
+    remainder_order = _check_order(remainder_order)
+    if isinstance(count, bool) or int(count) != count or count < 1:
+        raise InputError(f"light count={count!r} must be a positive integer")
+    dirs, omega, radiance = _probe_samples(envmap, mapping, distance, mask)
+    lights, rests = _extract_sequence(dirs, omega, radiance, count, radius_deg)
+    rest_coeffs = project_weighted(dirs, rests[-1] * omega[:, None], remainder_order)
+    normals = normal_grid(64, 32) if fit_normals is None else np.asarray(fit_normals, np.float64)
+    target = _brute_force_samples(dirs, radiance * omega[:, None], normals)
+    return _remainder_model(lights, rest_coeffs, (normals, target), remainder_order, refine)
+
+
+# --------------------------------------------------------------------------- model selection
+def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: float = 0.01, window: str = "none",
+                 lights=0, max_order: int = 16, max_lights: int = 3, distance=None, mask=None,
+                 normals=None) -> LightingFit:
+    """Choose and fit the lighting model of a probe; every choice reports its error.
+
+    ``order``: an int, or ``"auto"``: the smallest order (0, 1, 2, 4, 6, …,
+    ``max_order``; odd orders above 1 add nothing to irradiance) whose irradiance
+    ``mean`` error (:func:`irradiance_error`) is ≤ ``tolerance``. ``lights``: 0,
+    a count K, or ``"auto"``: also try K = 1..``max_lights`` directional lights
+    (:func:`extract_lights`) with an SH remainder of the smallest order meeting
+    the tolerance (or the given ``order``), and keep the model with the fewest
+    parameters among those that meet it (ties: the smaller error). If none
+    meets it, the model with the smallest error is kept and
+    ``error["meets_tolerance"]`` is false. ``window``: one of
+    ``none|hann|lanczos|dering`` applied to the SH part (dering: so that the
+    SH irradiance has no negative lobe).
+
+    Errors are measured against :func:`brute_force_irradiance` on ``normals``
+    (default :func:`normal_grid`, 32 × 16).
+    """
+    if window not in WINDOWS:
+        raise InputError(f"unknown window {window!r}; use one of {', '.join(WINDOWS)}")
+    if not (isinstance(tolerance, (int, float)) and tolerance > 0):
+        raise InputError(f"tolerance={tolerance!r} must be a positive number (e.g. 0.01 for 1 %)")
+    auto_order = order == "auto"
+    if not auto_order:
+        order = _check_order(order)
+    auto_lights = lights == "auto"
+    if not auto_lights:
+        if isinstance(lights, bool) or int(lights) != lights or lights < 0:
+            raise InputError(f"lights={lights!r} must be a count >= 0 or 'auto'")
+        lights = int(lights)
+    max_order = _check_order(max_order)
+    normals = normal_grid() if normals is None else np.asarray(normals, np.float64)
+    dirs, omega, radiance = _probe_samples(envmap, mapping, distance, mask)
+    channels = radiance.shape[1]
+    reference = _brute_force_samples(dirs, radiance * omega[:, None], normals)
+    top = max_order if auto_order else order
+    full = project_weighted(dirs, radiance * omega[:, None], top)
+    orders = [o for o in range(top + 1) if o <= 1 or o % 2 == 0] if auto_order else [order]
+
+    candidates: list[LightingCandidate] = []
+    models = []  # [candidate, radiance coeffs, irradiance coeffs, lights]
+
+    def record(o, k, c, ls, refined=False):
+        e = irradiance_sh(c)
+        model = eval_sh(e, normals.astype(np.float32)).astype(np.float64)
+        for light in ls:
+            model = model + light.evaluate(normals)
+        err = irradiance_error(model, reference)
+        ok = err["mean"] <= tolerance
+        cand = LightingCandidate(order=o, lights=k, parameters=_sh_parameters(o, channels) + 5 * k,
+                                 error=err, meets_tolerance=ok, refined=refined)
+        candidates.append(cand)
+        models.append([cand, c, e, tuple(ls)])
+        return ok
+
+    counts = list(range(0, max_lights + 1)) if auto_lights else [lights]
+    if max(counts) > 0:
+        extracted, rests = _extract_sequence(dirs, omega, radiance, max(counts), 4.0)
+        fit_normals = normal_grid(64, 32)
+        fit_target = (fit_normals, _brute_force_samples(dirs, radiance * omega[:, None], fit_normals))
+    for k in counts:
+        rest_full = full if k == 0 else project_weighted(dirs, rests[k - 1] * omega[:, None], top)
+        for o in orders:
+            if k == 0:
+                c = full[: (o + 1) ** 2]
+                ls = ()
+            else:
+                ls, c = _remainder_model(extracted[:k], rest_full, fit_target, o, refine=False)
+            if window != "none":
+                c = window_sh(c, window, target="irradiance")
+            if record(o, k, c, ls) and auto_order:
+                break
+    meeting = [m for m in models if m[0].meets_tolerance]
+    if meeting:
+        best = min(meeting, key=lambda m: (m[0].parameters, m[0].error["mean"]))
+    else:
+        best = min(models, key=lambda m: m[0].error["mean"])
+    cand, c, e, ls = best
+    if cand.lights > 0:  # refine the chosen model's directions (LM) and re-measure it
+        rest_full = project_weighted(dirs, rests[cand.lights - 1] * omega[:, None], cand.order)
+        ls, c = _remainder_model(extracted[: cand.lights], rest_full, fit_target, cand.order, refine=True)
+        if window != "none":
+            c = window_sh(c, window, target="irradiance")
+        before = len(candidates)
+        record(cand.order, cand.lights, c, ls, refined=True)
+        refined = models[before]
+        if refined[0].error["mean"] <= cand.error["mean"]:
+            cand, c, e, ls = refined
+        else:
+            candidates.pop()
+    error = dict(cand.error, meets_tolerance=cand.meets_tolerance, tolerance=tolerance,
+                 normals=f"{len(normals)} lat-long grid normals")
+    return LightingFit(order=cand.order, coefficients=np.asarray(c), irradiance=np.asarray(e), lights=ls,
+                       window=window, error=error, candidates=tuple(candidates), tolerance=tolerance,
+                       parameters=cand.parameters)
+
+
+# --------------------------------------------------------------------------- inverse lighting
+@dataclasses.dataclass(frozen=True)
+class InverseLighting:
+    """Radiance SH ``coefficients ((L+1)², C)`` (bands with ``Â_l = 0`` are 0: a
+    diffuse object does not see them), the ``albedo`` used or found (C,), and the
+    RMS residual of the fit in pixel units."""
+
+    coefficients: np.ndarray
+    albedo: np.ndarray
+    residual_rms: float
+
+
+def inverse_lighting_jax(normals, pixel_values, visibility=None, *, order: int, albedo=1.0,
+                         unknown_albedo: bool = False, regularization: float = 0.0, laplacian_power: float = 0.0):
+    """Differentiable core of :func:`inverse_lighting` (JAX in, JAX out; no validation).
+
+    Model: ``B_i = ρ/π · V_i · Σ_k Â_l L_k Y_k(n_i)`` (Lambertian, ρ the albedo,
+    ``V_i`` the visibility). Normal equations ``(MᵀM + λD) L = MᵀB`` over the
+    bands with ``Â_l ≠ 0``, one lineax Cholesky solve per channel (vmapped); the
+    gradient with respect to any input is lineax's implicit derivative of the
+    linear solve. With ``unknown_albedo`` the solve uses ρ = 1 and the gauge
+    ``L_00 = √(4π)`` per channel (mean radiance 1) fixes the scale; the albedo is
+    then ``ρ_c = L'_00,c / √(4π)``. Returns ``(coefficients, albedo, solution_ok)``.
+    """
+    normals = jnp.asarray(normals)
+    values = jnp.asarray(pixel_values)
+    dtype = values.dtype
+    keep = np.nonzero(_even_bands_mask(order))[0]
+    a_l = clamped_cosine_coefficients(order)[band_of_index(order)][keep]
+    basis = _basis(normals, order)[:, keep] * jnp.asarray(a_l / math.pi, dtype)
+    if visibility is not None:
+        basis = basis * jnp.asarray(visibility)[:, None]
+    albedo = jnp.broadcast_to(jnp.asarray(1.0 if unknown_albedo else albedo, dtype), (values.shape[1],))
+    bands = band_of_index(order)[keep].astype(np.float64)
+    penalty = regularization * (bands * (bands + 1)) ** laplacian_power if laplacian_power else np.full(len(keep), regularization)
+    gram = basis.T @ basis + jnp.diag(jnp.asarray(penalty, dtype))
+    operator = lx.MatrixLinearOperator(gram, lx.positive_semidefinite_tag)
+    sol = jax.vmap(lambda b: lx.linear_solve(operator, b, lx.Cholesky(), throw=False), in_axes=1)(
+        basis.T @ values)
+    coeffs_kept = sol.value.T / albedo[None, :]
+    if unknown_albedo:
+        found = coeffs_kept[0] / math.sqrt(4 * math.pi)
+        coeffs_kept = coeffs_kept / found[None, :]
+        albedo = found
+    coeffs = jnp.zeros(((order + 1) ** 2, values.shape[1]), dtype).at[keep].set(coeffs_kept)
+    return coeffs, albedo, jnp.all(sol.result == lx.RESULTS.successful)
+
+
+def inverse_lighting(normals, pixel_values, order: int, *, visibility=None, albedo_scale: str = "known",
+                     albedo=1.0, regularization: float = 0.0, laplacian_power: float = 0.0) -> InverseLighting:
+    """SH lighting from a photograph of a diffuse object with known normals.
+
+    ``normals (N, 3)`` unit world normals of the pixels, ``pixel_values (N, C)``
+    linear HDR values, ``visibility (N,)`` optional fraction of the cosine-weighted
+    hemisphere each pixel sees (ambient occlusion; 1 = unshadowed).
+    ``albedo_scale="known"``: ``albedo`` (scalar or per channel, default 1) is
+    given; ``"unknown"``: albedo and light intensity trade off, and the gauge
+    "mean radiance of the lighting is 1 per channel" (``L_00 = √(4π)``) fixes it,
+    the albedo found being returned. Solved in float64 inside
+    ``jax.enable_x64(True)``; see :func:`inverse_lighting_jax` for the model and
+    gradients. Bands with ``Â_l = 0`` (odd ``l > 1``) are unobservable and 0.
+    """
+    order = _check_order(order)
+    n = np.asarray(normals, np.float64)
+    v = np.asarray(pixel_values, np.float64)
+    if n.ndim != 2 or n.shape[1] != 3:
+        raise InputError(f"normals have shape {n.shape}; expected (N, 3)")
+    if v.ndim != 2 or v.shape[0] != n.shape[0]:
+        raise InputError(f"pixel_values have shape {v.shape}; expected ({n.shape[0]}, C)")
+    check_finite("normals", n)
+    check_finite("pixel_values", v)
+    if np.any(np.abs(np.linalg.norm(n, axis=1) - 1) > 1e-3):
+        raise InputError("normals must be unit vectors (normalise them first)")
+    if albedo_scale not in ("known", "unknown"):
+        raise InputError(f"albedo_scale={albedo_scale!r} must be 'known' or 'unknown'")
+    vis = None
+    if visibility is not None:
+        vis = np.asarray(visibility, np.float64)
+        if vis.shape != (n.shape[0],):
+            raise InputError(f"visibility has shape {vis.shape}; expected ({n.shape[0]},)")
+        check_finite("visibility", vis)
+    albedo_arr = np.broadcast_to(np.asarray(albedo, np.float64), (v.shape[1],))
+    if albedo_scale == "known" and np.any(albedo_arr <= 0):
+        raise InputError("albedo must be > 0")
+    with jax.enable_x64(True):
+        coeffs, alb, ok = inverse_lighting_jax(
+            jnp.asarray(n), jnp.asarray(v), None if vis is None else jnp.asarray(vis), order=order,
+            albedo=albedo_arr, unknown_albedo=albedo_scale == "unknown", regularization=float(regularization),
+            laplacian_power=float(laplacian_power))
+        coeffs, alb, ok = np.asarray(coeffs), np.asarray(alb), bool(ok)
+        keep = np.nonzero(_even_bands_mask(order))[0]
+        a_l = clamped_cosine_coefficients(order)[band_of_index(order)]
+        basis = np.asarray(_basis(jnp.asarray(n), order))
+    if not ok or not np.all(np.isfinite(coeffs)):
+        raise InputError(
+            f"inverse_lighting: the normals do not determine order-{order} lighting (too few or too clustered); "
+            "add regularization > 0 or lower the order")
+    model = (basis[:, keep] * a_l[keep] / math.pi) @ coeffs[keep] * alb[None, :]
+    if vis is not None:
+        model = model * vis[:, None]
+    return InverseLighting(coefficients=coeffs, albedo=alb, residual_rms=float(np.sqrt(np.mean((model - v) ** 2))))

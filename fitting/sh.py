@@ -1,0 +1,439 @@
+"""Real spherical harmonics in JAX: basis, projection, least-squares fits, windows, irradiance.
+
+Basis (DESIGN.md): real, orthonormal on the unit sphere, index ``k = l(l+1) + m``,
+evaluated on the world unit direction ``(x, y, z)``, no Condon–Shortley phase:
+
+    Y_l0   = P̄_l^0(z)
+    Y_lm   = √2 P̄_l^m(z) · Re (x + i y)^m / sin^m θ      (m > 0)
+    Y_l,−m = √2 P̄_l^m(z) · Im (x + i y)^m / sin^m θ
+
+with ``P̄_l^m = √((2l+1)/4π · (l−m)!/(l+m)!) P_l^m`` the normalised associated
+Legendre functions (polar axis +Z, azimuth ``atan2(y, x)``). Band 1 is
+``0.488603 (y, z, x)`` for ``m = −1, 0, 1``; band 2 is ``1.092548 xy``,
+``1.092548 yz``, ``0.315392 (3z² − 1)``, ``1.092548 xz``, ``0.546274 (x² − y²)``.
+
+Numerics: the ``sin^m θ`` factor is carried by ``C_m + i S_m = (x + i y)^m``
+(``C_m = x C_{m−1} − y S_{m−1}``, ``S_m = x S_{m−1} + y C_{m−1}``), so nothing
+divides by ``sin θ``; the Legendre part uses the standard stable recurrences of
+the fully normalised functions (e.g. Holmes & Featherstone 2002, eqs. 11–13):
+
+    P̄_m^m     = P̄_{m−1}^{m−1} √((2m+1)/(2m)),           P̄_0^0 = 1/√(4π)
+    P̄_{m+1}^m = √(2m+3) z P̄_m^m
+    P̄_l^m     = a_lm (z P̄_{l−1}^m − b_lm P̄_{l−2}^m),
+    a_lm = √((4l²−1)/(l²−m²)),  b_lm = √(((l−1)²−m²)/(4(l−1)²−1)).
+
+Every quantity stays O(1) (|C_m|, |S_m| ≤ 1), so float32 is right to ~1e-6
+at order 20 and beyond (tested to order 20 against SciPy).
+
+Irradiance (Ramamoorthi & Hanrahan 2001, "An efficient representation for
+irradiance environment maps", eqs. 7–9): ``E_lm = Â_l L_lm`` with the clamped
+cosine's coefficients ``Â_0 = π``, ``Â_1 = 2π/3``, ``Â_l = 0`` for odd ``l > 1`` and
+``Â_l = 2π (−1)^{l/2−1} / ((l+2)(l−1)) · l! / (2^l ((l/2)!)²)`` for even ``l ≥ 2``.
+
+Public functions: :func:`sh_basis`, :func:`eval_sh`, :func:`project_sh`,
+:func:`fit_sh`, :func:`irradiance_sh`, :func:`clamped_cosine_coefficients`,
+:func:`window_sh`, :func:`sh_order`, :func:`fibonacci_directions`.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+
+from irradiance import InputError, probe
+from irradiance._errors import check_finite
+
+__all__ = [
+    "sh_basis",
+    "eval_sh",
+    "project_sh",
+    "fit_sh",
+    "irradiance_sh",
+    "clamped_cosine_coefficients",
+    "window_sh",
+    "sh_order",
+    "band_of_index",
+    "fibonacci_directions",
+    "WINDOWS",
+]
+
+WINDOWS = ("none", "hann", "lanczos", "dering")
+_BLOCK = 16384  # pixels per step of the projection scan (bucketed: no retracing per size)
+
+
+# --------------------------------------------------------------------------- basis
+def _check_order(order) -> int:
+    if isinstance(order, bool) or int(order) != order or order < 0:
+        raise InputError(f"SH order={order!r} must be a non-negative integer")
+    return int(order)
+
+
+def sh_order(n_coefficients: int) -> int:
+    """The order L of ``(L+1)²`` coefficients."""
+    order = math.isqrt(int(n_coefficients)) - 1
+    if (order + 1) ** 2 != n_coefficients:
+        raise InputError(f"{n_coefficients} SH coefficients is not (L+1)² for any order L")
+    return order
+
+
+def band_of_index(order: int) -> np.ndarray:
+    """``l`` of each coefficient index ``k = l(l+1)+m``, shape ``((order+1)²,)``."""
+    return np.concatenate([np.full(2 * l + 1, l) for l in range(order + 1)])
+
+
+@functools.lru_cache(maxsize=None)
+def _recurrence_tables(order: int):
+    """Per band l: (A_l, B_l, E_l) over m = 0..order with P̄_l = A_l z P̄_{l−1} − B_l P̄_{l−2} + E_l."""
+    n = order + 1
+    p_mm = np.empty(n)
+    p_mm[0] = 1.0 / math.sqrt(4.0 * math.pi)
+    for m in range(1, n):
+        p_mm[m] = p_mm[m - 1] * math.sqrt((2 * m + 1) / (2 * m))
+    tables = []
+    for l in range(n):
+        a, b, e = np.zeros(n), np.zeros(n), np.zeros(n)
+        for m in range(l - 1):  # m ≤ l − 2: the three-term recurrence
+            alm = math.sqrt((4 * l * l - 1) / (l * l - m * m))
+            blm = math.sqrt(((l - 1) ** 2 - m * m) / (4 * (l - 1) ** 2 - 1))
+            a[m], b[m] = alm, alm * blm
+        if l >= 1:
+            a[l - 1] = math.sqrt(2 * l + 1)  # P̄_l^{l−1} = √(2l+1) z P̄_{l−1}^{l−1}
+        e[l] = p_mm[l]  # P̄_l^l is a constant once sin^l θ is moved into (x + iy)^l
+        tables.append((a, b, e))
+    return tables
+
+
+@functools.lru_cache(maxsize=None)
+def _assembly_tables(order: int):
+    """For each k = l(l+1)+m: its band l, |m|, whether it takes sin (m < 0), and √2 or 1."""
+    ls = band_of_index(order)
+    ms = np.concatenate([np.arange(-l, l + 1) for l in range(order + 1)])
+    return ls, np.abs(ms), ms < 0, np.where(ms == 0, 1.0, math.sqrt(2.0))
+
+
+def _basis(d: jax.Array, order: int) -> jax.Array:
+    """(N, 3) unit directions → (N, (order+1)²).
+
+    The Legendre recurrence runs as a ``lax.scan`` over l, vectorised over m,
+    and the columns are gathered at the end: a small graph whatever the order,
+    so compiling order 20 costs about what order 2 does.
+    """
+    x, y, z = d[:, 0:1], d[:, 1:2], d[:, 2:3]
+    dtype = d.dtype
+    n = order + 1
+
+    def power_step(carry, _):
+        c, s = carry
+        nxt = (x * c - y * s, x * s + y * c)
+        return nxt, nxt
+
+    ones, zeros = jnp.ones_like(x), jnp.zeros_like(x)
+    _, (cos_rest, sin_rest) = jax.lax.scan(power_step, (ones, zeros), None, length=order)
+    cos_m = jnp.concatenate([ones[None], cos_rest], 0)[..., 0]  # (L+1, N): Re (x + iy)^m
+    sin_m = jnp.concatenate([zeros[None], sin_rest], 0)[..., 0]  # Im (x + iy)^m
+
+    tables = _recurrence_tables(order)
+    a_tab = np.stack([t[0] for t in tables]).astype(np.float64)
+    b_tab = np.stack([t[1] for t in tables]).astype(np.float64)
+    e_tab = np.stack([t[2] for t in tables]).astype(np.float64)
+
+    def legendre_step(carry, row):
+        p_prev, p_prev2 = carry
+        a, b, e = row
+        p = a[None] * z * p_prev - b[None] * p_prev2 + e[None]
+        return (p, p_prev), p
+
+    start = (jnp.zeros((d.shape[0], n), dtype), jnp.zeros((d.shape[0], n), dtype))
+    rows = (jnp.asarray(a_tab, dtype), jnp.asarray(b_tab, dtype), jnp.asarray(e_tab, dtype))
+    _, p_all = jax.lax.scan(legendre_step, start, rows)  # (L+1 bands, N, L+1 orders m)
+    ls, ms, use_sin, factor = _assembly_tables(order)
+    ls, ms = jnp.asarray(ls, jnp.int32), jnp.asarray(ms, jnp.int32)
+    legendre = p_all[ls, :, ms]  # (K, N)
+    trig = jnp.where(jnp.asarray(use_sin)[:, None], sin_m[ms], cos_m[ms])
+    return (jnp.asarray(factor, dtype)[:, None] * legendre * trig).T
+
+
+_basis_jit = jax.jit(_basis, static_argnums=1)
+
+
+def sh_basis(directions, order: int) -> jax.Array:
+    """Real orthonormal SH ``Y_k(ω)`` at unit directions ``(N, 3)`` → ``(N, (order+1)²)``.
+
+    A JAX function of the directions (differentiable, jit-compatible with
+    ``order`` static); computed in the directions' dtype. Directions must be
+    unit vectors (the polynomial form does not normalise them).
+    """
+    order = _check_order(order)
+    d = jnp.asarray(directions)
+    if d.ndim != 2 or d.shape[-1] != 3:
+        raise InputError(f"directions have shape {d.shape}; expected (N, 3)")
+    if not jnp.issubdtype(d.dtype, jnp.floating):
+        d = d.astype(jnp.float32)
+    return _basis_jit(d, order)
+
+
+@jax.jit
+def _eval(coeffs, d):
+    return _basis(d, sh_order(coeffs.shape[0])) @ coeffs
+
+
+def eval_sh(coeffs, directions) -> np.ndarray:
+    """``f(ω) = Σ_k c_k Y_k(ω)`` at unit directions ``(N, 3)``: ``(N, C)`` NumPy float32.
+
+    ``coeffs``: ``((L+1)², C)`` (or ``((L+1)²,)`` → ``(N,)``). Whether the
+    result is radiance or irradiance is whatever the coefficients are: pass
+    :func:`irradiance_sh` coefficients to get the irradiance ``E(n)``
+    (W m⁻² for radiance in W m⁻² sr⁻¹); ``E/π`` is the exit radiance of a
+    white Lambertian surface.
+    """
+    c = np.asarray(coeffs, np.float32)
+    squeeze = c.ndim == 1
+    c = c[:, None] if squeeze else c
+    sh_order(c.shape[0])
+    d = np.asarray(directions, np.float32)
+    if d.ndim != 2 or d.shape[-1] != 3:
+        raise InputError(f"directions have shape {d.shape}; expected (N, 3)")
+    check_finite("directions", d)
+    out = np.asarray(_eval(jnp.asarray(c), jnp.asarray(d)))
+    return out[:, 0] if squeeze else out
+
+
+# --------------------------------------------------------------------------- projection
+@functools.partial(jax.jit, static_argnums=2)
+def _project_blocks(d_blocks, w_blocks, order):
+    def step(acc, block):
+        d, w = block
+        return acc + _basis(d, order).T @ w, None
+
+    k = (order + 1) ** 2
+    init = jnp.zeros((k, w_blocks.shape[-1]), w_blocks.dtype)
+    return jax.lax.scan(step, init, (d_blocks, w_blocks))[0]
+
+
+def _bucket(n: int) -> int:
+    """Number of scan blocks, rounded up to a power of two to bound recompilations."""
+    blocks = max(1, -(-n // _BLOCK))
+    return 1 << (blocks - 1).bit_length()
+
+
+def project_weighted(directions: np.ndarray, weighted: np.ndarray, order: int) -> np.ndarray:
+    """``c_k = Σ_i Y_k(ω_i) w_i`` for directions ``(N, 3)`` and weights ``(N, C)`` (float32, jitted)."""
+    order = _check_order(order)
+    n, channels = weighted.shape
+    blocks = _bucket(n)
+    pad = blocks * _BLOCK - n
+    d = np.concatenate([np.asarray(directions, np.float32), np.tile([[0, 0, 1]], (pad, 1)).astype(np.float32)])
+    w = np.concatenate([np.asarray(weighted, np.float32), np.zeros((pad, channels), np.float32)])
+    out = _project_blocks(jnp.asarray(d.reshape(blocks, _BLOCK, 3)),
+                          jnp.asarray(w.reshape(blocks, _BLOCK, channels)), order)
+    return np.asarray(out, np.float64)
+
+
+def _probe_samples(envmap, mapping, distance=None, mask=None):
+    """Directions (N, 3), solid angles (N,), radiance (N, C) of a probe's valid pixels."""
+    envmap = np.asarray(envmap)
+    h, w = probe.check_image(envmap, mapping)
+    valid = probe.valid_mask(h, w, mapping, distance=distance, mask=mask)
+    dirs = probe.directions(h, w, mapping, distance=distance)[valid]
+    omega = probe.solid_angle(h, w, mapping, distance=distance)[valid]
+    return dirs, omega, envmap[valid].astype(np.float64)
+
+
+def project_sh(envmap, order: int, mapping: str = "equirect", *, distance=None, mask=None) -> np.ndarray:
+    """SH coefficients of a probe's radiance by solid-angle quadrature, ``((order+1)², C)``.
+
+    ``L_k = Σ_pixels L(ω_i) Y_k(ω_i) Ω_i`` over the valid pixels of
+    ``mapping`` (:mod:`irradiance.probe`, exact pixel solid angles ``Ω_i``),
+    the discrete form of ``L_k = ∫ L Y_k dω``. Units: those of the radiance.
+    ``mask`` (bool, True = usable) drops pixels; for a probe with large holes
+    prefer :func:`fit_sh`. Computed in float32 with a jitted scan over pixel
+    blocks: relative error ~1e-6 of the largest coefficient.
+    """
+    order = _check_order(order)
+    dirs, omega, radiance = _probe_samples(envmap, mapping, distance, mask)
+    return project_weighted(dirs, radiance * omega[:, None], order)
+
+
+# --------------------------------------------------------------------------- irradiance
+def clamped_cosine_coefficients(order: int) -> np.ndarray:
+    """``Â_l`` for ``l = 0..order`` (Ramamoorthi & Hanrahan 2001, eq. 8–9), float64.
+
+    ``max(0, cos γ) = Σ_l Â_l (2l+1)/(4π) P_l(cos γ)`` in the sense that the
+    convolution of ``L`` with the clamped cosine has ``E_lm = Â_l L_lm``.
+    """
+    order = _check_order(order)
+    a = np.zeros(order + 1)
+    for l in range(order + 1):
+        if l == 0:
+            a[l] = math.pi
+        elif l == 1:
+            a[l] = 2 * math.pi / 3
+        elif l % 2 == 0:
+            central = math.comb(l, l // 2) / 2.0**l  # l! / (2^l ((l/2)!)²), exact
+            a[l] = 2 * math.pi * (-1) ** (l // 2 - 1) / ((l + 2) * (l - 1)) * central
+    return a
+
+
+def irradiance_sh(coeffs) -> np.ndarray:
+    """Irradiance coefficients ``E_lm = Â_l L_lm`` from radiance coefficients ``L_lm``.
+
+    ``E(n) = ∫ L(ω) max(0, n·ω) dω`` (W m⁻² for ``L`` in W m⁻² sr⁻¹), i.e. the
+    irradiance, **not** divided by π: a white Lambertian surface has exit radiance
+    ``E/π``. Ramamoorthi & Hanrahan 2001, eq. 7. Shape and dtype follow ``coeffs``.
+    """
+    c = np.asarray(coeffs, np.float64)
+    order = sh_order(c.shape[0])
+    a = clamped_cosine_coefficients(order)[band_of_index(order)]
+    return c * (a[:, None] if c.ndim == 2 else a)
+
+
+# --------------------------------------------------------------------------- windows
+def fibonacci_directions(n: int) -> np.ndarray:
+    """``n`` nearly uniform unit directions (a spherical Fibonacci lattice), float64 ``(n, 3)``."""
+    i = np.arange(n) + 0.5
+    y = 1 - 2 * i / n
+    r = np.sqrt(np.maximum(0.0, 1 - y * y))
+    phi = i * math.pi * (3 - math.sqrt(5))
+    return np.stack([r * np.sin(phi), y, -r * np.cos(phi)], -1)
+
+
+def _window_factors(kind: str, order: int, strength: float = 0.0) -> np.ndarray:
+    l = np.arange(order + 1, dtype=np.float64)
+    if kind == "none":
+        return np.ones(order + 1)
+    if kind == "hann":
+        return 0.5 * (1 + np.cos(np.pi * l / (order + 1)))
+    if kind == "lanczos":
+        return np.sinc(l / (order + 1))
+    if kind == "dering":
+        return 1.0 / (1.0 + strength * (l * (l + 1)) ** 2)
+    raise InputError(f"unknown SH window {kind!r}; use one of {', '.join(WINDOWS)}")
+
+
+def window_sh(coeffs, kind: str = "hann", *, target: str = "radiance", check_directions: int = 8192,
+              return_factors: bool = False):
+    """Multiply each band ``l`` of ``coeffs ((L+1)², C)`` by a window ``w_l`` to tame ringing.
+
+    ``"hann"``: ``w_l = (1 + cos(π l/(L+1)))/2``; ``"lanczos"``: ``w_l =
+    sinc(l/(L+1))``; ``"none"``: 1. ``"dering"`` (after Sloan 2008, "Stupid
+    Spherical Harmonics (SH) Tricks", GDC, the windowing section): the
+    minimiser of ``‖f − f_L‖² + λ ‖Δ f‖²`` gives ``w_l = 1/(1 + λ l²(l+1)²)``; λ is
+    the smallest value (bisection in log λ) for which the windowed ``target``
+    (``"radiance"``: the function itself; ``"irradiance"``: its clamped-cosine
+    convolution) is non-negative, in every channel, on ``check_directions``
+    Fibonacci directions; λ = 0 if it already is.
+
+    Returns the windowed coefficients (float64), and the factors ``w_l`` (and λ)
+    when ``return_factors``.
+    """
+    c = np.asarray(coeffs, np.float64)
+    squeeze = c.ndim == 1
+    c = c[:, None] if squeeze else c
+    order = sh_order(c.shape[0])
+    bands = band_of_index(order)
+    if target not in ("radiance", "irradiance"):
+        raise InputError(f"target={target!r} must be 'radiance' or 'irradiance'")
+    strength = 0.0
+    if kind == "dering":
+        base = irradiance_sh(c) if target == "irradiance" else c
+        basis = np.asarray(sh_basis(fibonacci_directions(check_directions).astype(np.float32), order), np.float64)
+
+        def worst(lam):  # most negative value relative to the mean (Y_00 term)
+            f = basis @ (base * _window_factors("dering", order, lam)[bands][:, None])
+            scale = np.maximum(np.abs(base[0]) / math.sqrt(4 * math.pi), 1e-30)
+            return float(np.min(f / scale))
+
+        if worst(0.0) < 0:
+            lo, hi = 0.0, 1e-6
+            while worst(hi) < 0 and hi < 1e6:
+                lo, hi = hi, hi * 10
+            if worst(hi) < 0:
+                raise InputError("dering: no window makes this function non-negative (is its mean negative?)")
+            for _ in range(50):  # geometric bisection on λ
+                mid = math.sqrt(lo * hi) if lo > 0 else hi / 10
+                if worst(mid) < 0:
+                    lo = mid
+                else:
+                    hi = mid
+            strength = hi
+    factors = _window_factors(kind, order, strength)
+    out = c * factors[bands][:, None]
+    out = out[:, 0] if squeeze else out
+    if return_factors:
+        return out, factors, strength
+    return out
+
+
+# --------------------------------------------------------------------------- least squares
+def fit_sh(directions, values, order: int, *, weights=None, regularization: float = 0.0,
+           laplacian_power: float = 0.0) -> np.ndarray:
+    """Least-squares SH fit to scattered samples: ``((order+1)², C)`` float64.
+
+    Minimises ``Σ_i w_i ‖Σ_k c_k Y_k(ω_i) − v_i‖² + λ Σ_k (l_k(l_k+1))^p c_k²``
+    with ``λ = regularization`` and ``p = laplacian_power`` (``p = 0``: Tikhonov,
+    ``p = 1``: the Dirichlet energy ``‖∇f‖²``, ``p = 2``: ``‖Δf‖²``, the
+    Laplacian power that damps ringing). For partial or sparse data: one
+    hemisphere, a masked probe. Weights ``w_i`` are e.g. the samples' solid
+    angles (then λ = 0 on the full sphere reproduces :func:`project_sh`).
+
+    Solved as the normal equations ``(Yᵀ W Y + λ D) c = Yᵀ W v`` by one
+    Cholesky solve (lineax) in float64 inside ``jax.enable_x64(True)``; the
+    normal equations square the condition number, so the function refuses a
+    system whose condition number exceeds 1e12 (too few samples, a hemisphere
+    at high order without regularisation) with what to change.
+    """
+    order = _check_order(order)
+    d = np.asarray(directions, np.float64)
+    v = np.asarray(values, np.float64)
+    if d.ndim != 2 or d.shape[1] != 3:
+        raise InputError(f"directions have shape {d.shape}; expected (N, 3)")
+    squeeze = v.ndim == 1
+    v = v[:, None] if squeeze else v
+    if v.shape[0] != d.shape[0]:
+        raise InputError(f"values have {v.shape[0]} rows but directions {d.shape[0]}; give one value per direction")
+    check_finite("directions", d)
+    check_finite("values", v)
+    norms = np.linalg.norm(d, axis=1)
+    if np.any(np.abs(norms - 1) > 1e-3):
+        raise InputError("directions must be unit vectors (normalise them first)")
+    d = d / norms[:, None]
+    w = np.ones(d.shape[0]) if weights is None else np.asarray(weights, np.float64)
+    if w.shape != (d.shape[0],) or np.any(w < 0) or not np.all(np.isfinite(w)):
+        raise InputError(f"weights must be {d.shape[0]} finite non-negative numbers")
+    if regularization < 0 or laplacian_power < 0:
+        raise InputError("regularization and laplacian_power must be >= 0")
+    bands = band_of_index(order).astype(np.float64)
+    penalty = float(regularization) * (bands * (bands + 1)) ** float(laplacian_power)
+    if laplacian_power == 0:
+        penalty = np.full_like(bands, float(regularization))
+    with jax.enable_x64(True):
+        coeffs, cond, result_ok = _solve_normal(jnp.asarray(d), jnp.asarray(v), jnp.asarray(w),
+                                                jnp.asarray(penalty), order)
+        coeffs, cond, result_ok = np.asarray(coeffs), float(cond), bool(result_ok)
+    if not np.isfinite(cond) or cond > 1e12:
+        raise InputError(
+            f"fit_sh: the samples do not determine order-{order} SH (normal-equation condition number "
+            f"{cond:.3g}); add regularization > 0, lower the order, or give samples over more of the sphere"
+        )
+    if not result_ok or not np.all(np.isfinite(coeffs)):
+        raise RuntimeError("fit_sh: the lineax Cholesky solve failed on a well-conditioned system")
+    return coeffs[:, 0] if squeeze else coeffs
+
+
+@functools.partial(jax.jit, static_argnums=4)
+def _solve_normal(d, v, w, penalty, order):
+    basis = _basis(d, order)
+    gram = basis.T @ (basis * w[:, None]) + jnp.diag(penalty)
+    rhs = basis.T @ (v * w[:, None])
+    eig = jnp.linalg.eigvalsh(gram)
+    cond = eig[-1] / jnp.maximum(eig[0], 1e-300)
+    operator = lx.MatrixLinearOperator(gram, lx.positive_semidefinite_tag)
+    solve = jax.vmap(lambda b: lx.linear_solve(operator, b, lx.Cholesky(), throw=False), in_axes=1, out_axes=0)
+    sol = solve(rhs)
+    ok = jnp.all(sol.result == lx.RESULTS.successful)
+    return sol.value.T, cond, ok
