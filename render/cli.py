@@ -18,6 +18,7 @@ from irradiance import InputError
 _SUBCOMMAND_MODULES: list[str] = [
     "render._cli_still",
     "render._cli_preview",
+    "render._cli_composite",  # composite, demo (issue 6); skipped while the module does not exist
 ]
 
 

@@ -323,7 +323,9 @@ class Renderer(Releasable):
         lights = settings.lights if not aov else ()
         if plane and self.plane is not None and self.plane.visible:
             p = self.plane
-            defines = {} if not settings.ibl else _sh_defines(sh_order)
+            defines = {"LIGHT_COUNT": len(lights)}
+            if settings.ibl:
+                defines.update(_sh_defines(sh_order))
             if settings.prt and p.ao is not None and settings.ibl:
                 defines["USE_PRT"] = 1
             if aov:
@@ -345,6 +347,8 @@ class Renderer(Releasable):
                 for i, t in enumerate(p.transfer_textures):
                     t.use(2 + i)
                     self._set(prog, f"u_transfer{i}", 2 + i)
+            if lights:
+                self._write_lights(prog, lights)
             p.vertex_array(prog).render(moderngl.TRIANGLE_STRIP)
         if not objects:
             return
@@ -392,11 +396,17 @@ class Renderer(Releasable):
                 env.brdf_lut.use(2)
                 self._set(prog, "u_brdf_lut", 2)
             if lights:
-                pos = np.stack([l.packed()[0] for l in lights])
-                rad = np.stack([l.packed()[1] for l in lights])
-                prog["u_light_position"].write(pos.astype("f4").tobytes())
-                prog["u_light_radiance"].write(rad.astype("f4").tobytes())
+                self._write_lights(prog, lights)
             obj.vertex_array(prog).render(moderngl.TRIANGLES)
+
+    @staticmethod
+    def _write_lights(prog, lights) -> None:
+        pos = np.stack([l.packed()[0] for l in lights])
+        rad = np.stack([l.packed()[1] for l in lights])
+        if "u_light_position" in prog:
+            prog["u_light_position"].write(pos.astype("f4").tobytes())
+        if "u_light_radiance" in prog:
+            prog["u_light_radiance"].write(rad.astype("f4").tobytes())
 
     @staticmethod
     def _set(prog, name, value):

@@ -273,3 +273,16 @@ def test_analytic_point_light_falls_off_with_distance(gl_context):
             hdr = r.render_hdr(cam, (65, 65), RenderSettings(ibl=False, lights=(light,)))
     # the sphere's nearest point (0, 0, 0.5) faces the light at distance 2: albedo/π · I / d² · 1
     assert hdr[32, 32, 0] == pytest.approx(0.5 / np.pi * 4.0 / 4.0, rel=1e-2)
+
+
+def test_analytic_light_on_the_plane(gl_context):
+    from render import Light
+
+    faces = np.zeros((6, 4, 4, 3), np.float32)
+    with Environment(gl_context, faces, np.zeros((81, 3))) as env, Renderer(gl_context, env) as r:
+        r.set_plane(3.0, 0.5)
+        cam = OrbitCamera(azimuth=0, elevation=60, distance=3.0, fov=40, target=(0, 0, 0))
+        light = Light("directional", (0.0, 2.0, 2.0), (3.0, 3.0, 3.0))  # 45° above the plane
+        hdr = r.render_hdr(cam, (32, 32), RenderSettings(ibl=False, lights=(light,)))
+    # Lambert: albedo/π · E · cos 45°
+    np.testing.assert_allclose(hdr[16, 16, :3], 0.5 / np.pi * 3.0 * np.sqrt(0.5), rtol=2e-3)

@@ -22,6 +22,10 @@ uniform sampler2D u_ao;         // r: AO
 #ifdef SH_ORDER
 uniform vec3 u_sh[SH_COUNT];
 #endif
+#if LIGHT_COUNT > 0
+uniform vec4 u_light_position[LIGHT_COUNT];  // as in scene.glsl: w = 0 direction, w = 1 point
+uniform vec3 u_light_radiance[LIGHT_COUNT];
+#endif
 #ifdef USE_PRT
 uniform vec3 u_sh_radiance[9];
 uniform sampler2D u_transfer0;
@@ -52,7 +56,24 @@ void main() {
         color = unshadowed * mix(1.0, texture(u_ao, uv).r, u_ao_amount);
 #endif
     }
-    f_color = vec4(color * u_env_scale, 0.0);
+    color *= u_env_scale;
+#if LIGHT_COUNT > 0
+    // Analytic lights on the plane: Lambert, unshadowed (the AO texture is ambient occlusion only).
+    for (int i = 0; i < LIGHT_COUNT; ++i) {
+        vec3 l = u_light_position[i].xyz;
+        vec3 e = u_light_radiance[i];
+        if (u_light_position[i].w == 0.0) {
+            l = normalize(l);
+        } else {
+            vec3 to_light = l - v_world;
+            float d2 = max(dot(to_light, to_light), 1e-8);
+            l = to_light / sqrt(d2);
+            e /= d2;
+        }
+        color += u_albedo / PI * e * max(l.y, 0.0);
+    }
+#endif
+    f_color = vec4(color, 0.0);
 #endif
 }
 #endif
