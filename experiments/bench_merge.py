@@ -16,7 +16,11 @@ is reported apart):
 * ``OpenCV MergeDebevec``: ``cv2.createMergeDebevec().process(images, times,
   response)`` with ``response = exp(g)`` (OpenCV takes the linear inverse response).
 * ``floor``: read the input bytes once (a uint64 sum over the uint8 stack) plus
-  write the float32 output once (``fill``), one thread: the least any merge can cost.
+  write the float32 output once (``fill``, pages already touched), one thread:
+  the least any merge can cost.
+
+Both wall time and process CPU time (all threads) are printed: on a shared
+machine other jobs inflate wall time, CPU time is the work done.
 
 The machine is shared: timings are noisy, hence medians; the ratios compare runs
 made moments apart. OpenCV is a test/benchmark-only peer, not a sonda dependency.
@@ -36,12 +40,17 @@ from irradiance import Response, Stack, camera, merge
 from irradiance.merge import _tables, merge_weights
 
 
-def _median_time(fn, repeats: int) -> tuple[float, object]:
-    times, result = [], None
+def _median_time(fn, repeats: int, cpu: list | None = None) -> tuple[float, object]:
+    """Median wall time of ``repeats`` calls (and, appended to ``cpu``, the median CPU time)."""
+    times, cpu_times, result = [], [], None
     for _ in range(repeats):
-        start = time.perf_counter()
+        result = None
+        start, start_cpu = time.perf_counter(), time.process_time()
         result = fn()
         times.append(time.perf_counter() - start)
+        cpu_times.append(time.process_time() - start_cpu)
+    if cpu is not None:
+        cpu.append(statistics.median(cpu_times))
     return statistics.median(times), result
 
 
@@ -74,20 +83,23 @@ def numpy_take_merge(stack: Stack, tables: np.ndarray, rows: int = 16, threads: 
             np.add(stack.images[i, r0:r1], offsets, out=idx, casting="unsafe")
             np.take(pairs[i], idx.reshape(-1), out=tmp, mode="clip")
             acc += tmp
-        out[r0:r1] = np.exp(acc.real / acc.imag).reshape(r1 - r0, w, c)
+        out[r0:r1] = np.exp2(acc.real / acc.imag).reshape(r1 - r0, w, c)  # tables are in log2 units
 
     with ThreadPoolExecutor(threads) as pool:
         list(pool.map(chunk, range(0, h, rows)))
     return out
 
 
-def bandwidth_floor(stack: Stack, repeats: int) -> float:
+def bandwidth_floor(stack: Stack, repeats: int) -> tuple[float, float]:
+    """(wall, CPU) seconds to read the stack once and write a float32 output once, one thread."""
     images = stack.images.reshape(-1)
     words = images[: images.size - images.size % 8].view(np.uint64)
     out = np.empty(stack.shape, dtype=np.float32)
-    read, _ = _median_time(lambda: np.add.reduce(words), repeats)
-    write, _ = _median_time(lambda: out.fill(1.0), repeats)
-    return read + write
+    out.fill(0.0)  # first touch: page faults are not bandwidth
+    cpu: list = []
+    read, _ = _median_time(lambda: np.add.reduce(words), repeats, cpu)
+    write, _ = _median_time(lambda: out.fill(1.0), repeats, cpu)
+    return read + write, sum(cpu)
 
 
 def main() -> None:
@@ -105,47 +117,49 @@ def main() -> None:
         cv2 = None
 
     response = Response.srgb(8)
-    header = (f"{'bracket':>18s} {'method':>22s} {'seconds':>9s} {'× floor':>8s} {'OpenCV ×':>9s}"
-              f" {'|Δ ln E| vs sonda':>18s}")
+    header = (f"{'bracket':>15s} {'method':>22s} {'wall s':>7s} {'× floor':>8s} {'OpenCV ×':>9s}"
+              f" {'CPU s':>7s} {'OpenCV × CPU':>12s} {'|Δ ln E| vs sonda':>18s}")
     print(header)
     print("-" * len(header))
     for mp in args.sizes:
         stack = make_bracket(mp, args.exposures, response)
         n, h, w, c = stack.images.shape
         label = f"{h * w / 1e6:.1f} MP × {n}"
-        floor = bandwidth_floor(stack, args.repeats)
+        floor, floor_cpu = bandwidth_floor(stack, args.repeats)
 
-        start = time.perf_counter()
-        ours = merge(stack, response)
-        first = time.perf_counter() - start
-        t_ours, ours = _median_time(lambda: merge(stack, response), args.repeats)
+        cpu: list = []
+        first, _ = _median_time(lambda: merge(stack, response), 1, cpu)
+        t_ours, ours = _median_time(lambda: merge(stack, response), args.repeats, cpu)
         ln_ours = np.log(ours)
 
-        rows = [("sonda merge (first)", first, None), ("sonda merge", t_ours, None)]
+        rows = [("sonda merge (first)", first, cpu[0], None), ("sonda merge", t_ours, cpu[1], None)]
         tables = _tables(stack, response, merge_weights(response, "hat"), 1, 254)
-        t_np, res_np = _median_time(lambda: numpy_take_merge(stack, tables), args.repeats)
-        rows.append(("numpy take, 2 threads", t_np, np.abs(np.log(res_np) - ln_ours).max()))
+        t_np, res_np = _median_time(lambda: numpy_take_merge(stack, tables), args.repeats, cpu)
+        rows.append(("numpy take, 2 threads", t_np, cpu[2], np.abs(np.log(res_np) - ln_ours).max()))
         del res_np
-        t_cv = None
+        t_cv = cpu_cv = None
         if cv2 is not None:
             cv_images = [stack.images[i] for i in range(n)]
             cv_response = np.exp(response.log_exposure).astype(np.float32).reshape(256, 1, c)
             cv_times = stack.times.astype(np.float32)
             merger = cv2.createMergeDebevec()
             t_cv, res_cv = _median_time(lambda: merger.process(cv_images, cv_times, cv_response),
-                                        args.repeats)
+                                        args.repeats, cpu)
+            cpu_cv = cpu[-1]
             # OpenCV's own triangle weights and clipping differ slightly: a median, not a max
-            rows.append(("OpenCV MergeDebevec", t_cv,
+            rows.append(("OpenCV MergeDebevec", t_cv, cpu_cv,
                          float(np.median(np.abs(np.log(np.maximum(res_cv, 1e-30)) - ln_ours)))))
             del res_cv
-        rows.append(("floor (read + write)", floor, None))
-        for name, seconds, diff in rows:
+        rows.append(("floor (read + write)", floor, floor_cpu, None))
+        for name, seconds, cpu_seconds, diff in rows:
             speedup = f"{t_cv / seconds:9.1f}" if t_cv is not None else f"{'':9s}"
+            speedup_cpu = f"{cpu_cv / cpu_seconds:12.1f}" if cpu_cv is not None else f"{'':12s}"
             diff_text = f"{diff:18.2e}" if diff is not None else f"{'':18s}"
-            print(f"{label:>18s} {name:>22s} {seconds:9.3f} {seconds / floor:8.1f} {speedup} {diff_text}",
-                  flush=True)
+            print(f"{label:>15s} {name:>22s} {seconds:7.3f} {seconds / floor:8.1f} {speedup} "
+                  f"{cpu_seconds:7.3f} {speedup_cpu} {diff_text}", flush=True)
         del ours, ln_ours, stack
-    print("\nOpenCV × = OpenCV's time / the row's time; × floor = the row's time / the bandwidth floor.")
+    print("\nOpenCV × = OpenCV's wall time / the row's; × floor = the row's wall time / the floor's.\n"
+          "CPU s = process CPU time (all threads): less sensitive to other jobs on a shared machine.")
 
 
 if __name__ == "__main__":

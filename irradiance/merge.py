@@ -17,9 +17,10 @@ exposure ``i`` gets a lookup table over its codes and channels of pairs
 ``(w[z, c], w[z, c] · (g[z, c] − ln Δt_i))`` (float32, channel-major,
 ``(N, C·levels, 2)``), and the merge is one pass of table lookups and sums.
 That pass is a single jitted XLA kernel (:func:`_kernel`): XLA fuses the N
-gathers, the sums, the division and the ``exp`` into one loop over the
-elements, split over the CPU cores, that reads each code once and writes each
-output once; no intermediate array is made. The stack is handed to XLA without
+gathers, the sums and the division into one loop over the elements, split
+over the CPU cores, that reads each code once and writes ``log2 E`` once; a
+second, vectorised kernel turns it into ``E = 2^r`` in place (:func:`_exp2`;
+fused into the gather loop, XLA's scalar ``exp`` cost as much as the lookups). The stack is handed to XLA without
 a copy (viewed from its first 64-byte aligned element that starts a pixel, so
 XLA can alias it; the few elements before it are merged by NumPy) and the
 result is handed back without a copy (:class:`_HostBuffer`). The loop is
@@ -178,7 +179,11 @@ def merge_weights(response: Response, weighting: Weighting = "hat", *, min_code:
 
 
 def _tables(stack: Stack, response: Response, weights: np.ndarray, lo: int, hi: int) -> np.ndarray:
-    """Per-exposure lookup tables ``(N, C·levels, 2)`` float32: (w, w·(g − ln Δt)), channel-major."""
+    """Per-exposure lookup tables ``(N, C·levels, 2)`` float32: ``(w, w·(g − ln Δt)/ln 2)``, channel-major.
+
+    The numerator is in log2 units so that the kernel ends with ``2^r``
+    (:func:`_exp2`), computed from float64 values: no extra rounding.
+    """
     n, levels = stack.count, response.levels
     channels = stack.shape[-1]
     g = response.log_exposure
@@ -198,7 +203,7 @@ def _tables(stack: Stack, response: Response, weights: np.ndarray, lo: int, hi: 
             fallback = np.where((z > hi) | (z < lo), _EPS_BOUND, 0.0)
         w = w + fallback[:, None]
         out[i, :, :, 0] = w.T
-        out[i, :, :, 1] = (w * (g - stack.log_times[i])).T
+        out[i, :, :, 1] = (w * (g - stack.log_times[i]) / math.log(2.0)).T
     return out.reshape(n, channels * levels, 2).astype(np.float32)
 
 
@@ -221,12 +226,45 @@ def _exposure_codes(codes, n: int, m: int, start: int):
     return out
 
 
+# 2^f = exp(f ln 2) on f ∈ [−1/2, 1/2]: Taylor coefficients (ln 2)^k / k!, k ≤ 7. The truncation
+# error (ln 2 / 2)^8 / 8! ≈ 5e-9 is below float32 rounding (6e-8).
+_EXP2_COEFFICIENTS = tuple(math.log(2.0) ** k / math.factorial(k) for k in range(8))
+
+
+def _exp2(r):
+    """``2^r`` for float32 ``|r| < 125.5`` (a normal float32), ≲ 1e-7 relative error.
+
+    Written out (round to the nearest integer n, polynomial for 2^(r − n), n
+    into the exponent bits) because XLA:CPU's ``exp`` does not vectorise and
+    took as long as all the table lookups; this loop does.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    n = jnp.floor(r + 0.5)
+    f = r - n
+    p = jnp.float32(_EXP2_COEFFICIENTS[-1])
+    for c in _EXP2_COEFFICIENTS[-2::-1]:
+        p = p * f + jnp.float32(c)
+    scale = jax.lax.bitcast_convert_type((n.astype(jnp.int32) + 127) << 23, jnp.float32)
+    return p * scale
+
+
+@functools.lru_cache(maxsize=None)
+def _exp2_kernel():
+    """Jitted in-place ``2^r`` (the input buffer is donated and becomes the output)."""
+    import jax
+
+    return jax.jit(_exp2, donate_argnums=0)
+
+
 @functools.lru_cache(maxsize=None)
 def _kernel(n: int, m: int, channels: int, levels: int, start: int):
-    """Jitted merge of ``n`` exposures of ``m`` elements each (one fused XLA loop).
+    """Jitted ``log2 E`` of ``n`` exposures of ``m`` elements each (one fused XLA loop).
 
-    Compiled once per shape; the tables are arguments, so new responses, weights
-    or times do not retrace.
+    The ``2^r`` is a second kernel (:func:`_exp2_kernel`, in place): fused into
+    this scalar gather loop it would not vectorise. Compiled once per shape; the
+    tables are arguments, so new responses, weights or times do not retrace.
     """
     import jax
     import jax.numpy as jnp
@@ -238,7 +276,7 @@ def _kernel(n: int, m: int, channels: int, levels: int, start: int):
             index = z.reshape(-1, channels).astype(jnp.int32) + offsets
             pair = tables[i].at[index].get(mode="promise_in_bounds")  # codes < levels: Stack checks
             acc = pair if acc is None else acc + pair
-        return jnp.exp(acc[..., 1] / acc[..., 0])
+        return acc[..., 1] / acc[..., 0]
 
     return jax.jit(kernel)
 
@@ -288,7 +326,7 @@ def _reference_merge_numpy(codes: np.ndarray, tables: np.ndarray, lo: int, hi: i
     levels = tables.shape[1] // channels
     idx = codes.astype(np.intp) + np.arange(channels) * levels
     acc = sum(tables[i][idx[i]] for i in range(n))
-    radiance = np.exp(acc[..., 1] / acc[..., 0]).astype(np.float32)
+    radiance = np.exp2(acc[..., 1].astype(np.float64) / acc[..., 0]).astype(np.float32)
     usable = np.any((codes >= lo) & (codes <= hi), axis=0)
     mask = np.where(usable, MASK_VALID, np.where(codes[0] > hi, MASK_SATURATED,
                                                  np.where(codes[-1] < lo, MASK_BLACK, MASK_CLIPPED_BOTH)))
@@ -310,8 +348,8 @@ def _merge_codes(images: np.ndarray, tables: np.ndarray, lo: int, hi: int, with_
     else:
         cpu = jax.devices("cpu")[0]
         codes = jax.device_put(flat[start:], cpu)  # aliases the NumPy buffer (aligned)
-        result = _kernel(n, m, channels, levels, start)(codes, jax.device_put(tables, cpu))
-        radiance = np.asarray(_HostBuffer(result)).reshape(-1)
+        log2_radiance = _kernel(n, m, channels, levels, start)(codes, jax.device_put(tables, cpu))
+        radiance = np.asarray(_HostBuffer(_exp2_kernel()(log2_radiance))).reshape(-1)
         mask = None
         if with_mask:
             mask = np.asarray(_HostBuffer(_mask_kernel(n, m, start)(codes, np.int32(lo), np.int32(hi))))
