@@ -30,3 +30,6 @@ from .lighting import (
     irradiance_error as irradiance_error,
     normal_grid as normal_grid,
 )
+# --- compositing fits (_plane_albedo.py) ------------------------------------
+from ._plane_albedo import fit_plane_albedo as fit_plane_albedo, PlaneAlbedoFit as PlaneAlbedoFit
+from ._plane_albedo import PlaneFitError as PlaneFitError
