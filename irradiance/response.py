@@ -261,12 +261,18 @@ def dorf_curves(path: str | os.PathLike | None = None) -> tuple[np.ndarray, np.n
     Returns:
         ``(I, B)``, each (201, 1024) float64: normalised irradiance and the
         brightness ``B = f(I)`` the camera/film records, both in [0, 1].
+        Read once per file and cached (read-only arrays).
     """
+    path = Path(path) if path is not None else sample_data("crf", "dorf", "201_CRF_data.mat")
+    return _read_dorf(str(path.resolve()))
+
+
+@functools.lru_cache(maxsize=4)
+def _read_dorf(path: str) -> tuple[np.ndarray, np.ndarray]:
     import scipy.io
 
-    path = Path(path) if path is not None else sample_data("crf", "dorf", "201_CRF_data.mat")
     try:
-        mat = scipy.io.loadmat(str(path))
+        mat = scipy.io.loadmat(path)
     except (OSError, ValueError, TypeError) as exc:
         raise InputError(f"cannot read DoRF file {path}: {exc}; give 201_CRF_data.mat") from None
     for key in ("I", "B"):
@@ -276,6 +282,8 @@ def dorf_curves(path: str | os.PathLike | None = None) -> tuple[np.ndarray, np.n
     brightness = np.asarray(mat["B"], dtype=np.float64)
     if irradiance.shape != brightness.shape or irradiance.ndim != 2:
         raise InputError(f"{path}: I {irradiance.shape} and B {brightness.shape} must be equal 2-D arrays")
+    for a in (irradiance, brightness):
+        a.setflags(write=False)
     return irradiance, brightness
 
 

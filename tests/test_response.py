@@ -236,3 +236,13 @@ def test_unreadable_and_invalid_json_files(tmp_path):
     path.write_text('{"schema": "sonda.response", ')
     with pytest.raises(InputError, match=r"broken.json is not valid JSON"):
         Response.load(path)
+
+
+def test_dorf_bad_files(tmp_path):
+    with pytest.raises(InputError, match=r"cannot read DoRF file .*nothing.mat"):
+        dorf_curves(tmp_path / "nothing.mat")
+    import scipy.io
+
+    scipy.io.savemat(tmp_path / "other.mat", {"I": np.zeros((2, 4))})
+    with pytest.raises(InputError, match=r"other.mat: no variable 'B'"):
+        dorf_curves(tmp_path / "other.mat")
