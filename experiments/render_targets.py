@@ -96,7 +96,9 @@ def write_table(rows, info, args, path: Path) -> None:
         f"- GL_RENDERER: `{info.get('GL_RENDERER')}`; GL_VERSION: `{info.get('GL_VERSION')}`; "
         f"GL_VENDOR: `{info.get('GL_VENDOR')}`",
         f"- CPU: `{platform.processor() or platform.machine()}`, {os.cpu_count()} cores; "
-        f"Python {platform.python_version()}; {datetime.date.today().isoformat()}",
+        f"Python {platform.python_version()}; {datetime.date.today().isoformat()}; load average before/after "
+        f"the run {args.load_before:.1f} / {os.getloadavg()[0]:.1f} (a shared machine: other jobs compete for "
+        "the cores, so treat the numbers as upper bounds)",
         f"- Scene: {args.mesh} on a ground plane under {args.probe} (cube 128², 6 GGX mips), SH order 2, "
         "baked AO (64 directions), specular F0 0.04 roughness 0.3, glare on (4 levels), Reinhard tone map; "
         f"no supersampling. Median of {args.frames} frames after {args.warmup} warm-up.",
@@ -158,6 +160,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
     sizes = SIZES if not args.sizes else tuple(tuple(int(v) for v in s.split("x")) for s in args.sizes.split(","))
+    args.load_before = os.getloadavg()[0]
     rows, info = measure(sizes, args.frames, args.warmup, args.probe, args.mesh)
     args.out.mkdir(parents=True, exist_ok=True)
     suffix = "" if args.tag == "llvmpipe" else f"_{args.tag}"

@@ -150,6 +150,15 @@ class Environment(Releasable):
             raise InputError(f"SH order {order} must be in 0..{MAX_SH_ORDER}")
         return self.sh_irradiance[: (order + 1) ** 2].astype("f4")
 
+    def irradiance_at(self, direction, order: int) -> np.ndarray:
+        """E(n) = Σ_k E_k Y_k(n) at one unit direction with the first (order+1)² coefficients, (3,)."""
+        key = (tuple(float(v) for v in np.ravel(direction)), int(order))
+        cache = self.__dict__.setdefault("_irradiance_cache", {})
+        if key not in cache:  # once per direction and order: the coefficients do not change
+            n = np.asarray(key[0], np.float64).reshape(1, 3)
+            cache[key] = (_adapters.sh_basis(n, order) @ self.irradiance_uniform(order).astype(np.float64))[0]
+        return cache[key]
+
     def radiance_uniform(self, order: int = 2) -> np.ndarray:
         return self.sh_radiance[: (order + 1) ** 2].astype("f4")
 

@@ -324,8 +324,6 @@ class Renderer(Releasable):
         if plane and self.plane is not None and self.plane.visible:
             p = self.plane
             defines = {"LIGHT_COUNT": len(lights)}
-            if settings.ibl:
-                defines.update(_sh_defines(sh_order))
             if settings.prt and p.ao is not None and settings.ibl:
                 defines["USE_PRT"] = 1
             if aov:
@@ -340,8 +338,8 @@ class Renderer(Releasable):
             self._set(prog, "u_ao_extent", p.ao_extent)
             p.ao_texture.use(1)
             self._set(prog, "u_ao", 1)
-            if "u_sh" in prog:
-                prog["u_sh"].write(env.irradiance_uniform(sh_order).tobytes())
+            sky = env.irradiance_at((0.0, 1.0, 0.0), sh_order) if settings.ibl else np.zeros(3)
+            self._set(prog, "u_sky_irradiance", tuple(float(v) for v in sky))
             if "u_sh_radiance" in prog:
                 prog["u_sh_radiance"].write(env.radiance_uniform(2).tobytes())
                 for i, t in enumerate(p.transfer_textures):

@@ -123,3 +123,37 @@ def test_temporal_adaptation_follows_exponential_decay(gl_context):
     assert first == pytest.approx(l_dark, rel=1e-3)
     expected = l_dark + (l_bright - l_dark) * (1 - np.exp(-0.1 / 0.5))
     assert second == pytest.approx(expected, rel=1e-3)
+
+
+def test_blur_is_the_gaussian(gl_context):
+    # One blur pass over an impulse reproduces the normalised Gaussian kernel (σ = 2, |x| ≤ 6).
+    import moderngl
+
+    from render.context import load_program, park_framebuffer
+
+    w = 32
+    img = np.zeros((1, w, 4), np.float32)
+    img[0, 16, :3] = 1.0
+    src = gl_context.texture((w, 1), 4, img.astype(np.float16).tobytes(), dtype="f2")
+    src.filter = (moderngl.LINEAR, moderngl.LINEAR)
+    src.repeat_x = src.repeat_y = False
+    dst = gl_context.texture((w, 1), 4, dtype="f4")
+    fbo = gl_context.framebuffer([dst])
+    prog = load_program(gl_context, "blur")
+    vao = gl_context.vertex_array(prog, [])
+    fbo.use()
+    src.use(0)
+    prog["u_source"].value = 0
+    prog["u_step"].value = (1.0 / w, 0.0)
+    prog["u_sigma"].value = 2.0
+    vao.render(moderngl.TRIANGLES, vertices=3)
+    out = np.frombuffer(dst.read(), np.float32).reshape(w, 4)[:, 0]
+    park_framebuffer(gl_context)
+    for obj in (vao, fbo, dst, src):
+        obj.release()
+    x = np.arange(-6, 7)
+    kernel = np.exp(-x ** 2 / 8.0)
+    kernel /= kernel.sum()
+    # bilinear weights are 8-bit fixed point in llvmpipe's sampler (and GPUs'): ~1/256 of each tap
+    np.testing.assert_allclose(out[10:23], kernel, atol=2e-3)
+    assert abs(out.sum() - 1.0) < 1e-3

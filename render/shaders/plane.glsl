@@ -1,5 +1,6 @@
 // The ground plane y = 0 (the local-scene proxy of differential rendering): diffuse albedo under the SH
-// irradiance of the up direction, times the contact-shadow AO texture baked from the object (render.ao),
+// irradiance of the up direction (one value for the whole plane: E(+Y) = sum_k E_k Y_k(+Y), evaluated
+// once on the CPU at the frame's SH order), times the contact-shadow AO texture baked from the object (render.ao),
 // or with shadowed SH transfer (Sloan 2002) from three transfer textures when USE_PRT is defined.
 #if defined VERTEX_SHADER
 in vec2 in_xz;
@@ -19,9 +20,7 @@ uniform float u_ao_amount;
 uniform float u_env_scale;
 uniform float u_ao_extent;      // the AO texture covers |x|, |z| <= extent
 uniform sampler2D u_ao;         // r: AO
-#ifdef SH_ORDER
-uniform vec3 u_sh[SH_COUNT];
-#endif
+uniform vec3 u_sky_irradiance;  // E(+Y), zero without image-based lighting
 #if LIGHT_COUNT > 0
 uniform vec4 u_light_position[LIGHT_COUNT];  // as in scene.glsl: w = 0 direction, w = 1 point
 uniform vec3 u_light_radiance[LIGHT_COUNT];
@@ -39,11 +38,7 @@ void main() {
 #else
     vec2 uv = (v_world.xz / u_ao_extent) * 0.5 + 0.5;
     bool inside = all(greaterThanEqual(uv, vec2(0.0))) && all(lessThanEqual(uv, vec2(1.0)));
-#ifdef SH_ORDER
-    vec3 unshadowed = u_albedo / PI * max(sh_eval(u_sh, vec3(0.0, 1.0, 0.0)), vec3(0.0));
-#else
-    vec3 unshadowed = vec3(0.0);
-#endif
+    vec3 unshadowed = u_albedo / PI * max(u_sky_irradiance, vec3(0.0));
     vec3 color = unshadowed;
     if (inside) {
 #ifdef USE_PRT
