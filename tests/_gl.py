@@ -1,8 +1,9 @@
 """The one place render tests get an OpenGL context: headless EGL (Mesa llvmpipe works).
 
-Import the fixtures into a test module with ``from tests._gl import gl_context, ...``
-(or ``from _gl import ...``). The fixture asserts that no GL error is pending
-before and after each test and releases what it compiled.
+Import both fixtures into a test module: ``from _gl import gl_context, gl_module_context``
+(pytest puts ``tests/`` on ``sys.path``). One context per module (``gl_module_context``);
+``gl_context`` asserts that no GL error is pending before and after each test. The
+module fixture releases the programs it compiled and the context.
 """
 
 from __future__ import annotations
