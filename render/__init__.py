@@ -3,6 +3,14 @@
 Headless and windowed contexts, meshes, cube maps, AO baking, shading, the HDR
 post chain, differential-rendering composites, stills and the preview window
 (``python -m render``).
+
+Public API (see each module): contexts (``headless_context``, ``open_headless``,
+``window_context``, ``RenderError``, ``StageTimer``), meshes and camera (``load_mesh``,
+``sphere_mesh``, ``Mesh``, ``OrbitCamera``), the probe on the GPU (``Environment``),
+the scene (``Renderer``, ``Material``, ``Light``, ``RenderSettings``, ``Frame``,
+``SceneObject``, ``GroundPlane``, ``read_texture``), the post chain (``PostChain``,
+``PostSettings``) and AO baking (``bake_ao``, ``AOSettings``, ``AOBake``,
+``sphere_directions``, ``plane_occlusion_sphere``).
 """
 
 from .context import (
@@ -32,3 +40,5 @@ from .ao import (
     sphere_directions as sphere_directions,
     plane_occlusion_sphere as plane_occlusion_sphere,
 )
+
+# --- compositing (composite.py, issue 6: its owner adds re-exports here) ----
