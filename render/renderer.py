@@ -183,7 +183,9 @@ class SceneObject(Releasable):
 class GroundPlane(Releasable):
     """The square ``|x|, |z| ≤ half_size`` of the plane y = 0 with a diffuse ``albedo``.
 
-    Contact shadows come from an AO bake's plane texture (``set_ao``)."""
+    Contact shadows come from an AO bake's plane texture (``set_ao``); when the baked object slides
+    along the plane, set ``ao_offset = (dx, dz)`` (its translation since the bake) and the shadow
+    follows it."""
 
     def __init__(self, ctx: moderngl.Context, half_size: float = 3.0, albedo=(0.5, 0.5, 0.5)):
         self.ctx = ctx
@@ -197,6 +199,7 @@ class GroundPlane(Releasable):
         one = np.ones((1, 1), np.float32)
         self.ao_texture = self._res.add(ctx.texture((1, 1), 1, one.tobytes(), dtype="f4"))
         self.ao_extent = 1.0
+        self.ao_offset = (0.0, 0.0)  # (x, z) translation of the baked object since the bake
         self.transfer_textures: list[moderngl.Texture] = []
         self.ao = None
 
@@ -336,6 +339,7 @@ class Renderer(Releasable):
             self._set(prog, "u_ao_amount", 1.0 if settings.ao and p.ao is not None and objects else 0.0)
             self._set(prog, "u_env_scale", settings.env_scale if settings.ibl else 0.0)
             self._set(prog, "u_ao_extent", p.ao_extent)
+            self._set(prog, "u_ao_offset", tuple(float(v) for v in p.ao_offset))
             p.ao_texture.use(1)
             self._set(prog, "u_ao", 1)
             sky = env.irradiance_at((0.0, 1.0, 0.0), sh_order) if settings.ibl else np.zeros(3)

@@ -144,3 +144,20 @@ def test_render_with_contact_shadows(gl_context, sphere_bake):
     np.testing.assert_allclose(off[plane][:, 0], 0.5, rtol=1e-3)
     assert np.all(on[plane][:, 0] <= 0.5 + 1e-3)
     assert on[plane][:, 0].min() < 0.3  # the contact shadow
+
+
+def test_contact_shadow_follows_a_moved_object(gl_context, sphere_bake):
+    from render import Environment, Material, OrbitCamera, Renderer, RenderSettings
+
+    mesh, bake = sphere_bake
+    cam = OrbitCamera(azimuth=0, elevation=89, distance=4.0, fov=60, target=(0, 0, 0))  # from above
+    with Environment.uniform(gl_context, 1.0) as env, Renderer(gl_context, env) as r:
+        plane = r.set_plane(3.0, 0.5, ao=bake)
+        r.add_object(mesh, Material.diffuse(0.5), ao=bake).visible = False  # the shadow alone
+        before = r.render_hdr(cam, (64, 64), RenderSettings())[..., 0]
+        plane.ao_offset = (1.0, 0.0)
+        after = r.render_hdr(cam, (64, 64), RenderSettings())[..., 0]
+    # the darkest texel moves towards +x (image right) by about 1 unit = 64 / (2 · 4 · tan 30°) ≈ 13.9 px
+    col_before = np.unravel_index(np.argmin(before), before.shape)[1]
+    col_after = np.unravel_index(np.argmin(after), after.shape)[1]
+    assert 11 <= col_after - col_before <= 17, (col_before, col_after)

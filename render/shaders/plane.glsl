@@ -18,7 +18,8 @@ out vec4 f_color;
 uniform vec3 u_albedo;
 uniform float u_ao_amount;
 uniform float u_env_scale;
-uniform float u_ao_extent;      // the AO texture covers |x|, |z| <= extent
+uniform float u_ao_extent;      // the AO texture covers |x - ox|, |z - oz| <= extent
+uniform vec2 u_ao_offset;       // (ox, oz): where the baked object now stands on the plane
 uniform sampler2D u_ao;         // r: AO
 uniform vec3 u_sky_irradiance;  // E(+Y), zero without image-based lighting
 #if LIGHT_COUNT > 0
@@ -36,7 +37,7 @@ void main() {
     f_color = vec4(0.0, 1.0, 0.0, 0.0);
     return;
 #else
-    vec2 uv = (v_world.xz / u_ao_extent) * 0.5 + 0.5;
+    vec2 uv = ((v_world.xz - u_ao_offset) / u_ao_extent) * 0.5 + 0.5;
     bool inside = all(greaterThanEqual(uv, vec2(0.0))) && all(lessThanEqual(uv, vec2(1.0)));
     vec3 unshadowed = u_albedo / PI * max(u_sky_irradiance, vec3(0.0));
     vec3 color = unshadowed;
