@@ -89,7 +89,7 @@ class Setup:
         from irradiance import Response, read_hdr
         from irradiance import probe as probe_module
 
-        from .composite import CompositeScene, ProbeView, load_plate
+        from .composite import CompositeScene, ProbeView, load_plate, view_camera
         from .mesh import load_mesh, sphere_mesh
         from .renderer import Material, RenderSettings
 
@@ -103,6 +103,8 @@ class Setup:
         if args.background is not None and args.view is not None:
             raise InputError("give --background (a photo) or --view (a view of the probe), not both")
         view = ProbeView.parse(args.view) if args.view else ProbeView(0.0, -20.0, 45.0)
+        if args.background is None:
+            view_camera(view, camera_height=args.camera_height)  # a view that cannot see the plane fails here
         if args.ao < 0:
             raise InputError(f"--ao {args.ao}: give a number of directions >= 0 (0: off)")
         if args.prt and args.ao == 0:

@@ -1,0 +1,354 @@
+"""Differential rendering (render.composite), the plane-albedo fit (fitting._plane_albedo) and the
+``python -m render composite`` command, on small frames (software GL)."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from _gl import gl_context, gl_module_context, sonda_cache  # noqa: F401  (fixtures)
+from fitting import PlaneFitError, fit_plane_albedo
+from irradiance import InputError, probe, read_hdr
+from render.ao import AOSettings, bake_ao
+from render.composite import (CompositeScene, Compositor, ProbeView, composite, differential_composite,
+                              plate_from_probe, sample_probe, view_camera)
+from render.environment import Environment
+from render.mesh import load_mesh
+from render.renderer import Material, RenderSettings, Renderer
+
+pytestmark = pytest.mark.gl
+
+SIZE = (96, 72)
+VIEW = ProbeView(30.0, -25.0, 50.0)
+
+
+@pytest.fixture(scope="module")
+def probe_image(data_dir):
+    return read_hdr(data_dir / "probes" / "pisa.hdr")[..., :3]
+
+
+@pytest.fixture(scope="module")
+def env(gl_module_context, probe_image):
+    e = Environment.from_probe(gl_module_context, probe_image, "equirect", cube_size=16, levels=2, samples=16)
+    yield e
+    e.release()
+
+
+@pytest.fixture(scope="module")
+def bunny(gl_module_context, data_dir):
+    mesh = load_mesh(data_dir / "meshes" / "bunny.obj")
+    return mesh, bake_ao(gl_module_context, mesh, AOSettings(directions=32, resolution=128), cache=False)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return CompositeScene.from_view(VIEW, SIZE, camera_height=1.5, plane_albedo=(0.4, 0.4, 0.4))
+
+
+@pytest.fixture(scope="module")
+def plate(probe_image, scene):
+    return plate_from_probe(probe_image, "equirect", scene.camera, SIZE)
+
+
+def _ground_points(camera, size):
+    """World (x, z) where each pixel's ray meets y = 0 (NaN above the horizon), computed from the rays."""
+    d = camera.ray_directions(size)
+    eye = camera.eye
+    t = np.where(d[..., 1] < 0, -eye[1] / np.where(d[..., 1] < 0, d[..., 1], -1.0), np.nan)
+    return eye[0] + t * d[..., 0], eye[2] + t * d[..., 2]
+
+
+# --------------------------------------------------------------------------- the formula
+
+
+def test_differential_composite_formula_and_clamp():
+    plate = np.full((2, 3, 3), 0.5, np.float32)
+    with_obj = np.zeros((2, 3, 4), np.float32)
+    without = np.full((2, 3, 3), 0.4, np.float32)
+    with_obj[0, 0] = (2.0, 2.0, 2.0, 1.0)        # object pixel
+    with_obj[0, 1] = (0.9, 0.9, 0.9, 0.5)        # edge: half object (premultiplied sum of its samples)
+    with_obj[0, 2, :3] = 0.3                      # shadowed plane: 0.5 + (0.3 − 0.4) = 0.4
+    with_obj[1, 0, :3] = 0.4                      # unshadowed plane: the plate
+    without[1, 1] = 1.0                           # the proxy far brighter than its shadowed self
+    final, alpha = differential_composite(plate, with_obj, without)
+    np.testing.assert_array_equal(final[0, 0], 2.0)
+    np.testing.assert_allclose(final[0, 1], 0.5 * 0.5 + 0.9 - 0.5 * 0.4, rtol=1e-6)  # float32 rounding
+    np.testing.assert_allclose(final[0, 2], 0.4, rtol=1e-6)
+    np.testing.assert_array_equal(final[1, 0], 0.5)
+    np.testing.assert_array_equal(final[1, 1], 0.0)  # 0.5 + 0 − 1.0 < 0: clamped
+    np.testing.assert_array_equal(alpha, with_obj[..., 3])
+    with pytest.raises(InputError, match="object pass has shape"):
+        differential_composite(plate, with_obj[..., :3], without)
+
+
+# --------------------------------------------------------------------------- plates from the probe
+
+
+def test_view_camera_geometry():
+    cam = view_camera(VIEW, camera_height=1.5, aim_height=0.3)
+    np.testing.assert_allclose(cam.eye[1], 1.5, atol=1e-12)
+    forward = (np.asarray(cam.target) - cam.eye) / cam.distance
+    np.testing.assert_allclose(forward, VIEW.forward(), atol=1e-12)
+    with pytest.raises(InputError, match="look down"):
+        view_camera(ProbeView(0, 10, 40))
+    with pytest.raises(InputError, match="elevation"):
+        ProbeView(0, -95, 40)
+    with pytest.raises(InputError, match="AZ,EL,FOV"):
+        ProbeView.parse("1,2")
+
+
+@pytest.mark.parametrize("mapping,shape", [("equirect", (16, 32)), ("angular", (24, 24)),
+                                           ("cross_vertical", (32, 24))])
+def test_sample_probe_at_pixel_centres_is_the_pixel(mapping, shape, rng):
+    image = rng.uniform(0.1, 5.0, shape + (3,)).astype(np.float32)
+    dirs = probe.directions(*shape, mapping)
+    valid = probe.valid_mask(*shape, mapping)
+    if mapping == "angular":  # bilinear taps of a rim pixel reach outside the disc; keep the interior
+        valid &= np.hypot(*(np.indices(shape) + 0.5 - np.array(shape)[:, None, None] / 2)) < shape[0] / 2 - 1.5
+    got = sample_probe(image, mapping, dirs[valid])
+    # float32 image, float64 coordinates: a bilinear weight off by ~1e-12 from (1, 0, 0, 0)
+    np.testing.assert_allclose(got, image[valid], rtol=1e-5)
+
+
+def test_plate_from_probe_follows_the_lat_long_convention():
+    # A probe linear in the pixel coordinates, I = 1 + 0.01 row + 0.002 col: bilinear interpolation
+    # reproduces a linear function exactly, so each plate pixel must read the function at the
+    # continuous pixel coordinates of its direction, computed here from DESIGN.md's formulas.
+    h, w = 64, 128
+    rows, cols = np.indices((h, w)) + 0.5
+    image = np.repeat((1.0 + 0.01 * rows + 0.002 * cols)[..., None], 3, -1).astype(np.float32)
+    view = ProbeView(180.0, -10.0, 40.0)  # looks at +Z, the centre column: far from the seam
+    size = (40, 30)
+    plate = plate_from_probe(image, "equirect", view_camera(view), size)
+    # the pinhole's rays, built from the view alone
+    f = view.forward()
+    right = np.cross(f, [0.0, 1.0, 0.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, f)
+    t = math.tan(math.radians(view.fov) / 2)
+    x = ((np.arange(size[0]) + 0.5) / size[0] * 2 - 1) * t * size[0] / size[1]
+    y = (1 - (np.arange(size[1]) + 0.5) / size[1] * 2) * t
+    xx, yy = np.meshgrid(x, y)
+    d = f + xx[..., None] * right + yy[..., None] * up
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    theta = np.arccos(d[..., 1])
+    phi = np.mod(np.arctan2(d[..., 0], -d[..., 2]), 2 * np.pi)
+    expected = 1.0 + 0.01 * (theta / np.pi * h) + 0.002 * (phi / (2 * np.pi) * w)
+    np.testing.assert_allclose(plate[..., 0], expected, rtol=2e-6)  # float32 output
+    assert plate.shape == (30, 40, 3)
+
+
+# --------------------------------------------------------------------------- differential rendering
+
+
+def test_no_object_is_the_background_bitwise(gl_context, env, probe_image, scene, plate):
+    # the full pipeline with no object
+    res = composite(gl_context, env, scene, probe_image=probe_image, mesh=None,
+                    settings=RenderSettings(supersample=2))
+    assert res.linear.dtype == np.float32
+    np.testing.assert_array_equal(res.linear, plate)
+    assert not res.alpha.any()
+    # and the two passes themselves: the same draw twice, so their difference is exactly 0
+    with Compositor(gl_context, env, scene, mesh=None) as comp:
+        with_pass, without_pass = comp.passes(SIZE, RenderSettings(supersample=2))
+        final, alpha = differential_composite(plate, with_pass, without_pass)
+    np.testing.assert_array_equal(final, plate)
+    assert (with_pass[..., :3] > 0).any()  # the plane was drawn (not two empty frames)
+
+
+@pytest.mark.parametrize("prt", [False, True])
+def test_object_pixels_and_shadow(gl_context, env, bunny, scene, plate, prt):
+    mesh, bake = bunny
+    settings = RenderSettings(supersample=2, prt=prt)
+    with Compositor(gl_context, env, scene, mesh=mesh, bake=bake) as comp:
+        with_pass, without_pass = comp.passes(SIZE, settings)
+        final, alpha = differential_composite(plate, with_pass, without_pass)
+    with Renderer(gl_context, env, timer=None) as alone:
+        alone.add_object(mesh, scene.material, ao=bake)
+        object_only = alone.render_hdr(scene.render_camera(), SIZE, settings, plane=False, background=False)
+    inside = alpha == 1.0
+    assert inside.sum() > 200
+    np.testing.assert_array_equal(final[inside], with_pass[inside][:, :3])
+    # The same object drawn alone: identical fragments wherever it covers the whole pixel.
+    np.testing.assert_array_equal(final[inside], object_only[inside][:, :3])
+    edge = (alpha > 0) & (alpha < 1)
+    assert edge.sum() > 10  # antialiased silhouette from the supersampled coverage
+
+    gx, gz = _ground_points(scene.render_camera(), SIZE)
+    lum = np.array([0.2126, 0.7152, 0.0722])
+    ratio = (final @ lum) / np.maximum(plate @ lum, 1e-30)
+    # below the object: ground within 0.45 of the bunny's foot, not covered by it
+    below = (np.hypot(gx, gz) < 0.45) & (alpha == 0)
+    assert below.sum() > 20
+    assert ratio[below].mean() < (0.97 if prt else 0.9), ratio[below].mean()
+    # far away (beyond the baked contact-shadow square |x|, |z| ≤ 1.5): the plate itself
+    reach = np.maximum(np.abs(gx), np.abs(gz))
+    far = (reach > 1.6) & (reach < 2.9) & (alpha == 0)  # (ground seen past the object is not far)
+    assert far.sum() > 100
+    assert ratio[far].mean() > 0.98
+    # … exactly so: the same unshadowed plane in both passes (PRT: the unoccluded texel's transfer)
+    np.testing.assert_array_equal(final[far], plate[far])
+    assert np.all(final >= 0)
+
+
+def test_moving_the_object_moves_its_shadow(gl_context, env, bunny, scene, plate):
+    mesh, bake = bunny
+    settings = RenderSettings(supersample=1)
+    with Compositor(gl_context, env, scene, mesh=mesh, bake=bake) as comp:
+        _, a0 = comp.composite_linear(plate, settings)
+        comp.scene = comp.scene.moved(0.5, 0.0)
+        _, a1 = comp.composite_linear(plate, settings)
+    cols = np.arange(SIZE[0])
+    c0 = (a0.sum(0) * cols).sum() / a0.sum()
+    c1 = (a1.sum(0) * cols).sum() / a1.sum()
+    right = np.cross(scene.camera.target - scene.camera.eye, [0, 1, 0])
+    assert np.sign(c1 - c0) == np.sign(right[0])  # +x on the plane is to the camera's right here
+    assert abs(c1 - c0) > 3
+
+
+# --------------------------------------------------------------------------- the albedo fit
+
+
+def test_plane_albedo_fit_recovers_rendered_albedo(gl_context, env, probe_image):
+    truth = (0.3, 0.5, 0.7)
+    scene = CompositeScene.from_view(VIEW, SIZE, camera_height=1.5)
+    settings = RenderSettings(supersample=2)
+    with Renderer(gl_context, env, timer=None) as r:  # the synthetic photograph: plane + sky
+        r.set_plane(scene.plane_half_size, truth)
+        synthetic = r.render_hdr(scene.render_camera(), SIZE, settings)[..., :3]
+    with Compositor(gl_context, env, scene) as comp:
+        for robust in ("none", "huber", "trimmed"):
+            fit = comp.fit_plane_albedo(synthetic, settings, robust=robust)
+            # The plate is a float16 target (relative step 2^-11) and the fit averages thousands of
+            # pixels: 2 % is the issue's bound, far above what float16 leaves.
+            np.testing.assert_allclose(fit.albedo, truth, rtol=0.02)
+            assert fit.pixels > 1000 and fit.physical
+        np.testing.assert_allclose(comp.scene.plane_albedo, fit.albedo)
+    assert not jax.config.jax_enable_x64  # the fit's float64 stayed inside its own scope
+
+
+def test_plane_albedo_fit_robust_to_outliers(rng):
+    e = np.array([6.0, 5.0, 4.0])
+    truth = np.array([0.25, 0.4, 0.6])
+    plate = np.broadcast_to(truth / np.pi * e, (40, 60, 3)) * (1 + 0.01 * rng.normal(size=(40, 60, 3)))
+    plate[5:15, 10:40] *= 4.0  # a bright stone: 12.5 % of the plane
+    mask = np.ones((40, 60), bool)
+    plain = fit_plane_albedo(plate, e, mask, robust="none").albedo
+    assert np.all(plain > truth * 1.2)  # ordinary least squares is pulled up by the stone
+    for robust in ("huber", "trimmed"):
+        fit = fit_plane_albedo(plate, e, mask, robust=robust)
+        # 1 % multiplicative noise over 2100 inliers: the mean is good to ~0.05 %; Huber keeps a
+        # bounded pull from the outliers (≈ δ per outlier), hence 1 %.
+        np.testing.assert_allclose(fit.albedo, truth, rtol=0.01)
+    vis = np.full((40, 60), 0.5)
+    np.testing.assert_allclose(fit_plane_albedo(plate * 0.5, e, mask, visibility=vis, robust="trimmed").albedo,
+                               truth, rtol=0.01)
+
+
+def test_plane_albedo_fit_errors():
+    plate = np.ones((4, 5, 3))
+    with pytest.raises(PlaneFitError, match="no plane pixel is visible"):
+        fit_plane_albedo(plate, np.ones(3), np.zeros((4, 5), bool))
+    with pytest.raises(PlaneFitError, match="no light on the plane"):
+        fit_plane_albedo(plate, np.array([1.0, 0.0, 1.0]), np.ones((4, 5), bool))
+    with pytest.raises(InputError, match="mask has shape"):
+        fit_plane_albedo(plate, np.ones(3), np.ones((5, 4), bool))
+    bad = plate.copy()
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(InputError, match="NaN"):
+        fit_plane_albedo(bad, np.ones(3), np.ones((4, 5), bool))
+    with pytest.raises(InputError, match="robust"):
+        fit_plane_albedo(plate, np.ones(3), np.ones((4, 5), bool), robust="l1")
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def _cli(argv, capsys):
+    from render.cli import main
+
+    rc = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def _read_exr(path):
+    import OpenEXR
+
+    with OpenEXR.File(str(path)) as f:
+        channels = f.channels()
+        if "RGB" in channels:
+            return np.asarray(channels["RGB"].pixels, np.float32)
+        return np.stack([np.asarray(channels[c].pixels, np.float32) for c in "RGB"], -1)
+
+
+def test_cli_composite_writes_files(tmp_path, capsys, data_dir, sonda_cache):
+    import cv2
+
+    out, hdr, plate = tmp_path / "c.png", tmp_path / "c.exr", tmp_path / "plate.exr"
+    common = ["--probe", data_dir / "probes" / "pisa.hdr", "--view", "30,-25,50", "--size", "64x48",
+              "--cube-size", "16", "--ao", "16"]
+    rc, stdout, err = _cli(["composite", *common, "--out", out, "--hdr-out", hdr, "--background-out", plate],
+                           capsys)
+    assert rc == 0, err
+    assert "wrote" in stdout and "plane albedo" in stdout
+    png = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
+    assert png.shape == (48, 64, 3) and png.dtype == np.uint8 and png.std() > 1
+    linear, background = _read_exr(hdr), _read_exr(plate)
+    assert linear.shape == background.shape == (48, 64, 3)
+    assert np.all(linear >= 0) and np.any(linear != background)  # the sphere is in it
+    rc, _, err = _cli(["composite", *common, "--no-object", "--out", tmp_path / "n.png",
+                       "--hdr-out", tmp_path / "n.exr"], capsys)
+    assert rc == 0, err
+    np.testing.assert_array_equal(_read_exr(tmp_path / "n.exr"), background)  # same half floats
+
+
+def test_cli_composite_ldr_background(tmp_path, capsys, data_dir, sonda_cache):
+    import cv2
+
+    photo = (np.indices((40, 56)).sum(0) % 200 + 30).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "photo.png"), np.dstack([photo] * 3))
+    base = ["composite", "--probe", data_dir / "probes" / "pisa.hdr", "--background", tmp_path / "photo.png",
+            "--camera-fov", "40", "--camera", "20,20,2.6", "--cube-size", "16", "--ao", "16"]
+    rc, stdout, err = _cli([*base, "--out", tmp_path / "c.png", "--background-out", tmp_path / "p.exr"], capsys)
+    assert rc == 0, err
+    plate = _read_exr(tmp_path / "p.exr")
+    assert plate.shape == (40, 56, 3)
+    code = photo[10, 10] / 255.0
+    srgb = code / 12.92 if code <= 0.04045 else ((code + 0.055) / 1.055) ** 2.4
+    np.testing.assert_allclose(plate[10, 10], srgb, rtol=2e-3)  # sRGB decoding, stored as half
+    rc, _, err = _cli([*base, "--size", "64x48", "--out", tmp_path / "d.png"], capsys)
+    assert rc == 2 and "is 56x40" in err
+    assert not (tmp_path / "d.png").exists()
+
+
+@pytest.mark.parametrize("extra,message", [
+    (["--probe", "missing.hdr"], "no such file"),
+    (["--view", "10,-20"], "AZ,EL,FOV"),
+    (["--view", "0,30,40"], "look down"),
+    (["--size", "0x0"], "width and height"),
+    (["--background", "plate.exr", "--view", "0,-20,40"], "not both"),
+])
+def test_cli_composite_bad_inputs(tmp_path, capsys, data_dir, extra, message):
+    argv = ["composite", "--probe", data_dir / "probes" / "pisa.hdr", "--out", tmp_path / "c.png",
+            "--hdr-out", tmp_path / "c.exr"]
+    if extra[0] == "--probe":
+        argv[2] = tmp_path / extra[1]
+        extra = []
+    rc, _, err = _cli(argv + extra, capsys)
+    assert rc == 2
+    assert err.startswith("error: ") and message in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_cli_composite_refuses_to_overwrite(tmp_path, capsys, data_dir):
+    out = tmp_path / "c.png"
+    out.write_bytes(b"keep me")
+    rc, _, err = _cli(["composite", "--probe", data_dir / "probes" / "pisa.hdr", "--out", out,
+                       "--hdr-out", tmp_path / "c.exr"], capsys)
+    assert rc == 2 and "already exists" in err and "--force" in err
+    assert out.read_bytes() == b"keep me"
+    assert not (tmp_path / "c.exr").exists()
