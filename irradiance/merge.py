@@ -28,12 +28,15 @@ scalar (XLA does not vectorise gathers), about 1 ns per lookup per core, so it
 runs at a few times the memory-bandwidth floor rather than at it.
 
 Measured on the shared 2-core development machine for 12 MP × 7 exposures
-(``python experiments/bench_merge.py``, warm medians, noisy): the XLA kernel
-0.2–0.5 s; the best NumPy version (row chunks, ``np.take`` on complex64 pair
-tables with flattened channel offsets, float accumulators, two threads)
-1.0–1.9 s, so the XLA kernel is kept; OpenCV's ``MergeDebevec`` 2.3–8 s. A
-kernel is compiled once per stack shape (≈ 0.3 s); new responses, weights or
-times reuse it.
+(``python experiments/bench_merge.py``, warm medians; the machine was running
+other jobs, load ≈ 9, so wall times are inflated and CPU times are the steadier
+numbers): this kernel 1.05 s wall / 0.28 s CPU; the best NumPy version (row
+chunks, ``np.take`` on complex64 pair tables with flattened channel offsets,
+float accumulators, two threads) 4.9 s / 1.35 s, so the XLA kernel is kept;
+OpenCV's ``MergeDebevec`` 10.9 s / 3.2 s; reading the stack once and writing
+the output once 0.10 s / 0.028 s. Row-chunked variants of the kernel (dynamic
+slices, a fixed chunk size) were slower. A kernel is compiled once per stack
+shape; new responses, weights or times reuse it.
 
 Pixels without a usable exposure
 --------------------------------
