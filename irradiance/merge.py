@@ -349,14 +349,17 @@ def _merge_codes(images: np.ndarray, tables: np.ndarray, lo: int, hi: int, with_
     if start >= m:  # a tiny image: NumPy alone
         radiance, mask = _reference_merge_numpy(flat.reshape(n, -1, channels), tables, lo, hi)
     else:
-        cpu = jax.devices("cpu")[0]
-        codes = jax.device_put(flat[start:], cpu)  # aliases the NumPy buffer (aligned)
-        log2_radiance = _kernel(n, m, channels, levels, start)(codes, jax.device_put(tables, cpu))
-        radiance = np.asarray(_HostBuffer(_exp2_kernel()(log2_radiance))).reshape(-1)
+        try:
+            device = jax.devices("cpu")[0]  # the stack is in host memory: merge it there
+        except RuntimeError:  # JAX_PLATFORMS without cpu: use the default device (copies)
+            device = jax.devices()[0]
+        codes = jax.device_put(flat[start:], device)  # aliases the NumPy buffer (aligned, CPU)
+        log2_radiance = _kernel(n, m, channels, levels, start)(codes, jax.device_put(tables, device))
+        to_numpy = (lambda a: np.asarray(_HostBuffer(a))) if device.platform == "cpu" else np.array
+        radiance = to_numpy(_exp2_kernel()(log2_radiance)).reshape(-1)
         mask = None
         if with_mask:
-            mask = np.asarray(_HostBuffer(_mask_kernel(n, m, start)(codes, np.int32(lo), np.int32(hi))))
-            mask = mask.reshape(-1)
+            mask = to_numpy(_mask_kernel(n, m, start)(codes, np.int32(lo), np.int32(hi))).reshape(-1)
         if start:
             head = flat.reshape(n, m)[:, :start].reshape(n, -1, channels)
             r, mk = _reference_merge_numpy(head, tables, lo, hi)
