@@ -290,8 +290,10 @@ def _render_steps(stage: Path, numbers: dict, steps: _Steps, quick: bool, size, 
         finally:
             env.release()
         res, seconds = results["composite"]
-        ratio = _shadow_ratio(res, plate)
-        ratio_prt = _shadow_ratio(results["composite_prt"][0], plate)
+        camera = scene.render_camera()
+        ratio = _shadow_ratio(res, plate, camera, scene.plane_half_size, bake.plane_extent)
+        ratio_prt = _shadow_ratio(results["composite_prt"][0], plate, camera, scene.plane_half_size,
+                                  bake.plane_extent)
         fit = res.albedo_fit
         numbers["composite"] = {
             "view": list(VIEW), "camera_height": CAMERA_HEIGHT, "scene": scene.describe(),
@@ -304,31 +306,26 @@ def _render_steps(stage: Path, numbers: dict, steps: _Steps, quick: bool, size, 
         steps.done()
 
 
-def _shadow_ratio(res, plate) -> dict:
-    """Composite / plate over plane pixels next to the object (within 12 % of the width of the object's
-    lowest pixels, not on it): the darkening the differential rendering added; and far from it."""
-    alpha = res.alpha
-    h, w = alpha.shape
-    rows = np.nonzero(alpha.max(axis=1) > 0.5)[0]
-    cols = np.nonzero(alpha.max(axis=0) > 0.5)[0]
-    if rows.size == 0:
-        return {"near": float("nan"), "far": float("nan")}
-    bottom = rows.max()
-    r0, r1 = max(0, bottom - (rows.max() - rows.min()) // 4), min(h, bottom + max(2, h // 12))
-    c0, c1 = max(0, cols.min() - w // 12), min(w, cols.max() + w // 12)
+def _shadow_ratio(res, plate, camera, half_size: float, extent: float) -> dict:
+    """Composite / plate luminance over ground pixels not covered by the object: ``near`` within 0.45
+    units of the bunny's foot (its contact shadow), ``far`` beyond the baked contact-shadow square
+    (``extent`` < max(|x|, |z|) < 0.95 ``half_size``), where differential rendering must leave the plate."""
+    h, w = res.alpha.shape
+    d = camera.ray_directions((w, h))
+    eye = camera.eye
+    down = d[..., 1] < 0
+    t = np.where(down, -eye[1] / np.where(down, d[..., 1], -1.0), np.inf)
+    gx, gz = eye[0] + t * d[..., 0], eye[2] + t * d[..., 2]
+    free = down & (res.alpha == 0)
+    reach = np.maximum(np.abs(gx), np.abs(gz))
     lum = np.array([0.2126, 0.7152, 0.0722])
     comp_y, plate_y = res.linear @ lum, plate @ lum
-    near = np.zeros((h, w), bool)
-    near[r0:r1, c0:c1] = True
-    near &= alpha == 0
-    far = np.zeros((h, w), bool)
-    far[h - max(2, h // 10):, : max(2, w // 10)] = True
-    far &= alpha == 0
 
     def mean_ratio(mask):
         return float(comp_y[mask].sum() / max(plate_y[mask].sum(), 1e-30)) if mask.any() else float("nan")
 
-    return {"near": mean_ratio(near), "far": mean_ratio(far)}
+    return {"near": mean_ratio(free & (np.hypot(gx, gz) < 0.45)),
+            "far": mean_ratio(free & (reach > extent * 1.05) & (reach < 0.95 * half_size))}
 
 
 # --------------------------------------------------------------------------- report
@@ -368,8 +365,8 @@ def _report(n: dict) -> str:
         f"{comp['albedo_pixels']} plate pixels (Huber): "
         f"{', '.join(f'{v:.3f}' for v in comp['plane_albedo'])} (RGB).",
         f"Shadow: composite/plate luminance next to the bunny {comp['shadow_ratio_ao']['near']:.3f} (AO), "
-        f"{comp['shadow_ratio_prt']['near']:.3f} (shadowed transfer); far away "
-        f"{comp['shadow_ratio_ao']['far']:.4f}.",
+        f"{comp['shadow_ratio_prt']['near']:.3f} (shadowed transfer); far away (beyond the baked "
+        f"contact-shadow square) {comp['shadow_ratio_ao']['far']:.4f} (AO), {comp['shadow_ratio_prt']['far']:.4f} (PRT).",
         f"Time per composite: {comp['seconds_ao']:.2f} s (AO), {comp['seconds_prt']:.2f} s (PRT), including the "
         "albedo fit and the post chain.",
         "Files: `plate.exr` / `plate.png` (the background), `composite.png` / `composite.exr` (AO contact "
