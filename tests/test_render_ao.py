@@ -57,12 +57,13 @@ def test_vertex_ao_of_sphere_on_plane(gl_context, sphere_bake):
 def test_unshadowed_transfer_is_the_clamped_cosine(gl_context):
     # Without occluders T_k = (1/π) ∫ max(n·ω, 0) Y_k dω = (Â_l / π) Y_k(n) (Ramamoorthi & Hanrahan 2001).
     mesh = sphere_mesh(RADIUS, subdivisions=2, centre=(0.0, 3.0, 0.0))
-    bake = bake_ao(gl_context, mesh, AOSettings(directions=2048, resolution=128, ground=False), cache=False)
+    bake = bake_ao(gl_context, mesh, AOSettings(directions=1024, resolution=64, ground=False), cache=False)
     a = _adapters.clamped_cosine_sh(2)
     per_k = np.concatenate([np.full(2 * l + 1, a[l]) for l in range(3)])
     expected = _adapters.sh_basis(mesh.normals, 2) * per_k / np.pi
-    # 2048-point quadrature of a function with a kink at the horizon: ~2e-3 absolute on O(0.3) values
-    np.testing.assert_allclose(bake.vertex_transfer, expected, atol=6e-3)
+    # 1024-point Fibonacci quadrature of a function with a kink at the horizon: measured 1.3e-4
+    # absolute on O(0.3) values; 1e-3 leaves room for other lattice rotations (seeds)
+    np.testing.assert_allclose(bake.vertex_transfer, expected, atol=1e-3)
     np.testing.assert_allclose(bake.vertex_ao, 1.0, atol=1e-6)  # nothing occludes a lone convex sphere
 
 
