@@ -496,6 +496,12 @@ def inverse_lighting_jax(normals, pixel_values, visibility=None, *, order: int, 
     return coeffs, albedo, jnp.all(sol.result == lx.RESULTS.successful)
 
 
+@functools.partial(jax.jit, static_argnums=(4, 5, 6, 7))
+def _inverse_lighting_jit(normals, values, visibility, albedo, order, unknown, regularization, laplacian_power):
+    return inverse_lighting_jax(normals, values, visibility, order=order, albedo=albedo, unknown_albedo=unknown,
+                                regularization=regularization, laplacian_power=laplacian_power)
+
+
 def inverse_lighting(normals, pixel_values, order: int, *, visibility=None, albedo_scale: str = "known",
                      albedo=1.0, regularization: float = 0.0, laplacian_power: float = 0.0) -> InverseLighting:
     """SH lighting from a photograph of a diffuse object with known normals.
@@ -533,10 +539,9 @@ def inverse_lighting(normals, pixel_values, order: int, *, visibility=None, albe
     if albedo_scale == "known" and np.any(albedo_arr <= 0):
         raise InputError("albedo must be > 0")
     with jax.enable_x64(True):
-        coeffs, alb, ok = inverse_lighting_jax(
-            jnp.asarray(n), jnp.asarray(v), None if vis is None else jnp.asarray(vis), order=order,
-            albedo=albedo_arr, unknown_albedo=albedo_scale == "unknown", regularization=float(regularization),
-            laplacian_power=float(laplacian_power))
+        coeffs, alb, ok = _inverse_lighting_jit(
+            jnp.asarray(n), jnp.asarray(v), None if vis is None else jnp.asarray(vis), jnp.asarray(albedo_arr),
+            order, albedo_scale == "unknown", float(regularization), float(laplacian_power))
         coeffs, alb, ok = np.asarray(coeffs), np.asarray(alb), bool(ok)
         keep = np.nonzero(_even_bands_mask(order))[0]
         a_l = clamped_cosine_coefficients(order)[band_of_index(order)]

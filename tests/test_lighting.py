@@ -1,0 +1,228 @@
+"""Lighting fits: brute-force reference, model selection, light extraction, inverse lighting."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fitting
+from fitting import lighting, sh
+from irradiance import InputError, probe
+
+
+def read_hdr_cv2(path):
+    return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)[..., ::-1].astype(np.float32)
+
+
+def sun_probe(h=64, sun_dir=(0.5, 0.6, -0.62), sun_radiance=2000.0, radius_deg=1.5):
+    """A sky of radiance 0.5 + 0.3 y (clamped ≥ 0.1) and a small disc sun."""
+    d = probe.directions(h, 2 * h)
+    s = np.asarray(sun_dir) / np.linalg.norm(sun_dir)
+    sky = np.maximum(0.5 + 0.3 * d[..., 1], 0.1)
+    image = np.repeat(sky[..., None], 3, -1) * np.array([0.8, 0.9, 1.2])
+    disc = d @ s > math.cos(math.radians(radius_deg))
+    image[disc] += sun_radiance * np.array([1.0, 0.9, 0.7])
+    return image.astype(np.float32), s
+
+
+def test_brute_force_of_a_uniform_sky_is_pi():
+    image = np.ones((64, 128, 3), np.float32)
+    e = fitting.brute_force_irradiance(image)
+    # Σ max(0, n·ω) Ω over 8192 pixels: midpoint error of the cosine's kink ~1e-3.
+    np.testing.assert_allclose(e, math.pi, rtol=2e-3)
+    assert e.shape == (512, 3)
+
+
+def test_brute_force_matches_the_sh_irradiance_of_a_smooth_sky():
+    coeffs = np.zeros((9, 3))
+    coeffs[0], coeffs[1], coeffs[7] = 3.0, 1.0, 0.4
+    d = probe.directions(128, 256).reshape(-1, 3)
+    image = fitting.eval_sh(coeffs, d).reshape(128, 256, 3)
+    normals = fitting.normal_grid()
+    expected = fitting.eval_sh(fitting.irradiance_sh(coeffs), normals)
+    got = fitting.brute_force_irradiance(image, normals)
+    # Two independent integrations of the same band-limited sky: quadrature error ~1e-3.
+    np.testing.assert_allclose(got, expected, rtol=2e-3, atol=2e-3)
+
+
+def test_order_2_and_8_errors_on_quarry(data_dir):
+    """The issue's measurement (its numbers: 5–6.5 % mean at order 2, ≈1 % at order 8)."""
+    image = read_hdr_cv2(data_dir / "equirect" / "quarry_01_1k.hdr")
+    ref = fitting.brute_force_irradiance(image)
+    coeffs = fitting.project_sh(image, 8)
+    normals = fitting.normal_grid()
+    err = {o: fitting.irradiance_error(fitting.eval_sh(fitting.irradiance_sh(coeffs[: (o + 1) ** 2]), normals), ref)
+           for o in (2, 8)}
+    # Measured here (luminance |ΔE|/mean E on 32×16 normals): 8.3 % mean, 24 % max at order 2,
+    # 1.6 % / 7.6 % at order 8. The bounds bracket those values, not the issue's rounded ones.
+    assert 0.05 < err[2]["mean"] < 0.10 and 0.15 < err[2]["max"] < 0.30
+    assert 0.01 < err[8]["mean"] < 0.02
+    assert err[8]["mean"] < err[2]["mean"] / 4
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,order2_mean,order8_mean", [
+    ("pedestrian_overpass", (0.001, 0.004), (0.0, 0.001)),
+    ("royal_esplanade", (0.04, 0.07), (0.003, 0.012)),
+])
+def test_issue_numbers_on_other_probes(data_dir, name, order2_mean, order8_mean):
+    image = read_hdr_cv2(data_dir / "equirect" / f"{name}_1k.hdr")
+    fit2 = fitting.fit_lighting(image, order=2)
+    fit8 = fitting.fit_lighting(image, order=8)
+    # Measured: pedestrian 0.28 % (max 0.89 %) / 0.02 %; royal 4.9 % (max 11.9 %) / 0.63 %.
+    assert order2_mean[0] < fit2.error["mean"] < order2_mean[1]
+    assert order8_mean[0] <= fit8.error["mean"] < order8_mean[1]
+
+
+def test_auto_order_picks_the_smallest_order_that_meets_the_tolerance():
+    coeffs = np.zeros((9, 3))
+    coeffs[0], coeffs[4], coeffs[6] = 3.0, 0.6, 0.5  # a band-2 sky
+    d = probe.directions(64, 128).reshape(-1, 3)
+    image = fitting.eval_sh(coeffs, d).reshape(64, 128, 3)
+    fit = fitting.fit_lighting(image, order="auto", tolerance=0.01)
+    assert fit.order == 2 and fit.lights == ()
+    assert [c.order for c in fit.candidates] == [0, 1, 2]  # every candidate reported, stopping at the first pass
+    assert not fit.candidates[1].meets_tolerance and fit.candidates[2].meets_tolerance
+    assert fit.error["mean"] < 1e-3 and fit.parameters == 27
+    np.testing.assert_allclose(fit.coefficients, coeffs, atol=5e-3)
+
+
+def test_directional_light_is_found_and_preferred_for_a_sunny_sky():
+    image, s = sun_probe()
+    fit = fitting.fit_lighting(image, order="auto", tolerance=0.01, lights="auto", max_lights=1, max_order=8)
+    assert len(fit.lights) == 1
+    light = fit.lights[0]
+    # The sun's power: radiance × disc solid angle 2π(1 − cos 1.5°) = 2.15e-3 sr,
+    # integrated on the 64×128 grid (±15 % pixelisation of a 3-pixel disc).
+    d = probe.directions(64, 128)
+    omega = probe.solid_angle(64, 128)
+    disc = d @ s > math.cos(math.radians(1.5))
+    expected_power = 2000 * omega[disc].sum() * np.array([1.0, 0.9, 0.7])
+    np.testing.assert_allclose(light.irradiance, expected_power, rtol=0.05)
+    centroid = (d[disc] * omega[disc, None]).sum(0)
+    centroid /= np.linalg.norm(centroid)  # where the pixelised sun really is
+    assert math.degrees(math.acos(min(1.0, light.direction @ centroid))) < 0.5  # a sixth of a pixel
+    assert math.degrees(math.acos(min(1.0, light.direction @ s))) < 2.8  # within a pixel of the true sun
+    assert fit.error["mean"] < 0.01
+    # Chosen because it is cheaper: SH alone needs more parameters for 1 % (or never gets there).
+    sh_ok = [c.parameters for c in fit.candidates if c.lights == 0 and c.meets_tolerance]
+    assert [c.order for c in fit.candidates if c.lights == 0][:3] == [0, 1, 2]
+    assert not sh_ok or fit.parameters < min(sh_ok)
+
+
+def test_extract_lights_api():
+    image, s = sun_probe()
+    lights, remainder = fitting.extract_lights(image, 1, remainder_order=2, refine=False)
+    assert remainder.shape == (9, 3)
+    assert lights[0].direction @ s > math.cos(math.radians(2.8))  # within a pixel of the true sun
+    # The remainder is the sky without the sun: its mean radiance L_00/√(4π) ≈ 0.5·colour.
+    np.testing.assert_allclose(remainder[0] / math.sqrt(4 * math.pi), 0.5 * np.array([0.8, 0.9, 1.2]), rtol=0.05)
+
+
+@pytest.mark.slow  # ~12 s; the fast twin is test_sh.py::test_windows_and_deringing (a point light)
+def test_dering_removes_negative_lobes_on_quarry(data_dir):
+    image = read_hdr_cv2(data_dir / "equirect" / "quarry_01_1k.hdr")
+    coeffs = fitting.project_sh(image, 6)
+    n = sh.fibonacci_directions(20000)
+    raw = fitting.eval_sh(coeffs, n)
+    assert raw.min() < -0.05 * raw.mean()  # the sun rings through order 6: deep negative radiance lobes
+    windowed = fitting.eval_sh(fitting.window_sh(coeffs, "dering", target="radiance"), n)
+    assert windowed.min() > -1e-4 * windowed.mean()  # none left (float32 rounding between samples)
+    # The irradiance of the windowed radiance stays positive too (a cosine-smoothed positive function).
+    fit = fitting.fit_lighting(image, order=6, window="dering")
+    assert fitting.eval_sh(fit.irradiance, n).min() > 0
+
+
+# --------------------------------------------------------------------------- inverse lighting
+def _scene(rng, n=600, order=2):
+    normals = rng.normal(size=(n, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    truth = np.zeros(((order + 1) ** 2, 3))
+    truth[0] = [2.0, 1.8, 1.5]
+    truth[1:4] = rng.normal(scale=0.4, size=(3, 3))
+    truth[4:9] = rng.normal(scale=0.2, size=(5, 3))
+    return normals, truth
+
+
+def test_inverse_lighting_known_albedo_recovers_the_lighting(rng):
+    normals, truth = _scene(rng)
+    albedo = np.array([0.7, 0.5, 0.3])
+    visibility = rng.uniform(0.5, 1.0, size=len(normals))
+    e = fitting.eval_sh(fitting.irradiance_sh(truth), normals).astype(np.float64)
+    pixels = albedo / math.pi * visibility[:, None] * e
+    result = fitting.inverse_lighting(normals, pixels, 2, visibility=visibility, albedo=albedo)
+    # float32 synthesis of the pixels (1e-7 relative) amplified by the conditioning (~10).
+    np.testing.assert_allclose(result.coefficients, truth, atol=1e-4)
+    assert result.residual_rms < 1e-5
+
+
+def test_inverse_lighting_unknown_albedo_gauge(rng):
+    normals, truth = _scene(rng)
+    albedo = np.array([0.7, 0.5, 0.3])
+    e = fitting.eval_sh(fitting.irradiance_sh(truth), normals).astype(np.float64)
+    pixels = albedo / math.pi * e
+    result = fitting.inverse_lighting(normals, pixels, 2, albedo_scale="unknown")
+    # Gauge: mean radiance 1 per channel, i.e. L_00 = √(4π); the rest scales with it.
+    np.testing.assert_allclose(result.coefficients[0], math.sqrt(4 * math.pi), rtol=1e-12)
+    np.testing.assert_allclose(result.coefficients, truth / truth[0] * math.sqrt(4 * math.pi), atol=1e-4)
+    np.testing.assert_allclose(result.albedo, albedo * truth[0] / math.sqrt(4 * math.pi), rtol=1e-4)
+
+
+def test_inverse_lighting_gradients_match_finite_differences(rng):
+    normals, truth = _scene(rng, n=80)
+    e = fitting.eval_sh(fitting.irradiance_sh(truth), normals).astype(np.float64)
+    pixels = 0.6 / math.pi * e
+    vis = rng.uniform(0.6, 1.0, size=len(normals))
+    with jax.enable_x64(True):
+        n64, p64, v64 = jnp.asarray(normals), jnp.asarray(pixels), jnp.asarray(vis)
+        probe_vec = jnp.asarray(rng.normal(size=(9, 3)))
+
+        def loss(p, v, nn, unknown):
+            nn = nn / jnp.linalg.norm(nn, axis=1, keepdims=True)
+            c, a, _ = fitting.inverse_lighting_jax(nn, p, v, order=2, albedo=0.6, unknown_albedo=unknown,
+                                                   regularization=1e-3, laplacian_power=1.0)
+            return jnp.sum(c * probe_vec) + jnp.sum(a)
+
+        loss = jax.jit(loss, static_argnums=3)
+        for unknown in (True,):  # the unknown-albedo path contains the known one, plus the gauge
+            grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)), static_argnums=3)(p64, v64, n64, unknown)
+            for arg, g in enumerate(grads):
+                args = [p64, v64, n64]
+                direction = jnp.asarray(rng.normal(size=args[arg].shape))
+                h = 1e-6
+                plus = list(args)
+                minus = list(args)
+                plus[arg] = args[arg] + h * direction
+                minus[arg] = args[arg] - h * direction
+                fd = (loss(*plus, unknown) - loss(*minus, unknown)) / (2 * h)
+                # Central differences in float64: truncation ~h² and rounding ~1e-16/h ≈ 1e-10.
+                np.testing.assert_allclose(float(jnp.sum(g * direction)), float(fd), rtol=1e-6, atol=1e-8)
+
+
+def test_inverse_lighting_errors(rng):
+    normals, _ = _scene(rng, n=20)
+    with pytest.raises(InputError, match="unit vectors"):
+        fitting.inverse_lighting(normals * 2, np.ones((20, 3)), 2)
+    with pytest.raises(InputError, match="albedo_scale"):
+        fitting.inverse_lighting(normals, np.ones((20, 3)), 2, albedo_scale="maybe")
+    with pytest.raises(InputError, match="pixel_values"):
+        fitting.inverse_lighting(normals, np.ones((19, 3)), 2)
+    with pytest.raises(InputError, match="determine"):
+        fitting.inverse_lighting(normals[:3], np.ones((3, 3)), 4)
+
+
+def test_fit_lighting_errors():
+    image = np.ones((16, 32, 3), np.float32)
+    with pytest.raises(InputError, match="tolerance"):
+        fitting.fit_lighting(image, tolerance=-1)
+    with pytest.raises(InputError, match="window"):
+        fitting.fit_lighting(image, order=2, window="box")
+    with pytest.raises(InputError, match="lights"):
+        fitting.fit_lighting(image, order=2, lights=-2)
+    with pytest.raises(InputError, match="mapping"):
+        fitting.fit_lighting(image, "fisheye", order=2)
