@@ -16,6 +16,7 @@ from irradiance import InputError
 
 _SUBCOMMAND_MODULES: list[str] = [
     "fitting._cli_response",
+    "fitting._cli_light",
 ]
 
 

@@ -1,0 +1,189 @@
+"""``python -m fitting light``: SH lighting (and directional lights) from a light probe.
+
+Writes ``--out sh.json`` and a PNG beside it (same stem): the probe, the SH
+reconstruction of its radiance and the diffuse irradiance ``E/π``, as lat-longs
+side by side, tone-mapped with one exposure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+import irradiance
+from irradiance import InputError, probe
+from irradiance._atomic import check_destination
+
+BASIS_TEXT = (
+    "real orthonormal spherical harmonics, index k = l(l+1)+m, no Condon-Shortley phase, evaluated on "
+    "the unit world direction (x, y, z); band 1 is 0.488603*(y, z, x) for m = -1, 0, 1"
+)
+FRAME_TEXT = (
+    "world frame: right-handed, +Y up, the camera looks down -Z (OpenGL); lat-long pixel (i, j) of HxW "
+    "looks along (sin t sin p, cos t, -sin t cos p) with p = 2 pi (j+0.5)/W, t = pi (i+0.5)/H"
+)
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("light", help="fit SH lighting (and directional lights) to a light probe",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("probe", help="HDR light probe (.hdr, .exr, .pfm, .tif)")
+    p.add_argument("--mapping", required=True, choices=["equirect", "angular", "mirrorball", "cross"],
+                   help="probe mapping (cross: vertical 3:4 or horizontal 4:3, told by the aspect ratio)")
+    p.add_argument("--distance", type=float, default=None,
+                   help="mirror ball only: camera distance in ball radii (default: orthographic)")
+    p.add_argument("--mask-rect", type=int, nargs=4, metavar=("ROW0", "ROW1", "COL0", "COL1"), default=None,
+                   help="exclude a rectangle of the probe (e.g. a caption), half-open rows/cols")
+    p.add_argument("--order", default="auto", help="SH order L (an integer) or 'auto' (default)")
+    p.add_argument("--max-order", type=int, default=16, help="largest order tried by --order auto (default 16)")
+    p.add_argument("--tolerance", type=float, default=0.01,
+                   help="mean relative irradiance error to meet (default 0.01 = 1%%)")
+    p.add_argument("--window", default="none", choices=["hann", "lanczos", "dering", "none"],
+                   help="SH window against ringing (dering keeps the irradiance non-negative)")
+    p.add_argument("--lights", default="0", help="directional lights: a count K or 'auto' (default 0)")
+    p.add_argument("--out", required=True, help="output JSON; the PNG preview goes beside it")
+    p.add_argument("--force", action="store_true", help="replace existing outputs")
+    p.set_defaults(func=run)
+
+
+def _parse_count(name: str, text: str, allow_auto: bool = True):
+    if allow_auto and text == "auto":
+        return "auto"
+    try:
+        value = int(text)
+    except ValueError:
+        raise InputError(f"--{name} {text!r} must be a non-negative integer or 'auto'") from None
+    if value < 0:
+        raise InputError(f"--{name} {text!r} must be a non-negative integer or 'auto'")
+    return value
+
+
+def _resolve_mapping(mapping: str, shape) -> str:
+    if mapping != "cross":
+        return mapping
+    h, w = shape[:2]
+    if 4 * w == 3 * h:
+        return "cross_vertical"
+    if 3 * w == 4 * h:
+        return "cross_horizontal"
+    raise InputError(
+        f"a {h}x{w} (height x width) image is not a cube cross: a vertical cross is 3:4 (width:height), "
+        "a horizontal one 4:3; check --mapping"
+    )
+
+
+def _tonemap(images: list[np.ndarray]) -> list[np.ndarray]:
+    """One exposure for all panels: key 0.18 on the probe's log-average luminance, Reinhard, sRGB-ish gamma."""
+    lum = np.maximum(images[0] @ np.array([0.2126, 0.7152, 0.0722]), 0)
+    log_avg = float(np.exp(np.mean(np.log(lum + 1e-6))))
+    exposure = 0.18 / max(log_avg, 1e-12)
+    out = []
+    for im in images:
+        x = np.maximum(im, 0) * exposure
+        out.append(np.clip((x / (1 + x)) ** (1 / 2.2), 0, 1))
+    return out
+
+
+def _preview(image, mapping, fit, distance, mask, width=256) -> np.ndarray:
+    h = width // 2
+    if mapping == "equirect" and image.shape[:2] == (h, width):
+        latlong = image
+    else:
+        src_mask = None if mask is None else mask
+        latlong = probe.resample(image, mapping, "equirect", (h, width), src_distance=distance, src_mask=src_mask)
+    dirs = probe.directions(h, width, "equirect").reshape(-1, 3)
+    recon = fit.radiance_at(dirs).reshape(h, width, -1)
+    diffuse = fit.irradiance_at(dirs).reshape(h, width, -1) / math.pi
+    panels = _tonemap([latlong[..., :3], recon[..., :3], diffuse[..., :3]])
+    gap = np.ones((h, 4, 3))
+    return np.concatenate([panels[0], gap, panels[1], gap, panels[2]], axis=1)
+
+
+def run(args: argparse.Namespace) -> int:
+    from .lighting import fit_lighting
+
+    order = _parse_count("order", args.order)
+    lights = _parse_count("lights", args.lights)
+    if not (args.tolerance > 0 and math.isfinite(args.tolerance)):
+        raise InputError(f"--tolerance {args.tolerance} must be a positive number (0.01 = 1 %)")
+    if args.distance is not None and args.mapping != "mirrorball":
+        raise InputError("--distance applies to --mapping mirrorball only")
+    out = Path(args.out)
+    if out.suffix.lower() != ".json":
+        raise InputError(f"--out {out} must end in .json (the PNG preview goes beside it)")
+    png = out.with_suffix(".png")
+    check_destination(out, overwrite=args.force)
+    check_destination(png, overwrite=args.force)
+    path = Path(args.probe)
+    if not path.is_file():
+        raise InputError(f"probe {path} does not exist (or is not a file); check the path")
+    image = irradiance.read_hdr(path)
+    mapping = _resolve_mapping(args.mapping, image.shape)
+    try:
+        probe.check_image(image, mapping)
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from None
+    if image.shape[-1] != 3:
+        raise InputError(f"{path} has {image.shape[-1]} channel(s); the lighting fit needs RGB")
+    mask = None
+    if args.mask_rect is not None:
+        h, w = image.shape[:2]
+        mask = probe.valid_mask(h, w, mapping, distance=args.distance, mask_rect=args.mask_rect)
+
+    fit = fit_lighting(image, mapping, order=order, tolerance=args.tolerance, window=args.window,
+                       lights=lights, max_order=args.max_order, distance=args.distance, mask=mask)
+    document = {
+        "format": "sonda SH lighting v1",
+        "source": str(path),
+        "mapping": mapping,
+        "order": fit.order,
+        "basis": BASIS_TEXT,
+        "frame": FRAME_TEXT,
+        "window": fit.window,
+        "coefficients": {
+            "radiance": np.round(fit.coefficients, 9).tolist(),
+            "irradiance": np.round(fit.irradiance, 9).tolist(),
+            "units": "radiance: the probe's radiance units; irradiance E(n) = integral of L max(0, n.w) dw "
+                     "(not divided by pi: a white Lambertian surface has exit radiance E/pi); shape "
+                     "((order+1)^2, 3), RGB; with lights, the SH part is the remainder",
+        },
+        "lights": [
+            {"direction": [round(float(v), 9) for v in light.direction],
+             "irradiance": [round(float(v), 9) for v in light.irradiance],
+             "solid_angle": light.solid_angle,
+             "meaning": "distant light towards 'direction'; 'irradiance' is RGB E at normal incidence "
+                        "(adds irradiance * max(0, n.direction))"}
+            for light in fit.lights
+        ],
+        "parameters": fit.parameters,
+        "error": {
+            "mean": fit.error["mean"], "max": fit.error["max"],
+            "meets_tolerance": fit.error["meets_tolerance"], "tolerance": args.tolerance,
+            "definition": "Rec.709 luminance of the model irradiance vs brute-force sum over the probe's "
+                          "pixels, |dE|/mean(E) on a 32x16 lat-long grid of normals: mean and max",
+        },
+        "candidates": [
+            {"order": c.order, "lights": c.lights, "parameters": c.parameters, "mean": c.error["mean"],
+             "max": c.error["max"], "meets_tolerance": c.meets_tolerance, "refined": c.refined}
+            for c in fit.candidates
+        ],
+    }
+    preview = _preview(image, mapping, fit, args.distance, mask)
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import image as mpimg
+
+    with irradiance.atomic_output(out, overwrite=args.force) as tmp_json, \
+            irradiance.atomic_output(png, overwrite=args.force) as tmp_png:
+        tmp_json.write_text(json.dumps(document, indent=2) + "\n")
+        mpimg.imsave(tmp_png, (preview * 255 + 0.5).astype(np.uint8))
+    lights_text = f" + {len(fit.lights)} light(s)" if fit.lights else ""
+    print(f"order {fit.order}{lights_text}: irradiance error mean {fit.error['mean']:.4f}, max {fit.error['max']:.4f} "
+          f"({fit.parameters} parameters); wrote {out} and {png}")
+    return 0
