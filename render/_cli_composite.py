@@ -28,6 +28,7 @@ def add_parser(subparsers) -> None:
                    help="open the preview window on the composite (arrow keys or drag move the object) "
                         "instead of writing files")
     p.add_argument("--frames", type=int, help="with --preview: stop after N frames")
+    p.add_argument("--screenshot", help="with --preview and --frames: save the last frame (PNG)")
     p.add_argument("--timings", action="store_true", help="print the time of each step")
     p.add_argument("--force", action="store_true", help="replace existing outputs")
     p.set_defaults(func=run)
@@ -164,6 +165,8 @@ def run(args) -> int:
             raise InputError("--out, --hdr-out and --background-out must be different files")
     if args.frames is not None and args.frames < 1:
         raise InputError(f"--frames {args.frames}: give a positive number of frames")
+    if args.screenshot and not (args.preview and args.frames):
+        raise InputError("--screenshot needs --preview and --frames N (the screenshot is the last frame)")
     post = common.post_from_args(args)
     setup = Setup(args, say=say)
     if args.preview:
@@ -222,8 +225,11 @@ def _preview(setup, post, args, say) -> int:
                               cube_size=setup.cube_size, cache=setup.cache, robust=setup.robust, progress=say)
     settings = dataclasses.replace(setup.settings, supersample=1)
     summary = run_preview(factory, size=setup.scene.size, settings=settings,
-                          post=dataclasses.replace(post, adaptation=True), frames=args.frames)
+                          post=dataclasses.replace(post, adaptation=True), frames=args.frames,
+                          screenshot=args.screenshot)
     print(f"{summary['frames']} frames, mean {summary['mean_frame_ms']:.1f} ms/frame")
+    if args.screenshot:
+        print(f"wrote {args.screenshot}")
     return 0
 
 

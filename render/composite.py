@@ -461,12 +461,10 @@ class Compositor(Releasable):
         """E(+Y) (3,) as the unshadowed plane shader uses it: the SH irradiance at the renderer's order,
         or π Σ_k T_k L_k of the unoccluded transfer under PRT (so ρ/π·E is what the proxy renders)."""
         env = self.environment
-        up = np.array([[0.0, 1.0, 0.0]])
         if settings.prt and self._clear is not None:
             t = self._clear.plane_transfer[0, 0].astype(np.float64)
             return math.pi * (t @ env.radiance_uniform(2).astype(np.float64)) * settings.env_scale
-        basis = _adapters.sh_basis(up, settings.sh_order)[0]
-        e = basis @ env.irradiance_uniform(settings.sh_order).astype(np.float64)
+        e = np.asarray(env.irradiance_at((0.0, 1.0, 0.0), settings.sh_order), np.float64)
         return np.maximum(e, 0.0) * settings.env_scale
 
     def plane_mask(self, size, settings: RenderSettings, camera: OrbitCamera | None = None) -> np.ndarray:
@@ -611,6 +609,7 @@ class CompositePreview(Releasable):
         self.step = float(step)
         self._plates: dict[tuple, np.ndarray] = {}
         self._drag: tuple[float, float] | None = None
+        self.window = None  # the glfw window whose keys and mouse move the object (set by preview_factory)
 
     @property
     def scene(self) -> CompositeScene:
@@ -639,7 +638,7 @@ class CompositePreview(Releasable):
             import glfw
         except ImportError:  # pragma: no cover - glfw is a dependency of the preview
             return
-        window = glfw.get_current_context()
+        window = self.window
         if not window:
             return
         keys = ((glfw.KEY_LEFT, -1, 0), (glfw.KEY_RIGHT, 1, 0), (glfw.KEY_UP, 0, 1), (glfw.KEY_DOWN, 0, -1))
@@ -691,6 +690,9 @@ def preview_factory(probe_image, mapping: str, scene: CompositeScene, *, mesh=No
             bake = bake_ao(ctx, mesh, AOSettings(directions=ao_directions), cache=cache)
         comp = Compositor(ctx, env, scene, mesh=mesh, bake=bake)
         view = CompositePreview(comp, probe_image=probe_image, mapping=mapping, plate=plate)
+        import glfw
+
+        view.window = glfw.get_current_context()  # the factory runs inside the preview's window context
         if scene.plane_albedo is None:
             fit = comp.fit_plane_albedo(view.plate(scene.size), settings, robust=robust)
             say(f"plane albedo {np.round(fit.albedo, 3).tolist()} from {fit.pixels} plate pixels")

@@ -352,3 +352,63 @@ def test_cli_composite_refuses_to_overwrite(tmp_path, capsys, data_dir):
     assert rc == 2 and "already exists" in err and "--force" in err
     assert out.read_bytes() == b"keep me"
     assert not (tmp_path / "c.exr").exists()
+
+
+# --------------------------------------------------------------------------- preview hook
+
+
+def test_composite_preview_stand_in(gl_context, env, bunny, scene, plate, probe_image):
+    from render.composite import CompositePreview
+    from render.renderer import read_texture
+
+    mesh, bake = bunny
+    settings = RenderSettings(supersample=1)
+    comp = Compositor(gl_context, env, scene, mesh=mesh, bake=bake)
+    view = CompositePreview(comp, probe_image=probe_image, mapping="equirect")
+    try:
+        np.testing.assert_array_equal(view.plate(SIZE), plate)  # the same cut as the still
+        tex = view.render_hdr_texture(None, SIZE, settings)  # the preview's camera is ignored
+        linear, alpha = comp.composite_linear(plate, settings)
+        frame = read_texture(tex)
+        np.testing.assert_array_equal(frame[..., :3], linear)  # uploaded as float32: exact
+        np.testing.assert_array_equal(frame[..., 3], alpha)
+        # arrow right: along the camera's right on the ground; up: away from the camera
+        view.move(0.1, 0.0)
+        right = np.cross(np.asarray(scene.camera.target) - scene.camera.eye, [0.0, 1.0, 0.0])
+        right /= np.linalg.norm(right)
+        np.testing.assert_allclose(comp.scene.object_offset, 0.1 * right[[0, 2]], atol=1e-12)
+        view.move(0.0, 0.2)
+        ahead = np.asarray(scene.camera.target) - scene.camera.eye
+        ahead = ahead[[0, 2]] / np.linalg.norm(ahead[[0, 2]])
+        np.testing.assert_allclose(np.asarray(comp.scene.object_offset) - 0.1 * right[[0, 2]], 0.2 * ahead,
+                                   atol=1e-12)
+        chain = view._post_chain(SIZE)
+        chain.run(tex, __import__("render").PostSettings())
+        assert chain.read_output().shape == (SIZE[1], SIZE[0], 3)
+    finally:
+        view.release()
+
+
+@pytest.mark.slow
+def test_composite_preview_window_under_xvfb(tmp_path, data_dir):
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    import cv2
+
+    xvfb_run = shutil.which("xvfb-run")
+    assert xvfb_run, "the preview test needs Xvfb: apt-get install xvfb (Debian package 'xvfb')"
+    shot = tmp_path / "shot.png"
+    cmd = [xvfb_run, "-a", "-s", "-screen 0 640x480x24", sys.executable, "-m", "render", "composite",
+           "--probe", str(data_dir / "probes" / "pisa.hdr"), "--view", "30,-25,50", "--size", "96x72",
+           "--ao", "16", "--cube-size", "16", "--out", str(tmp_path / "unused.png"), "--preview",
+           "--frames", "3", "--screenshot", str(shot)]
+    env = dict(os.environ, SONDA_CACHE=str(tmp_path / "cache"))
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "3 frames" in result.stdout
+    image = cv2.imread(str(shot))
+    assert image.shape == (72, 96, 3) and image.std() > 5
+    assert not (tmp_path / "unused.png").exists()  # the preview writes no still
