@@ -267,6 +267,14 @@ def test_plane_albedo_fit_errors():
 # --------------------------------------------------------------------------- CLI
 
 
+@pytest.fixture
+def _keep_context(gl_module_context):
+    """The CLI makes (and releases) its own EGL context in this process, which leaves no context
+    current; make the module's context current again afterwards (EGL's make-current is per thread)."""
+    yield
+    gl_module_context.__enter__()  # glcontext's enter = eglMakeCurrent on this context
+
+
 def _cli(argv, capsys):
     from render.cli import main
 
@@ -285,7 +293,7 @@ def _read_exr(path):
         return np.stack([np.asarray(channels[c].pixels, np.float32) for c in "RGB"], -1)
 
 
-def test_cli_composite_writes_files(tmp_path, capsys, data_dir, sonda_cache):
+def test_cli_composite_writes_files(tmp_path, capsys, data_dir, sonda_cache, _keep_context):
     import cv2
 
     out, hdr, plate = tmp_path / "c.png", tmp_path / "c.exr", tmp_path / "plate.exr"
@@ -306,7 +314,7 @@ def test_cli_composite_writes_files(tmp_path, capsys, data_dir, sonda_cache):
     np.testing.assert_array_equal(_read_exr(tmp_path / "n.exr"), background)  # same half floats
 
 
-def test_cli_composite_ldr_background(tmp_path, capsys, data_dir, sonda_cache):
+def test_cli_composite_ldr_background(tmp_path, capsys, data_dir, sonda_cache, _keep_context):
     import cv2
 
     photo = (np.indices((40, 56)).sum(0) % 200 + 30).astype(np.uint8)
@@ -332,7 +340,7 @@ def test_cli_composite_ldr_background(tmp_path, capsys, data_dir, sonda_cache):
     (["--size", "0x0"], "width and height"),
     (["--background", "plate.exr", "--view", "0,-20,40"], "not both"),
 ])
-def test_cli_composite_bad_inputs(tmp_path, capsys, data_dir, extra, message):
+def test_cli_composite_bad_inputs(tmp_path, capsys, data_dir, extra, message, _keep_context):
     argv = ["composite", "--probe", data_dir / "probes" / "pisa.hdr", "--out", tmp_path / "c.png",
             "--hdr-out", tmp_path / "c.exr"]
     if extra[0] == "--probe":
@@ -344,7 +352,7 @@ def test_cli_composite_bad_inputs(tmp_path, capsys, data_dir, extra, message):
     assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
-def test_cli_composite_refuses_to_overwrite(tmp_path, capsys, data_dir):
+def test_cli_composite_refuses_to_overwrite(tmp_path, capsys, data_dir, _keep_context):
     out = tmp_path / "c.png"
     out.write_bytes(b"keep me")
     rc, _, err = _cli(["composite", "--probe", data_dir / "probes" / "pisa.hdr", "--out", out,

@@ -9,7 +9,6 @@ import re
 import numpy as np
 import pytest
 
-from _gl import gl_context, gl_module_context, sonda_cache  # noqa: F401  (fixtures)
 from render import demo as demo_module
 
 pytestmark = pytest.mark.gl
