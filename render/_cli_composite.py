@@ -6,7 +6,6 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from irradiance import InputError
 from irradiance._atomic import check_destination

@@ -74,7 +74,7 @@ from irradiance._errors import check_finite
 
 from . import _adapters
 from .ao import AOBake
-from .context import Releasable, RenderError, StageTimer, park_framebuffer
+from .context import Releasable, StageTimer, park_framebuffer
 from .environment import Environment
 from .mesh import Mesh, OrbitCamera
 from .post import PostChain, PostSettings

@@ -12,13 +12,12 @@
 
 Everything lands in ``out`` at once (:func:`irradiance.atomic_directory`): a failure leaves nothing
 half-written. ``quick=True`` shrinks sizes and sample counts (for tests). Public: :func:`run_demo`,
-:data:`DEMO_FILES`.
+:data:`DEMO_FILES`, :func:`demo_scene`.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import os
 import platform
 import time
@@ -61,44 +60,12 @@ def _save_png(path: Path, image: np.ndarray) -> None:
     Image.fromarray(np.ascontiguousarray(image), "RGB").save(path, format="PNG")
 
 
-def _sh_tools():
-    """``(project_sh, irradiance_sh, eval_sh, brute_force_irradiance, irradiance_error, normal_grid)`` from
-    ``fitting``; ``render._adapters`` stands in for the SH part where ``fitting.sh`` is missing."""
-    try:
-        from fitting.lighting import brute_force_irradiance, irradiance_error, normal_grid
-        from fitting.sh import eval_sh, irradiance_sh, project_sh
-        return project_sh, irradiance_sh, eval_sh, brute_force_irradiance, irradiance_error, normal_grid
-    except ImportError:
-        pass
-    from irradiance import probe
+def demo_scene(size: tuple[int, int] = (640, 480)):
+    """The demo's composite scene (probe view, camera height, default plane): for reuse, e.g. by the
+    path-tracer comparison (``experiments/ground_truth.py``) with the bunny and another probe."""
+    from .composite import CompositeScene, ProbeView
 
-    from . import _adapters
-
-    def eval_sh(coeffs, dirs):
-        c = np.asarray(coeffs, np.float64)
-        order = int(round(math.sqrt(c.shape[0]))) - 1
-        return _adapters.sh_basis(np.asarray(dirs, np.float64), order) @ c
-
-    def brute_force_irradiance(envmap, normals, mapping="equirect"):
-        h, w = envmap.shape[:2]
-        d = probe.directions(h, w, mapping).reshape(-1, 3)
-        lw = (envmap[..., :3].astype(np.float64) * probe.solid_angle(h, w, mapping)[..., None]).reshape(-1, 3)
-        out = np.zeros((normals.shape[0], 3))
-        for s in range(0, d.shape[0], 65536):
-            out += np.maximum(normals @ d[s:s + 65536].T, 0.0) @ lw[s:s + 65536]
-        return out
-
-    def irradiance_error(model, reference):
-        wts = np.array([0.2126, 0.7152, 0.0722])
-        ref_y, mod_y = reference @ wts, model @ wts
-        diff = np.abs(mod_y - ref_y)
-        return {"mean": float(diff.mean() / ref_y.mean()), "max": float(diff.max() / ref_y.mean())}
-
-    def normal_grid(width=32, height=16):
-        return probe.directions(height, width, "equirect").reshape(-1, 3)
-
-    return (lambda img, order, mapping: _adapters.project_sh(img, order, mapping), _adapters.irradiance_sh,
-            eval_sh, brute_force_irradiance, irradiance_error, normal_grid)
+    return CompositeScene.from_view(ProbeView(*VIEW), tuple(size), camera_height=CAMERA_HEIGHT)
 
 
 class _Steps:
@@ -165,7 +132,7 @@ def _calibrate(stage: Path, numbers: dict, steps: _Steps, quick: bool, sample_da
     import matplotlib.pyplot as plt
 
     from irradiance import load_stack, merge, write_hdr
-    from fitting.response import recover_response
+    from fitting import recover_response
 
     steps.start("calibrate", "calibrating the Memorial bracket (Debevec-Malik) and merging its radiance map")
     stack = load_stack(sample_data("memorial"))
@@ -201,15 +168,15 @@ def _calibrate(stage: Path, numbers: dict, steps: _Steps, quick: bool, sample_da
 
 
 def _sh_lighting(stage: Path, numbers: dict, steps: _Steps, quick: bool, sample_data) -> np.ndarray:
+    from fitting import brute_force_irradiance, eval_sh, irradiance_error, irradiance_sh, normal_grid, project_sh
     from irradiance import probe, read_hdr
 
-    project_sh, irradiance_sh, eval_sh, brute_force, irradiance_error, normal_grid = _sh_tools()
     steps.start("sh_lighting", f"fitting SH lighting to {PROBE[1]} and checking it against brute force")
     image = read_hdr(sample_data(*PROBE))[..., :3]
     if quick:
         image = probe.resample(image, "equirect", "equirect", (128, 256))
     normals = normal_grid(32, 16)
-    reference = np.asarray(brute_force(image, normals, "equirect"), np.float64)
+    reference = np.asarray(brute_force_irradiance(image, normals, "equirect"), np.float64)
     coeffs = np.asarray(project_sh(image, 4, "equirect"), np.float64)
     errors = {}
     for order in range(5):
@@ -239,7 +206,7 @@ def _render_steps(stage: Path, numbers: dict, steps: _Steps, quick: bool, size, 
     from irradiance import write_hdr
 
     from .ao import AOSettings, bake_ao
-    from .composite import CompositeScene, ProbeView, composite, plate_from_probe
+    from .composite import composite, plate_from_probe
     from .context import open_headless
     from .environment import Environment
     from .mesh import OrbitCamera, load_mesh
@@ -272,8 +239,7 @@ def _render_steps(stage: Path, numbers: dict, steps: _Steps, quick: bool, size, 
         steps.start("composite", f"compositing the bunny into a {size[0]}x{size[1]} view of the probe")
         env = Environment.from_probe(ctx, probe_image, "equirect", cube_size=32 if quick else 128)
         try:
-            view = ProbeView(*VIEW)
-            scene = CompositeScene.from_view(view, size, camera_height=CAMERA_HEIGHT)
+            scene = demo_scene(size)
             plate = plate_from_probe(probe_image, "equirect", scene.camera, size)
             results = {}
             for name, prt in (("composite", False), ("composite_prt", True)):

@@ -17,7 +17,7 @@ from render.composite import (CompositeScene, Compositor, ProbeView, composite, 
                               plate_from_probe, sample_probe, view_camera)
 from render.environment import Environment
 from render.mesh import load_mesh
-from render.renderer import Material, RenderSettings, Renderer
+from render.renderer import RenderSettings, Renderer
 
 pytestmark = pytest.mark.gl
 
