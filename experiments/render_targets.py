@@ -7,8 +7,8 @@ and the Reinhard tone map. After ``--warmup`` frames, ``--frames`` frames are
 timed: wall-clock frame time (with ``ctx.finish()``, so it includes all GPU
 work) gives fps; each stage is timed with GPU timer queries (GL_TIME_ELAPSED) and,
 separately, with wall clock around the stage (``ctx.finish()`` before and after;
-on a software rasteriser such as llvmpipe GPU time *is* CPU time, and its timer
-queries measure only part of the work, so both are reported).
+on a software rasteriser such as llvmpipe GPU time *is* CPU time; both are
+reported, and Mesa answers a context's very first query with "unavailable", NaN here).
 
 Writes ``experiments/results/render_targets.md`` (table + machine info, GL_RENDERER)
 and ``render_targets.png``. Usage::
@@ -104,7 +104,8 @@ def write_table(rows, info, args, path: Path) -> None:
         f"no supersampling. Median of {args.frames} frames after {args.warmup} warm-up.",
         "- `frame` is wall-clock per frame (scene, post chain and the 8-bit readback), "
         "with `ctx.finish()`; stage columns are wall clock per stage (serialised with `ctx.finish()`), "
-        "GPU timer-query times in parentheses (llvmpipe's queries cover only part of its work).",
+        "GPU timer-query (GL_TIME_ELAPSED) times in parentheses; on llvmpipe both are CPU time and agree "
+        "within the noise of the shared machine (NaN where the driver reported no result).",
         "- Command: `python experiments/render_targets.py " + " ".join(args.argv) + "`",
         "",
         "| size | frame ms | fps | " + " | ".join(STAGES) + " |",
