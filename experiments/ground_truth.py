@@ -1,0 +1,538 @@
+"""Accuracy against a path tracer: sonda's renderer at each setting vs Mitsuba 3 on the same scene.
+
+The scene (``experiments._mitsuba_scene``): the Stanford bunny (data/meshes/bunny.obj, normalised to
+a unit box, resting on y = 0) of diffuse albedo 0.5 on the ground square |x|, |z| ≤ 3 of albedo 0.5,
+under each equirect probe of data/equirect (full radiance, scale 1), seen by sonda's default still
+camera (orbit azimuth 30°, elevation 15°, distance 2.4, vertical fov 40°, target (0, 0.4, 0)).
+
+* Reference: Mitsuba 3 ``path`` integrator, ``max_depth`` 5 (four bounces: interreflection between
+  the bunny and the plane), two independent halves whose difference gives the Monte Carlo error;
+  plus ``max_depth`` 2 (direct lighting with exact shadows, no interreflection), the quantity sonda's
+  SH × AO and shadowed transfer approximate, to separate their error from the missing bounce.
+* sonda: ``render.Renderer.render_hdr`` (linear RGBA16F, before the post chain) at SH order 2/4/8,
+  AO off/on at 16/64/256 bake directions, bent normals, shadowed transfer (PRT, order 2), and two
+  analysis rows that are not renderer features: the bake without the ground's occlusion (the probe's
+  lower hemisphere stands in for the plane's bounce) and the same bake with the probe's lower
+  hemisphere replaced by the plane's radiance (:func:`ground_proxy_probe`), so that SH × AO is
+  consistent with a plane that both hides the sky below and reflects light back.
+* Error: the mean over pixels of |ΣI − ΣR| / ΣR (RGB sums), on the object (sonda's coverage alpha = 1)
+  and on the plane (plane coverage minus the object), both eroded by one pixel so antialiased edges
+  do not count; also on 4 × 4 blocks (sums over the masked pixels of each block), where the
+  reference's noise is 4× smaller, so the error left is the renderer's bias. The signed mean shows
+  the direction (negative: sonda too dark).
+* Time: sonda's frame (scene pass, ``ctx.finish()`` before and after, median of 5, llvmpipe here:
+  GPU time is CPU time) and GL_TIME_ELAPSED; Mitsuba's wall time on the same 2 cores.
+
+Writes experiments/results/ground_truth.md and .png. Entry point: :func:`run`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ._common import Result, Skip, fmt, log_progress, markdown_table, new_figure, save_figure, write_report
+from . import _mitsuba_scene as ms
+
+NAME = "ground_truth"
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    size: tuple[int, int] = (256, 256)
+    spp: int = 256             # path (max_depth 5)
+    spp_direct: int = 128      # direct (max_depth 2)
+    probes: tuple[str, ...] = ("pedestrian_overpass_1k", "quarry_01_1k", "royal_esplanade_1k", "venice_sunset_1k")
+    ao_directions: tuple[int, ...] = (16, 64, 256)
+    ao_resolution: int = 256
+    frames: int = 5
+    max_depth: int = 5
+
+
+FULL = Config()
+QUICK = Config(size=(64, 64), spp=32, spp_direct=16, probes=("venice_sunset_1k",), ao_directions=(16, 64),
+               ao_resolution=128, frames=2)
+
+DEFAULT_DIRECTIONS = 64  # `python -m render still`'s --ao default
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    label: str
+    sh_order: int
+    bake: str | None          # key into the bakes dict, or None (no AO)
+    prt: bool = False
+    bent: bool = False
+    supersample: int = 1
+    analysis: bool = False    # not a renderer feature: an emulation for the analysis
+    env: str = "probe"        # "probe", or "proxy": ground_proxy_probe (lower hemisphere := the plane)
+
+
+def settings_for(cfg: Config) -> list[Setting]:
+    d = DEFAULT_DIRECTIONS if DEFAULT_DIRECTIONS in cfg.ao_directions else cfg.ao_directions[-1]
+    out = [Setting("SH2, no AO", 2, None), Setting("SH4, no AO", 4, None), Setting("SH8, no AO", 8, None)]
+    out += [Setting(f"SH2 + AO {n}" + (" (default)" if n == d else ""), 2, f"ao{n}") for n in cfg.ao_directions]
+    out += [Setting(f"SH2 + AO {d}, supersample 2", 2, f"ao{d}", supersample=2),
+            Setting(f"SH8 + AO {d}", 8, f"ao{d}"),
+            Setting(f"SH2 + AO {d} + bent normals", 2, f"ao{d}", bent=True)]
+    out += [Setting(f"PRT (order-2 transfer) {n}", 2, f"ao{n}", prt=True) for n in cfg.ao_directions[-2:]]
+    out += [Setting(f"SH2 + AO {d}, ground not occluding", 2, f"nog{d}", analysis=True),
+            Setting(f"SH2 + AO {d}, ground in the probe", 2, f"nog{d}", analysis=True, env="proxy"),
+            Setting(f"PRT {d}, ground in the probe", 2, f"nog{d}", prt=True, analysis=True, env="proxy")]
+    return out
+
+
+def block_relative_error(image, reference, mask, block: int = 4) -> float:
+    """Mean over b×b blocks (at least half covered by ``mask``) of |Σ_block I − Σ_block R| / Σ_block R,
+    sums over the masked pixels and the RGB channels: the per-pixel noise of R averages down by b."""
+    h, w = mask.shape
+    hb, wb = h // block, w // block
+
+    def sums(a):
+        a = np.asarray(a, np.float64)[: hb * block, : wb * block]
+        return a.reshape(hb, block, wb, block).sum(axis=(1, 3))
+
+    m = mask[: hb * block, : wb * block].astype(np.float64)
+    i = sums(np.asarray(image, np.float64)[..., :3].sum(-1) * mask)
+    r = sums(np.asarray(reference, np.float64)[..., :3].sum(-1) * mask)
+    c = sums(m)
+    keep = (c >= block * block / 2) & (r > 0)
+    if not keep.any():
+        return float("nan")
+    return float(np.mean(np.abs(i[keep] - r[keep]) / r[keep]))
+
+
+def noise_floor(ref: "ms.Reference", mask, block: int | None = None) -> float:
+    """The mean relative error a perfect renderer would score against ``ref`` because of its Monte Carlo
+    noise: E|N(0, σ)| = σ √(2/π) per pixel (σ from the two halves), over the mask; on b×b blocks σ of
+    the block sum is √(Σ σ²)."""
+    sig = ref.noise_sigma().sum(-1)  # σ of the RGB sum, bounded above by the sum of per-channel σ
+    r = ref.image.sum(-1)
+    if block is None:
+        return float(np.mean(sig[mask] / np.maximum(r[mask], 1e-12)) * math.sqrt(2 / math.pi))
+    h, w = mask.shape
+    hb, wb = h // block, w // block
+
+    def sums(a):
+        return a[: hb * block, : wb * block].reshape(hb, block, wb, block).sum(axis=(1, 3))
+
+    m = mask.astype(np.float64)
+    s2 = sums((sig * m) ** 2)
+    rs = sums(r * m)
+    c = sums(m)
+    keep = (c >= block * block / 2) & (rs > 0)
+    return float(np.mean(np.sqrt(s2[keep]) / rs[keep]) * math.sqrt(2 / math.pi))
+
+
+def ground_proxy_probe(probe: np.ndarray, plane_albedo) -> np.ndarray:
+    """The probe with its lower hemisphere replaced by the ground plane's radiance (an analysis input,
+    not a renderer feature).
+
+    SH × AO with the ground occluding scales the *whole-sphere* irradiance E(n) by a visibility
+    fraction that counts the hidden lower hemisphere, so it darkens by the probe's (dim) photographed
+    ground and adds nothing for the light the real plane bounces back. Here the plane is put into
+    the environment instead: below the horizon every direction gets the plane's unshadowed radiance
+    L_p = ρ_p E_up/π, E_up = Σ_{ω_y>0} L(ω) ω_y Ω(ω) the brute-force irradiance of +Y over the probe's
+    pixels (Ω their solid angles), and the bake must then *not* occlude by the ground
+    (``AOSettings(ground=False)``): AO and transfer see the bunny's self-occlusion only."""
+    from irradiance import probe as probe_mod
+
+    h, w = probe.shape[:2]
+    d = probe_mod.directions(h, w, "equirect")
+    omega = probe_mod.solid_angle(h, w, "equirect")
+    up = np.maximum(d[..., 1], 0.0)
+    e_up = (np.asarray(probe, np.float64)[..., :3] * (up * omega)[..., None]).reshape(-1, 3).sum(0)
+    lp = np.asarray(plane_albedo, np.float64) * e_up / np.pi
+    out = np.array(probe[..., :3], np.float32, copy=True)
+    out[d[..., 1] < 0] = lp.astype(np.float32)
+    return out
+
+
+def _frame_ms(ctx, renderer, camera, size, settings, frames: int) -> tuple[float, float, float, np.ndarray]:
+    """(median wall ms of the scene pass with ctx.finish around it, median CPU ms of this process over the
+    same span (llvmpipe's threads included), median GL_TIME_ELAPSED ms, HDR image)."""
+    from render.renderer import read_texture
+
+    renderer.timer.begin_frame()
+    tex = renderer.render_hdr_texture(camera, size, settings)  # warm-up: shader compile, targets
+    ctx.finish()
+    wall, cpu, gpu = [], [], []
+    for _ in range(frames):
+        renderer.timer.begin_frame()
+        ctx.finish()
+        t0, c0 = time.perf_counter(), time.process_time()
+        tex = renderer.render_hdr_texture(camera, size, settings)
+        ctx.finish()
+        wall.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.process_time() - c0) * 1e3)
+        g = renderer.timer.gpu_ms
+        gpu.append(sum(v for v in g.values() if v == v))
+    return statistics.median(wall), statistics.median(cpu), statistics.median(gpu), read_texture(tex)
+
+
+def _tonemap(img, scale):
+    x = np.clip(np.asarray(img, np.float64)[..., :3] * scale, 0, None)
+    x = x / (1 + x)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055).clip(0, 1)
+
+
+_LOAD = [0.0]
+
+
+def run(out: Path, *, quick: bool = False) -> Result:
+    start = time.perf_counter()
+    _LOAD[0] = os.getloadavg()[0]
+    cfg = QUICK if quick else FULL
+    mi = ms.import_mitsuba()
+    if mi is None:
+        raise Skip("Mitsuba 3 is not installed (pip install -e '.[experiments]', i.e. mitsuba==3.9.1)")
+    import irradiance
+    from irradiance import read_hdr
+    from render import OrbitCamera, RenderSettings, load_mesh
+    from render.ao import AOSettings, bake_ao
+    from render.context import RenderError, headless_context, release_programs
+
+    try:
+        ctx = headless_context()
+    except RenderError as exc:
+        raise Skip(f"no OpenGL 3.3 context: {exc}") from None
+    mesh = load_mesh(irradiance.sample_data("meshes", "bunny.obj"))
+    camera = OrbitCamera(azimuth=30.0, elevation=15.0, distance=2.4, fov=40.0)
+    settings = settings_for(cfg)
+    rows = []  # (probe, setting label, region, mre, block mre, signed, mre vs direct, block vs direct, wall, gpu)
+    bake_rows = []
+    refs, examples = {}, {}
+    try:
+        # --- bakes (probe-independent): GPU depth-map AO at each direction count, with/without ground
+        bakes, bake_ms = {}, {}
+        d_default = DEFAULT_DIRECTIONS if DEFAULT_DIRECTIONS in cfg.ao_directions else cfg.ao_directions[-1]
+        bake_ao(ctx, mesh, AOSettings(directions=4, resolution=cfg.ao_resolution), cache=False)  # shader compile
+        for n in cfg.ao_directions:
+            t0 = time.perf_counter()
+            bakes[f"ao{n}"] = bake_ao(ctx, mesh, AOSettings(directions=n, resolution=cfg.ao_resolution), cache=False)
+            bake_ms[n] = (time.perf_counter() - t0) * 1e3
+            bake_rows.append((n, cfg.ao_resolution, bake_ms[n]))
+            log_progress(NAME, f"baked AO from {n} directions in {bake_ms[n] / 1e3:.1f} s")
+        bakes[f"nog{d_default}"] = bake_ao(ctx, mesh, AOSettings(directions=d_default, resolution=cfg.ao_resolution,
+                                                                 ground=False), cache=False)
+        for probe_name in cfg.probes:
+            image = read_hdr(irradiance.sample_data("equirect", probe_name + ".hdr"))[..., :3]
+            desc = ms.SceneDescription(mesh, image, camera, cfg.size, name=probe_name)
+            log_progress(NAME, f"{probe_name}: Mitsuba path {cfg.spp} spp, direct {cfg.spp_direct} spp at "
+                               f"{cfg.size[0]}x{cfg.size[1]}")
+            ref = ms.render_mitsuba(desc, spp=cfg.spp, max_depth=cfg.max_depth)
+            direct = ms.render_mitsuba(desc, spp=cfg.spp_direct, max_depth=2)
+            refs[probe_name] = (ref, direct)
+            log_progress(NAME, f"{probe_name}: path {ref.seconds:.1f} s, direct {direct.seconds:.1f} s (as rendered)")
+            scenes = {"probe": ms.sonda_renderer(ctx, desc, ao=None)}
+            if any(s.env == "proxy" for s in settings):
+                proxy = dataclasses.replace(desc, probe=ground_proxy_probe(image, desc.plane_albedo))
+                scenes["proxy"] = ms.sonda_renderer(ctx, proxy, ao=None)
+            try:
+                masks = None
+                for s in settings:
+                    renderer, env, obj = scenes[s.env]
+                    bake = bakes[s.bake] if s.bake else None
+                    obj.set_ao(bake)
+                    # the plane's contact shadows: the ground-occluding bake (identical plane part) or none
+                    plane_bake = bakes[f"ao{d_default}"] if (s.bake or "").startswith("nog") else bake
+                    if renderer.plane.ao is not plane_bake:
+                        renderer.plane.set_ao(plane_bake)
+                    rs = RenderSettings(sh_order=s.sh_order, ao=bake is not None, prt=s.prt, bent_normals=s.bent,
+                                        supersample=s.supersample)
+                    wall, cpu, gpu, hdr = _frame_ms(ctx, renderer, camera, cfg.size, rs, cfg.frames)
+                    if masks is None:
+                        masks = ms.region_masks(hdr[..., 3], camera, cfg.size, desc.plane_half_size)
+                    for region, m in masks.items():
+                        mre, signed = ms.relative_error(hdr, ref.image, m)
+                        mre_d, signed_d = ms.relative_error(hdr, direct.image, m)
+                        rows.append(dict(probe=probe_name, setting=s.label, region=region, mre=mre,
+                                         block=block_relative_error(hdr, ref.image, m), signed=signed,
+                                         mre_direct=mre_d, block_direct=block_relative_error(hdr, direct.image, m),
+                                         signed_direct=signed_d, wall_ms=wall, cpu_ms=cpu, gpu_ms=gpu,
+                                         analysis=s.analysis))
+                    if probe_name == cfg.probes[-1] and ("(default)" in s.label
+                                                         or s.label == f"PRT (order-2 transfer) {d_default}"
+                                                         or s.label == f"SH2 + AO {d_default}, ground in the probe"):
+                        examples[s.label] = hdr
+                refs[probe_name] = (ref, direct, masks)
+            finally:
+                for renderer, env, _ in scenes.values():
+                    renderer.release()
+                    env.release()
+            log_progress(NAME, f"{probe_name}: sonda settings done")
+    finally:
+        release_programs(ctx)
+        ctx.release()
+
+    return _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, time.perf_counter() - start)
+
+
+def _mean_over_probes(rows, setting, region, key):
+    vals = [r[key] for r in rows if r["setting"] == setting and r["region"] == region]
+    return float(np.mean(vals)), float(np.max(vals)) if key != "signed" else float(np.min(vals))
+
+
+def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, elapsed):
+    probes = cfg.probes
+    path_s = np.mean([refs[p][0].seconds for p in probes])
+    path_cpu = np.mean([refs[p][0].cpu_seconds for p in probes])
+    direct_s = np.mean([refs[p][1].seconds for p in probes])
+    floors = {region: np.mean([noise_floor(refs[p][0], refs[p][2][region]) for p in probes])
+              for region in ("object", "plane")}
+    floors_b = {region: np.mean([noise_floor(refs[p][0], refs[p][2][region], 4) for p in probes])
+                for region in ("object", "plane")}
+    floors_d = {region: np.mean([noise_floor(refs[p][1], refs[p][2][region], 4) for p in probes])
+                for region in ("object", "plane")}
+
+    def agg(setting, region, key, how=np.mean):
+        return float(how([r[key] for r in rows if r["setting"] == setting and r["region"] == region]))
+
+    table = []
+    for s in settings:
+        wall = agg(s.label, "object", "wall_ms", np.median)
+        cpu = agg(s.label, "object", "cpu_ms", np.median)
+        table.append([s.label + (" †" if s.analysis else ""),
+                      agg(s.label, "object", "mre"), agg(s.label, "object", "block"), agg(s.label, "object", "signed"),
+                      agg(s.label, "plane", "mre"), agg(s.label, "plane", "block"), agg(s.label, "plane", "signed"),
+                      agg(s.label, "object", "block_direct"), agg(s.label, "plane", "block_direct"),
+                      agg(s.label, "object", "signed_direct"), wall, cpu, agg(s.label, "object", "gpu_ms", np.median), path_s * 1e3 / wall,
+                      path_cpu * 1e3 / max(cpu, 1e-6)])
+    headers = ["setting", "object MRE", "object MRE 4×4", "object bias", "plane MRE", "plane MRE 4×4", "plane bias",
+               "object 4×4 vs direct", "plane 4×4 vs direct", "object bias vs direct", "frame ms (wall)", "frame ms (CPU)",
+               "frame ms (GL timer)", "speed-up (wall)", "speed-up (CPU)"]
+    default = next(s for s in settings if "(default)" in s.label)
+    per_probe = []
+    prt = next((s for s in settings if s.prt and not s.analysis and s.bake == default.bake), None)
+    proxy_ao = next((s for s in settings if s.env == "proxy" and not s.prt), None)
+    proxy_prt = next((s for s in settings if s.env == "proxy" and s.prt), None)
+    for p in probes:
+        get = {(r["setting"], r["region"]): r for r in rows if r["probe"] == p}
+        o, pl = get[(default.label, "object")], get[(default.label, "plane")]
+        cell = lambda st, region, key="block": get[(st.label, region)][key] if st else None  # noqa: E731
+        ref, direct, masks = refs[p]
+        per_probe.append([p, o["block"], o["signed"], o["signed_direct"], pl["block"], pl["signed"],
+                          cell(prt, "object"), cell(prt, "object", "signed_direct"), cell(prt, "plane"),
+                          cell(proxy_ao, "object"), cell(proxy_prt, "object"), cell(proxy_prt, "plane"),
+                          noise_floor(ref, masks["object"]), noise_floor(ref, masks["object"], 4),
+                          ref.seconds, ref.cpu_seconds, o["cpu_ms"], ref.cpu_seconds * 1e3 / max(o["cpu_ms"], 1e-6)])
+    per_probe_headers = ["probe", "default: object 4×4", "object bias", "object bias vs direct", "plane 4×4",
+                         "plane bias", "PRT: object 4×4", "object bias vs direct", "plane 4×4",
+                         "AO, ground in probe †: object 4×4", "PRT, ground in probe †: object 4×4", "plane 4×4",
+                         "MC floor (pixel)", "MC floor (4×4)", "Mitsuba path s (wall)", "Mitsuba path s (CPU)",
+                         "sonda default ms (CPU)", "speed-up (CPU)"]
+    # interreflection: path vs direct, on the reference itself
+    bounce = []
+    for p in probes:
+        ref, direct, masks = refs[p]
+        for region in ("object", "plane"):
+            m = masks[region]
+            bounce.append([p, region, ms.relative_error(direct.image, ref.image, m)[1]])
+    bounce_obj = np.mean([b[2] for b in bounce if b[1] == "object"])
+    bounce_pl = np.mean([b[2] for b in bounce if b[1] == "plane"])
+
+    d_row = table[settings.index(default)]
+    target_acc = d_row[2] <= 0.05 and d_row[5] <= 0.05
+    target_speed = min(d_row[-1], d_row[-2]) >= 1000
+    best = min(table, key=lambda t: max(t[2], t[5]))
+    proxy_row = next(t for s, t in zip(settings, table) if s.env == "proxy" and not s.prt)
+    proxy_prt = next(t for s, t in zip(settings, table) if s.env == "proxy" and s.prt)
+    findings = (
+        f"sonda's default ({default.label.replace(' (default)', '')}) is {d_row[2] * 100:.1f} % (object) and "
+        f"{d_row[5] * 100:.1f} % (plane) from the path-traced image (mean relative error on 4×4 blocks, "
+        f"mean over {len(probes)} probes; bias {d_row[3] * 100:+.1f} % / {d_row[6] * 100:+.1f} %), "
+        f"{'meeting' if target_acc else 'missing'} the 5 % target, and {d_row[-2]:.0f}× (wall) / {d_row[-1]:.0f}× (CPU "
+        f"time) faster than Mitsuba's {cfg.spp}-spp render ({'meeting' if target_speed else 'missing'} the 1000× "
+        f"target). "
+        f"The main gap is the ground: the path-traced image is {(-bounce_obj) * 100:.0f} % brighter than direct "
+        f"lighting on the object ({(-bounce_pl) * 100:.0f} % on the plane) from light the plane bounces back, and SH × AO "
+        f"with the ground occluding removes the probe's lower hemisphere without adding that bounce. "
+        f"Putting the plane into the probe's lower hemisphere (analysis rows †) brings the object to "
+        f"{proxy_row[2] * 100:.1f} % (SH × AO) / {proxy_prt[2] * 100:.1f} % (PRT). Best setting: {best[0]} "
+        f"({best[2] * 100:.1f} % / {best[5] * 100:.1f} %).")
+
+    setup = f"""
+- Scene: data/meshes/bunny.obj (normalised to a unit box, on y = 0), diffuse albedo 0.5; ground square
+  |x|, |z| ≤ 3 of albedo 0.5; probes {', '.join(probes)} (data/equirect, 1024×512 RGBE, scale 1, the same
+  float32 image given to Mitsuba's `envmap` and to `render.Environment.from_probe`).
+- Camera: orbit azimuth 30°, elevation 15°, distance 2.4, vertical fov 40°, target (0, 0.4, 0);
+  {cfg.size[0]}×{cfg.size[1]} pixels.
+- Reference: Mitsuba {_mitsuba_version()} `scalar_rgb`, `path` integrator, max_depth {cfg.max_depth}, {cfg.spp} spp
+  (two independent halves; their difference estimates the per-pixel error σ), box pixel filter; and
+  max_depth 2 (direct lighting, exact shadows, no interreflection) at {cfg.spp_direct} spp. Threads: {refs[probes[0]][0].threads}.
+- MC error of the reference (the error a perfect renderer would score): per pixel {floors['object'] * 100:.1f} %
+  (object), {floors['plane'] * 100:.1f} % (plane); on 4×4 blocks {floors_b['object'] * 100:.2f} % / {floors_b['plane'] * 100:.2f} %
+  (direct reference on 4×4: {floors_d['object'] * 100:.2f} % / {floors_d['plane'] * 100:.2f} %). The 4×4 columns are therefore
+  the renderer's bias; the per-pixel columns add the reference's noise to it.
+- sonda: `Renderer.render_hdr` (linear RGBA16F before the post chain), probe cube 128², SH from the
+  1024×512 probe; AO baked on the GPU (`render.ao.bake_ao`, depth maps {cfg.ao_resolution}², ground occludes),
+  {', '.join(map(str, cfg.ao_directions))} directions. Bake times (one-off, not in the frame time):
+  {', '.join(f'{n} dirs {ms_ / 1e3:.1f} s' for n, _, ms_ in bake_rows)}.
+- Error: mean over pixels of |ΣI − ΣR|/ΣR (RGB sums); object = sonda's coverage alpha = 1, plane = the
+  plane's coverage minus any object coverage, both eroded by 1 pixel. "4×4": the same on 4×4 blocks
+  of masked pixel sums. Bias: the signed mean (negative = sonda darker). "vs direct": against the
+  max_depth-2 reference.
+- Time: sonda's scene pass, wall clock with `ctx.finish()` before and after, median of {cfg.frames} frames
+  (llvmpipe: GPU work runs on these CPU cores); "GL timer" is GL_TIME_ELAPSED (llvmpipe measures only
+  part of the work); "CPU" is this process's CPU time over the same span (llvmpipe's threads
+  included). Mitsuba: wall and CPU time of the {cfg.spp}-spp path render including scene load
+  (mean {path_s:.1f} s wall, {path_cpu:.1f} s CPU; direct {direct_s:.1f} s wall), measured when the reference
+  was rendered (cached under $SONDA_CACHE/mitsuba afterwards). The machine is shared: load average
+  {_LOAD[0]:.1f} at the start of the run, {os.getloadavg()[0]:.1f} at the end (2 cores), so wall times are
+  inflated by other work; CPU-time ratios are the steadier measure.
+- † analysis rows, not renderer features: "ground not occluding" bakes AO with `ground=False` (the
+  probe's lower hemisphere, i.e. the photographed ground, stands in for the plane's bounce); "ground in
+  the probe" uses that bake with a probe whose lower hemisphere is the plane's unshadowed radiance
+  ρ_p E_up/π (E_up the probe's brute-force irradiance of +Y), for the object only
+  (`ground_proxy_probe`): SH × AO then sees the sky above, the plane's bounce below, and the
+  bunny's self-occlusion.
+"""
+    # equal error: Mitsuba's per-pixel MC error falls as 1/√spp; the spp at which it equals a setting's error
+    def equal_error(row):
+        e = max(row[1], 1e-6)
+        spp_eq = cfg.spp * (floors["object"] / e) ** 2
+        cpu_eq = path_cpu * spp_eq / cfg.spp
+        return e, spp_eq, cpu_eq, cpu_eq * 1e3 / max(row[11], 1e-6)
+
+    e1, spp1, cpu1, r1 = equal_error(d_row)
+    e2, spp2, cpu2, r2 = equal_error(best)
+    equal = (f"- At equal error: Mitsuba's per-pixel MC error on the object is {floors['object'] * 100:.1f} % at {cfg.spp} spp "
+             f"({path_cpu:.0f} s CPU); falling as 1/√spp it equals sonda's default per-pixel error ({e1 * 100:.0f} %) "
+             f"at ~{max(spp1, 1):.1f} spp (~{cpu1:.2f} s CPU, {r1:.0f}× sonda's frame) and the best setting's "
+             f"({best[0]}, {e2 * 100:.1f} %) at ~{spp2:.0f} spp (~{cpu2:.1f} s CPU, {r2:.0f}× its frame). The 1000× of the "
+             f"target holds against a converged reference, not against a path tracer stopped at sonda's error "
+             f"(whose error is noise, not bias).")
+    sections = [
+        ("Settings (mean over probes)", markdown_table(headers, table)),
+        ("Per probe (default, PRT and the ground-in-the-probe rows)", markdown_table(per_probe_headers, per_probe)),
+        ("Interreflection in the reference (direct vs path, signed mean relative difference)",
+         markdown_table(["probe", "region", "direct − path (relative)"], bounce)),
+        ("Analysis", _analysis(table, settings, default, bounce_obj, bounce_pl, cfg, path_s) + "\n" + equal),
+    ]
+    md = write_report(out, NAME, title="Accuracy against a path tracer (Mitsuba 3)", setup=setup, sections=sections,
+                      findings=findings, quick=quick, gl=True, elapsed_s=elapsed)
+    plot = _plot(out, cfg, settings, table, refs, examples, path_cpu, floors_b)
+    return Result(NAME, md, plot, findings, rows)
+
+
+def _analysis(table, settings, default, bounce_obj, bounce_pl, cfg, path_s):
+    by = {s.label: t for s, t in zip(settings, table)}
+    d = by[default.label]
+    no_ao = by["SH2, no AO"]
+    pct = lambda v: f"{v * 100:.1f} %"  # noqa: E731
+    lines = [
+        f"- Two errors add up on the object. (1) No interreflection: the path-traced object is "
+        f"{-bounce_obj * 100:.0f} % brighter than the direct-lighting one (max_depth 2), the plane {-bounce_pl * 100:.0f} %: "
+        f"with albedo 0.5 the plane below sends back about half of its irradiance, and sonda has no bounce. "
+        f"(2) Against direct lighting itself, SH × AO is {pct(d[7])} off (bias {d[9] * 100:+.1f} %): AO scales the "
+        f"*whole-sphere* irradiance E(n), which includes the probe's photographed ground below the horizon, by the "
+        f"visible fraction, while the plane really hides that dim lower half and the brighter sky stays; the "
+        f"product is wrong wherever the light is not uniform. Against the path tracer: {pct(d[2])} object, "
+        f"{pct(d[5])} plane (bias {d[3] * 100:+.1f} % / {d[6] * 100:+.1f} %).",
+        f"- AO off (SH2) scores {pct(no_ao[2])} on the object (bias {no_ao[3] * 100:+.1f} %): the probe's lower "
+        f"hemisphere (a photographed ground) stands in, by luck of its brightness, for the plane's bounce; AO with "
+        f"the ground occluding removes that light and adds nothing back.",
+        f"- SH order barely matters for a diffuse object (order 2 → 8: {pct(by['SH2, no AO'][2])} → "
+        f"{pct(by['SH8, no AO'][2])} object): the clamped-cosine kernel attenuates l > 2 (Ramamoorthi & Hanrahan 2001). "
+        f"AO direction count barely matters either (16 → 256: {pct(by[[s.label for s in settings if s.label.startswith('SH2 + AO')][0]][2])}"
+        f" → {pct(d[2])} …): the error is the model, not the bake's sampling (see ao.md).",
+    ]
+    prt_rows = [s for s in settings if s.prt and not s.analysis]
+    if prt_rows:
+        p = by[prt_rows[-1].label]
+        lines.append(f"- Shadowed transfer ({prt_rows[-1].label}): {pct(p[2])} object, {pct(p[5])} plane; against direct "
+                     f"lighting {pct(p[7])} (bias {p[9] * 100:+.1f} %). Transfer gets the light's direction right "
+                     "(the plane's error drops most), but order 2 (9 coefficients) cannot hold the sharp cut the "
+                     "horizon makes in V(ω)·cos, nor a sun's shadow, and there is still no bounce.")
+    for s in [s for s in settings if s.env == "proxy"]:
+        t = by[s.label]
+        lines.append(f"- {s.label} †: {pct(t[2])} object (bias {t[3] * 100:+.1f} %), {pct(t[5])} plane.")
+    lines.append(
+        "- What would close the gap: light the object with SH coefficients of the probe whose lower hemisphere "
+        "is the plane's radiance ρ_p E_up/π, and bake its AO / transfer without the ground's occlusion (what "
+        "the † rows do: a renderer option, a few lines in `render.environment` and `render.ao`); it removes "
+        "the bias, and what is left is directional: sun shadows on the plane (quarry: the plane's error is the "
+        "bunny's sharp sun shadow) and on the bunny, which need higher-order transfer or a shadow map for the "
+        "sun, the shadowed (not uniform) plane radiance under the bunny, and the bunny's bounce onto the plane "
+        "(interreflected transfer, Sloan 2002 §5). float16 (the RGBA16F target, 2⁻¹¹ relative) is negligible "
+        "at this level.")
+    lines.append(
+        f"- Speed: the reference costs {path_s:.0f} s wall at {cfg.spp} spp on these 2 shared cores; the CPU-time "
+        "ratio is the steadier measure (the plot's dashed lines: Mitsuba's MC error against its CPU time).")
+    return "\n".join(lines)
+
+
+def _mitsuba_version():
+    try:
+        import mitsuba
+
+        return mitsuba.__version__
+    except ImportError:
+        return "?"
+
+
+def _plot(out, cfg, settings, table, refs, examples, path_cpu, floors_b):
+    import matplotlib
+
+    fig, axes = new_figure(2, 1, size=(14, 10.5))
+    ax = axes[0, 0]
+    for s, t in zip(settings, table):
+        marker = "x" if s.analysis else "o"
+        ax.scatter(t[11], t[2] * 100, c="C0", marker=marker, s=30)
+        ax.scatter(t[11], t[5] * 100, c="C1", marker=marker, s=30)
+        ax.annotate(s.label.replace(" (default)", "*"), (t[11], t[2] * 100), fontsize=6, xytext=(3, 2),
+                    textcoords="offset points")
+    # Mitsuba: its 4×4 MC error vs time, ∝ 1/√t through the measured point
+    tt = np.geomspace(path_cpu * 1e3 / 64, path_cpu * 1e3, 20)
+    ax.plot(tt, floors_b["object"] * 100 * np.sqrt(path_cpu * 1e3 / tt), "C0--", lw=1,
+            label="Mitsuba path: its MC error, object (∝ 1/√t through the measured point)")
+    ax.plot(tt, floors_b["plane"] * 100 * np.sqrt(path_cpu * 1e3 / tt), "C1--", lw=1, label="Mitsuba path: MC error, plane")
+    ax.scatter([], [], c="C0", label="sonda, object (x: analysis rows †)")
+    ax.scatter([], [], c="C1", label="sonda, plane")
+    ax.axhline(5, color="gray", lw=0.8, ls=":")
+    ax.set_xscale("log")
+    ax.set_xlabel("CPU time per image (ms, log; 2 cores, llvmpipe for sonda)")
+    ax.set_ylabel("mean relative error vs path-traced (%, 4×4 blocks)")
+    ax.set_title(f"speed vs accuracy, {cfg.size[0]}×{cfg.size[1]}, mean over {len(cfg.probes)} probes")
+    ax.legend(fontsize=7)
+    # example images, one probe, one tone map; then the default's relative error map
+    p = cfg.probes[-1]
+    ref, direct, masks = refs[p]
+    labels = list(examples)
+    imgs = [examples[k] for k in labels] + [direct.image, ref.image]
+    names = [f"sonda {k}" for k in labels] + ["Mitsuba direct (depth 2)", f"Mitsuba path {cfg.spp} spp"]
+    scale = 0.5 / max(float(np.median(ref.image[masks["plane"]].sum(-1) / 3)), 1e-6)
+    tiles = [_tonemap(im, scale) for im in imgs]
+    default = next((k for k in labels if "(default)" in k), None)
+    if default is not None:
+        a = np.asarray(examples[default], np.float64)[..., :3].sum(-1)
+        b = np.maximum(ref.image.astype(np.float64).sum(-1), 1e-9)
+        rel = np.clip((a - b) / b / 0.8 * 0.5 + 0.5, 0, 1)  # ±80 % → [0, 1]
+        rgb = matplotlib.colormaps["RdBu_r"](rel)[..., :3]
+        rgb[~(masks["object"] | masks["plane"])] = 0.5
+        tiles.append(rgb)
+        names.append("(default − path)/path, ±80 %\n(red: sonda brighter)")
+    ax2 = axes[1, 0]
+    ax2.imshow(np.concatenate(tiles, axis=1))
+    ax2.set_xticks([(i + 0.5) * cfg.size[0] for i in range(len(tiles))])
+    ax2.set_xticklabels([n.replace(", ", ",\n") for n in names], fontsize=7)
+    ax2.set_yticks([])
+    ax2.set_title(f"{p}: the same tone map for all images")
+    return save_figure(fig, out, NAME)
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
+    a = parser.parse_args()
+    r = run(a.out, quick=a.quick)
+    print(r.summary)
