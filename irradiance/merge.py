@@ -103,9 +103,25 @@ Weighting = Literal["hat", "gaussian", "noise"]
 # ----------------------------------------------------------------------------
 # Weights
 # ----------------------------------------------------------------------------
-def _code_range(levels: int, min_code: int | None, max_code: int | None) -> tuple[int, int]:
-    lo = 1 if min_code is None else min_code
-    hi = levels - 2 if max_code is None else max_code
+def _code_range(levels: int, min_code: int | None, max_code: int | None,
+                code_noise: float = 0.0) -> tuple[int, int]:
+    """The usable codes ``[lo, hi]``.
+
+    Defaults: ``1`` and ``levels − 2`` widened by ``ceil(3·code_noise)``: with
+    additive noise σ (code units) a reading within 3σ of an end code may be a
+    clipped value that noise moved off the end, so it is censored, not a
+    measurement (found by ``experiments stability``: a noisy saturated scene
+    otherwise merged up to 260× below its lower bound).
+    """
+    code_noise = float(code_noise)
+    if not math.isfinite(code_noise) or code_noise < 0:
+        raise InputError(f"code_noise={code_noise}; give the noise std in code units (≥ 0)")
+    margin = math.ceil(3.0 * code_noise - 1e-9) if code_noise > 0 else 0
+    lo = 1 + margin if min_code is None else min_code
+    hi = levels - 2 - margin if max_code is None else max_code
+    if min_code is None and max_code is None and lo > hi:
+        raise InputError(f"code_noise={code_noise} censors every code of a {levels}-level stack; "
+                         "give a smaller noise or explicit min_code/max_code")
     for name, v in (("min_code", lo), ("max_code", hi)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v < levels:
             raise InputError(f"{name}={v!r}; give a code value 0..{levels - 1}")
@@ -437,9 +453,11 @@ def merge(stack: Stack, response: Response | None = None, *, weighting: Weightin
             channel (or one channel used for all).
         weighting: ``"hat"``, ``"gaussian"`` or ``"noise"`` (formulas in
             :func:`merge_weights`). Linear stacks always use the noise model.
-        min_code, max_code: usable code range (defaults 1 and ``levels − 2``):
-            codes outside it are black (noise floor) or saturated and excluded.
-        code_noise: σ of additive noise in code units (``"noise"`` weights).
+        min_code, max_code: usable code range (defaults 1 and ``levels − 2``,
+            each moved inwards by ``ceil(3·code_noise)``): codes outside it
+            are black (noise floor) or saturated and excluded.
+        code_noise: σ of additive noise in code units: widens the censored
+            ends (above) and enters the ``"noise"`` weights.
         full_well: electrons at saturation (``"noise"`` weights; for linear
             stacks default 10 000).
         read_noise: read noise in electrons (linear stacks).
@@ -484,7 +502,7 @@ def merge(stack: Stack, response: Response | None = None, *, weighting: Weightin
     if response.channel_count not in (1, channels):
         raise InputError(f"response has {response.channel_count} channels {response.channels} but the "
                          f"stack has {channels}; give one curve per stack channel (or a single curve)")
-    lo, hi = _code_range(response.levels, min_code, max_code)
+    lo, hi = _code_range(response.levels, min_code, max_code, code_noise)
     g = response.log_exposure
     worst = float(np.max(np.abs(g))) + float(np.max(np.abs(stack.log_times)))
     if worst >= _LOG_LIMIT:

@@ -1,9 +1,9 @@
 """Failures found by ``python -m experiments stability`` (experiments/results/stability.md), as tests.
 
-Each test asserts the behaviour the library should have; it is marked
-``xfail(strict=True)`` while the fix is pending, so the suite stays green and
-the test turns into a failure (XPASS) the moment the fix lands: then delete
-the marker. The fix each needs is in the ``reason``.
+Each test asserts the behaviour the library should have; while a fix is
+pending it may be marked ``xfail(strict=True)`` (its ``reason`` holds the fix),
+so the test fails (XPASS) the moment the fix lands and the marker is deleted.
+``MERGE_CLIPPED_NOISE_FIX`` landed in irradiance/merge.py (``_code_range``).
 """
 
 from __future__ import annotations
@@ -35,7 +35,6 @@ def _bracket(level: float):
     return stack, truth, times
 
 
-@pytest.mark.xfail(strict=True, reason=MERGE_CLIPPED_NOISE_FIX)
 def test_merge_of_a_saturated_scene_with_noise_respects_the_lower_bound():
     stack, truth, times = _bracket(1e4)  # 1e4 × 1/32 s is far above the saturation exposure exp(g(255)) ≈ 2.7
     assert set(np.unique(stack.images).tolist()) <= {253, 254, 255}
@@ -47,7 +46,6 @@ def test_merge_of_a_saturated_scene_with_noise_respects_the_lower_bound():
     assert not np.any((radiance < 0.9 * lower_bound) & (mask == 0))
 
 
-@pytest.mark.xfail(strict=True, reason=MERGE_CLIPPED_NOISE_FIX)
 def test_merge_of_a_black_scene_with_noise_respects_the_upper_bound():
     stack, truth, times = _bracket(1e-6)  # 1e-6 × 2 s is far below the exposure of code 1
     assert set(np.unique(stack.images).tolist()) <= {0, 1, 2}
