@@ -80,7 +80,7 @@ class Environment(Releasable):
         image = image[..., :3]
         check_finite("probe", image)
         faces = probe.cube_faces(image, mapping, cube_size, distance=distance)
-        coeffs = _adapters.project_sh(image, sh_order, mapping)
+        coeffs = _adapters.project_sh(image, sh_order, mapping, distance=distance)
         return cls(ctx, faces, coeffs, levels=levels, samples=samples)
 
     @classmethod
