@@ -55,7 +55,8 @@ irradiance the plane shader uses, unless given.
 Public: :class:`ProbeView`, :func:`view_camera`, :func:`sample_probe`,
 :func:`plate_from_probe`, :func:`load_plate`, :class:`CompositeScene`,
 :func:`differential_composite`, :class:`Compositor`, :class:`CompositeResult`,
-:func:`composite`, :class:`CompositePreview`, :func:`preview_factory`.
+:func:`composite`, :class:`CompositePreview`, :func:`preview_factory`. The preview computes the
+same formula on the GPU (``shaders/composite.glsl``, :meth:`Compositor.composite_texture`).
 """
 
 from __future__ import annotations
@@ -74,7 +75,7 @@ from irradiance._errors import check_finite
 
 from . import _adapters
 from .ao import AOBake
-from .context import Releasable, StageTimer, park_framebuffer
+from .context import Releasable, StageTimer, load_program, park_framebuffer
 from .environment import Environment
 from .mesh import Mesh, OrbitCamera
 from .post import PostChain, PostSettings
@@ -442,6 +443,8 @@ class Compositor(Releasable):
         self._clear_attached = False
         self._posts: dict[tuple, PostChain] = {}
         self._upload: dict[tuple, moderngl.Texture] = {}
+        self._gpu: dict[tuple, tuple] = {}
+        self._vao = None
 
     # -- plane albedo ------------------------------------------------------------------
 
@@ -506,6 +509,37 @@ class Compositor(Releasable):
         with_pass, without_pass = self.passes((w, h), settings, camera)
         return differential_composite(plate, with_pass, without_pass)
 
+    def composite_texture(self, plate_texture: moderngl.Texture, settings: RenderSettings,
+                          camera: OrbitCamera | None = None) -> moderngl.Texture:
+        """The composite computed on the GPU (``shaders/composite.glsl``, the formula of
+        :func:`differential_composite`), without reading anything back: for the preview.
+
+        ``plate_texture``: the plate as a float texture (:meth:`upload` with ``slot="plate"``); returns an
+        RGBA32F texture of its size (alpha: coverage), valid until the next call."""
+        size = tuple(plate_texture.size)
+        if self.mesh is None:
+            return plate_texture
+        cam = camera or self.scene.render_camera()
+        self._prepare(settings)
+        with_tex = self.with_object.render_hdr_texture(cam, size, settings, background=False)
+        flat = dataclasses.replace(settings, dynamic_env=False)
+        without_tex = self.without_object.render_hdr_texture(cam, size, flat, objects=False, background=False)
+        target = self._gpu.get(size)
+        if target is None:
+            tex = self.ctx.texture(size, 4, dtype="f4")
+            target = self._gpu[size] = (tex, self.ctx.framebuffer([tex]))
+        prog = load_program(self.ctx, "composite")
+        if self._vao is None:
+            self._vao = self.ctx.vertex_array(prog, [])
+        target[1].use()
+        self.ctx.disable(moderngl.DEPTH_TEST | moderngl.BLEND | moderngl.CULL_FACE)
+        for unit, (name, tex) in enumerate((("u_plate", plate_texture), ("u_with", with_tex),
+                                            ("u_without", without_tex))):
+            tex.use(unit)
+            prog[name].value = unit
+        self._vao.render(moderngl.TRIANGLES, vertices=3)
+        return target[0]
+
     def post_process(self, linear: np.ndarray, alpha: np.ndarray, post: PostSettings, *, dt: float = 0.0):
         """Run the post chain on a linear frame (uploaded as RGBA32F); returns (uint8 image, texture)."""
         tex = self.upload(linear, alpha)
@@ -514,11 +548,15 @@ class Compositor(Releasable):
         chain.run(tex, post, dt=dt)
         return chain.read_output(), tex
 
-    def upload(self, linear: np.ndarray, alpha: np.ndarray) -> moderngl.Texture:
+    def upload(self, linear: np.ndarray, alpha: np.ndarray | None = None, *, slot: str = "frame") -> moderngl.Texture:
+        """``linear`` (H, W, 3) and ``alpha`` (H, W) (default 0) into an RGBA32F texture kept per size and
+        ``slot`` (``"frame"``: a composite for the post chain, ``"plate"``: the plate for the GPU path)."""
         h, w = linear.shape[:2]
-        tex = self._upload.get((w, h))
+        if alpha is None:
+            alpha = np.zeros((h, w), np.float32)
+        tex = self._upload.get((slot, w, h))
         if tex is None:
-            tex = self._upload[(w, h)] = self.ctx.texture((w, h), 4, dtype="f4")
+            tex = self._upload[(slot, w, h)] = self.ctx.texture((w, h), 4, dtype="f4")
         rgba = np.concatenate([linear, alpha[..., None]], -1)[::-1]  # GL rows bottom-up
         tex.write(np.ascontiguousarray(rgba, np.float32).tobytes())
         return tex
@@ -537,6 +575,13 @@ class Compositor(Releasable):
         for tex in self._upload.values():
             tex.release()
         self._upload.clear()
+        for tex, fbo in self._gpu.values():
+            fbo.release()
+            tex.release()
+        self._gpu.clear()
+        if self._vao is not None:
+            self._vao.release()
+            self._vao = None
         self.with_object.release()
         self.without_object.release()
 
@@ -609,6 +654,7 @@ class CompositePreview(Releasable):
         self.step = float(step)
         self._plates: dict[tuple, np.ndarray] = {}
         self._drag: tuple[float, float] | None = None
+        self._plate_size = None
         self.window = None  # the glfw window whose keys and mouse move the object (set by preview_factory)
 
     @property
@@ -656,10 +702,12 @@ class CompositePreview(Releasable):
     def render_hdr_texture(self, camera, size, settings: RenderSettings = RenderSettings()) -> moderngl.Texture:
         self.poll_input()
         w, h = (int(v) for v in size)
-        plate = self.plate((w, h))
+        if self._plate_size != (w, h):  # upload the plate once per window size
+            self.compositor.upload(self.plate((w, h)), slot="plate")
+            self._plate_size = (w, h)
+        plate_tex = self.compositor._upload[("plate", w, h)]
         with self.timer.stage("composite"):
-            linear, alpha = self.compositor.composite_linear(plate, settings)
-            tex = self.compositor.upload(linear, alpha)
+            tex = self.compositor.composite_texture(plate_tex, settings)
         return tex
 
     def _post_chain(self, size) -> PostChain:

@@ -365,7 +365,9 @@ def test_cli_composite_refuses_to_overwrite(tmp_path, capsys, data_dir, _keep_co
 # --------------------------------------------------------------------------- preview hook
 
 
-def test_composite_preview_stand_in(gl_context, env, bunny, scene, plate, probe_image):
+def test_composite_preview_stand_in(gl_context, env, bunny, scene, plate, probe_image, monkeypatch):
+    import sys
+
     from render.composite import CompositePreview
     from render.renderer import read_texture
 
@@ -378,8 +380,11 @@ def test_composite_preview_stand_in(gl_context, env, bunny, scene, plate, probe_
         tex = view.render_hdr_texture(None, SIZE, settings)  # the preview's camera is ignored
         linear, alpha = comp.composite_linear(plate, settings)
         frame = read_texture(tex)
-        np.testing.assert_array_equal(frame[..., :3], linear)  # uploaded as float32: exact
+        # The GPU evaluates the same float32 expression on the same float16 passes; a fused
+        # multiply-add may round once instead of twice: a few float32 ulps of the plate's scale.
+        np.testing.assert_allclose(frame[..., :3], linear, rtol=1e-6, atol=1e-6 * float(plate.max()))
         np.testing.assert_array_equal(frame[..., 3], alpha)
+        assert np.all(frame[..., :3] >= 0)
         # arrow right: along the camera's right on the ground; up: away from the camera
         view.move(0.1, 0.0)
         right = np.cross(np.asarray(scene.camera.target) - scene.camera.eye, [0.0, 1.0, 0.0])
@@ -389,6 +394,18 @@ def test_composite_preview_stand_in(gl_context, env, bunny, scene, plate, probe_
         ahead = np.asarray(scene.camera.target) - scene.camera.eye
         ahead = ahead[[0, 2]] / np.linalg.norm(ahead[[0, 2]])
         np.testing.assert_allclose(np.asarray(comp.scene.object_offset) - 0.1 * right[[0, 2]], 0.2 * ahead,
+                                   atol=1e-12)
+        # the window's input, polled each frame (a stand-in glfw: the right arrow held, no button)
+        import types
+
+        fake = types.SimpleNamespace(KEY_LEFT=1, KEY_RIGHT=2, KEY_UP=3, KEY_DOWN=4, PRESS=1,
+                                     MOUSE_BUTTON_LEFT=0, get_key=lambda win, key: int(key == 2),
+                                     get_mouse_button=lambda win, button: 0)
+        monkeypatch.setitem(sys.modules, "glfw", fake)
+        before = np.asarray(comp.scene.object_offset)
+        view.window = object()
+        view.render_hdr_texture(None, SIZE, settings)
+        np.testing.assert_allclose(np.asarray(comp.scene.object_offset) - before, view.step * right[[0, 2]],
                                    atol=1e-12)
         chain = view._post_chain(SIZE)
         chain.run(tex, __import__("render").PostSettings())
