@@ -232,6 +232,51 @@ def _preview(setup, post, args, say) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- the preview's --composite
+
+
+def add_preview_composite_arguments(p: argparse.ArgumentParser) -> None:
+    """The options ``python -m render preview --composite`` needs beyond the preview's own scene options
+    (``--probe --mapping --mesh --albedo --ao --prt --camera --fov --size …`` keep their meaning)."""
+    g = p.add_argument_group("composite (--composite)")
+    g.add_argument("--composite", action="store_true",
+                   help="show the object composited into a view of the probe (or --background) by differential "
+                        "rendering; arrow keys or a left-button drag move it on the plane")
+    g.add_argument("--background", type=Path, help="with --composite: a photo taken with --camera/--fov")
+    g.add_argument("--response", type=Path, help="with --composite: response.json linearising an LDR --background")
+    g.add_argument("--plate-exposure", type=float, default=0.0, metavar="EV", help="scale the plate by 2^EV")
+    g.add_argument("--view", help="with --composite: AZ,EL,FOV of the view cut from the probe (default 0,-20,45)")
+    g.add_argument("--camera-height", type=float, default=1.5, help="with --view: camera height above the plane")
+    g.add_argument("--robust", choices=("none", "huber", "trimmed"), default="huber",
+                   help="with --composite: the plane-albedo fit")
+    g.add_argument("--composite-plane-albedo", metavar="RGB",
+                   help="with --composite: the plane albedo (default: fitted to the plate)")
+
+
+def composite_preview_factory(args, *, progress=lambda m: None):
+    """From the preview's parsed arguments (with :func:`add_preview_composite_arguments`): ``(factory,
+    size, settings)`` for :func:`render.preview.run_preview`; the factory returns the
+    :class:`render.composite.CompositePreview` stand-in and the environment to release."""
+    from .composite import preview_factory
+
+    mirror = getattr(args, "material", "custom") == "mirror"
+    namespace = argparse.Namespace(
+        probe=args.probe, mapping=args.mapping, size=None if args.background else args.size,
+        background=args.background, response=args.response, plate_exposure=args.plate_exposure,
+        view=args.view, camera_height=args.camera_height, camera=args.camera, camera_fov=args.fov,
+        mesh=args.mesh, no_object=False, albedo="0" if mirror else args.albedo,
+        specular=1.0 if mirror else (0.0 if args.material == "diffuse" else args.specular),
+        roughness=0.0 if mirror else args.roughness, ao=args.ao, prt=args.prt, sh_order=args.sh_order,
+        plane_albedo=args.composite_plane_albedo, plane_size=3.0, robust=args.robust, supersample=1,
+        cube_size=args.cube_size, cache_dir=args.cache_dir)
+    setup = Setup(namespace, say=progress)
+    factory = preview_factory(setup.probe_image, setup.mapping, setup.scene, mesh=setup.mesh,
+                              ao_directions=setup.ao, plate=setup.plate, settings=setup.settings,
+                              cube_size=setup.cube_size, cache=setup.cache, robust=setup.robust,
+                              progress=progress)
+    return factory, setup.scene.size, setup.settings
+
+
 def run_demo(args) -> int:
     from .demo import run_demo as demo
 

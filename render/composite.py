@@ -738,12 +738,24 @@ def preview_factory(probe_image, mapping: str, scene: CompositeScene, *, mesh=No
             bake = bake_ao(ctx, mesh, AOSettings(directions=ao_directions), cache=cache)
         comp = Compositor(ctx, env, scene, mesh=mesh, bake=bake)
         view = CompositePreview(comp, probe_image=probe_image, mapping=mapping, plate=plate)
-        import glfw
-
-        view.window = glfw.get_current_context()  # the factory runs inside the preview's window context
+        view.window = _current_window()  # the factory runs inside the preview's window context
         if scene.plane_albedo is None:
             fit = comp.fit_plane_albedo(view.plate(scene.size), settings, robust=robust)
             say(f"plane albedo {np.round(fit.albedo, 3).tolist()} from {fit.pixels} plate pixels")
         return view, [env]
 
     return factory
+
+
+def _current_window():
+    """The glfw window whose context is current (None headless, where glfw is not initialised)."""
+    import warnings
+
+    try:
+        import glfw
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # glfw warns when it was never initialised
+            return glfw.get_current_context() or None
+    except Exception:  # glfw missing, or set to raise on errors
+        return None

@@ -414,6 +414,39 @@ def test_composite_preview_stand_in(gl_context, env, bunny, scene, plate, probe_
         view.release()
 
 
+def test_preview_composite_option_hook(gl_context, data_dir, tmp_path, monkeypatch):
+    """What ``python -m render preview --composite`` calls: the preview's own scene options plus
+    :func:`add_preview_composite_arguments`, turned into a run_preview factory."""
+    import argparse
+
+    from render import _cli_common as common
+    from render._cli_composite import add_preview_composite_arguments, composite_preview_factory
+    from render.composite import CompositePreview
+
+    monkeypatch.setenv("SONDA_CACHE", str(tmp_path / "cache"))
+    p = argparse.ArgumentParser()
+    common.add_scene_arguments(p)
+    common.add_post_arguments(p)
+    p.add_argument("--size", default="800x600")
+    add_preview_composite_arguments(p)
+    args = p.parse_args(["--probe", str(data_dir / "probes" / "pisa.hdr"), "--size", "48x36", "--ao", "8",
+                         "--cube-size", "16", "--composite", "--view", "10,-30,50", "--albedo", "0.6"])
+    assert args.composite
+    factory, size, settings = composite_preview_factory(args)
+    assert size == (48, 36) and settings.supersample == 1
+    view, extras = factory(gl_context)
+    try:
+        assert isinstance(view, CompositePreview) and view.window is None  # headless: no window to poll
+        assert view.scene.material.albedo == (0.6, 0.6, 0.6)
+        assert view.scene.plane_albedo is not None  # fitted to the plate while loading
+        tex = view.render_hdr_texture(None, size, settings)
+        assert tex.size == size
+    finally:
+        view.release()
+        for obj in extras:
+            obj.release()
+
+
 @pytest.mark.slow
 def test_composite_preview_window_under_xvfb(tmp_path, data_dir):
     import os
