@@ -20,7 +20,7 @@ def add_parser(subparsers) -> None:
                     "lit by the probe, added to a background plate in linear HDR before the post chain.")
     add_composite_arguments(p)
     common.add_post_arguments(p)
-    p.add_argument("--out", required=True, help="output PNG (8-bit sRGB after the post chain)")
+    p.add_argument("--out", help="output PNG (8-bit sRGB after the post chain); required unless --preview")
     p.add_argument("--hdr-out", help="also write the linear composite before the post chain (.exr, .hdr, .pfm)")
     p.add_argument("--background-out", help="also write the linear background plate used (.exr, .hdr, .pfm)")
     p.add_argument("--preview", action="store_true",
@@ -155,7 +155,12 @@ def run(args) -> int:
 
     say = lambda m: print(m, file=sys.stderr)  # noqa: E731
     outputs = [args.out] + [p for p in (args.hdr_out, args.background_out) if p]
+    if args.preview and (args.out or args.hdr_out or args.background_out):
+        raise InputError("--preview writes no files: leave out --out, --hdr-out and --background-out "
+                         "(use --screenshot with --frames)")
     if not args.preview:
+        if not args.out:
+            raise InputError("give --out composite.png (or --preview for the window)")
         if not str(args.out).lower().endswith(".png"):
             raise InputError(f"--out {args.out}: the composite is written as PNG; give a .png name")
         for path in outputs:

@@ -339,6 +339,7 @@ def test_cli_composite_ldr_background(tmp_path, capsys, data_dir, sonda_cache, _
     (["--view", "0,30,40"], "look down"),
     (["--size", "0x0"], "width and height"),
     (["--background", "plate.exr", "--view", "0,-20,40"], "not both"),
+    (["--preview"], "--preview writes no files"),
 ])
 def test_cli_composite_bad_inputs(tmp_path, capsys, data_dir, extra, message, _keep_context):
     argv = ["composite", "--probe", data_dir / "probes" / "pisa.hdr", "--out", tmp_path / "c.png",
@@ -461,7 +462,7 @@ def test_composite_preview_window_under_xvfb(tmp_path, data_dir):
     shot = tmp_path / "shot.png"
     cmd = [xvfb_run, "-a", "-s", "-screen 0 640x480x24", sys.executable, "-m", "render", "composite",
            "--probe", str(data_dir / "probes" / "pisa.hdr"), "--view", "30,-25,50", "--size", "96x72",
-           "--ao", "16", "--cube-size", "16", "--out", str(tmp_path / "unused.png"), "--preview",
+           "--ao", "16", "--cube-size", "16", "--preview",
            "--frames", "3", "--screenshot", str(shot)]
     env = dict(os.environ, SONDA_CACHE=str(tmp_path / "cache"))
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
@@ -469,4 +470,4 @@ def test_composite_preview_window_under_xvfb(tmp_path, data_dir):
     assert "3 frames" in result.stdout
     image = cv2.imread(str(shot))
     assert image.shape == (72, 96, 3) and image.std() > 5
-    assert not (tmp_path / "unused.png").exists()  # the preview writes no still
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "shot.png"]  # no still written
