@@ -7,6 +7,9 @@ chose, and every Optimistix/Lineax result code is checked.
 """
 
 # --- response recovery (response.py and _response_*.py) ---------------------
+from .response import recover_response as recover_response, SolveError as SolveError
+from .response import DEFAULT_SMOOTHNESS as DEFAULT_SMOOTHNESS
+from ._debevec import debevec_curve as debevec_curve
 # --- spherical harmonics (sh.py) --------------------------------------------
 from .sh import (
     clamped_cosine_coefficients as clamped_cosine_coefficients,

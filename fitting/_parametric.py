@@ -178,8 +178,8 @@ def _lm_fit(theta0, mask, tables, basis_at, A, b, t_nom, t_basis, *, model: str)
         return A @ v - b
 
     y0 = jnp.concatenate([theta0, jnp.zeros(t_basis.shape[1], theta0.dtype)])
-    solver = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12)
-    sol = optx.least_squares(residual, solver, y0, max_steps=400, throw=False)
+    solver = optx.LevenbergMarquardt(rtol=1e-8, atol=1e-10)
+    sol = optx.least_squares(residual, solver, y0, max_steps=200, throw=False)
     r = residual(sol.value, None)
     return sol.value, sol.result == optx.RESULTS.successful, jnp.sum(r * r), sol.stats["num_steps"]
 

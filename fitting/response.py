@@ -169,7 +169,11 @@ def _finish(prep: Prepared, curves: np.ndarray, model: str, parameters: dict, sm
     diagnostics["residuals"] = per_channel
     diagnostics["pixels_used"] = int(prep.pixels.size)
     diagnostics["pixels_total"] = int(prep.total_pixels)
-    diagnostics["effective_samples"] = int(np.count_nonzero(prep.omega.sum(axis=1) > 0))
+    # Kish effective sample size of the pixel weights W_i = Σ_j ω_ij, per channel
+    w_pix = prep.omega.sum(axis=1)
+    diagnostics["effective_samples"] = {
+        name: float(w_pix[:, ch].sum() ** 2 / max((w_pix[:, ch] ** 2).sum(), 1e-300))
+        for ch, name in enumerate(prep.channels)}
     diagnostics["basis"] = {"kind": prep.basis.kind, "size": prep.basis.size}
     # usable codes (inclusive) after excluding end codes, noise floor and saturation
     diagnostics["code_range"] = {name: [int(prep.lo[ch]) + 1, int(prep.hi[ch]) - 1]

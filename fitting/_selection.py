@@ -1,0 +1,152 @@
+"""``model="auto"``: choose the response model, its order and λ by cross-validation.
+
+The pixels are split into ``folds`` seeded folds, grouped by scene value
+(:func:`_folds`; K-fold cross-validation over samples, Hastie, Tibshirani & Friedman, *The Elements of Statistical
+Learning*, 2nd ed., §7.10). Because the eliminated statistics of
+:mod:`fitting._debevec` are sums over pixels, the training statistics of fold
+f are ``total − fold_f`` and the validation error of a curve on the held-out
+pixels is exact and cheap: ``E_f(g) = gᵀH_f g − 2h_fᵀg + κ_f``, the weighted
+squared residual of the held-out pixels with each one's own ``ln E`` fitted
+(the residual does not depend on the gauge). Errors are summed over the
+channels and divided by the held-out equations.
+
+Candidates: ``gamma``; ``emor`` with K ∈ :data:`EMOR_COMPONENTS`;
+``polynomial`` with degree ∈ :data:`POLY_DEGREES`; ``debevec`` over a λ grid
+(or the given λ). Complexity is the parameter count (gamma 1, EMoR K,
+polynomial N − 1) and, for Debevec, the effective degrees of freedom
+``tr((H + λR)⁻¹H)`` of the smoother. The **one-standard-error rule**
+(ibid. §7.10.1) picks the least complex candidate whose mean validation error
+is within one standard error (over the folds) of the best one, so a bracket
+that cannot tell models apart (few distinct code values) gets a simple one.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from irradiance import InputError
+
+from . import _debevec, _parametric
+
+EMOR_COMPONENTS = (1, 2, 3, 5, 8, 12, 25)
+POLY_DEGREES = (2, 3, 4, 6, 8)
+SMOOTHNESS_GRID = (1e-3, 1e-2, 3e-2, 1e-1, 1.0, 10.0)
+
+
+def _folds(codes: np.ndarray, folds: int, seed: int, *, width: int = 8) -> list[np.ndarray]:
+    """Pixel folds grouped by scene value: the channel-mean code of the middle exposure in bins
+    of ``width`` codes (8-bit scale). Random pixel folds leak when a scene repeats one value
+    (flat patches, sky): every held-out pixel then has twins in training, and a curve that
+    memorises each code looks perfect. Groups go to folds in seeded random order, balancing
+    the pixel count; a bin holding more than a fold's share is split at random."""
+    n, j, _ = codes.shape
+    levels_scale = max(1, int(codes.max(initial=1) + 1) // 256)
+    key = (codes[:, j // 2, :].mean(axis=1) // (width * levels_scale)).astype(np.int64)
+    rng = np.random.default_rng(seed)
+    groups = [np.flatnonzero(key == k) for k in np.unique(key)]
+    share = -(-n // folds)
+    pieces = []
+    for g in groups:
+        g = rng.permutation(g)
+        pieces.extend(g[i:i + share] for i in range(0, g.size, share))
+    out: list[list[np.ndarray]] = [[] for _ in range(folds)]
+    sizes = np.zeros(folds, np.int64)
+    for i in rng.permutation(len(pieces)):
+        f = int(np.argmin(sizes))
+        out[f].append(pieces[i])
+        sizes[f] += pieces[i].size
+    return [np.sort(np.concatenate(o)) if o else np.zeros(0, np.int64) for o in out]
+
+
+def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refine_exposures: bool):
+    from .response import _check_smoothness, fit_debevec
+
+    if isinstance(folds, bool) or not isinstance(folds, (int, np.integer)) or folds < 2:
+        raise InputError(f"folds={folds!r}; give at least 2 cross-validation folds")
+    n = prep.codes.shape[0]
+    if n < 2 * folds:
+        raise InputError(f"model='auto' needs at least {2 * folds} usable pixels for {folds}-fold "
+                         f"cross-validation; the bracket has {n}. Choose a model instead")
+    fine = _parametric.fine_basis(prep.levels)
+    split = _folds(prep.codes, int(folds), seed)
+    if any(rows.size == 0 for rows in split):
+        raise InputError(f"the bracket has too few distinct scene values for {folds}-fold "
+                         "cross-validation; give fewer folds or choose a model")
+    lams = SMOOTHNESS_GRID if smoothness is None else (_check_smoothness(smoothness),)
+    with timer("assemble"):
+        fold_stats = {}  # (basis, ch) -> list of per-fold statistics
+        for basis in {prep.basis, fine}:
+            for ch in range(prep.channel_count):
+                fold_stats[basis, ch] = [prep.statistics(ch, basis, rows=rows) for rows in split]
+        totals = {key: sum(v[1:], v[0]) for key, v in fold_stats.items()}
+
+    knots_b = _parametric.brightness(np.clip(fine.knot_codes(), 0, prep.levels - 1), prep.levels)
+    candidates = [("gamma", 1)] + [("emor", k) for k in EMOR_COMPONENTS] + \
+                 [("polynomial", d) for d in POLY_DEGREES] + [("debevec", lam) for lam in lams]
+    results = []
+    eye = np.eye(fine.size)
+    with timer("cross_validation"):
+        for model, order in candidates:
+            errors = np.zeros(len(split))
+            counts = np.zeros(len(split))
+            dof = []
+            tables = None if model == "debevec" else _parametric.model_tables(model, knots_b)
+            for ch in range(prep.channel_count):
+                basis = prep.basis if model == "debevec" else fine
+                total = totals[basis, ch]
+                if model == "debevec":
+                    dof.append(_debevec.effective_parameters(total, prep.R, order, prep.anchor))
+                theta_all = None
+                if model != "debevec":  # warm start for the folds: their fits are close to this one
+                    try:
+                        A, b = _parametric.least_squares_form(total.H, total.h, total.count)
+                        theta_all = _parametric.fit_statistics(model, order, A, b, tables, eye)[0]
+                    except _debevec.SolveError:
+                        theta_all = None
+                for f, held in enumerate(fold_stats[basis, ch]):
+                    train = total - held
+                    try:
+                        if model == "debevec":
+                            g = _debevec.solve_normal(train, prep.R, order, prep.anchor)
+                        else:
+                            A, b = _parametric.least_squares_form(train.H, train.h, train.count)
+                            theta, _, _, _ = _parametric.fit_statistics(model, order, A, b, tables, eye,
+                                                                        theta0=theta_all)
+                            g = np.asarray(_parametric.model_curve(
+                                model, theta, _parametric.parameter_mask(model, order), tables, xp=np))
+                        errors[f] += max(held.energy(g), 0.0)
+                    except _debevec.SolveError:
+                        errors[f] += math.inf
+                    counts[f] += held.count
+            per_fold = errors / np.maximum(counts, 1.0)
+            complexity = float(np.mean(dof)) if model == "debevec" else \
+                float(_parametric.parameter_count(model, order))
+            finite = np.all(np.isfinite(per_fold))
+            mean = float(per_fold.mean()) if finite else math.inf
+            se = float(per_fold.std(ddof=1) / math.sqrt(len(split))) if finite else math.inf
+            results.append({"model": model, "order" if model != "debevec" else "smoothness": order,
+                            "complexity": round(complexity, 3), "cv_error": mean, "cv_se": se})
+    best = min(results, key=lambda r: r["cv_error"])
+    if not math.isfinite(best["cv_error"]):
+        raise _debevec.SolveError("no candidate model could be fitted in cross-validation; "
+                                  "give more exposures that overlap")
+    threshold = best["cv_error"] + best["cv_se"]
+    eligible = [r for r in results if r["cv_error"] <= threshold]
+    chosen = min(eligible, key=lambda r: (r["complexity"], r["cv_error"]))
+    selection = {"rule": "one-standard-error", "folds": int(folds), "seed": int(seed),
+                 "candidates": results, "best": {k: best[k] for k in best},
+                 "chosen": {k: chosen[k] for k in chosen}, "threshold": threshold}
+    if chosen["model"] == "debevec":
+        response = fit_debevec(prep, chosen["smoothness"], refine_exposures=refine_exposures, timer=timer)
+    else:
+        kw = {"degree": chosen["order"]} if chosen["model"] == "polynomial" else \
+            {"components": chosen["order"]} if chosen["model"] == "emor" else {}
+        response = _parametric.fit(prep, chosen["model"], timer=timer, finish=finish,
+                                   refine_exposures=refine_exposures, **kw)
+    diagnostics = dict(response.diagnostics)
+    diagnostics["model_selection"] = selection
+    diagnostics["timings_s"] = {k: round(v, 6) for k, v in timer.times.items()}
+    return type(response)(response.log_exposure, response.bit_depth, response.channels, response.model,
+                          response.parameters, response.smoothness, diagnostics)
