@@ -244,6 +244,69 @@ def _probe_samples(envmap, mapping, distance=None, mask=None):
     return dirs, omega, envmap[valid].astype(np.float64)
 
 
+# A cyclic permutation d' = (z, x, y): in the primed frame a lat-long row (constant y = cos θ)
+# has constant z', so the basis separates into (row part) × (column part).
+_CYCLE = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+
+@functools.lru_cache(maxsize=None)
+def _cycle_rotation(order: int) -> np.ndarray:
+    """M with Y(d) = M Y(A d) for the permutation A above (block-diagonal per band), float64.
+
+    By orthonormality ``M = ∫ Y(d) Y(A d)ᵀ dω``, evaluated exactly by a Gauss
+    product rule of degree ≥ 2·order.
+    """
+    z, wz = np.polynomial.legendre.leggauss(order + 1)
+    n_phi = 2 * order + 2
+    phi = np.arange(n_phi) * 2 * np.pi / n_phi
+    zz, pp = np.meshgrid(z, phi, indexing="ij")
+    s = np.sqrt(1 - zz**2)
+    d = np.stack([s * np.cos(pp), s * np.sin(pp), zz], -1).reshape(-1, 3)
+    w = np.repeat(wz, n_phi) * 2 * np.pi / n_phi
+    with jax.enable_x64(True):
+        y = np.asarray(_basis_jit(jnp.asarray(d), order))
+        y_rot = np.asarray(_basis_jit(jnp.asarray(d @ _CYCLE.T), order))
+    return (y * w[:, None]).T @ y_rot
+
+
+@functools.partial(jax.jit, static_argnums=6)
+def _project_latlong_jit(image, omega_rows, cos_table, sin_table, row_factor, rotation, order):
+    f_cos = jnp.einsum("hwc,wm->hmc", image, cos_table)  # Σ_j L_ij cos(m(π − φ_j))
+    f_sin = jnp.einsum("hwc,wm->hmc", image, sin_table)
+    _, ms, use_sin, _ = _assembly_tables(order)
+    ms = jnp.asarray(ms, jnp.int32)
+    f = jnp.where(jnp.asarray(use_sin)[None, :, None], f_sin[:, ms], f_cos[:, ms])  # (H, K, C)
+    primed = jnp.einsum("h,hk,hkc->kc", omega_rows, row_factor, f)
+    return rotation @ primed
+
+
+def _project_latlong(image: np.ndarray, order: int) -> np.ndarray:
+    """:func:`project_sh` for a full lat-long, summed separably (the same quadrature).
+
+    With ``d' = A d`` (a cyclic permutation of the axes) a lat-long pixel has
+    ``z' = cos θ_i`` and ``x' + i y' = sin θ_i e^{i(π − φ_j)}``, so
+    ``Y_lm(A d_ij) = √2 P̄_l^|m|(cos θ_i) sin^|m| θ_i · cos or sin(|m|(π − φ_j))``
+    and ``c'_k = Σ_i Ω_i R_k(θ_i) Σ_j L_ij T_m(φ_j)``: a (W × 2L+1) matrix product
+    per row instead of the (N × K) basis; ``c = M c'`` rotates back (``Y(d) = M Y(A d)``).
+    """
+    h, w = image.shape[:2]
+    theta = np.pi * (np.arange(h) + 0.5) / h
+    phi = 2 * np.pi * (np.arange(w) + 0.5) / w
+    omega_rows = probe.solid_angle(h, w, "equirect")[:, 0]
+    m = np.arange(order + 1)
+    cos_table = np.cos(np.outer(np.pi - phi, m))
+    sin_table = np.sin(np.outer(np.pi - phi, m))
+    primed_rows = np.stack([np.sin(theta), np.zeros(h), np.cos(theta)], -1)  # y' = 0: cos = 1, sin = 0
+    rows = np.asarray(_basis_jit(jnp.asarray(primed_rows, jnp.float32), order), np.float64)
+    ls, ms, _, _ = _assembly_tables(order)
+    row_factor = rows[:, ls * (ls + 1) + ms]  # √2 P̄_l^|m| sin^|m| θ (or P̄_l^0)
+    out = _project_latlong_jit(
+        jnp.asarray(image, jnp.float32), jnp.asarray(omega_rows, jnp.float32), jnp.asarray(cos_table, jnp.float32),
+        jnp.asarray(sin_table, jnp.float32), jnp.asarray(row_factor, jnp.float32),
+        jnp.asarray(_cycle_rotation(order), jnp.float32), order)
+    return np.asarray(out, np.float64)
+
+
 def project_sh(envmap, order: int, mapping: str = "equirect", *, distance=None, mask=None) -> np.ndarray:
     """SH coefficients of a probe's radiance by solid-angle quadrature, ``((order+1)², C)``.
 
@@ -251,10 +314,16 @@ def project_sh(envmap, order: int, mapping: str = "equirect", *, distance=None, 
     ``mapping`` (:mod:`irradiance.probe`, exact pixel solid angles ``Ω_i``),
     the discrete form of ``L_k = ∫ L Y_k dω``. Units: those of the radiance.
     ``mask`` (bool, True = usable) drops pixels; for a probe with large holes
-    prefer :func:`fit_sh`. Computed in float32 with a jitted scan over pixel
-    blocks: relative error ~1e-6 of the largest coefficient.
+    prefer :func:`fit_sh`. Computed in float32, jitted: for a full lat-long the
+    same sum is taken separably (:func:`_project_latlong`, rows × columns, ~50×
+    faster), otherwise as a scan over pixel blocks of ``basis.T @ (L Ω)``;
+    relative error ~1e-6 of the largest coefficient either way.
     """
     order = _check_order(order)
+    if mapping == "equirect" and mask is None:
+        envmap = np.asarray(envmap)
+        probe.check_image(envmap, mapping)
+        return _project_latlong(envmap, order)
     dirs, omega, radiance = _probe_samples(envmap, mapping, distance, mask)
     return project_weighted(dirs, radiance * omega[:, None], order)
 

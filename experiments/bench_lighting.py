@@ -1,0 +1,123 @@
+"""Speed of SH projection and brute-force irradiance: JAX (jitted, warm) against plain NumPy.
+
+Run: ``python -m experiments.bench_lighting [--probe PATH] [--repeats N]``
+
+Both sides get the same precomputed pixel directions and solid-angle weights
+``L·Ω`` of a 1024×512 lat-long and do the same quadrature ``c_k = Σ_i Y_k(ω_i) L_i Ω_i``
+(the same recurrence, NumPy in float64 over pixel chunks). Ours, in float32:
+``project_sh`` (for a full lat-long, the same sum taken separably, rows ×
+columns: see ``fitting.sh._project_latlong``) and, for comparison, the generic
+path any mapping takes (``project_weighted``: a jitted scan over pixel blocks
+of ``basis.T @ (L Ω)``). The brute-force irradiance is
+``E(n) = Σ_i L_i max(0, n·ω_i) Ω_i`` for 32×16 normals (NumPy: chunked matrix
+products). Times are the median of ``--repeats`` runs after one warm-up call
+(which for JAX includes compilation, reported separately).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+
+import irradiance
+from irradiance import probe
+
+
+def numpy_basis(d: np.ndarray, order: int) -> np.ndarray:
+    """The same recurrence as fitting.sh, written plainly in NumPy (float64)."""
+    x, y, z = d[:, 0], d[:, 1], d[:, 2]
+    n = (order + 1) ** 2
+    out = np.empty((len(d), n))
+    cos_m, sin_m = [np.ones_like(x)], [np.zeros_like(x)]
+    for _ in range(order):
+        c, s = cos_m[-1], sin_m[-1]
+        cos_m.append(x * c - y * s)
+        sin_m.append(x * s + y * c)
+    p_mm = 1 / math.sqrt(4 * math.pi)
+    for m in range(order + 1):
+        if m:
+            p_mm *= math.sqrt((2 * m + 1) / (2 * m))
+        prev2, prev = None, np.full_like(x, p_mm)
+        for l in range(m, order + 1):
+            if l == m:
+                p = prev
+            elif l == m + 1:
+                p = math.sqrt(2 * m + 3) * z * prev
+            else:
+                a = math.sqrt((4 * l * l - 1) / (l * l - m * m))
+                b = math.sqrt(((l - 1) ** 2 - m * m) / (4 * (l - 1) ** 2 - 1))
+                p = a * (z * prev - b * prev2)
+            if l > m:
+                prev2, prev = prev, p
+            k = l * (l + 1)
+            if m == 0:
+                out[:, k] = p
+            else:
+                out[:, k + m] = math.sqrt(2) * p * cos_m[m]
+                out[:, k - m] = math.sqrt(2) * p * sin_m[m]
+    return out
+
+
+def numpy_project(d, w, order, chunk=65536):
+    acc = np.zeros(((order + 1) ** 2, w.shape[1]))
+    for i in range(0, len(d), chunk):
+        acc += numpy_basis(d[i:i + chunk], order).T @ w[i:i + chunk]
+    return acc
+
+
+def numpy_brute_force(normals, d, w, chunk=32768):
+    acc = np.zeros((len(normals), w.shape[1]))
+    for i in range(0, len(d), chunk):
+        acc += np.maximum(normals @ d[i:i + chunk].T, 0.0) @ w[i:i + chunk]
+    return acc
+
+
+def timed(fn, repeats):
+    t0 = time.perf_counter()
+    first = fn()
+    warm = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return first, warm, float(np.median(times))
+
+
+def main(argv=None) -> int:
+    from fitting import lighting, sh
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--probe", default=str(irradiance.sample_data("equirect", "quarry_01_1k.hdr")))
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    image = irradiance.read_hdr(args.probe)
+    h, w = image.shape[:2]
+    d = probe.directions(h, w).reshape(-1, 3)
+    weights = image.reshape(-1, image.shape[-1]).astype(np.float64) * probe.solid_angle(h, w).reshape(-1, 1)
+    d32, w32 = d.astype(np.float32), weights.astype(np.float32)
+
+    print(f"probe {args.probe} ({w}x{h}), median of {args.repeats} after a warm-up call")
+    print(f"{'task':<28} {'numpy s':>9} {'jax s':>9} {'jax 1st s':>10} {'speed-up':>9} {'max rel diff':>13}")
+    for order in (2, 8, 16):
+        ref, _, t_np = timed(lambda: numpy_project(d, weights, order), args.repeats)
+        for label, fn in (("project_sh", lambda: sh.project_sh(image, order)),
+                          ("  generic blocks", lambda: sh.project_weighted(d32, w32, order))):
+            ours, t_first, t_jax = timed(fn, args.repeats)
+            diff = np.abs(ours - ref).max() / np.abs(ref).max()
+            print(f"{label + ' order ' + str(order):<28} {t_np:9.3f} {t_jax:9.3f} {t_first:10.3f} "
+                  f"{t_np / t_jax:8.1f}x {diff:13.2e}")
+    normals = lighting.normal_grid(32, 16)
+    ref, _, t_np = timed(lambda: numpy_brute_force(normals, d, weights), args.repeats)
+    ours, t_first, t_jax = timed(lambda: lighting._brute_force_samples(d, weights, normals), args.repeats)
+    diff = np.abs(ours - ref).max() / np.abs(ref).max()
+    print(f"{'brute-force E, 32x16 normals':<28} {t_np:9.3f} {t_jax:9.3f} {t_first:10.3f} "
+          f"{t_np / t_jax:8.1f}x {diff:13.2e}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
