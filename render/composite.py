@@ -45,8 +45,11 @@ for the same reason, so the no-object identity holds for the plate used).
 Shadows: the plane's contact shadows from the object's AO bake (``render.ao``), or
 its shadowed SH transfer when ``settings.prt`` is on (the ``without`` pass then
 uses the transfer of an unoccluded texel, the same quadrature, so far from the
-object the two passes agree exactly). Light the object bounces onto the plane is
-not rendered (the renderer's plane has no interreflection).
+object the two passes agree exactly). The light the object bounces onto the plane is
+added to the ``with`` pass in the one-bounce "AO with bleeding" approximation
+(:meth:`Compositor.bounce_map`: the occluded fraction 1 − A of the plane's sky is
+filled with the object's mean exit radiance), so a coloured object tints its
+shadow; ``Compositor(bounce=False)`` leaves it out.
 
 The plane's albedo is fitted (:func:`fitting.fit_plane_albedo`) from the plate
 pixels that see the plane and the probe's irradiance at +Y, the same SH
@@ -426,7 +429,8 @@ class Compositor(Releasable):
     """
 
     def __init__(self, ctx: moderngl.Context, environment: Environment, scene: CompositeScene, *,
-                 mesh: Mesh | None = None, bake: AOBake | None = None):
+                 mesh: Mesh | None = None, bake: AOBake | None = None, bounce: bool = True):
+        self.bounce = bool(bounce)
         self.ctx = ctx
         self.environment = environment
         self.scene = scene
@@ -445,6 +449,7 @@ class Compositor(Releasable):
         self._upload: dict[tuple, moderngl.Texture] = {}
         self._gpu: dict[tuple, tuple] = {}
         self._vao = None
+        self._bounce_key = None
 
     # -- plane albedo ------------------------------------------------------------------
 
@@ -489,15 +494,75 @@ class Compositor(Releasable):
         self.set_plane_albedo(np.clip(fit.albedo, 0.0, 1.0))
         return fit
 
+    # -- light the object bounces onto the plane ------------------------------------------
+
+    def bounce_radiance(self, settings: RenderSettings) -> np.ndarray:
+        """L̄ (3,): the object's mean exit radiance towards the ground, ρ_obj/π · E(n_v) · AO_v (the diffuse
+        shading at each vertex, SH irradiance at the frame's order) averaged with weight (1 − n_y)/2 (the
+        faces the ground can see: sides and underside, not the top)."""
+        if self.mesh is None or self.bake is None:
+            return np.zeros(3)
+        key = ("bounce", settings.sh_order, settings.env_scale, self.scene.material)
+        cached = getattr(self, "_bounce_cache", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        n = self.mesh.normals.astype(np.float64)
+        e = _adapters.sh_basis(n, settings.sh_order) @ self.environment.irradiance_uniform(settings.sh_order).astype(
+            np.float64)
+        shade = np.maximum(e, 0.0) * self.bake.vertex_ao[:, None]
+        weight = (1.0 - n[:, 1]) / 2.0
+        material = self.scene.material
+        value = (np.asarray(material.albedo) * (1.0 - material.specular) / math.pi
+                 * (weight @ shade) / max(weight.sum(), 1e-12) * settings.env_scale)
+        self._bounce_cache = (key, value)
+        return value
+
+    def bounce_map(self, size, settings: RenderSettings, camera: OrbitCamera | None = None) -> np.ndarray:
+        """The one-bounce light the object adds to the plane, (H, W, 3) exit radiance at each pixel's
+        ground point: ``ρ_plane · (1 − A(p)) · L̄``.
+
+        Where the object hides the fraction 1 − A(p) of the cosine-weighted sky (A: the baked contact
+        AO), the plane sees the object instead; taking the object as a uniform emitter of radiance L̄
+        (:meth:`bounce_radiance`), that part of the hemisphere adds the irradiance π L̄ (1 − A), and the
+        Lambertian plane reflects ρ/π of it (the "ambient occlusion with bleeding" approximation). Zero
+        outside the baked square (A = 1), with no object, or with AO off."""
+        w, h = (int(v) for v in size)
+        if not (self.bounce and settings.ao and settings.ibl and self.mesh is not None and self.bake is not None):
+            return np.zeros((h, w, 3), np.float32)
+        cam = camera or self.scene.render_camera()
+        d = cam.ray_directions((w, h))
+        eye = cam.eye
+        down = d[..., 1] < -1e-9
+        t = np.where(down, -eye[1] / np.where(down, d[..., 1], -1.0), 0.0)
+        gx, gz = eye[0] + t * d[..., 0], eye[2] + t * d[..., 2]
+        ao = self.bake.plane_ao.astype(np.float64)
+        r = ao.shape[0]
+        extent = float(self.bake.plane_extent)
+        inside = down & (np.abs(gx) <= extent) & (np.abs(gz) <= extent)
+        inside &= (np.abs(gx) <= self.scene.plane_half_size) & (np.abs(gz) <= self.scene.plane_half_size)
+        # bilinear in the texture, texel centres at -extent + (i + 0.5) 2 extent / R (as GL samples it)
+        fx = np.clip((gx + extent) / (2 * extent) * r - 0.5, 0, r - 1)
+        fz = np.clip((gz + extent) / (2 * extent) * r - 0.5, 0, r - 1)
+        x0, z0 = np.floor(fx).astype(int), np.floor(fz).astype(int)
+        x1, z1 = np.minimum(x0 + 1, r - 1), np.minimum(z0 + 1, r - 1)
+        ax, az = fx - x0, fz - z0
+        a = ((ao[z0, x0] * (1 - ax) + ao[z0, x1] * ax) * (1 - az) + (ao[z1, x0] * (1 - ax) + ao[z1, x1] * ax) * az)
+        occluded = np.where(inside, 1.0 - a, 0.0)
+        rho = np.asarray(self.scene.plane_albedo if self.scene.plane_albedo is not None else (0.5,) * 3)
+        return (occluded[..., None] * rho * self.bounce_radiance(settings)).astype(np.float32)
+
     # -- passes ---------------------------------------------------------------------
 
     def passes(self, size, settings: RenderSettings, camera: OrbitCamera | None = None):
-        """``(with (H, W, 4), without (H, W, 4))`` linear float32, no skybox."""
+        """``(with (H, W, 4), without (H, W, 4))`` linear float32, no skybox. The plane part of ``with``
+        includes the light the object bounces onto it (:meth:`bounce_map`, unless ``bounce=False``)."""
         cam = camera or self.scene.render_camera()
         self._prepare(settings)
         with_pass = self.with_object.render_hdr(cam, size, settings, background=False)
         flat = dataclasses.replace(settings, dynamic_env=False)
         without_pass = self.without_object.render_hdr(cam, size, flat, objects=False, background=False)
+        bounce = self.bounce_map(size, settings, cam)
+        with_pass[..., :3] += (1.0 - np.clip(with_pass[..., 3:], 0.0, 1.0)) * bounce
         return with_pass, without_pass
 
     def composite_linear(self, plate: np.ndarray, settings: RenderSettings, camera: OrbitCamera | None = None):
@@ -524,6 +589,12 @@ class Compositor(Releasable):
         with_tex = self.with_object.render_hdr_texture(cam, size, settings, background=False)
         flat = dataclasses.replace(settings, dynamic_env=False)
         without_tex = self.without_object.render_hdr_texture(cam, size, flat, objects=False, background=False)
+        bounce_key = (size, tuple(cam.target), settings.sh_order, settings.ao, self.scene.plane_albedo)
+        if self._bounce_key != bounce_key:  # CPU, once per object position (cheap: rays and one lookup)
+            bounce = self.bounce_map(size, settings, cam)
+            self.upload(bounce, slot="bounce")
+            self._bounce_key = bounce_key
+        bounce_tex = self._upload[("bounce", size[0], size[1])]
         target = self._gpu.get(size)
         if target is None:
             tex = self.ctx.texture(size, 4, dtype="f4")
@@ -534,7 +605,7 @@ class Compositor(Releasable):
         target[1].use()
         self.ctx.disable(moderngl.DEPTH_TEST | moderngl.BLEND | moderngl.CULL_FACE)
         for unit, (name, tex) in enumerate((("u_plate", plate_texture), ("u_with", with_tex),
-                                            ("u_without", without_tex))):
+                                            ("u_without", without_tex), ("u_bounce", bounce_tex))):
             tex.use(unit)
             prog[name].value = unit
         self._vao.render(moderngl.TRIANGLES, vertices=3)
@@ -550,7 +621,7 @@ class Compositor(Releasable):
 
     def upload(self, linear: np.ndarray, alpha: np.ndarray | None = None, *, slot: str = "frame") -> moderngl.Texture:
         """``linear`` (H, W, 3) and ``alpha`` (H, W) (default 0) into an RGBA32F texture kept per size and
-        ``slot`` (``"frame"``: a composite for the post chain, ``"plate"``: the plate for the GPU path)."""
+        ``slot`` (``"frame"``: a composite for the post chain, ``"plate"``, ``"bounce"``: inputs of the GPU path)."""
         h, w = linear.shape[:2]
         if alpha is None:
             alpha = np.zeros((h, w), np.float32)

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -17,7 +18,7 @@ from render.composite import (CompositeScene, Compositor, ProbeView, composite, 
                               plate_from_probe, sample_probe, view_camera)
 from render.environment import Environment
 from render.mesh import load_mesh
-from render.renderer import RenderSettings, Renderer
+from render.renderer import Material, RenderSettings, Renderer
 
 pytestmark = pytest.mark.gl
 
@@ -192,6 +193,38 @@ def test_object_pixels_and_shadow(gl_context, env, bunny, scene, plate, prt):
     # … exactly so: the same unshadowed plane in both passes (PRT: the unoccluded texel's transfer)
     np.testing.assert_array_equal(final[far], plate[far])
     assert np.all(final >= 0)
+
+
+def test_bounced_light_tints_the_shadow(gl_context, env, bunny, scene, plate):
+    mesh, bake = bunny
+    settings = RenderSettings(supersample=1)
+    gx, gz = _ground_points(scene.render_camera(), SIZE)
+    finals, maps, radiance = {}, {}, {}
+    for name, albedo, bounce in (("red", (0.9, 0.1, 0.1), True), ("off", (0.9, 0.1, 0.1), False),
+                                 ("black", (0.0, 0.0, 0.0), True)):
+        s = dataclasses.replace(scene, material=Material.diffuse(albedo))
+        with Compositor(gl_context, env, s, mesh=mesh, bake=bake, bounce=bounce) as comp:
+            finals[name] = comp.composite_linear(plate, settings)
+            maps[name] = comp.bounce_map(SIZE, settings)
+            radiance[name] = comp.bounce_radiance(settings)
+    final_red, alpha = finals["red"]
+    near = (np.hypot(gx, gz) < 0.6) & (alpha == 0)
+    assert near.sum() > 20
+    extra = (final_red - finals["off"][0])[near]
+    # the same passes with and without the bounce term: the difference is ρ_plane (1 − A) L̄ itself
+    # (float32 sums of float16 passes: a few ulps), except where the dark shadow was clamped at 0
+    unclamped = np.all(finals["off"][0][near] > 0, axis=-1)
+    assert unclamped.sum() > 20
+    np.testing.assert_allclose(extra[unclamped], maps["red"][near][unclamped], rtol=1e-5, atol=1e-7)
+    assert np.all(extra >= 0)
+    # the red bunny lights the sand next to it, red far more than blue
+    assert extra[:, 0].mean() > 3 * extra[:, 2].mean() > 0
+    assert radiance["red"][0] > 5 * radiance["red"][2]
+    assert not maps["off"].any()
+    # a black object bounces nothing
+    assert not radiance["black"].any() and not maps["black"].any()
+    # and nothing outside the baked square, where the object hides no sky
+    assert not maps["red"][np.maximum(np.abs(gx), np.abs(gz)) > bake.plane_extent].any()
 
 
 def test_moving_the_object_moves_its_shadow(gl_context, env, bunny, scene, plate):
