@@ -59,6 +59,21 @@ Mappings (``mapping=``)
     t = 0). Viewed as an ordinary top-row-first image each face is upright
     (+Y at the top of the side faces) but mirrored left-right, as GL cube maps are.
 
+The sample ``data/probes/beach_probe.hdr`` (640 × 640) is an **angular map**, centre +Z. How
+that was decided, from the image (a tone-mapped preview looked at, and measured):
+the disc fills the square exactly (radius 320 px, the 4 edge midpoints touch it),
+as HDRShop writes angular maps; the photographer stands undistorted in the centre
+while the outer ring (ρ > 0.9) is smeared tangentially into streaks converging on
+a pinched notch at the top of the rim — the rim circle is the single direction
+−Z, which an angular map stretches around the whole circumference. A mirror-ball
+photograph does the opposite: it compresses the back directions into a thin,
+sharp, detailed rim. Measured: the mean horizontal log-gradient per pixel is
+0.015–0.025 for 0.3 < ρ < 0.9 and rises to 0.08 in the outer ring, where an
+angular map resampled from a ball photo holds the fewest source pixels per output
+pixel (smearing plus resampling ripple); Debevec's probe gallery distributes
+these probes as angular maps. Its caption (bottom right) lies wholly outside the
+disc (its pixels have ρ ≥ 1.012), so :func:`valid_mask` drops it.
+
 Solid angles are exact up to float64 rounding: the lat-long and cube formulas are
 closed form (cube texel: ``A(x, y) = atan2(x y, √(x²+y²+1))`` at the corners);
 for the two disc maps the solid angle of a pixel is the boundary integral

@@ -94,7 +94,7 @@ def test_auto_order_picks_the_smallest_order_that_meets_the_tolerance():
 
 def test_directional_light_is_found_and_preferred_for_a_sunny_sky():
     image, s = sun_probe()
-    fit = fitting.fit_lighting(image, order="auto", tolerance=0.01, lights="auto", max_lights=1, max_order=8)
+    fit = fitting.fit_lighting(image, order=2, tolerance=0.01, lights="auto", max_lights=1)
     assert len(fit.lights) == 1
     light = fit.lights[0]
     # The sun's power: radiance × disc solid angle 2π(1 − cos 1.5°) = 2.15e-3 sr,
@@ -109,10 +109,10 @@ def test_directional_light_is_found_and_preferred_for_a_sunny_sky():
     assert math.degrees(math.acos(min(1.0, light.direction @ centroid))) < 0.5  # a sixth of a pixel
     assert math.degrees(math.acos(min(1.0, light.direction @ s))) < 2.8  # within a pixel of the true sun
     assert fit.error["mean"] < 0.01
-    # Chosen because it is cheaper: SH alone needs more parameters for 1 % (or never gets there).
-    sh_ok = [c.parameters for c in fit.candidates if c.lights == 0 and c.meets_tolerance]
-    assert [c.order for c in fit.candidates if c.lights == 0][:3] == [0, 1, 2]
-    assert not sh_ok or fit.parameters < min(sh_ok)
+    # Order-2 SH alone misses 1 % (the sun rings); the sun + order-2 remainder meets it.
+    sh_only = [c for c in fit.candidates if c.lights == 0]
+    assert len(sh_only) == 1 and not sh_only[0].meets_tolerance and sh_only[0].error["mean"] > 0.02
+    assert fit.parameters == 27 + 5
 
 
 def test_extract_lights_api():

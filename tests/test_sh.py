@@ -80,6 +80,18 @@ def test_project_sh_recovers_known_coefficients():
     assert got.shape == (16, 3)
 
 
+def test_separable_latlong_projection_equals_the_plain_sum():
+    rng = np.random.default_rng(7)
+    image = rng.gamma(0.5, size=(32, 64, 3)).astype(np.float32)
+    image[5, 40] = 500.0  # a sun: every band matters
+    d = probe.directions(32, 64).reshape(-1, 3)
+    weighted = image.reshape(-1, 3).astype(np.float64) * probe.solid_angle(32, 64).reshape(-1, 1)
+    for order in (0, 3, 12):
+        plain = sh.project_weighted(d, weighted, order)  # Σ_i Y_k(ω_i) L_i Ω_i, block by block
+        # Same quadrature summed in another order, both float32: agreement to ~1e-6 of the largest.
+        np.testing.assert_allclose(fitting.project_sh(image, order), plain, atol=3e-6 * np.abs(plain).max())
+
+
 @pytest.mark.parametrize("mapping,shape", [("cube", (32, 32)), ("angular", (128, 128)), ("cross_horizontal", (96, 128))])
 def test_project_sh_any_mapping(mapping, shape):
     coeffs = np.zeros((9, 1))
