@@ -275,7 +275,8 @@ def _render_steps(stage: Path, numbers: dict, steps: _Steps, quick: bool, size, 
 def _shadow_ratio(res, plate, camera, half_size: float, extent: float) -> dict:
     """Composite / plate luminance over ground pixels not covered by the object: ``near`` within 0.45
     units of the bunny's foot (its contact shadow), ``far`` beyond the baked contact-shadow square
-    (``extent`` < max(|x|, |z|) < 0.95 ``half_size``), where differential rendering must leave the plate."""
+    (``extent`` < max(|x|, |z|) < 0.95 ``half_size``), where differential rendering must leave the plate;
+    ``darkest`` the 2nd percentile of the per-pixel ratio inside the square (the core of the shadow)."""
     h, w = res.alpha.shape
     d = camera.ray_directions((w, h))
     eye = camera.eye
@@ -290,8 +291,11 @@ def _shadow_ratio(res, plate, camera, half_size: float, extent: float) -> dict:
     def mean_ratio(mask):
         return float(comp_y[mask].sum() / max(plate_y[mask].sum(), 1e-30)) if mask.any() else float("nan")
 
+    baked = free & (reach < extent) & (plate_y > 0)
+    darkest = float(np.percentile(comp_y[baked] / plate_y[baked], 2)) if baked.any() else float("nan")
     return {"near": mean_ratio(free & (np.hypot(gx, gz) < 0.45)),
-            "far": mean_ratio(free & (reach > extent * 1.05) & (reach < 0.95 * half_size))}
+            "far": mean_ratio(free & (reach > extent * 1.05) & (reach < 0.95 * half_size)),
+            "darkest": darkest}
 
 
 # --------------------------------------------------------------------------- report
@@ -332,7 +336,11 @@ def _report(n: dict) -> str:
         f"{', '.join(f'{v:.3f}' for v in comp['plane_albedo'])} (RGB).",
         f"Shadow: composite/plate luminance next to the bunny {comp['shadow_ratio_ao']['near']:.3f} (AO), "
         f"{comp['shadow_ratio_prt']['near']:.3f} (shadowed transfer); far away (beyond the baked "
-        f"contact-shadow square) {comp['shadow_ratio_ao']['far']:.4f} (AO), {comp['shadow_ratio_prt']['far']:.4f} (PRT).",
+        f"contact-shadow square) {comp['shadow_ratio_ao']['far']:.4f} (AO), {comp['shadow_ratio_prt']['far']:.4f} (PRT); "
+        f"darkest 2 % of the baked square {comp['shadow_ratio_ao']['darkest']:.3f} (AO), "
+        f"{comp['shadow_ratio_prt']['darkest']:.3f} (PRT). The object's bounced light is included (it can "
+        "outweigh the sky it hides next to a sunlit object, above all under shadowed transfer, whose shadow "
+        "falls away from the sun).",
         f"Time per composite: {comp['seconds_ao']:.2f} s (AO), {comp['seconds_prt']:.2f} s (PRT), including the "
         "albedo fit and the post chain.",
         "Files: `plate.exr` / `plate.png` (the background), `composite.png` / `composite.exr` (AO contact "
