@@ -156,14 +156,45 @@ def parameters_of(model: str, theta: np.ndarray, order: int) -> dict:
 # Least-squares form of the eliminated statistics
 # ----------------------------------------------------------------------------
 def least_squares_form(H: np.ndarray, h: np.ndarray, count: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(A, b)`` with ``|A g − b|² = (gᵀHg − 2hᵀg)/N + const`` (eigen-decomposition, module doc)."""
+    """``(A, b)`` with ``|A g − b|² = (gᵀHg − 2hᵀg)/N + const`` (eigen-decomposition, module doc).
+
+    ``A`` is square (K × K): rows of numerically zero eigenvalues are zero, so
+    that statistics of different pixel sets batch together.
+    """
     n = max(count, 1.0)
     lam, vec = np.linalg.eigh(0.5 * (H + H.T) / n)
     keep = lam > lam.max(initial=0.0) * 1e-13
-    root = np.sqrt(lam[keep])
-    A = root[:, None] * vec[:, keep].T
-    b = (vec[:, keep].T @ (h / n)) / root
+    root = np.sqrt(np.where(keep, lam, 1.0))
+    A = np.where(keep[:, None], root[:, None] * vec.T, 0.0)
+    b = np.where(keep, (vec.T @ (h / n)) / root, 0.0)
     return A, b
+
+
+def fit_batch(model: str, order: int, As: np.ndarray, bs: np.ndarray, tables: np.ndarray,
+              theta0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Fit one model to a batch of statistics ``(As[i], bs[i])`` at once (vmapped, one compile).
+
+    Returns ``(θ (B, P), ok (B,))``; failures are reported, not raised (cross-validation
+    scores them as infinite error).
+    """
+    mask = parameter_mask(model, order)
+    basis_at = np.eye(As.shape[-1])
+    empty_t, empty_n = np.zeros(0), np.zeros((0, 0))
+    with jax.enable_x64(True):
+        if model == "gamma":
+            M = jnp.asarray(tables[0][:, None])
+            v0 = jnp.zeros(tables.shape[1])
+            p, ok, _ = jax.vmap(_linear_fit, in_axes=(None, None, 0, 0))(M, v0, jnp.asarray(As),
+                                                                         jnp.asarray(bs))
+            return np.asarray(p), np.asarray(ok)
+        th0 = initial_theta(model) if theta0 is None else theta0
+        th0 = np.broadcast_to(th0, (As.shape[0], th0.shape[-1]))
+        fit = jax.vmap(functools.partial(_lm_fit, model=model), in_axes=(0, None, None, None, 0, 0, None, None))
+        y, ok, _, _ = fit(jnp.asarray(th0, jnp.float64), jnp.asarray(mask), jnp.asarray(tables),
+                          jnp.asarray(basis_at), jnp.asarray(As), jnp.asarray(bs),
+                          jnp.asarray(empty_t), jnp.asarray(empty_n))
+        y, ok = np.asarray(y), np.asarray(ok) & np.all(np.isfinite(np.asarray(y)), axis=1)
+    return y, ok
 
 
 @functools.partial(jax.jit, static_argnames=("model",))

@@ -60,6 +60,18 @@ def _folds(codes: np.ndarray, folds: int, seed: int, *, width: int = 8) -> list[
     return [np.sort(np.concatenate(o)) if o else np.zeros(0, np.int64) for o in out]
 
 
+def one_standard_error(results: list[dict]) -> tuple[dict, dict, float]:
+    """``(best, chosen, threshold)``: the least complex candidate within one SE of the best."""
+    best = min(results, key=lambda r: r["cv_error"])
+    if not math.isfinite(best["cv_error"]):
+        raise _debevec.SolveError("no candidate model could be fitted in cross-validation; "
+                                  "give more exposures that overlap")
+    threshold = best["cv_error"] + best["cv_se"]
+    eligible = [r for r in results if r["cv_error"] <= threshold]
+    chosen = min(eligible, key=lambda r: (r["complexity"], r["cv_error"]))
+    return best, chosen, threshold
+
+
 def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refine_exposures: bool):
     from .response import _check_smoothness, fit_debevec
 
@@ -86,38 +98,43 @@ def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refi
     candidates = [("gamma", 1)] + [("emor", k) for k in EMOR_COMPONENTS] + \
                  [("polynomial", d) for d in POLY_DEGREES] + [("debevec", lam) for lam in lams]
     results = []
-    eye = np.eye(fine.size)
     with timer("cross_validation"):
+        # least-squares forms of every (channel, fold) training set, batched per candidate
+        forms = {}
+        for basis in {prep.basis, fine}:
+            for ch in range(prep.channel_count):
+                total = totals[basis, ch]
+                forms[basis, ch] = [total - held for held in fold_stats[basis, ch]]
+        fine_train = [(ch, f, tr) for ch in range(prep.channel_count)
+                      for f, tr in enumerate(forms[fine, ch])]
+        lsq = [_parametric.least_squares_form(tr.H, tr.h, tr.count) for _, _, tr in fine_train]
+        As = np.stack([a for a, _ in lsq])
+        bs = np.stack([b for _, b in lsq])
         for model, order in candidates:
             errors = np.zeros(len(split))
             counts = np.zeros(len(split))
             dof = []
-            tables = None if model == "debevec" else _parametric.model_tables(model, knots_b)
-            for ch in range(prep.channel_count):
-                basis = prep.basis if model == "debevec" else fine
-                total = totals[basis, ch]
-                if model == "debevec":
+            if model == "debevec":
+                for ch in range(prep.channel_count):
+                    total = totals[prep.basis, ch]
                     dof.append(_debevec.effective_parameters(total, prep.R, order, prep.anchor))
-                theta_all = None
-                if model != "debevec":  # warm start for the folds: their fits are close to this one
-                    try:
-                        A, b = _parametric.least_squares_form(total.H, total.h, total.count)
-                        theta_all = _parametric.fit_statistics(model, order, A, b, tables, eye)[0]
-                    except _debevec.SolveError:
-                        theta_all = None
-                for f, held in enumerate(fold_stats[basis, ch]):
-                    train = total - held
-                    try:
-                        if model == "debevec":
-                            g = _debevec.solve_normal(train, prep.R, order, prep.anchor)
-                        else:
-                            A, b = _parametric.least_squares_form(train.H, train.h, train.count)
-                            theta, _, _, _ = _parametric.fit_statistics(model, order, A, b, tables, eye,
-                                                                        theta0=theta_all)
-                            g = np.asarray(_parametric.model_curve(
-                                model, theta, _parametric.parameter_mask(model, order), tables, xp=np))
+                    for f, held in enumerate(fold_stats[prep.basis, ch]):
+                        try:
+                            c = _debevec.solve_normal(total - held, prep.R, order, prep.anchor)
+                            errors[f] += max(held.energy(c), 0.0)
+                        except _debevec.SolveError:
+                            errors[f] += math.inf
+                        counts[f] += held.count
+            else:
+                tables = _parametric.model_tables(model, knots_b)
+                mask = _parametric.parameter_mask(model, order)
+                thetas, oks = _parametric.fit_batch(model, order, As, bs, tables)
+                for (ch, f, _), theta, ok in zip(fine_train, thetas, oks):
+                    held = fold_stats[fine, ch][f]
+                    if ok:
+                        g = np.asarray(_parametric.model_curve(model, theta, mask, tables, xp=np))
                         errors[f] += max(held.energy(g), 0.0)
-                    except _debevec.SolveError:
+                    else:
                         errors[f] += math.inf
                     counts[f] += held.count
             per_fold = errors / np.maximum(counts, 1.0)
@@ -128,13 +145,7 @@ def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refi
             se = float(per_fold.std(ddof=1) / math.sqrt(len(split))) if finite else math.inf
             results.append({"model": model, "order" if model != "debevec" else "smoothness": order,
                             "complexity": round(complexity, 3), "cv_error": mean, "cv_se": se})
-    best = min(results, key=lambda r: r["cv_error"])
-    if not math.isfinite(best["cv_error"]):
-        raise _debevec.SolveError("no candidate model could be fitted in cross-validation; "
-                                  "give more exposures that overlap")
-    threshold = best["cv_error"] + best["cv_se"]
-    eligible = [r for r in results if r["cv_error"] <= threshold]
-    chosen = min(eligible, key=lambda r: (r["complexity"], r["cv_error"]))
+    best, chosen, threshold = one_standard_error(results)
     selection = {"rule": "one-standard-error", "folds": int(folds), "seed": int(seed),
                  "candidates": results, "best": {k: best[k] for k in best},
                  "chosen": {k: chosen[k] for k in chosen}, "threshold": threshold}

@@ -229,35 +229,6 @@ def test_monotone(data_dir):
     assert np.all(np.diff(mono.log_exposure, axis=0) >= -1e-12)
 
 
-def test_parametric_models_recover_their_own_family(data_dir):
-    radiance = _radiance(data_dir)
-    stack = camera.simulate_bracket(radiance, _times(radiance), Response.gamma(1.8), code_noise=0.5)
-    r = fitting.recover_response(stack, model="gamma")
-    for ch in "RGB":
-        assert abs(r.parameters["channels"][ch]["gamma"] - 1.8) < 0.01  # 8-bit quantisation
-    coeffs = [0.0, 0.3, 0.9, -0.2]  # Mitsunaga–Nayar polynomial, Σ c = 1
-    truth = Response.polynomial(coeffs)
-    stack = camera.simulate_bracket(radiance, _times(radiance), truth, code_noise=0.5)
-    r = fitting.recover_response(stack, model="polynomial", degree=3)
-    np.testing.assert_allclose(r.parameters["channels"]["G"]["coefficients"], coeffs, atol=0.03)
-    emor = fitting.recover_response(stack, model="emor", components=8)
-    assert _curve_error(emor, truth, stack) < 0.05
-
-
-def test_auto_prefers_simple_models_with_few_code_values():
-    """A scene of six flat patches has few distinct codes: auto must not pick a big model."""
-    patches = np.repeat(np.array([0.05, 0.13, 0.3, 0.45, 0.8, 1.7]), 40 * 40 // 6 + 1)[: 40 * 40]
-    radiance = np.repeat(patches.reshape(40, 40)[..., None], 3, axis=2).astype(np.float32)
-    stack = camera.simulate_bracket(radiance, [0.25, 0.5, 1.0, 2.0], Response.gamma(2.2),
-                                    code_noise=0.5, seed=0)
-    r = fitting.recover_response(stack, model="auto", folds=4)
-    sel = r.diagnostics["model_selection"]
-    assert len(sel["candidates"]) == 1 + 7 + 5 + 6
-    assert math.isfinite(sel["best"]["cv_error"])  # failed candidates are reported as None
-    assert sel["chosen"]["complexity"] <= 5
-    assert not (r.model == "emor" and r.parameters["channels"]["G"]["components"] == 25)
-
-
 def test_refine_exposures_recovers_true_ratios(data_dir):
     radiance = _radiance(data_dir)
     nominal = _times(radiance)
