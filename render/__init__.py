@@ -41,4 +41,14 @@ from .ao import (
     plane_occlusion_sphere as plane_occlusion_sphere,
 )
 
-# --- compositing (composite.py, issue 6: its owner adds re-exports here) ----
+# --- compositing (composite.py) ---------------------------------------------
+from .composite import (
+    CompositeScene as CompositeScene,
+    CompositeResult as CompositeResult,
+    Compositor as Compositor,
+    ProbeView as ProbeView,
+    differential_composite as differential_composite,
+    load_plate as load_plate,
+    plate_from_probe as plate_from_probe,
+    view_camera as view_camera,
+)

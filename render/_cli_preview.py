@@ -15,6 +15,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--size", default="800x600", help="window WIDTHxHEIGHT")
     p.add_argument("--frames", type=int, help="stop after N frames (for tests and benchmarks)")
     p.add_argument("--screenshot", help="save the last frame as PNG (with --frames)")
+    from ._cli_composite import add_preview_composite_arguments
+
+    add_preview_composite_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -32,9 +35,15 @@ def run(args) -> int:
     post = common.post_from_args(args, adaptation=True)
     settings = common.settings_from_args(args)
 
-    def factory(ctx):
-        renderer, env = common.build_scene(ctx, args, progress=lambda m: print(m, file=sys.stderr))
-        return renderer, [env]
+    say = lambda m: print(m, file=sys.stderr)  # noqa: E731
+    if args.composite:
+        from ._cli_composite import composite_preview_factory
+
+        factory, _, settings = composite_preview_factory(args, progress=say)
+    else:
+        def factory(ctx):
+            renderer, env = common.build_scene(ctx, args, progress=say)
+            return renderer, [env]
 
     summary = run_preview(factory, size=size, settings=settings, post=post, camera=camera,
                           frames=args.frames, screenshot=args.screenshot)

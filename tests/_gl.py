@@ -24,6 +24,9 @@ def gl_module_context():
 @pytest.fixture
 def gl_context(gl_module_context):
     ctx = gl_module_context
+    # An in-process CLI run releases its own EGL context and leaves none current:
+    # make the module's context current again for every test.
+    ctx.__enter__()
     assert ctx.error == "GL_NO_ERROR"
     yield ctx
     assert ctx.error == "GL_NO_ERROR"
