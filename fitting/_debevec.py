@@ -169,6 +169,25 @@ def _direct_terms(codes: np.ndarray, omega: np.ndarray, log_times: np.ndarray, s
     return h, kappa
 
 
+@functools.partial(jax.jit, static_argnames=("size", "chunks"))
+def _edges_jit(codes, omega, *, size: int, chunks: int):
+    """Edge weights ``C_ab = Σ_i Σ_{j<k, Z_ij=a, Z_ik=b} ω_ij ω_ik / W_i`` (float32), chunked scan."""
+    p, j = codes.shape
+    ja, jb = _pairs(j)
+
+    def step(acc, xs):
+        z, om = xs
+        W = om.sum(axis=1)
+        inv_w = jnp.where(W > 0, 1.0 / jnp.where(W > 0, W, 1.0), 0.0)
+        v = om[:, ja] * om[:, jb] * inv_w[:, None]
+        return acc + jax.ops.segment_sum(v.reshape(-1), (z[:, ja] * size + z[:, jb]).reshape(-1),
+                                         num_segments=size * size), None
+
+    xs = (codes.reshape(chunks, p // chunks, j), omega.reshape(chunks, p // chunks, j))
+    acc, _ = jax.lax.scan(step, jnp.zeros(size * size, jnp.float32), xs)
+    return acc.reshape(size, size)
+
+
 # Pixel counts are padded up to one of these chunk multiples (≤ 1.5× waste) so
 # that brackets of similar size share one compiled assembly.
 def _bucket_chunks(n: int) -> int:
@@ -209,17 +228,20 @@ def assemble(idx: np.ndarray, val: np.ndarray, omega: np.ndarray, log_times: np.
         # Stride the pixels across chunks: neighbouring pixels share codes, and
         # runs of adds to one bin serialise the scatter (2× slower).
         order = np.arange(total).reshape(-1, chunks).T.reshape(-1)
-        idx, val, omega = idx[order], val[order], omega[order]
+        codes = np.ascontiguousarray(idx[order, :, 0])
+        om = omega[order]
+        with jax.enable_x64(True):
+            edge = np.asarray(_edges_jit(jnp.asarray(codes, jnp.int32), jnp.asarray(om, jnp.float32),
+                                         size=size, chunks=chunks), dtype=np.float64)
+        edge = edge + edge.T
+        H = np.diag(edge.sum(axis=1)) - edge  # H·1 = 0 exactly
+        h, k = _direct_terms(codes, om, np.asarray(log_times, np.float64), size)
+        return NormalEquations(H, h, k, count)
     with jax.enable_x64(True):
         H, h, k = _assemble_jit(jnp.asarray(idx, jnp.int32), jnp.asarray(val, jnp.float64),
                                 jnp.asarray(omega, jnp.float64), jnp.asarray(log_times, jnp.float64),
-                                size=size, chunks=chunks, laplacian=laplacian)
+                                size=size, chunks=chunks, laplacian=False)
         H, h, k = np.asarray(H), np.asarray(h), float(k)
-    if laplacian:  # H = diag(row sums of C + Cᵀ) − (C + Cᵀ): H·1 = 0 exactly
-        edge = H.astype(np.float64)
-        edge = edge + edge.T
-        H = np.diag(edge.sum(axis=1)) - edge
-        h, k = _direct_terms(idx[..., 0], omega, np.asarray(log_times, np.float64), size)
     return NormalEquations(0.5 * (H + H.T), h, k, count)
 
 

@@ -120,6 +120,9 @@ def make_basis(levels: int, knots: int | None, kind: str | None = None) -> Basis
 def basis_entries(xp, basis: Basis, codes):
     """``(idx, val)`` of the non-zero ``φ_k(z)``; ``xp`` is numpy or jax.numpy (float codes differentiable)."""
     if basis.kind == "code":
+        if xp is np and np.asarray(codes).dtype.kind == "u":  # integer codes: already in range
+            z = np.asarray(codes).astype(np.int32)
+            return z[..., None], np.ones(z.shape + (1,))
         z = xp.clip(xp.round(codes), 0, basis.levels - 1).astype(np.int32)
         return z[..., None], xp.ones(z.shape + (1,), dtype=np.float64 if xp is np else None)
     h = basis.spacing

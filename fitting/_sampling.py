@@ -35,8 +35,8 @@ def pixel_codes(stack) -> tuple[np.ndarray, int]:
     if images.dtype.kind == "f":
         images = np.clip(np.rint(images * (levels - 1)), 0, levels - 1)
     n, h, w, c = images.shape
-    z = np.ascontiguousarray(np.moveaxis(images.reshape(n, h * w, c), 0, 1)).astype(np.int32)
-    return z, levels
+    z = np.ascontiguousarray(np.moveaxis(images.reshape(n, h * w, c), 0, 1))
+    return z.astype(np.uint16 if levels > 256 else np.uint8, copy=False), levels
 
 
 def valid_range(codes: np.ndarray, levels: int, *, min_count: int = 20) -> tuple[np.ndarray, np.ndarray]:
@@ -59,16 +59,16 @@ def valid_range(codes: np.ndarray, levels: int, *, min_count: int = 20) -> tuple
     if j < 2:
         return lo, hi
     for ch in range(c):
-        a = codes[:, :-1, ch].reshape(-1)
-        b = codes[:, 1:, ch].reshape(-1)
-        total_up = np.bincount(a, minlength=levels)
-        stuck_up = np.bincount(a, weights=(b <= a + 1), minlength=levels)
+        a = codes[:, :-1, ch].reshape(-1).astype(np.int32)
+        b = codes[:, 1:, ch].reshape(-1).astype(np.int32)
+        up = np.bincount(2 * a + (b <= a + 1), minlength=2 * levels).reshape(levels, 2)
+        total_up, stuck_up = up.sum(axis=1), up[:, 1]
         low = np.arange(levels) < levels // 4
         floor = low & (total_up >= min_count) & (stuck_up > 0.5 * total_up)
         if floor.any():
             lo[ch] = int(np.flatnonzero(floor).max())
-        total_dn = np.bincount(b, minlength=levels)
-        stuck_dn = np.bincount(b, weights=(a >= b - 1), minlength=levels)
+        dn = np.bincount(2 * b + (a >= b - 1), minlength=2 * levels).reshape(levels, 2)
+        total_dn, stuck_dn = dn.sum(axis=1), dn[:, 1]
         high = np.arange(levels) > 3 * levels // 4
         sat = high & (total_dn >= min_count) & (stuck_dn > 0.5 * total_dn)
         if sat.any():

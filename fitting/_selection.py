@@ -42,7 +42,7 @@ def _folds(codes: np.ndarray, folds: int, seed: int, *, width: int = 8) -> list[
     memorises each code looks perfect. Groups go to folds in seeded random order, balancing
     the pixel count; a bin holding more than a fold's share is split at random."""
     n, j, _ = codes.shape
-    levels_scale = max(1, int(codes.max(initial=1) + 1) // 256)
+    levels_scale = max(1, (int(codes.max(initial=1)) + 1) // 256)
     key = (codes[:, j // 2, :].mean(axis=1) // (width * levels_scale)).astype(np.int64)
     rng = np.random.default_rng(seed)
     groups = [np.flatnonzero(key == k) for k in np.unique(key)]
