@@ -393,6 +393,17 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
   (`ground_proxy_probe`): SH × AO then sees the sky above, the plane's bounce below, and the
   bunny's self-occlusion.
 """
+    prt_note = ""
+    if prt is not None:
+        sd = {r["probe"]: r["signed_direct"] for r in rows if r["setting"] == prt.label and r["region"] == "object"}
+        hi, lo = max(sd, key=sd.get), min(sd, key=sd.get)
+        prt_note = (f"- Per probe, {prt.label}'s object bias against direct lighting runs from {sd[lo] * 100:+.0f} % "
+                    f"({lo}) to {sd[hi] * 100:+.0f} % ({hi}): the mean over probes hides opposite signs. Order 2 "
+                    "represents both the sun and each vertex's visibility × cosine (with its sharp horizon cut) "
+                    "by 9 smooth coefficients, and the error of their product integral grows with the sun's "
+                    "share of the light: royal_esplanade's sun stands 83° high (over-lit: the blurred transfer "
+                    "of side-facing vertices still sees the zenith), quarry's 10° above the horizon, inside the "
+                    "blurred horizon cut (under-lit); the two overcast/sunset probes sit between.")
     # equal error: Mitsuba's per-pixel MC error falls as 1/√spp; the spp at which it equals a setting's error
     def equal_error(row):
         e = max(row[1], 1e-6)
@@ -413,7 +424,8 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
         ("Per probe (default, PRT and the ground-in-the-probe rows)", markdown_table(per_probe_headers, per_probe)),
         ("Interreflection in the reference (direct vs path, signed mean relative difference)",
          markdown_table(["probe", "region", "direct − path (relative)"], bounce)),
-        ("Analysis", _analysis(table, settings, default, bounce_obj, bounce_pl, cfg, path_s) + "\n" + equal),
+        ("Analysis", _analysis(table, settings, default, bounce_obj, bounce_pl, cfg, path_s) + "\n" + prt_note
+         + "\n" + equal),
     ]
     md = write_report(out, NAME, title="Accuracy against a path tracer (Mitsuba 3)", setup=setup, sections=sections,
                       findings=findings, quick=quick, gl=True, elapsed_s=elapsed)
