@@ -32,6 +32,13 @@ def check_destination(path: str | os.PathLike, *, overwrite: bool) -> Path:
     return path
 
 
+def _default_file_mode() -> int:
+    """The mode ``open(path, "w")`` would give a new file: 0o666 less the umask."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike, *, overwrite: bool = False) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
@@ -51,6 +58,7 @@ def atomic_output(path: str | os.PathLike, *, overwrite: bool = False) -> Iterat
             raise RuntimeError(f"internal error: writer produced no data for {path}")
         if path.exists() and not overwrite:  # appeared while we were writing
             raise InputError(f"{path} appeared while writing; pass overwrite=True to replace it")
+        os.chmod(tmp, _default_file_mode())  # mkstemp made it 0600; give it a normal file's mode
         os.replace(tmp, path)
     finally:
         with contextlib.suppress(FileNotFoundError):
