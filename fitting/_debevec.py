@@ -287,8 +287,15 @@ def condition_number(eq: NormalEquations, R: np.ndarray, smoothness: float, anch
     n = max(eq.count, 1.0)
     M = eq.H / n + smoothness * R
     A = M + (np.trace(M) / M.shape[0]) * np.outer(anchor, anchor)
-    ev = np.linalg.eigvalsh(0.5 * (A + A.T))
+    # XLA's eigensolver: NumPy's LAPACK call oversubscribes threads on a busy 2-core machine
+    with jax.enable_x64(True):
+        ev = np.asarray(_eigvalsh(jnp.asarray(0.5 * (A + A.T))))
     return float(ev[-1] / ev[0]) if ev[0] > 0 else math.inf
+
+
+@jax.jit
+def _eigvalsh(A):
+    return jnp.linalg.eigvalsh(A)
 
 
 def effective_parameters(eq: NormalEquations, R: np.ndarray, smoothness: float, anchor: np.ndarray) -> float:

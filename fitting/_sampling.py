@@ -12,6 +12,8 @@ a seeded random order, each pixel gets the rank it has inside the strata it
 belongs to (its minimum over exposures), and the ``n`` pixels of lowest rank
 are taken (ties broken by the seeded order). This is a vectorised round robin
 over strata: every stratum gives its first pixel before any gives its second.
+Strata are filled from a seeded random pool of ``max(50·n, 20000)`` usable
+pixels, so choosing 70 pixels of a 12 MP bracket does not sort every pixel.
 The same stack, ``n`` and seed always give the same pixels.
 """
 
@@ -99,6 +101,9 @@ def select_pixels(codes: np.ndarray, valid: np.ndarray, levels: int, samples, se
     if usable.size <= samples:
         return usable
     rng = np.random.default_rng(seed)
+    pool = max(50 * int(samples), 20000)
+    if usable.size > pool:  # stratify within a seeded random pool: O(pool·J), not O(P·J log P)
+        usable = np.sort(rng.choice(usable, pool, replace=False))
     order = rng.permutation(usable.size)             # seeded random order of the usable pixels
     z = codes[usable].mean(axis=2)                   # (U, J) channel-mean code
     valid = valid[usable].any(axis=2)
