@@ -96,7 +96,8 @@ def _merge_error(radiance, stack, response, **kw) -> tuple[str, float]:
 def _curve_error(response: Response, truth: Response, stack: Stack) -> float:
     from .response import curve_error
 
-    return curve_error(response.log_exposure, truth.log_exposure, stack)
+    # every observed code but the two end codes: the small test brackets see most codes only a few times
+    return curve_error(response.log_exposure, truth.log_exposure, stack, min_count=1, trim=1)
 
 
 def _recover(stack, truth, **kw) -> tuple[str, float]:
