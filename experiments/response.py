@@ -7,10 +7,14 @@ measured DoRF curves (Grossberg & Nayar 2003, :func:`irradiance.load_dorf`):
 middle code, Gaussian code noise of half an 8-bit code (scaled with the bit
 depth, so every bit depth sees the same analogue noise), seeded.
 
-Error of a recovered curve ``ĝ`` against the truth ``g``: the RMS over the codes
-actually observed in the bracket (any exposure, ends 0 and ``levels − 1``
-excluded, all channels) of ``ĝ − g`` after removing its mean (the gauge: a
-constant in g is a global scale of radiance), in ln units.
+Error of a recovered curve ``ĝ`` against the truth ``g``: the RMS of ``ĝ − g``
+after removing its mean (the gauge: a constant in g is a global scale of
+radiance), in ln units, pooled over the channels, over the codes observed at
+least 20 times in the bracket without the two end codes at each end (the
+metric of ``tests/test_recover_response.py``; in 8-bit codes for every bit
+depth: ``20`` samples, two codes × ``2^(bits−8)``); beside it the same over
+*every* observed code but 0 and the top one, where the rarely seen codes of
+the toe and shoulder, set by the smoothness term, dominate.
 
 Sweeps, one factor at a time around the default (8-bit, ``samples="all"``,
 λ = ``fitting.response.DEFAULT_SMOOTHNESS``, ``model="debevec"``): samples,
@@ -18,7 +22,8 @@ Sweeps, one factor at a time around the default (8-bit, ``samples="all"``,
 (curve, scene) brackets; times are the median single-fit wall time after a
 warm-up fit of the same model and bit depth (so JIT compilation is excluded
 unless a fit recompiles on every call).
-``model="auto"`` is compared with the oracle: the candidate of a fixed set
+``model="auto"`` (timed cold: its first call compiles) is compared, on the
+first and the last bracket, with the oracle: the candidate of a fixed set
 (Debevec λ ∈ {0.003, 0.03, 0.3}, gamma, polynomial degree 4, EMoR K = 5)
 with the lowest *true* error, which a real calibration cannot know.
 """
@@ -47,8 +52,7 @@ SAMPLES = (70, 300, 1000, 3000, "all")
 SMOOTHNESS = (1e-3, 1e-2, 3e-2, 1e-1, 1.0, 10.0)
 KNOTS = (8, 16, 32, 64, 128, 256)
 BIT_DEPTHS = (8, 10, 12, 14, 16)
-MODELS = (("debevec", {}), ("gamma", {}), ("polynomial", {"degree": 4}), ("emor", {"components": 5}),
-          ("auto", {}))
+MODELS = (("debevec", {}), ("gamma", {}), ("polynomial", {"degree": 4}), ("emor", {"components": 5}))
 ORACLE = (("debevec", {"smoothness": 0.003}), ("debevec", {"smoothness": 0.03}), ("debevec", {"smoothness": 0.3}),
           ("gamma", {}), ("polynomial", {"degree": 4}), ("emor", {"components": 5}))
 
@@ -72,13 +76,21 @@ def _bracket(scene: str, curve: int, bit_depth: int, factor: int, seed: int):
     return stack, truth
 
 
-def curve_error(recovered: np.ndarray, truth: np.ndarray, stack) -> float:
-    """Gauge-free RMS of ``ĝ − g`` (ln units) over the codes observed in ``stack`` (module doc)."""
+def curve_error(recovered: np.ndarray, truth: np.ndarray, stack, *, min_count: int = 20, trim: int = 2) -> float:
+    """Gauge-free RMS of ``ĝ − g`` (ln units) over the codes observed in ``stack`` (module doc).
+
+    Codes seen at least ``min_count`` times, without the ``trim`` end codes at
+    each end (the metric of tests/test_recover_response.py: rarer codes are set
+    by the smoothness term, and clipped noise biases the end codes for any
+    estimator); ``min_count=1, trim=1`` takes every observed code but 0 and the top.
+    Pooled over the channels.
+    """
     levels = truth.shape[0]
     diffs = []
     for c in range(truth.shape[1]):
-        seen = np.bincount(stack.images[..., c].reshape(-1), minlength=levels) > 0
-        seen[0] = seen[-1] = False
+        seen = np.bincount(stack.images[..., c].reshape(-1), minlength=levels) >= min_count
+        seen[:trim] = False
+        seen[levels - trim:] = False
         d = recovered[seen, c] - truth[seen, c]
         diffs.append(d)
     d = np.concatenate(diffs)
@@ -113,27 +125,36 @@ class _Runner:
     def __init__(self):
         self.warm: set = set()
         self.cache: dict = {}
+        self.every: dict = {}
+        self.last_every = None
 
-    def fit(self, key, stack, truth, **options):
+    def fit(self, key, stack, truth, warm=True, **options):
         from fitting.response import recover_response
 
         cache_key = (key, tuple(sorted(options.items())))
         if cache_key in self.cache:
+            self.last_every = self.every[cache_key]
             return self.cache[cache_key]
         # one warm-up per model and bit depth absorbs JIT compilation (a fit that still
         # recompiles on every call shows it in its time)
         config = (stack.bit_depth, options.get("model", "debevec"))
         try:
-            if config not in self.warm:
+            if warm and config not in self.warm:
                 recover_response(stack, seed=SEED, **options)
                 self.warm.add(config)
             start = time.perf_counter()
             response = recover_response(stack, seed=SEED, **options)
             elapsed = time.perf_counter() - start
-            out = (curve_error(response.log_exposure, truth.log_exposure, stack), elapsed, response, None)
+            scale = 1 << max(stack.bit_depth - 8, 0)
+            main = curve_error(response.log_exposure, truth.log_exposure, stack, trim=2 * scale)
+            every = curve_error(response.log_exposure, truth.log_exposure, stack, min_count=1, trim=1)
+            out = (main, elapsed, response, None)
+            self.every[cache_key] = every
         except Exception as exc:  # noqa: BLE001 - recorded in the table: a missing model or a refusal
             out = (None, None, None, f"{type(exc).__name__}: {exc}")
+            self.every[cache_key] = None
         self.cache[cache_key] = out
+        self.last_every = self.every[cache_key]
         return out
 
 
@@ -163,16 +184,17 @@ def run(out: Path, *, quick: bool = False) -> Result:
     def sweep(label, values, bits, make_options):
         rows = []
         for value in values:
-            errs, times, notes = [], [], set()
+            errs, times, notes, every = [], [], set(), []
             for scene, curve in combos:
                 stack, truth = brackets[(scene, curve, bits)]
                 err, t, _, note = runner.fit((scene, curve, bits), stack, truth, **make_options(value))
                 errs.append(err)
+                every.append(runner.last_every)
                 times.append(t)
                 if note:
                     notes.add(note)
             rows.append((label, value, bits, _median(errs), max((e for e in errs if e is not None), default=None),
-                         _median(times), "; ".join(sorted(notes)) or ""))
+                         _median(times), "; ".join(sorted(notes)) or "", _median(every)))
         log_progress(NAME, f"{label} sweep done")
         return rows
 
@@ -182,38 +204,41 @@ def run(out: Path, *, quick: bool = False) -> Result:
     rows += sweep("knots (12-bit)", knots, 12, lambda v: {"knots": v})
     depth_rows = []
     for bits in depths:
-        errs, times, notes = [], [], set()
+        errs, times, notes, every = [], [], set(), []
         for scene, curve in combos:
             stack, truth = brackets[(scene, curve, bits)]
             err, t, _, note = runner.fit((scene, curve, bits), stack, truth)
             errs.append(err)
+            every.append(runner.last_every)
             times.append(t)
             if note:
                 notes.add(note)
         depth_rows.append(("bit depth", bits, bits, _median(errs),
                            max((e for e in errs if e is not None), default=None), _median(times),
-                           "; ".join(sorted(notes))))
+                           "; ".join(sorted(notes)), _median(every)))
     rows += depth_rows
     log_progress(NAME, "bit-depth sweep done")
     model_rows = []
     for model, options in MODELS:
-        errs, times, notes = [], [], set()
+        errs, times, notes, every = [], [], set(), []
         for scene, curve in combos:
             stack, truth = brackets[(scene, curve, 8)]
             err, t, _, note = runner.fit((scene, curve, 8), stack, truth, model=model, **options)
             errs.append(err)
+            every.append(runner.last_every)
             times.append(t)
             if note:
                 notes.add(note)
         model_rows.append(("model", _label(model, options), 8, _median(errs),
                            max((e for e in errs if e is not None), default=None), _median(times),
-                           "; ".join(sorted(notes))))
+                           "; ".join(sorted(notes)), _median(every)))
     rows += model_rows
     log_progress(NAME, "model sweep done")
 
-    # auto against the oracle, per bracket
+    # auto against the oracle: on the first and last bracket only (one auto call takes minutes here)
     auto_rows = []
-    for scene, curve in combos:
+    auto_combos = [] if quick else list(dict.fromkeys([combos[0], combos[-1]]))
+    for scene, curve in auto_combos:
         stack, truth = brackets[(scene, curve, 8)]
         cands = []
         for model, options in oracle_set:
@@ -221,11 +246,15 @@ def run(out: Path, *, quick: bool = False) -> Result:
             if err is not None:
                 cands.append((err, _label(model, options)))
         best_err, best_label = min(cands) if cands else (None, "–")
-        err, t, response, note = runner.fit((scene, curve, 8), stack, truth, model="auto")
+        err, t, response, note = runner.fit((scene, curve, 8), stack, truth, model="auto", warm=False)
         chosen = _label("auto", {}, response) if response is not None else (note or "–")
         ratio = err / best_err if err is not None and best_err else None
         auto_rows.append((scene.replace("_1k.hdr", ""), curve, best_label, best_err, chosen, err, ratio, t))
-    log_progress(NAME, "auto vs oracle done")
+        log_progress(NAME, f"auto on {scene} / DoRF {curve}: {chosen} in {t if t is None else round(t)} s")
+        if response is not None:
+            model_rows.append(("model", f"auto → {chosen}", 8, err, err, t, f"{scene.replace('_1k.hdr', '')}, "
+                                                                             f"DoRF {curve}", runner.last_every))
+    rows += [r for r in model_rows if r[1].startswith("auto")]
 
     # plot
     fig, axes = new_figure(2, 3, (13, 7))
@@ -266,19 +295,23 @@ def run(out: Path, *, quick: bool = False) -> Result:
 
     # report
     table = markdown_table(["sweep", "value", "bits", "median error (ln RMS)", "worst error", "median time (s)",
-                            "note"], rows)
+                            "note", "median error, every observed code"], rows)
     auto_table = markdown_table(["scene", "DoRF curve", "oracle's choice", "oracle error", "auto's choice",
                                  "auto error", "auto / oracle", "auto time (s)"], auto_rows)
     default_err = next((r[3] for r in rows if r[0] == "samples" and r[1] == "all"), None)
     best_model = min(ok, key=lambda r: r[3]) if ok else None
     auto_ok = [r for r in auto_rows if r[6] is not None]
-    findings = (f"with every pixel, the default Debevec solve is {default_err:.3g} ln RMS from the DoRF truth "
-                f"(8-bit, half a code of noise; median over {len(combos)} brackets)"
+    default_every = next((r[7] for r in rows if r[0] == "samples" and r[1] == "all"), None)
+    findings = (f"with every pixel, the default Debevec solve is {default_err:.3g} ln RMS from the DoRF truth over "
+                f"the well-observed codes ({default_every:.3g} over every observed code; 8-bit, half a code of "
+                f"noise; median over {len(combos)} brackets)"
                 if default_err is not None else "the default solve failed")
     if best_model is not None:
         findings += f"; the best model here is {best_model[1]} ({best_model[3]:.3g})"
     if auto_ok:
         findings += (f"; auto's error is {np.median([r[6] for r in auto_ok]):.2g}× the oracle's (median)")
+    elif quick:
+        findings += "; model='auto' is not run with --quick (one call takes minutes here)"
     else:
         findings += "; model='auto' did not run (see the table's note)"
     findings += "."
