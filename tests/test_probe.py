@@ -342,3 +342,14 @@ def test_bad_inputs():
         probe.check_image(np.ones((5, 4, 4, 3)), "cube")
     with pytest.raises(InputError, match="distance"):
         probe.directions(8, 8, "mirrorball", distance=0.5)
+
+
+@pytest.mark.parametrize("size", [32, 128])
+def test_cube_faces_fast_path_keeps_power_and_constants(data_dir, size):
+    image = read_hdr_cv2(data_dir / "equirect" / "quarry_01_1k.hdr")
+    power = np.einsum("hwc,hw->c", image.astype(np.float64), probe.solid_angle(512, 1024))
+    faces = probe.cube_faces(image, "equirect", size)
+    out_power = faces.reshape(-1, 3).astype(np.float64).T @ probe.solid_angle(size, size, "cube").ravel()
+    np.testing.assert_allclose(out_power, power, rtol=5e-3)  # the 0.5 % budget
+    flat = probe.cube_faces(np.full((512, 1024, 3), 0.75, np.float32), "equirect", size)
+    np.testing.assert_allclose(flat, 0.75, rtol=1e-6)  # rows of the plan sum to Ω_p: float32 rounding
