@@ -249,24 +249,40 @@ def _probe_samples(envmap, mapping, distance=None, mask=None):
 _CYCLE = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 
-@functools.lru_cache(maxsize=None)
-def _cycle_rotation(order: int) -> np.ndarray:
-    """M with Y(d) = M Y(A d) for the permutation A above (block-diagonal per band), float64.
-
-    By orthonormality ``M = ∫ Y(d) Y(A d)ᵀ dω``, evaluated exactly by a Gauss
-    product rule of degree ≥ 2·order.
-    """
+def _rotation_nodes(order: int):
+    """Gauss product nodes (M, 3) and weights (M,) exact for polynomials of degree ≤ 2·order."""
     z, wz = np.polynomial.legendre.leggauss(order + 1)
     n_phi = 2 * order + 2
     phi = np.arange(n_phi) * 2 * np.pi / n_phi
     zz, pp = np.meshgrid(z, phi, indexing="ij")
     s = np.sqrt(1 - zz**2)
     d = np.stack([s * np.cos(pp), s * np.sin(pp), zz], -1).reshape(-1, 3)
-    w = np.repeat(wz, n_phi) * 2 * np.pi / n_phi
+    return d, np.repeat(wz, n_phi) * 2 * np.pi / n_phi
+
+
+@functools.lru_cache(maxsize=8)
+def _latlong_tables(height: int, order: int):
+    """The image-independent factors of :func:`_project_latlong`, float64, cached:
+
+    ``row_factor`` (H, K): the basis at the primed row directions ``(sin θ_i, 0, cos θ_i)``
+    at the columns ``k(l, |m|)``, and the rotation ``M`` with ``Y(d) = M Y(A d)`` for the
+    permutation A (block-diagonal per band; by orthonormality ``M = ∫ Y(d) Y(A d)ᵀ dω``,
+    evaluated exactly by a Gauss product rule of degree ≥ 2·order). One float64 basis
+    evaluation (one compilation) serves both.
+    """
+    theta = np.pi * (np.arange(height) + 0.5) / height
+    primed_rows = np.stack([np.sin(theta), np.zeros(height), np.cos(theta)], -1)  # y' = 0: cos = 1, sin = 0
+    d, w = _rotation_nodes(order)
     with jax.enable_x64(True):
-        y = np.asarray(_basis_jit(jnp.asarray(d), order))
-        y_rot = np.asarray(_basis_jit(jnp.asarray(d @ _CYCLE.T), order))
-    return (y * w[:, None]).T @ y_rot
+        y = np.asarray(_basis_jit(jnp.asarray(np.concatenate([primed_rows, d, d @ _CYCLE.T])), order))
+    rows, y_nodes, y_rot = y[:height], y[height:height + len(d)], y[height + len(d):]
+    ls, ms, _, _ = _assembly_tables(order)
+    return rows[:, ls * (ls + 1) + ms], (y_nodes * w[:, None]).T @ y_rot
+
+
+def _cycle_rotation(order: int) -> np.ndarray:
+    """M with Y(d) = M Y(A d) for the permutation A above (see :func:`_latlong_tables`), float64."""
+    return _latlong_tables(1, order)[1]
 
 
 @functools.partial(jax.jit, static_argnums=6)
@@ -290,20 +306,16 @@ def _project_latlong(image: np.ndarray, order: int) -> np.ndarray:
     per row instead of the (N × K) basis; ``c = M c'`` rotates back (``Y(d) = M Y(A d)``).
     """
     h, w = image.shape[:2]
-    theta = np.pi * (np.arange(h) + 0.5) / h
     phi = 2 * np.pi * (np.arange(w) + 0.5) / w
     omega_rows = probe.solid_angle(h, w, "equirect")[:, 0]
     m = np.arange(order + 1)
     cos_table = np.cos(np.outer(np.pi - phi, m))
     sin_table = np.sin(np.outer(np.pi - phi, m))
-    primed_rows = np.stack([np.sin(theta), np.zeros(h), np.cos(theta)], -1)  # y' = 0: cos = 1, sin = 0
-    rows = np.asarray(_basis_jit(jnp.asarray(primed_rows, jnp.float32), order), np.float64)
-    ls, ms, _, _ = _assembly_tables(order)
-    row_factor = rows[:, ls * (ls + 1) + ms]  # √2 P̄_l^|m| sin^|m| θ (or P̄_l^0)
-    out = _project_latlong_jit(
-        jnp.asarray(image, jnp.float32), jnp.asarray(omega_rows, jnp.float32), jnp.asarray(cos_table, jnp.float32),
-        jnp.asarray(sin_table, jnp.float32), jnp.asarray(row_factor, jnp.float32),
-        jnp.asarray(_cycle_rotation(order), jnp.float32), order)
+    row_factor, rotation = _latlong_tables(h, order)  # √2 P̄_l^|m| sin^|m| θ (or P̄_l^0), and M
+    # Cast in NumPy: jnp.asarray(float64 array, float32) would compile a conversion per shape.
+    f32 = lambda a: jnp.asarray(np.asarray(a, np.float32))  # noqa: E731
+    out = _project_latlong_jit(f32(image), f32(omega_rows), f32(cos_table), f32(sin_table), f32(row_factor),
+                               f32(rotation), order)
     return np.asarray(out, np.float64)
 
 
