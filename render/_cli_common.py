@@ -69,6 +69,8 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--sh-order", type=int, default=2, help="SH order of the diffuse lighting (0..8)")
     g.add_argument("--no-plane", action="store_true", help="no ground plane")
     g.add_argument("--plane-albedo", default="0.5", help="ground plane albedo (one value or R,G,B)")
+    g.add_argument("--no-local-ground", action="store_true",
+                   help="objects on the plane see the probe's photographed ground below the horizon (the old model: AO baked with the ground occluding) instead of the plane's own radiance (render.ground)")
     g.add_argument("--no-ibl", action="store_true", help="no image-based lighting (analytic lights only)")
     g.add_argument("--light", action="append", default=[], type=str, metavar="KIND:X,Y,Z:R,G,B",
                    help="analytic light (Blinn-Phong), repeatable: directional:0.3,1,0.5:3,3,3")
@@ -106,7 +108,8 @@ def settings_from_args(args, **overrides):
 
     lights = tuple(parse_light(t) for t in args.light)
     kw = dict(sh_order=args.sh_order, ao=args.ao > 0, bent_normals=args.bent_normals, prt=args.prt,
-              ibl=not args.no_ibl, lights=lights, dynamic_env=args.dynamic_env, env_scale=args.env_scale)
+              ibl=not args.no_ibl, lights=lights, dynamic_env=args.dynamic_env, env_scale=args.env_scale,
+              local_ground=not args.no_local_ground)
     kw.update(overrides)
     return RenderSettings(**kw)
 
@@ -166,7 +169,9 @@ def build_scene(ctx, args, *, progress=None):
     if args.ao > 0:
         say(f"baking AO from {args.ao} directions")
         cache = args.cache_dir if args.cache_dir else True
-        bake = bake_ao(ctx, mesh, AOSettings(directions=args.ao), cache=cache)
+        # the ground in the lighting (local ground): the bake keeps the object's self-occlusion only
+        local_ground = not args.no_plane and not args.no_local_ground
+        bake = bake_ao(ctx, mesh, AOSettings(directions=args.ao, ground=not local_ground), cache=cache)
     renderer.add_object(mesh, material, ao=bake)
     if not args.no_plane:
         renderer.set_plane(3.0, parse_albedo(args.plane_albedo), ao=bake)

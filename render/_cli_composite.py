@@ -75,6 +75,8 @@ def add_composite_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--sh-order", type=int, default=2, help="SH order of the diffuse lighting (0..8)")
     s.add_argument("--plane-albedo", help="ground-plane albedo (one value or R,G,B); default: fitted to the plate")
     s.add_argument("--plane-size", type=float, default=3.0, help="half size of the ground-plane proxy")
+    s.add_argument("--no-local-ground", action="store_true",
+                   help="objects on the plane see the probe's photographed ground below the horizon (the old model: AO baked with the ground occluding) instead of the plane's own radiance (render.ground)")
     s.add_argument("--robust", choices=("none", "huber", "trimmed"), default="huber",
                    help="plane-albedo fit: ordinary, Huber or trimmed least squares")
     s.add_argument("--supersample", type=int, default=2, metavar="K", help="antialias edges: K x K samples")
@@ -112,7 +114,7 @@ class Setup:
         if not 4 <= args.cube_size <= 4096:
             raise InputError(f"--cube-size {args.cube_size}: give a face size in 4..4096")
         self.settings = RenderSettings(sh_order=args.sh_order, ao=args.ao > 0, prt=args.prt,
-                                       supersample=args.supersample)
+                                       supersample=args.supersample, local_ground=not args.no_local_ground)
         material = Material(common.parse_albedo(args.albedo), args.specular, args.roughness)
         plane_albedo = None
         if args.plane_albedo is not None:
@@ -188,7 +190,8 @@ def run(args) -> int:
             bake = None
             if setup.mesh is not None and setup.ao > 0:
                 say(f"baking AO from {setup.ao} directions")
-                bake = bake_ao(ctx, setup.mesh, AOSettings(directions=setup.ao), cache=setup.cache)
+                bake = bake_ao(ctx, setup.mesh, AOSettings(directions=setup.ao, ground=not setup.settings.local_ground),
+                               cache=setup.cache)
             say("compositing (plane albedo, two passes, post chain)")
             result = composite(ctx, env, setup.scene, plate=setup.plate, probe_image=setup.probe_image,
                                mapping=setup.mapping, mesh=setup.mesh, bake=bake, settings=setup.settings,
@@ -273,7 +276,8 @@ def composite_preview_factory(args, *, progress=lambda m: None):
         specular=1.0 if mirror else (0.0 if args.material == "diffuse" else args.specular),
         roughness=0.0 if mirror else args.roughness, ao=args.ao, prt=args.prt, sh_order=args.sh_order,
         plane_albedo=args.composite_plane_albedo, plane_size=3.0, robust=args.robust, supersample=1,
-        cube_size=args.cube_size, cache_dir=args.cache_dir)
+        cube_size=args.cube_size, cache_dir=args.cache_dir,
+        no_local_ground=getattr(args, "no_local_ground", False))
     setup = Setup(namespace, say=progress)
     factory = preview_factory(setup.probe_image, setup.mapping, setup.scene, mesh=setup.mesh,
                               ao_directions=setup.ao, plate=setup.plate, settings=setup.settings,

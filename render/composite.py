@@ -502,13 +502,15 @@ class Compositor(Releasable):
         faces the ground can see: sides and underside, not the top)."""
         if self.mesh is None or self.bake is None:
             return np.zeros(3)
-        key = ("bounce", settings.sh_order, settings.env_scale, self.scene.material)
+        # the SH the object is drawn with: with the local ground (render.ground) it depends on the plane
+        obj = self.with_object.objects[0]
+        irradiance = self.with_object.object_lighting(obj, settings)[1][: (settings.sh_order + 1) ** 2]
+        key = ("bounce", settings.sh_order, settings.env_scale, self.scene.material, irradiance.tobytes())
         cached = getattr(self, "_bounce_cache", None)
         if cached is not None and cached[0] == key:
             return cached[1]
         n = self.mesh.normals.astype(np.float64)
-        e = _adapters.sh_basis(n, settings.sh_order) @ self.environment.irradiance_uniform(settings.sh_order).astype(
-            np.float64)
+        e = _adapters.sh_basis(n, settings.sh_order) @ irradiance.astype(np.float32).astype(np.float64)
         shade = np.maximum(e, 0.0) * self.bake.vertex_ao[:, None]
         weight = (1.0 - n[:, 1]) / 2.0
         material = self.scene.material
@@ -589,7 +591,8 @@ class Compositor(Releasable):
         with_tex = self.with_object.render_hdr_texture(cam, size, settings, background=False)
         flat = dataclasses.replace(settings, dynamic_env=False)
         without_tex = self.without_object.render_hdr_texture(cam, size, flat, objects=False, background=False)
-        bounce_key = (size, tuple(cam.target), settings.sh_order, settings.ao, self.scene.plane_albedo)
+        bounce_key = (size, tuple(cam.target), settings.sh_order, settings.ao, self.scene.plane_albedo,
+                      settings.local_ground, settings.local_ground_shadows)
         if self._bounce_key != bounce_key:  # CPU, once per object position (cheap: rays and one lookup)
             bounce = self.bounce_map(size, settings, cam)
             self.upload(bounce, slot="bounce")
@@ -806,7 +809,8 @@ def preview_factory(probe_image, mapping: str, scene: CompositeScene, *, mesh=No
         bake = None
         if mesh is not None and ao_directions > 0:
             say(f"baking AO from {ao_directions} directions")
-            bake = bake_ao(ctx, mesh, AOSettings(directions=ao_directions), cache=cache)
+            bake = bake_ao(ctx, mesh, AOSettings(directions=ao_directions, ground=not settings.local_ground),
+                           cache=cache)
         comp = Compositor(ctx, env, scene, mesh=mesh, bake=bake)
         view = CompositePreview(comp, probe_image=probe_image, mapping=mapping, plate=plate)
         view.window = _current_window()  # the factory runs inside the preview's window context

@@ -6,7 +6,8 @@
    :func:`fitting.sh.project_sh`, irradiance ``E_lm = Â_l L_lm``, Ramamoorthi & Hanrahan 2001) and
    measure its irradiance error against the brute-force sum over every probe pixel, per order.
 3. Bake ambient occlusion and plane contact shadows for the Stanford bunny (:func:`render.ao.bake_ao`)
-   and show it in the white furnace (uniform radiance 1, albedo 1: the image is the AO).
+   (the bunny's self-occlusion: the ground is in its lighting, :mod:`render.ground`) and show it in the
+   white furnace (uniform radiance 1, albedo 1: the image is the AO).
 4. Composite the bunny into a view cut from the probe (differential rendering, :mod:`render.composite`),
    with AO contact shadows and with shadowed transfer.
 
@@ -216,7 +217,9 @@ def _render_steps(stage: Path, numbers: dict, steps: _Steps, quick: bool, size, 
     with open_headless() as ctx:
         steps.start("ao_bake", "baking ambient occlusion and contact shadows for the bunny")
         mesh = load_mesh(sample_data("meshes", "bunny.obj"))
-        ao_settings = AOSettings(directions=32 if quick else 128, resolution=128 if quick else 256)
+        # ground=False: the composite lights the bunny with the plane in its lower hemisphere (the
+        # renderer's default local ground), so the bake keeps its self-occlusion only
+        ao_settings = AOSettings(directions=32 if quick else 128, resolution=128 if quick else 256, ground=False)
         t0 = time.perf_counter()
         bake = bake_ao(ctx, mesh, ao_settings, cache=False)
         bake_s = time.perf_counter() - t0
@@ -328,7 +331,9 @@ def _report(n: dict) -> str:
         f"Bunny, {ao['vertices']} vertices, {ao['directions']} directions, {ao['resolution']}² depth maps: "
         f"baked in {ao['bake_s']:.2f} s. Vertex AO mean {ao['vertex_ao_mean']:.3f}, min "
         f"{ao['vertex_ao_min']:.3f}; plane contact shadow down to {ao['plane_ao_min']:.3f}.",
-        "File: `bunny_ao.png` (white furnace: radiance 1 everywhere, albedo 1, so the image is the AO).", "",
+        "File: `bunny_ao.png` (white furnace: radiance 1 everywhere, albedo 1 for the bunny and the plane, "
+        "so the image is the AO: the bunny's self-occlusion, lit from below by the white plane, which is "
+        "darker only in its contact shadow; the bake leaves the ground out, the lighting has it).", "",
         "## 4. Composite (differential rendering, Debevec 1998)", "",
         f"View az {comp['view'][0]:g}°, el {comp['view'][1]:g}°, fov {comp['view'][2]:g}° cut from the probe, "
         f"camera {comp['camera_height']:g} units above the plane. Plane albedo fitted from "

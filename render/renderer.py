@@ -91,7 +91,15 @@ class RenderSettings:
     object's bake (per-vertex AO, contact shadows), ``bent_normals`` looks the irradiance up along
     the bent normal, ``prt`` uses the shadowed order-2 transfer instead, ``ibl`` the probe lighting
     at all (off: analytic lights only), ``lights`` analytic lights, ``supersample`` k (render at
-    k×, box filter down), ``dynamic_env`` re-renders each object's reflection cube every frame."""
+    k×, box filter down), ``dynamic_env`` re-renders each object's reflection cube every frame.
+
+    ``local_ground`` (default on): where a ground plane is drawn, each object above it is lit by the SH
+    of the environment whose directions that meet the plane (seen from the object's centre) carry the
+    plane's radiance ρ_p E_up/π instead of the probe's photographed ground (:mod:`render.ground`);
+    ``local_ground_shadows`` darkens that radiance by the plane's contact shadows, as the plane is drawn.
+    The object's AO/transfer must then be baked with ``AOSettings(ground=False)``; an object whose bake
+    has the ground occluding (``ground=True``) keeps the probe's own SH when AO or PRT is on (its AO
+    already removes the lower hemisphere). Sky and plane always use the original environment."""
 
     sh_order: int = 2
     ao: bool = True
@@ -103,6 +111,8 @@ class RenderSettings:
     dynamic_env: bool = False
     dynamic_env_size: int = 64
     env_scale: float = 1.0
+    local_ground: bool = True
+    local_ground_shadows: bool = True
 
     def __post_init__(self):
         if not (isinstance(self.sh_order, int) and 0 <= self.sh_order <= MAX_SH_ORDER):
@@ -268,6 +278,8 @@ class Renderer(Releasable):
         self._targets: dict[tuple, tuple] = {}
         self._posts: dict[tuple, PostChain] = {}
         self._res = ResourceList()
+        self._ground: tuple | None = None  # (environment, GroundLighting)
+        self._ground_sh: dict[int, tuple] = {}  # id(object) -> (key, L' radiance, E' irradiance)
         self._skybox = load_program(ctx, "skybox")
         self._skybox_vao = self._res.add(ctx.vertex_array(self._skybox, []))
 
@@ -383,10 +395,12 @@ class Renderer(Releasable):
             self._set(prog, "u_ao_amount", 1.0 if settings.ao and obj.ao is not None else 0.0)
             self._set(prog, "u_env_scale", settings.env_scale)
             self._set(prog, "u_shininess", float(m.shininess))
-            if "u_sh" in prog:
-                prog["u_sh"].write(env.irradiance_uniform(sh_order).tobytes())
-            if "u_sh_radiance" in prog:
-                prog["u_sh_radiance"].write(env.radiance_uniform(2).tobytes())
+            if "u_sh" in prog or "u_sh_radiance" in prog:
+                radiance, irradiance = self.object_lighting(obj, settings)
+                if "u_sh" in prog:
+                    prog["u_sh"].write(irradiance[: (sh_order + 1) ** 2].astype("f4").tobytes())
+                if "u_sh_radiance" in prog:
+                    prog["u_sh_radiance"].write(radiance[:9].astype("f4").tobytes())
             if "u_env_specular" in prog:
                 cube, max_lod = env.specular, float(env.levels - 1)
                 if obj.dynamic_cube is not None and settings.dynamic_env:
@@ -400,6 +414,42 @@ class Renderer(Releasable):
             if lights:
                 self._write_lights(prog, lights)
             obj.vertex_array(prog).render(moderngl.TRIANGLES)
+
+    def uses_local_ground(self, obj: SceneObject, settings: RenderSettings) -> bool:
+        """Whether ``obj`` is lit by the ground-aware SH under ``settings`` (see :class:`RenderSettings`)."""
+        p = self.plane
+        if not (settings.local_ground and settings.ibl and p is not None and p.visible):
+            return False
+        if obj.ao is not None and obj.ao.settings.ground and (settings.ao or settings.prt):
+            return False  # its bake already has the ground occluding: the old model, consistently
+        return bool(obj.centre[1] > 0.0)
+
+    def object_lighting(self, obj: SceneObject, settings: RenderSettings) -> tuple[np.ndarray, np.ndarray]:
+        """The SH lighting ``obj`` is drawn with: radiance ``L_k`` and irradiance ``E_k`` coefficients,
+        ((MAX_SH_ORDER+1)², 3) float64 each (the environment's own, or the ground-aware ones)."""
+        env = self.environment
+        if not self.uses_local_ground(obj, settings):
+            return env.sh_radiance, env.sh_irradiance
+        from .ground import GroundLighting, plane_radiance_function
+
+        if self._ground is None or self._ground[0] is not env:
+            self._ground = (env, GroundLighting(env.cube_faces, env.sh_radiance))
+            self._ground_sh.clear()
+        p = self.plane
+        sky = env.irradiance_at((0.0, 1.0, 0.0), settings.sh_order)
+        shadows = settings.local_ground_shadows and settings.ao and p.ao is not None
+        prt = shadows and settings.prt
+        key = (tuple(np.round(obj.centre, 9)), p.half_size, p.albedo, tuple(float(v) for v in sky),
+               id(p.ao) if shadows else None, tuple(float(v) for v in p.ao_offset) if shadows else None, prt)
+        cached = self._ground_sh.get(id(obj))
+        if cached is not None and cached[0] == key:
+            return cached[1], cached[2]
+        radiance_of = plane_radiance_function(p.albedo, sky, ao=p.ao if shadows else None, ao_offset=p.ao_offset,
+                                              prt_radiance=env.sh_radiance[:9] if prt else None)
+        coeffs = self._ground[1].coefficients(obj.centre, p.half_size, radiance_of)
+        irradiance = _adapters.irradiance_sh(coeffs)
+        self._ground_sh[id(obj)] = (key, coeffs, irradiance)
+        return coeffs, irradiance
 
     @staticmethod
     def _write_lights(prog, lights) -> None:
