@@ -11,8 +11,8 @@ Error of a recovered curve ``ĝ`` against the truth ``g``: the RMS of ``ĝ − g
 after removing its mean (the gauge: a constant in g is a global scale of
 radiance), in ln units, pooled over the channels, over the codes observed at
 least 20 times in the bracket without the two end codes at each end (the
-metric of ``tests/test_recover_response.py``; in 8-bit codes for every bit
-depth: ``20`` samples, two codes × ``2^(bits−8)``); beside it the same over
+metric of ``tests/test_recover_response.py``; for b > 8 bits, codes seen
+``max(1, 20 / 2^(b−8))`` times and ``2 · 2^(b−8)`` end codes trimmed); beside it the same over
 *every* observed code but 0 and the top one, where the rarely seen codes of
 the toe and shoulder, set by the smoothness term, dominate.
 
@@ -146,7 +146,9 @@ class _Runner:
             response = recover_response(stack, seed=SEED, **options)
             elapsed = time.perf_counter() - start
             scale = 1 << max(stack.bit_depth - 8, 0)
-            main = curve_error(response.log_exposure, truth.log_exposure, stack, trim=2 * scale)
+            # 20 samples per 8-bit code: a code of a b-bit curve is 2^(b-8) times rarer
+            main = curve_error(response.log_exposure, truth.log_exposure, stack, min_count=max(1, 20 // scale),
+                               trim=2 * scale)
             every = curve_error(response.log_exposure, truth.log_exposure, stack, min_count=1, trim=1)
             out = (main, elapsed, response, None)
             self.every[cache_key] = every
