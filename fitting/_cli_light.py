@@ -92,6 +92,14 @@ def _preview(image, mapping, fit, distance, mask, width=256) -> np.ndarray:
     h = width // 2
     if mapping == "equirect" and image.shape[:2] == (h, width):
         latlong = image
+    elif mapping == "equirect" and mask is None and image.shape[0] % h == 0 and image.shape[1] == 2 * image.shape[0]:
+        # An integer factor: the exact solid-angle box mean of each f × f block (what the
+        # general resampler approximates by sub-sampling), in one vectorised pass.
+        f = image.shape[0] // h
+        theta = np.pi * np.arange(image.shape[0] + 1) / image.shape[0]
+        omega_row = np.cos(theta[:-1]) - np.cos(theta[1:])  # Δφ is the same in every column
+        blocks = (np.asarray(image, np.float64) * omega_row[:, None, None]).reshape(h, f, width, f, -1).sum((1, 3))
+        latlong = blocks / (f * omega_row.reshape(h, f).sum(1))[:, None, None]
     else:
         src_mask = None if mask is None else mask
         latlong = probe.resample(image, mapping, "equirect", (h, width), src_distance=distance, src_mask=src_mask)

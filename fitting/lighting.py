@@ -50,6 +50,7 @@ from .sh import (
     irradiance_sh,
     project_sh,
     project_weighted,
+    sh_basis,
     window_sh,
     WINDOWS,
 )
@@ -239,19 +240,29 @@ def _light_design(angles, normals, order):
     return jnp.concatenate([cosines, basis], axis=1)
 
 
-@functools.partial(jax.jit, static_argnums=(3,))
-def _light_model_solve(angles, normals, target, order):
+@functools.partial(jax.jit, static_argnums=(5,))
+def _light_model_solve(angles, normals, target, n_lights, n_even, top):
     """Linear part for fixed light directions: one lineax Cholesky solve per channel.
 
-    Returns (light irradiances (K, C), SH irradiance coefficients, solve ok).
+    Columns: the K lights of ``angles (K, 2)``, of which the first ``n_lights``
+    (traced) are used, then the SH bands of order ``top`` (static), of which the
+    first ``n_even`` (traced) are used. The unused columns are zeroed and get a
+    unit diagonal, so they decouple exactly (solution 0): one compilation serves
+    every light count ≤ K and remainder order ≤ ``top`` of a model search.
+    Returns (light irradiances (K, C), SH irradiance coefficients of order ``top``;
+    the first ``n_lights`` and ``n_even`` rows are the fit, solve ok).
     """
-    design = _light_design(angles, normals, order)
+    design = _light_design(angles, normals, top)
+    k = angles.shape[0]
+    col = jnp.arange(design.shape[1])
+    used = (col < n_lights) | ((col >= k) & (col < k + n_even))
+    design = jnp.where(used[None, :], design, 0.0)
     gram = design.T @ design
     gram = gram + 1e-12 * jnp.trace(gram) * jnp.eye(gram.shape[0])  # keeps a light ≈ SH column PD
+    gram = gram + jnp.diag(jnp.where(used, 0.0, 1.0).astype(gram.dtype))
     operator = lx.MatrixLinearOperator(gram, lx.positive_semidefinite_tag)
     sol = jax.vmap(lambda b: lx.linear_solve(operator, b, lx.Cholesky(), throw=False), in_axes=1)(design.T @ target)
     value = sol.value.T
-    k = angles.shape[0]
     return value[:k], value[k:], jnp.all(sol.result == lx.RESULTS.successful)
 
 
@@ -268,16 +279,23 @@ def _angles_of(direction):
     return theta, phi
 
 
-def _remainder_model(lights, rest_coeffs_full, angles_target, order, refine):
+def _remainder_model(lights, rest_coeffs_full, angles_target, order, refine, top=None, max_lights=None):
     """Lights (extracted) + remainder SH of ``order``: colours and irradiance bands by
-    one linear solve on the brute-force irradiance, optionally directions by LM too."""
+    one linear solve on the brute-force irradiance, optionally directions by LM too.
+    ``top`` (≥ order) and ``max_lights`` (≥ the light count), default the model's own:
+    the SH order and light count the linear solve is compiled for (padding)."""
     normals, target = angles_target
     scale = float(np.mean(target))
     angles0 = np.array([_angles_of(l.direction) for l in lights])
+    top = order if top is None else max(int(top), order)
+    slots = len(lights) if max_lights is None else max(int(max_lights), len(lights))
+    padded = np.concatenate([angles0, np.repeat(angles0[:1], slots - len(lights), 0)])  # unused slots
+    n_even = int(np.count_nonzero(_even_bands_mask(order)))
     with jax.enable_x64(True):
         t = jnp.asarray(target / scale)
         n = jnp.asarray(normals)
-        colours, even, ok = _light_model_solve(jnp.asarray(angles0), n, t, order)
+        colours, even, ok = _light_model_solve(jnp.asarray(padded), n, t, len(lights), n_even, top)
+        colours, even = colours[: len(lights)], even[:n_even]
         if not bool(ok):
             raise RuntimeError("extract_lights: the linear light/remainder solve failed")
         angles = jnp.asarray(angles0)
@@ -386,20 +404,34 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     normals = normal_grid() if normals is None else np.asarray(normals, np.float64)
     dirs, omega, radiance = _probe_samples(envmap, mapping, distance, mask)
     channels = radiance.shape[1]
-    reference = _brute_force_samples(dirs, radiance * omega[:, None], normals)
+    counts = list(range(0, max_lights + 1)) if auto_lights else [lights]
+    fit_normals = normal_grid(64, 32)
+    # One brute-force pass over the pixels for both normal sets (error grid, light-fit grid).
+    both = _brute_force_samples(dirs, radiance * omega[:, None],
+                                np.concatenate([normals, fit_normals]) if max(counts) > 0 else normals)
+    reference = both[: len(normals)]
     top = max_order if auto_order else order
-    if mapping == "equirect" and mask is None:
-        full = project_sh(envmap, top)  # the separable lat-long sum: same quadrature, ~50× faster
-    else:
-        full = project_weighted(dirs, radiance * omega[:, None], top)
+    separable = mapping == "equirect" and mask is None
+    image_shape = np.shape(envmap)[:2] + (channels,)
+
+    def project(values, o):
+        """Radiance coefficients of per-pixel radiance ``values`` (N, C) to order ``o``."""
+        if separable:  # every pixel is valid, in image order: the separable lat-long sum, ~50× faster
+            return project_sh(values.reshape(image_shape).astype(np.float32), o)
+        return project_weighted(dirs, values * omega[:, None], o)
+
+    full = project(radiance, top)
     orders = [o for o in range(top + 1) if o <= 1 or o % 2 == 0] if auto_order else [order]
+    # The SH basis at the error normals, once for the largest order (one compilation for every
+    # candidate): a candidate's model is the first (o+1)² columns times its coefficients.
+    normals_basis = np.asarray(sh_basis(normals.astype(np.float32), top), np.float64)
 
     candidates: list[LightingCandidate] = []
     models = []  # [candidate, radiance coeffs, irradiance coeffs, lights]
 
     def record(o, k, c, ls, refined=False):
         e = irradiance_sh(c)
-        model = eval_sh(e, normals.astype(np.float32)).astype(np.float64)
+        model = normals_basis[:, : e.shape[0]] @ np.asarray(e, np.float64)
         for light in ls:
             model = model + light.evaluate(normals)
         err = irradiance_error(model, reference)
@@ -410,19 +442,18 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
         models.append([cand, c, e, tuple(ls)])
         return ok
 
-    counts = list(range(0, max_lights + 1)) if auto_lights else [lights]
     if max(counts) > 0:
         extracted, rests = _extract_sequence(dirs, omega, radiance, max(counts), 4.0)
-        fit_normals = normal_grid(64, 32)
-        fit_target = (fit_normals, _brute_force_samples(dirs, radiance * omega[:, None], fit_normals))
+        fit_target = (fit_normals, both[len(normals):])
     for k in counts:
-        rest_full = full if k == 0 else project_weighted(dirs, rests[k - 1] * omega[:, None], top)
+        rest_full = full if k == 0 else project(rests[k - 1], top)
         for o in orders:
             if k == 0:
                 c = full[: (o + 1) ** 2]
                 ls = ()
             else:
-                ls, c = _remainder_model(extracted[:k], rest_full, fit_target, o, refine=False)
+                ls, c = _remainder_model(extracted[:k], rest_full, fit_target, o, refine=False, top=top,
+                                         max_lights=max(counts))
             if window != "none":
                 c = window_sh(c, window, target="irradiance")
             if record(o, k, c, ls) and auto_order:
@@ -434,8 +465,9 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
         best = min(models, key=lambda m: m[0].error["mean"])
     cand, c, e, ls = best
     if cand.lights > 0:  # refine the chosen model's directions (LM) and re-measure it
-        rest_full = project_weighted(dirs, rests[cand.lights - 1] * omega[:, None], cand.order)
-        ls, c = _remainder_model(extracted[: cand.lights], rest_full, fit_target, cand.order, refine=True)
+        rest_full = project(rests[cand.lights - 1], cand.order)
+        ls, c = _remainder_model(extracted[: cand.lights], rest_full, fit_target, cand.order, refine=True, top=top,
+                                 max_lights=max(counts))
         if window != "none":
             c = window_sh(c, window, target="irradiance")
         before = len(candidates)

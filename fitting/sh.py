@@ -383,6 +383,15 @@ def fibonacci_directions(n: int) -> np.ndarray:
     return np.stack([r * np.sin(phi), y, -r * np.cos(phi)], -1)
 
 
+_DERING_BASIS_ORDER = 16  # dering checks at orders ≤ 16 share one basis table (one compilation)
+
+
+@functools.lru_cache(maxsize=4)
+def _fibonacci_basis(n: int, order: int) -> np.ndarray:
+    """The SH basis to ``order`` at :func:`fibonacci_directions` ``(n)``, float64 from float32, cached."""
+    return np.asarray(sh_basis(fibonacci_directions(n).astype(np.float32), order), np.float64)
+
+
 def _window_factors(kind: str, order: int, strength: float = 0.0) -> np.ndarray:
     l = np.arange(order + 1, dtype=np.float64)
     if kind == "none":
@@ -422,7 +431,7 @@ def window_sh(coeffs, kind: str = "hann", *, target: str = "radiance", check_dir
     strength = 0.0
     if kind == "dering":
         base = irradiance_sh(c) if target == "irradiance" else c
-        basis = np.asarray(sh_basis(fibonacci_directions(check_directions).astype(np.float32), order), np.float64)
+        basis = _fibonacci_basis(int(check_directions), max(order, _DERING_BASIS_ORDER))[:, : c.shape[0]]
 
         def worst(lam):  # most negative value relative to the mean (Y_00 term)
             f = basis @ (base * _window_factors("dering", order, lam)[bands][:, None])
