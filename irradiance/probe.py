@@ -471,9 +471,17 @@ def solid_angle(height: int, width: int, mapping: str = "equirect", *, distance=
     _check_mapping(mapping)
     _check_shape(height, width, mapping)
     distance = _check_distance(distance) if mapping == "mirrorball" else None
+    return _solid_angle_table(int(height), int(width), mapping, distance).copy()
+
+
+@functools.lru_cache(maxsize=16)
+def _solid_angle_table(height: int, width: int, mapping: str, distance) -> np.ndarray:
+    """:func:`solid_angle`, cached (the disc maps' edge integrals take ~0.3 s at 640²); read-only."""
     ph, pw = _plane_shape(height, width, mapping)
     omega = _solid_angle_edges(np.arange(ph + 1.0), np.arange(pw + 1.0), ph, pw, mapping, distance)
-    return _to_public(omega, height, mapping)
+    omega = _to_public(omega, height, mapping)
+    omega.setflags(write=False)
+    return omega
 
 
 def valid_mask(height: int, width: int, mapping: str = "equirect", *, distance=None,

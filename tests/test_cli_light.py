@@ -69,9 +69,14 @@ def test_light_auto_order_with_a_light_and_dering(tmp_path, data_dir):
 
 
 def test_light_angular_probe(tmp_path, data_dir):
+    # The CLI's handling of an angular map, not the numbers: the beach probe box-filtered
+    # 4 × 4 (640² → 160², still an angular map of the same sky), written by OpenCV.
+    image = cv2.imread(str(data_dir / "probes" / "beach_probe.hdr"), cv2.IMREAD_UNCHANGED).astype(np.float32)
+    small = image.reshape(160, 4, 160, 4, 3).mean((1, 3))
+    beach = tmp_path / "beach_160.hdr"
+    assert cv2.imwrite(str(beach), small)
     out = tmp_path / "beach.json"
-    rc = cli.main(["light", str(data_dir / "probes" / "beach_probe.hdr"), "--mapping", "angular", "--order", "1",
-                   "--out", str(out)])
+    rc = cli.main(["light", str(beach), "--mapping", "angular", "--order", "1", "--out", str(out)])
     assert rc == 0
     doc = json.loads(out.read_text())
     assert doc["mapping"] == "angular" and np.array(doc["coefficients"]["radiance"]).shape == (4, 3)
