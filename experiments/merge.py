@@ -26,10 +26,10 @@ gaussian / noise (the noise weights told the simulated σ and full well);
 ``createMergeRobertson()`` ``.process(images, times, response)``;
 ``colour-hdri`` = ``colour_hdri.image_stack_to_HDRI`` with
 ``weighting_function_Debevec1997`` (skipped with a note when not installed:
-``pip install -e '.[experiments]'``). With code noise, sonda is also run
-with ``max_code = 254 − ⌈3σ⌉``: a pixel saturated in every exposure reads 254
-in ~16 % of its exposures at σ = 0.5, and the default ``max_code = 254`` takes
-that reading as a valid one.
+``pip install -e '.[experiments]'``). With code noise, sonda hat is run both
+without and with ``code_noise=σ`` ("told σ"; the noise weights are always
+told): told, merge censors the codes within 3σ of either end, since a pixel
+saturated in every exposure reads 254 in ~16 % of its exposures at σ = 0.5.
 """
 
 from __future__ import annotations
@@ -108,12 +108,9 @@ def _methods(stack, response, noise: dict):
         methods[f"sonda {w}"] = (lambda w=w, kw=kw: irradiance.merge(stack, response, weighting=w, **kw))
     sigma = noise.get("code_noise", 0.0)
     if sigma > 0:
-        # codes within 3σ of the clipped top code can be a saturated reading moved down by noise
-        top = response.levels - 2 - int(np.ceil(3 * sigma))
-        for w in ("hat", "noise"):
-            kw = {"code_noise": sigma, "full_well": noise.get("full_well")} if w == "noise" else {}
-            methods[f"sonda {w}, max_code {top}"] = (
-                lambda w=w, kw=kw: irradiance.merge(stack, response, weighting=w, max_code=top, **kw))
+        # told the noise, merge censors codes within 3σ of either end (a clipped reading that noise
+        # moved off the end code is a bound, not a measurement)
+        methods["sonda hat, told σ"] = (lambda: irradiance.merge(stack, response, weighting="hat", code_noise=sigma))
     if have("cv2"):
         methods["OpenCV Debevec"] = _opencv(stack, response, "debevec")
         methods["OpenCV Robertson"] = _opencv(stack, response, "robertson")
@@ -155,7 +152,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
     big = full if not quick else downsample(full, 2)
     stack = camera.simulate_bracket(big, times5, response, code_noise=0.5, seed=SEED)
     for method, fn in _methods(stack, response, NOISES["code 0.5"]).items():
-        if method in ("sonda gaussian", "sonda noise") or "max_code" in method:
+        if method in ("sonda gaussian", "sonda noise") or "told" in method:
             continue
         seconds, _ = time_call(fn, repeats=repeats, warmup=1)
         timing_rows.append((f"{big.shape[1]}×{big.shape[0]}", 5, method, seconds,
@@ -211,12 +208,11 @@ def run(out: Path, *, quick: bool = False) -> Result:
                      f"{st['OpenCV Debevec']:.3g} s")
         if "colour-hdri" in st:
             findings += f" and colour-hdri's {st['colour-hdri']:.3g} s"
-    capped = {r[2]: r[3] for r in rows if r[0] == n_ref and r[1] == "code 0.5" and r[2].startswith("sonda")}
-    for w in ("hat", "noise"):
-        key = next((k for k in capped if k.startswith(f"sonda {w}, max_code")), None)
-        if key and capped.get(f"sonda {w}") is not None and capped[key] is not None:
-            findings += (f"; sonda {w} goes from {capped[f'sonda {w}']:.3g} to {capped[key]:.3g} with "
-                         f"{key.split(', ')[1]} (noise turns saturated readings into 254s)")
+    told = {r[2]: r[3] for r in rows if r[0] == n_ref and r[1] == "code 0.5" and r[2].startswith("sonda")}
+    if told.get("sonda hat") is not None and told.get("sonda hat, told σ") is not None:
+        findings += (f"; not told the noise, sonda hat takes saturated readings that noise moved to 254 as valid "
+                     f"({told['sonda hat']:.3g}); told σ (code_noise) it censors them ({told['sonda hat, told σ']:.3g}, "
+                     f"noise weights {told.get('sonda noise', float('nan')):.3g})")
     findings += "."
     setup = __doc__.split("\n\n", 1)[1] + (f"\n\nSize: {radiance.shape[1]}×{radiance.shape[0]} "
                                           f"(×{factor} downsampled), seed {SEED} + exposure count. "

@@ -209,17 +209,19 @@ def _uniform_codes(code, kind):
 def _noisy_clipped(saturated: bool):
     """A scene beyond the bracket at either end, photographed with half a code of noise.
 
-    Noise turns some clipped readings into 254 (or 1), which the default code
-    range calls usable. The merged value must still respect the bound the
-    bracket gives: at least the shortest exposure's saturation level (or at
-    most the longest exposure's black level), within 10 %.
+    Noise turns some clipped readings into 254 (or 1). Told the noise
+    (``code_noise``), merge must censor them: the merged value must respect the
+    bound the bracket gives, at least the shortest exposure's saturation level
+    (or at most the longest exposure's black level, read as code ≤ 2 = 4σ),
+    within 10 %. (Not told the noise, no merge can tell a noisy 254 from a real
+    one: that limit is inherent.)
     """
     def fn():
         truth = _dorf8()
         times = camera.bracket_times(center=1 / 8, stops=2.0, count=5)
         radiance = np.full((16, 16, 3), 1e4 if saturated else 1e-6)
         stack = camera.simulate_bracket(radiance, times, truth, code_noise=0.5, seed=SEED)
-        est, mask = irradiance.merge(stack, truth, return_mask=True)
+        est, mask = irradiance.merge(stack, truth, code_noise=0.5, return_mask=True)
         _finite("merged radiance", est)
         g = truth.log_exposure[:, 0]
         if saturated:
@@ -227,7 +229,7 @@ def _noisy_clipped(saturated: bool):
             wrong = est < 0.9 * bound
             what = f"below the lower bound {bound:.3g} (min {est.min():.3g})"
         else:
-            bound = math.exp(g[0]) / times[-1]
+            bound = math.exp(g[2]) / times[-1]
             wrong = est > 1.1 * bound
             what = f"above the upper bound {bound:.3g} (max {est.max():.3g})"
         if np.any(wrong):
@@ -442,12 +444,13 @@ def cases() -> list[Case]:
              "clipping"))
     add(Case("merge, every pixel saturated", "finite lower bound, mask 1 everywhere", "ok",
              _uniform_codes(255, "merge"), True, "clipping"))
-    add(Case("merge, every pixel saturated, half a code of noise", "values ≥ 0.9 × the shortest exposure's "
-             "saturation bound", "ok", _noisy_clipped(True), False, "clipping"))
+    add(Case("merge, every pixel saturated, half a code of noise", "told σ: values ≥ 0.9 × the "
+             "shortest exposure's saturation bound", "ok", _noisy_clipped(True), False, "clipping"))
     add(Case("recover, every pixel black", "clear error", "error", _uniform_codes(0, "recover"), True, "clipping"))
     add(Case("merge, every pixel black", "finite upper bound, mask 2 everywhere", "ok", _uniform_codes(0, "merge"),
              True, "clipping"))
-    add(Case("merge, every pixel black, half a code of noise", "values ≤ 1.1 × the longest exposure's black bound",
+    add(Case("merge, every pixel black, half a code of noise", "told σ: values ≤ 1.1 × the longest "
+             "exposure's black bound",
              "ok", _noisy_clipped(False), False, "clipping"))
     for lam, q in ((1e-6, True), (1e-3, False), (1.0, False), (1e3, False), (1e6, True), (0.0, False)):
         add(Case(f"recover, λ = {lam:g}", "finite curve or a clear error", "either", _smoothness(lam), q, "λ"))
