@@ -1,0 +1,52 @@
+"""What every sonda command line shares: one-line errors and subcommand modules.
+
+``python -m fitting`` and ``python -m render`` are dispatchers over subcommand
+modules (``_cli_*.py``), each exposing ``add_parser(subparsers)`` that registers
+its arguments and sets ``func``. A user mistake — :class:`InputError`, an
+argparse usage error, or an operating-system error such as a permission
+denied — prints one ``error: …`` line on stderr and exits with status 2, with no
+traceback. Anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Sequence
+
+from ._errors import InputError
+
+USER_ERROR_STATUS = 2
+
+
+class OneLineErrorParser(argparse.ArgumentParser):
+    """argparse's own usage errors in the same ``error: …`` form, exit status 2."""
+
+    def error(self, message: str):
+        print(f"error: {message}", file=sys.stderr)
+        raise SystemExit(USER_ERROR_STATUS)
+
+
+def build_parser(prog: str, description: str, modules: Sequence[str]) -> argparse.ArgumentParser:
+    parser = OneLineErrorParser(prog=prog, description=description)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineErrorParser)
+    for name in modules:
+        importlib.import_module(name).add_parser(sub)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    """Call the chosen subcommand; turn user mistakes into one line and status 2."""
+    try:
+        return int(args.func(args) or 0)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return USER_ERROR_STATUS
+    except OSError as exc:  # e.g. permission denied, disk full: the user's environment, not a bug
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) and str(exc.filename) not in str(exc) else ""
+        print(f"error: {exc}{where}", file=sys.stderr)
+        return USER_ERROR_STATUS
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
