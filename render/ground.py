@@ -113,11 +113,15 @@ class GroundLighting:
         return out
 
 
-def plane_radiance_function(albedo, sky_irradiance, *, ao=None, ao_offset=(0.0, 0.0), prt_radiance=None):
+def plane_radiance_function(albedo, sky_irradiance, *, ao=None, ao_offset=(0.0, 0.0), prt_radiance=None,
+                            occluder_radiance=None):
     """``points (M, 3) -> (M, 3)``: the plane's outgoing radiance as ``shaders/plane.glsl`` draws it
     (image-based part only): ``ρ/π · max(E_up, 0)`` times the bake's plane AO at the point (bilinear,
     clamped to the edge, 1 outside the baked square), or with ``prt_radiance`` (9, 3) the shadowed
-    transfer ``ρ · max(Σ_k T_k(p) L_k, 0)`` inside the bake. ``ao``: an :class:`render.ao.AOBake` or None."""
+    transfer ``ρ · max(Σ_k T_k(p) L_k, 0)`` inside the bake. ``ao``: an :class:`render.ao.AOBake` or None.
+    ``occluder_radiance`` L̄ (3,): the mean exit radiance of the object that casts the contact shadow; the
+    part 1 − A(p) of the plane's hemisphere it hides then sends ``ρ (1 − A) L̄`` ("AO with bleeding": the
+    occluder's bounce refills its shadow, the same term as the compositor's bounce)."""
     rho = np.broadcast_to(np.asarray(albedo, np.float64), (3,))
     unshadowed = rho / np.pi * np.maximum(np.asarray(sky_irradiance, np.float64), 0.0)
 
@@ -134,13 +138,16 @@ def plane_radiance_function(albedo, sky_irradiance, *, ao=None, ao_offset=(0.0, 
         if not np.any(inside):
             return out
         col, row = u[inside] * r - 0.5, v[inside] * r - 0.5
+        factor = _bilinear(ao.plane_ao[..., None], row, col)[:, 0]
         if prt_radiance is None:
-            factor = _bilinear(ao.plane_ao[..., None], row, col)[:, 0]
             out[inside] = unshadowed[None, :] * factor[:, None]
         else:
             transfer = _bilinear(ao.plane_transfer, row, col)  # (M, 9)
             shaded = transfer @ np.asarray(prt_radiance, np.float64)[:9]
             out[inside] = rho[None, :] * np.maximum(shaded, 0.0)
+        if occluder_radiance is not None:
+            bleed = rho * np.maximum(np.asarray(occluder_radiance, np.float64), 0.0)
+            out[inside] += (1.0 - factor)[:, None] * bleed[None, :]
         return out
 
     return radiance

@@ -96,7 +96,9 @@ class RenderSettings:
     ``local_ground`` (default on): where a ground plane is drawn, each object above it is lit by the SH
     of the environment whose directions that meet the plane (seen from the object's centre) carry the
     plane's radiance ρ_p E_up/π instead of the probe's photographed ground (:mod:`render.ground`);
-    ``local_ground_shadows`` darkens that radiance by the plane's contact shadows, as the plane is drawn.
+    ``local_ground_shadows`` darkens that radiance by the plane's contact shadows, as the plane is drawn;
+    ``local_ground_bleeding`` refills them with the light the object itself bounces into its shadow
+    (ρ_p (1 − A) L̄, L̄ the object's mean exit radiance towards the ground: the compositor's bounce term).
     The object's AO/transfer must then be baked with ``AOSettings(ground=False)``; an object whose bake
     has the ground occluding (``ground=True``) keeps the probe's own SH when AO or PRT is on (its AO
     already removes the lower hemisphere). Sky and plane always use the original environment."""
@@ -113,6 +115,7 @@ class RenderSettings:
     env_scale: float = 1.0
     local_ground: bool = True
     local_ground_shadows: bool = True
+    local_ground_bleeding: bool = True
 
     def __post_init__(self):
         if not (isinstance(self.sh_order, int) and 0 <= self.sh_order <= MAX_SH_ORDER):
@@ -440,14 +443,24 @@ class Renderer(Releasable):
         shadows = settings.local_ground_shadows and settings.ao and p.ao is not None
         prt = shadows and settings.prt
         key = (tuple(np.round(obj.centre, 9)), p.half_size, p.albedo, tuple(float(v) for v in sky),
-               id(p.ao) if shadows else None, tuple(float(v) for v in p.ao_offset) if shadows else None, prt)
+               id(p.ao) if shadows else None, tuple(float(v) for v in p.ao_offset) if shadows else None, prt,
+               settings.local_ground_bleeding, obj.material, obj.model.tobytes(), id(obj.ao))
         cached = self._ground_sh.get(id(obj))
         if cached is not None and cached[0] == key:
             return cached[1], cached[2]
-        radiance_of = plane_radiance_function(p.albedo, sky, ao=p.ao if shadows else None, ao_offset=p.ao_offset,
-                                              prt_radiance=env.sh_radiance[:9] if prt else None)
-        coeffs = self._ground[1].coefficients(obj.centre, p.half_size, radiance_of)
+        kw = dict(ao=p.ao if shadows else None, ao_offset=p.ao_offset, prt_radiance=env.sh_radiance[:9] if prt else None)
+        ground = self._ground[1]
+        coeffs = ground.coefficients(obj.centre, p.half_size, plane_radiance_function(p.albedo, sky, **kw))
         irradiance = _adapters.irradiance_sh(coeffs)
+        # the plane's contact shadow is this object's when it was baked with it, or when it is the only baked one
+        casts = obj.ao is p.ao or (obj.ao is not None
+                                   and [o for o in self.objects if o.visible and o.ao is not None] == [obj])
+        if shadows and settings.local_ground_bleeding and casts:
+            # one fixed-point step: the object, lit by its shadowed ground, bounces light into that shadow
+            exit_radiance = _mean_downward_exit_radiance(obj, irradiance, settings.sh_order)
+            coeffs = ground.coefficients(obj.centre, p.half_size, plane_radiance_function(
+                p.albedo, sky, occluder_radiance=exit_radiance, **kw))
+            irradiance = _adapters.irradiance_sh(coeffs)
         self._ground_sh[id(obj)] = (key, coeffs, irradiance)
         return coeffs, irradiance
 
@@ -612,6 +625,18 @@ class Renderer(Releasable):
                 obj.release()
         self._targets.clear()
         self._res.release()
+
+
+def _mean_downward_exit_radiance(obj: SceneObject, irradiance: np.ndarray, order: int) -> np.ndarray:
+    """L̄ (3,): the object's diffuse exit radiance ρ(1 − F0)/π · E(n_v) · AO_v averaged over its vertices with
+    weight (1 − n_y)/2 (the faces the ground sees), as :meth:`render.composite.Compositor.bounce_radiance`."""
+    n = obj.mesh.normals.astype(np.float64) @ np.linalg.inv(obj.model[:3, :3])  # (M⁻ᵀ n)ᵀ = nᵀ M⁻¹
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    e = np.maximum(_adapters.sh_basis(n, order) @ irradiance[: (order + 1) ** 2], 0.0)
+    ao = obj.ao.vertex_ao.astype(np.float64) if obj.ao is not None else np.ones(n.shape[0])
+    w = (1.0 - n[:, 1]) / 2.0
+    m = obj.material
+    return np.asarray(m.albedo) * (1.0 - m.specular) / math.pi * (w @ (e * ao[:, None])) / max(w.sum(), 1e-12)
 
 
 def read_texture(tex: moderngl.Texture) -> np.ndarray:

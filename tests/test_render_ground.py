@@ -171,6 +171,13 @@ def test_plane_radiance_follows_the_plane_shader(gl_context, sphere_bakes):
     got = f(np.array([[x[j], 0.0, x[i]], [5.0, 0.0, 5.0]]))
     np.testing.assert_allclose(got[0], 0.5 / np.pi * sky * bake.plane_ao[i, j], rtol=1e-12)  # texel centre
     np.testing.assert_allclose(got[1], 0.5 / np.pi * sky, rtol=1e-12)  # outside the bake: unshadowed
+    # AO with bleeding: the occluder's exit radiance L̄ fills the part 1 − A of the hemisphere it hides
+    bar = np.array([0.1, 0.2, 0.3])
+    h = plane_radiance_function(0.5, sky, ao=bake, occluder_radiance=bar)
+    a = bake.plane_ao[i, j]
+    np.testing.assert_allclose(h(np.array([[x[j], 0.0, x[i]]]))[0], 0.5 / np.pi * sky * a + 0.5 * (1 - a) * bar,
+                               rtol=1e-12)
+    assert a < 0.9  # (a texel in the shadow, so the term is tested)
     L = np.zeros((9, 3))
     L[0] = 1.0
     g = plane_radiance_function(0.5, sky, ao=bake, prt_radiance=L)
