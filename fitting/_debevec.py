@@ -56,6 +56,7 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
+import scipy.linalg
 
 from irradiance import InputError
 
@@ -138,111 +139,148 @@ def _pair_sums(idx, val, omega, log_times, size: int, *, laplacian: bool = False
     return H, h, kappa
 
 
-@functools.partial(jax.jit, static_argnames=("size", "chunks", "laplacian"))
-def _assemble_jit(idx, val, omega, log_times, *, size: int, chunks: int, laplacian: bool):
-    """Scan over ``chunks`` equal pixel chunks, one channel; the bounded pair buffer keeps memory flat."""
-    p = idx.shape[0]
-    shape = lambda a: a.reshape((chunks, p // chunks) + a.shape[1:])
+def _runs(nz: np.ndarray):
+    """Group the pixels by their number ``n`` of weighted exposures (``nz``: ω > 0), n ≥ 2.
 
-    def step(carry, xs):
-        H, h, k = carry
-        dH, dh, dk = _pair_sums(*xs, log_times, size, laplacian=laplacian)
-        return (H + dH, h + dh, k + dk), None
-
-    acc = jnp.float32 if laplacian else val.dtype
-    zero = (jnp.zeros((size, size), acc), jnp.zeros(size, val.dtype), jnp.zeros((), val.dtype))
-    (H, h, k), _ = jax.lax.scan(step, zero, (shape(idx), shape(val), shape(omega)))
-    return H, h, k
-
-
-def _direct_terms(codes: np.ndarray, omega: np.ndarray, log_times: np.ndarray, size: int):
-    """``h`` and ``κ`` for one unknown per code in the direct O(P·J) form (NumPy float64)::
-
-        h_a = Σ_ij ω_ij (t_j − T_i/W_i) [Z_ij = a],   κ = Σ_ij ω_ij t_j² − Σ_i T_i²/W_i
+    Yields ``(n, rows, cols)``: the pixels with n weighted exposures and their
+    (rows, n) exposure indices in increasing order. Pixels with < 2 weighted
+    exposures carry no information about ``g`` (their ``x_i`` absorbs the one
+    equation) and are skipped: they contribute exactly zero.
     """
-    W = omega.sum(axis=1)
-    inv_w = np.divide(1.0, W, out=np.zeros_like(W), where=W > 0)
-    T = omega @ log_times
-    coef = omega * (log_times[None, :] - (T * inv_w)[:, None])
-    h = np.bincount(codes.reshape(-1), weights=coef.reshape(-1), minlength=size)[:size]
-    kappa = float((omega @ (log_times ** 2)).sum() - (T * T * inv_w).sum())
-    return h, kappa
+    n = np.count_nonzero(nz, axis=1)
+    keep = np.flatnonzero(n >= 2)
+    if keep.size == 0:
+        return
+    order = keep[np.argsort(n[keep], kind="stable")]
+    counts = n[order]
+    j = nz.shape[1]
+    bounds = np.searchsorted(counts, np.arange(2, j + 2))
+    for k in range(2, j + 1):
+        rows = order[bounds[k - 2]:bounds[k - 1]]
+        if rows.size == 0:
+            continue
+        sub = nz[rows]
+        # Usable exposures are almost always one contiguous run (codes grow with Δt):
+        # then the columns are first + 0..k−1; otherwise take them from the mask.
+        first = np.argmax(sub, axis=1)
+        cols = first[:, None] + np.arange(k)[None, :]
+        contiguous = np.take_along_axis(sub, np.minimum(cols, j - 1), axis=1).all(axis=1)
+        if not contiguous.all():
+            bad = np.flatnonzero(~contiguous)
+            cols[bad] = np.nonzero(sub[bad])[1].reshape(bad.size, k)
+        yield k, rows, cols
 
 
-@functools.partial(jax.jit, static_argnames=("size", "chunks"))
-def _edges_jit(codes, omega, *, size: int, chunks: int):
-    """Edge weights ``C_ab = Σ_i Σ_{j<k, Z_ij=a, Z_ik=b} ω_ij ω_ik / W_i`` (float32), chunked scan."""
-    p, j = codes.shape
-    ja, jb = _pairs(j)
-
-    def step(acc, xs):
-        z, om = xs
-        W = om.sum(axis=1)
-        inv_w = jnp.where(W > 0, 1.0 / jnp.where(W > 0, W, 1.0), 0.0)
-        v = om[:, ja] * om[:, jb] * inv_w[:, None]
-        return acc + jax.ops.segment_sum(v.reshape(-1), (z[:, ja] * size + z[:, jb]).reshape(-1),
-                                         num_segments=size * size), None
-
-    xs = (codes.reshape(chunks, p // chunks, j), omega.reshape(chunks, p // chunks, j))
-    acc, _ = jax.lax.scan(step, jnp.zeros(size * size, jnp.float32), xs)
-    return acc.reshape(size, size)
-
-
-# Pixel counts are padded up to one of these chunk multiples (≤ 1.5× waste) so
-# that brackets of similar size share one compiled assembly.
-def _bucket_chunks(n: int) -> int:
-    """Smallest of 1, 2, 3, 4, 6, 8, 12, 16, 24 … (2**k and 3·2**k) that is ≥ n."""
-    b = 1
-    while b < n:
-        b = b * 3 // 2 if (b & (b - 1)) == 0 and b >= 2 else (b // 3) * 4 if b % 3 == 0 else b * 2
-    return b
-
-
-def chunk_pixels(scatters_per_pixel: int, target: int = 1 << 20) -> int:
-    """Pixels per chunk so one chunk scatters about ``target`` values (a power of two ≥ 64)."""
-    return max(64, 1 << max(0, int(math.log2(max(1, target // max(1, scatters_per_pixel))))))
-
-
-def assemble(idx: np.ndarray, val: np.ndarray, omega: np.ndarray, log_times: np.ndarray,
+def assemble(idx: np.ndarray, val: np.ndarray | None, omega: np.ndarray, log_times: np.ndarray,
              size: int, *, count: float | None = None) -> NormalEquations:
-    """Normal equations of one channel's pixels; idx/val (P, J, m), omega (P, J) (zero rows allowed).
+    """Normal equations of one channel's pixels; idx/val (P, J, m), omega (P, J) (zero entries allowed).
 
-    Runs in float64 inside ``jax.enable_x64``. Pads P to a bucketed multiple of
-    the chunk size with zero-weight pixels (which contribute exactly nothing).
+    ``val=None`` with ``m = 1`` means one unknown per code (``φ = e_idx``).
+
+    Exact float64 assembly in NumPy, cost O(Σ_i n_i² m²) with ``n_i`` the
+    number of weighted exposures of pixel i (not J): with ``s_ij = ω_ij/√W_i``
+    and ``u_i = Σ_j ω_ij φ_ij``::
+
+        H = Σ_ij ω_ij φ_ij φ_ijᵀ − Σ_i u_i u_iᵀ / W_i
+          = Σ_ij ω_ij (1 − ω_ij/W_i) φ_ij φ_ijᵀ − Σ_i Σ_{j≠k} s_ij s_ik φ_ij φ_ikᵀ
+
+    The cross terms are weighted histograms of basis-index pairs (np.bincount)
+    over the exposure pairs of each pixel's run of weighted exposures only.
+    With one unknown per code (m = 1, ``φ = e_Z``) H is the Laplacian of the
+    code co-occurrence graph and its diagonal is set to the row sums of the
+    edge weights, so ``H·1 = 0`` holds exactly in floating point. The right
+    side is direct: ``h = Σ_ij ω_ij (t_j − T_i/W_i) φ_ij``, ``κ = Σ_ij ω_ij t_j²
+    − Σ_i T_i²/W_i`` with ``T_i = Σ_j ω_ij t_j``.
     """
+    idx = np.asarray(idx)
+    omega = np.asarray(omega, dtype=np.float64)
+    t = np.asarray(log_times, dtype=np.float64)
     p, j, m = idx.shape
-    laplacian = m == 1
-    pairs = j * (j - 1) // 2
-    per_chunk = chunk_pixels(pairs * (1 if laplacian else 4 * m * m))
-    per_chunk = min(per_chunk, max(64, 1 << int(math.ceil(math.log2(max(p, 1))))))
-    chunks = _bucket_chunks(max(1, -(-p // per_chunk)))
-    total = chunks * per_chunk
-    pad = total - p
-    if pad:
-        idx = np.concatenate([idx, np.zeros((pad, j, m), idx.dtype)])
-        val = np.concatenate([val, np.zeros((pad, j, m), val.dtype)])
-        omega = np.concatenate([omega, np.zeros((pad, j), omega.dtype)])
     if count is None:
-        count = float(np.count_nonzero(omega))
-    if laplacian:
-        # Stride the pixels across chunks: neighbouring pixels share codes, and
-        # runs of adds to one bin serialise the scatter (2× slower).
-        order = np.arange(total).reshape(-1, chunks).T.reshape(-1)
-        codes = np.ascontiguousarray(idx[order, :, 0])
-        om = omega[order]
-        with jax.enable_x64(True):
-            edge = np.asarray(_edges_jit(jnp.asarray(codes, jnp.int32), jnp.asarray(om, jnp.float32),
-                                         size=size, chunks=chunks), dtype=np.float64)
-        edge = edge + edge.T
-        H = np.diag(edge.sum(axis=1)) - edge  # H·1 = 0 exactly
-        h, k = _direct_terms(codes, om, np.asarray(log_times, np.float64), size)
-        return NormalEquations(H, h, k, count)
-    with jax.enable_x64(True):
-        H, h, k = _assemble_jit(jnp.asarray(idx, jnp.int32), jnp.asarray(val, jnp.float64),
-                                jnp.asarray(omega, jnp.float64), jnp.asarray(log_times, jnp.float64),
-                                size=size, chunks=chunks, laplacian=False)
-        H, h, k = np.asarray(H), np.asarray(h), float(k)
-    return NormalEquations(0.5 * (H + H.T), h, k, count)
+        count = float(np.count_nonzero(omega > 0))
+    code_basis = m == 1 and (val is None or bool(np.all(np.asarray(val) == 1.0)))
+    if not code_basis:
+        val = np.asarray(val, dtype=np.float64)
+    edges = np.zeros(size * size)
+    h = np.zeros(size)
+    kappa = 0.0
+    diag_terms = np.zeros(size * size) if not code_basis else None
+    for k, rows, cols in _runs(omega > 0):
+        om = np.take_along_axis(omega[rows], cols, axis=1)              # (n_k, k)
+        W = om.sum(axis=1)
+        tk = t[cols]
+        T = (om * tk).sum(axis=1)
+        kappa += float((om * tk * tk).sum() - (T * T / W).sum())
+        s = om / np.sqrt(W)[:, None]
+        zi = np.take_along_axis(idx[rows], cols[:, :, None], axis=1).astype(np.intp)   # (n_k, k, m)
+        coef = om * (tk - (T / W)[:, None])
+        if code_basis:
+            z = zi[:, :, 0]
+            h += np.bincount(z.ravel(), coef.ravel(), minlength=size)
+            zh = z * size
+            for d in range(1, k):  # exposure pairs (j, j + d) of the run: slices, no gathers
+                edges += np.bincount((zh[:, :-d] + z[:, d:]).ravel(), (s[:, :-d] * s[:, d:]).ravel(),
+                                     minlength=size * size)
+            continue
+        v = np.take_along_axis(val[rows], cols[:, :, None], axis=1)                   # (n_k, k, m)
+        h += np.bincount(zi.ravel(), (coef[:, :, None] * v).ravel(), minlength=size)
+        # same-exposure terms ω (1 − ω/W) φ φᵀ
+        self_w = (om * (1.0 - om / W[:, None]))[:, :, None, None] * v[:, :, :, None] * v[:, :, None, :]
+        diag_terms += np.bincount((zi[:, :, :, None] * size + zi[:, :, None, :]).ravel(), self_w.ravel(),
+                                  minlength=size * size)
+        sv = s[:, :, None] * v
+        for d in range(1, k):
+            a_i, b_i = zi[:, :-d, :, None], zi[:, d:, None, :]
+            edges += np.bincount((a_i * size + b_i).ravel(),
+                                 (sv[:, :-d, :, None] * sv[:, d:, None, :]).ravel(), minlength=size * size)
+    edges = edges.reshape(size, size)
+    edges = edges + edges.T
+    if code_basis:
+        np.fill_diagonal(edges, 0.0)  # a pair of equal codes has d = e_a − e_a = 0
+        H = np.diag(edges.sum(axis=1)) - edges  # H·1 = 0 exactly
+    else:
+        H = diag_terms.reshape(size, size) - edges
+        H = 0.5 * (H + H.T)
+    return NormalEquations(H, h, kappa, count)
+
+
+def assemble_codes(codes: np.ndarray, table: np.ndarray, usable: np.ndarray, log_times: np.ndarray
+                   ) -> tuple[NormalEquations, tuple[float, float]]:
+    """:func:`assemble` for one unknown per code, from (P, J) codes and a per-code weight table.
+
+    ``ω_ij = table[Z_ij]`` where ``usable[i]``, else 0: the same numbers as
+    ``assemble(codes[..., None], None, ω, log_times, levels)`` without building
+    the (P, J) float weights. Also returns ``(Σ_i W_i, Σ_i W_i²)`` for the Kish
+    effective sample size.
+    """
+    size = table.size
+    t = np.asarray(log_times, dtype=np.float64)
+    nz = (table > 0)[codes]
+    nz &= usable[:, None]
+    edges = np.zeros(size * size)
+    h = np.zeros(size)
+    kappa = count = w_sum = w2_sum = 0.0
+    for k, rows, cols in _runs(nz):
+        z = np.take_along_axis(codes[rows], cols, axis=1).astype(np.intp)   # (n_k, k)
+        om = table[z]
+        W = om.sum(axis=1)
+        tk = t[cols]
+        T = (om * tk).sum(axis=1)
+        kappa += float((om * tk * tk).sum() - (T * T / W).sum())
+        count += om.size
+        w_sum += float(W.sum())
+        w2_sum += float((W * W).sum())
+        h += np.bincount(z.ravel(), (om * (tk - (T / W)[:, None])).ravel(), minlength=size)
+        s = om / np.sqrt(W)[:, None]
+        zh = z * size
+        for d in range(1, k):  # exposure pairs (j, j + d) of the run: slices, no gathers
+            edges += np.bincount((zh[:, :-d] + z[:, d:]).ravel(), (s[:, :-d] * s[:, d:]).ravel(),
+                                 minlength=size * size)
+    edges = edges.reshape(size, size)
+    edges = edges + edges.T
+    np.fill_diagonal(edges, 0.0)
+    H = np.diag(edges.sum(axis=1)) - edges
+    return NormalEquations(H, h, kappa, count), (w_sum, w2_sum)
 
 
 class SolveError(InputError):
@@ -287,15 +325,9 @@ def condition_number(eq: NormalEquations, R: np.ndarray, smoothness: float, anch
     n = max(eq.count, 1.0)
     M = eq.H / n + smoothness * R
     A = M + (np.trace(M) / M.shape[0]) * np.outer(anchor, anchor)
-    # XLA's eigensolver: NumPy's LAPACK call oversubscribes threads on a busy 2-core machine
-    with jax.enable_x64(True):
-        ev = np.asarray(_eigvalsh(jnp.asarray(0.5 * (A + A.T))))
+    # LAPACK divide and conquer (no JAX compile): a K×K symmetric eigenvalue problem
+    ev = scipy.linalg.eigvalsh(0.5 * (A + A.T), driver="evd")
     return float(ev[-1] / ev[0]) if ev[0] > 0 else math.inf
-
-
-@jax.jit
-def _eigvalsh(A):
-    return jnp.linalg.eigvalsh(A)
 
 
 def effective_parameters(eq: NormalEquations, R: np.ndarray, smoothness: float, anchor: np.ndarray) -> float:

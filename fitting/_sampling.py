@@ -60,18 +60,30 @@ def valid_range(codes: np.ndarray, levels: int, *, min_count: int = 20) -> tuple
     hi = np.full(c, levels - 1, np.int64)
     if j < 2:
         return lo, hi
+    z = np.arange(levels)
+    low, high = z < levels // 4, z > 3 * levels // 4
     for ch in range(c):
-        a = codes[:, :-1, ch].reshape(-1).astype(np.int32)
-        b = codes[:, 1:, ch].reshape(-1).astype(np.int32)
-        up = np.bincount(2 * a + (b <= a + 1), minlength=2 * levels).reshape(levels, 2)
-        total_up, stuck_up = up.sum(axis=1), up[:, 1]
-        low = np.arange(levels) < levels // 4
+        zc = np.ascontiguousarray(codes[:, :, ch])
+        a, b = zc[:, :-1], zc[:, 1:]          # codes of exposure j and j + 1 (longer)
+        if levels <= 256:
+            # one joint histogram of consecutive-exposure code pairs (levels² bins, memory speed)
+            joint = np.bincount((a.astype(np.intp) * levels + b).ravel(),
+                                minlength=levels * levels).reshape(levels, levels)
+            cum_b = np.cumsum(joint, axis=1)          # Σ_{b' ≤ b} joint[a, b']
+            total_up = cum_b[:, -1]
+            stuck_up = cum_b[z, np.minimum(z + 1, levels - 1)]              # Z_{j+1} ≤ z + 1
+            cum_a = np.cumsum(joint[::-1], axis=0)[::-1]  # Σ_{a' ≥ a} joint[a', b]
+            total_dn = cum_a[0]
+            stuck_dn = cum_a[np.maximum(z - 1, 0), z]                       # Z_j ≥ z − 1
+        else:
+            a, b = a.reshape(-1).astype(np.int64), b.reshape(-1).astype(np.int64)
+            up = np.bincount(2 * a + (b <= a + 1), minlength=2 * levels).reshape(levels, 2)
+            total_up, stuck_up = up.sum(axis=1), up[:, 1]
+            dn = np.bincount(2 * b + (a >= b - 1), minlength=2 * levels).reshape(levels, 2)
+            total_dn, stuck_dn = dn.sum(axis=1), dn[:, 1]
         floor = low & (total_up >= min_count) & (stuck_up > 0.5 * total_up)
         if floor.any():
             lo[ch] = int(np.flatnonzero(floor).max())
-        dn = np.bincount(2 * b + (a >= b - 1), minlength=2 * levels).reshape(levels, 2)
-        total_dn, stuck_dn = dn.sum(axis=1), dn[:, 1]
-        high = np.arange(levels) > 3 * levels // 4
         sat = high & (total_dn >= min_count) & (stuck_dn > 0.5 * total_dn)
         if sat.any():
             hi[ch] = int(np.flatnonzero(sat).min())

@@ -88,7 +88,16 @@ def _check_smoothness(smoothness) -> float:
 
 
 class Prepared:
-    """The data a solve works on: chosen pixels' codes, weights and the basis (NumPy)."""
+    """The data a solve works on: chosen pixels' codes, weights and the basis (NumPy).
+
+    Per channel the weight of a code is ``ω(z) = w(z)²`` for ``lo < z < hi``
+    (0 for end, noise-floor and saturated codes), and a pixel's equations count
+    only where it is *usable* in that channel (≥ 2 weighted exposures).
+    ``channel_codes(ch)`` / ``channel_weights(ch)`` give the (P, J) arrays of
+    one channel (what the Debevec path works on); ``codes`` / ``omega`` are the
+    (P, J, C) stacks, built on first use (parametric models, selection,
+    exposure refinement).
+    """
 
     def __init__(self, stack: Stack, samples, seed: int, knots, interpolation):
         self.stack = stack
@@ -98,19 +107,32 @@ class Prepared:
         self.levels = levels
         self.log_times = np.log(stack.times)
         self.lo, self.hi = _sampling.valid_range(codes, levels)
-        valid = _sampling.valid_entries(codes, self.lo, self.hi)
-        self.pixels = _sampling.select_pixels(codes, valid, levels, samples, seed)
+        w2 = hat_weight(np, np.arange(levels, dtype=np.float64), levels) ** 2   # ω = w² per code
+        z = np.arange(levels)
+        inside = (z[None, :] > self.lo[:, None]) & (z[None, :] < self.hi[:, None])   # (C, levels)
+        self.weight_table = np.where(inside, w2[None, :], 0.0)                          # (C, levels)
+        channel_codes = [np.ascontiguousarray(codes[:, :, ch]) for ch in range(codes.shape[2])]
+        usable = np.stack([np.count_nonzero(inside[ch][zc], axis=1) >= 2
+                           for ch, zc in enumerate(channel_codes)], axis=1)              # (P_all, C)
+        any_usable = usable.any(axis=1)
+        if isinstance(samples, str) and samples == "all":
+            self.pixels = np.flatnonzero(any_usable)
+        else:
+            valid = _sampling.valid_entries(codes, self.lo, self.hi)
+            self.pixels = _sampling.select_pixels(codes, valid, levels, samples, seed)
         if self.pixels.size == 0:
             raise InputError(
                 "no pixel of the bracket is well exposed (codes strictly between the end codes) "
                 "in two or more exposures; add exposures that overlap"
             )
-        self.codes = codes[self.pixels]                                  # (P, J, C)
         self.total_pixels = codes.shape[0]
-        valid = valid[self.pixels]
-        usable = _sampling.usable_mask(valid)                             # (P, C)
-        w2 = hat_weight(np, np.arange(levels, dtype=np.float64), levels) ** 2   # ω = w² per code
-        self.omega = np.where(valid & usable[:, None, :], w2[self.codes], 0.0)   # (P, J, C)
+        full = self.pixels.size == codes.shape[0]
+        self._channel_codes = [zc if full else zc[self.pixels] for zc in channel_codes]
+        self.usable = usable if full else usable[self.pixels]                            # (P, C)
+        self._codes = None
+        self._omega = None
+        self._weights: dict = {}
+        self.weight_moments: dict = {}   # ch -> (Σ_i W_i, Σ_i W_i²), filled by the code-basis assembly
         self.basis = _knots.make_basis(levels, knots, interpolation)
         self.channels = stack.channels
         anchor_idx, anchor_val = self.basis.entries(np.array([levels // 2]))
@@ -120,12 +142,38 @@ class Prepared:
 
     @property
     def channel_count(self) -> int:
-        return self.codes.shape[2]
+        return len(self._channel_codes)
+
+    def channel_codes(self, ch: int) -> np.ndarray:
+        """(P, J) codes of channel ``ch``."""
+        return self._channel_codes[ch]
+
+    def channel_weights(self, ch: int) -> np.ndarray:
+        """(P, J) weights ω of channel ``ch`` (0 for unusable codes and pixels), cached."""
+        if ch not in self._weights:
+            om = self.weight_table[ch][self._channel_codes[ch]]
+            om[~self.usable[:, ch]] = 0.0
+            self._weights[ch] = om
+        return self._weights[ch]
+
+    @property
+    def codes(self) -> np.ndarray:
+        """(P, J, C) codes of the chosen pixels."""
+        if self._codes is None:
+            self._codes = np.stack(self._channel_codes, axis=2)
+        return self._codes
+
+    @property
+    def omega(self) -> np.ndarray:
+        """(P, J, C) weights ω of the chosen pixels."""
+        if self._omega is None:
+            self._omega = np.stack([self.channel_weights(ch) for ch in range(self.channel_count)], axis=2)
+        return self._omega
 
     def entries(self, ch: int, rows=None):
-        z = self.codes[:, :, ch] if rows is None else self.codes[rows, :, ch]
+        z = self.channel_codes(ch) if rows is None else self.channel_codes(ch)[rows]
         idx, val = self.basis.entries(z)
-        om = self.omega[:, :, ch] if rows is None else self.omega[rows, :, ch]
+        om = self.channel_weights(ch) if rows is None else self.channel_weights(ch)[rows]
         return idx.astype(np.int32), val.astype(np.float64), om
 
     def normal_equations(self, ch: int, rows=None, log_times=None) -> "_debevec.NormalEquations":
@@ -136,24 +184,37 @@ class Prepared:
         basis = self.basis if basis is None else basis
         key = (ch, basis, None if rows is None else hash(np.asarray(rows).tobytes()),
                None if log_times is None else hash(np.asarray(log_times).tobytes()))
-        if key not in self._stats:
-            z = self.codes[:, :, ch] if rows is None else self.codes[rows, :, ch]
-            om = self.omega[:, :, ch] if rows is None else self.omega[rows, :, ch]
-            idx, val = basis.entries(z)
+        if key not in self._stats and rows is None and basis.kind == "code":
             lt = self.log_times if log_times is None else log_times
-            self._stats[key] = _debevec.assemble(idx.astype(np.int32), val.astype(np.float64), om,
-                                                 lt, basis.size)
+            self._stats[key], self.weight_moments[ch] = _debevec.assemble_codes(
+                self.channel_codes(ch), self.weight_table[ch], self.usable[:, ch], lt)
+        if key not in self._stats:
+            z = self.channel_codes(ch) if rows is None else self.channel_codes(ch)[rows]
+            om = self.channel_weights(ch) if rows is None else self.channel_weights(ch)[rows]
+            # one unknown per code: φ = e_Z, no (P, J) index/value arrays needed
+            idx, val = (z[:, :, None], None) if basis.kind == "code" else basis.entries(z)
+            lt = self.log_times if log_times is None else log_times
+            self._stats[key] = _debevec.assemble(idx, val, om, lt, basis.size)
         return self._stats[key]
 
 
+#: The residual median is taken over an evenly strided subset of at most this many pixels.
+RESIDUAL_PIXELS = 1 << 16
+
+
 def _residual_stats(g: np.ndarray, codes: np.ndarray, omega: np.ndarray, log_times: np.ndarray) -> dict:
-    """Per-pixel-eliminated residuals ``r_ij = g(Z_ij) − t_j − x_i`` over equations with ω > 0."""
-    y = g[codes] - log_times[None, :]
+    """Per-pixel-eliminated residuals ``r_ij = g(Z_ij) − t_j − x_i`` over equations with ω > 0.
+
+    The caller passes at most ``RESIDUAL_PIXELS`` pixels (an evenly strided,
+    deterministic subset of the solve's pixels); ``equations`` counts them.
+    """
     W = omega.sum(axis=1)
     ok = W > 0
-    x = np.where(ok, (omega * y).sum(axis=1) / np.where(ok, W, 1.0), 0.0)
-    r = (y - x[:, None])[omega > 0]
-    wr = omega[omega > 0]
+    y = g[codes] - log_times[None, :]
+    x = (omega * y).sum(axis=1)[ok] / W[ok]
+    mask = omega[ok] > 0
+    r = y[ok][mask] - np.repeat(x, np.count_nonzero(mask, axis=1))
+    wr = omega[ok][mask]
     rms = float(np.sqrt((wr * r * r).sum() / max(wr.sum(), 1e-300))) if r.size else 0.0
     med = float(np.median(np.abs(r))) if r.size else 0.0
     return {"weighted_rms_ln": rms, "median_abs_ln": med, "median_abs_stops": med / math.log(2.0),
@@ -165,15 +226,22 @@ def _finish(prep: Prepared, curves: np.ndarray, model: str, parameters: dict, sm
     lt = prep.log_times if log_times is None else log_times
     per_channel = {}
     for ch, name in enumerate(prep.channels):
-        per_channel[name] = _residual_stats(curves[:, ch], prep.codes[:, :, ch], prep.omega[:, :, ch], lt)
+        step = -(-prep.pixels.size // RESIDUAL_PIXELS)
+        z = prep.channel_codes(ch)[::step]
+        om = prep.weight_table[ch][z] * prep.usable[::step, ch, None]
+        per_channel[name] = _residual_stats(curves[:, ch], z, om, lt)
     diagnostics = dict(diagnostics)
     diagnostics["residuals"] = per_channel
     diagnostics["pixels_used"] = int(prep.pixels.size)
     diagnostics["pixels_total"] = int(prep.total_pixels)
     # Kish effective sample size of the pixel weights W_i = Σ_j ω_ij, per channel
-    w_pix = prep.omega.sum(axis=1)
+    moments = [prep.weight_moments.get(ch) for ch in range(prep.channel_count)]
+    for ch, mom in enumerate(moments):
+        if mom is None:
+            w_pix = prep.channel_weights(ch).sum(axis=1)
+            moments[ch] = (float(w_pix.sum()), float((w_pix ** 2).sum()))
     diagnostics["effective_samples"] = {
-        name: float(w_pix[:, ch].sum() ** 2 / max((w_pix[:, ch] ** 2).sum(), 1e-300))
+        name: float(moments[ch][0] ** 2 / max(moments[ch][1], 1e-300))
         for ch, name in enumerate(prep.channels)}
     diagnostics["basis"] = {"kind": prep.basis.kind, "size": prep.basis.size}
     # usable codes (inclusive) after excluding end codes, noise floor and saturation

@@ -79,8 +79,40 @@ def test_eliminated_solve_equals_dense_least_squares(rng):
     rows.append(row)
     rhs.append(0.0)
     dense = np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)[0][:levels]
-    # edge weights are accumulated in float32 (the Laplacian keeps H·1 = 0 exactly): ~1e-7 relative
-    np.testing.assert_allclose(c, dense, atol=1e-6)
+    # float64 assembly and solve against float64 lstsq (condition ~1e4 here): agreement ~1e-12
+    np.testing.assert_allclose(c, dense, atol=1e-8)
+
+
+@pytest.mark.parametrize("kind", ["code", "linear", "cubic"])
+def test_numpy_assembly_equals_jax_pair_form(rng, kind):
+    """The NumPy assembly (runs of weighted exposures, bincount) equals the JAX pair form in float64."""
+    levels, p, j = 64, 300, 6
+    ln_e = rng.uniform(-4, 1.5, p)
+    t = np.log(2.0 ** np.arange(j) / 8)
+    z = np.clip(np.round((levels - 1) * np.exp((ln_e[:, None] + t) / 2.2) + rng.normal(0, 1, (p, j))),
+                0, levels - 1).astype(np.uint8)
+    omega = _debevec.hat_weight(np, z.astype(float), levels) ** 2
+    omega[rng.random((p, j)) < 0.1] = 0.0  # holes: runs that are not contiguous
+    basis = _knots.Basis(kind, levels, levels if kind == "code" else 12)
+    idx, val = basis.entries(z)
+    eq = _debevec.assemble(idx.astype(np.int32), val, omega, t, basis.size)
+    with jax.enable_x64(True):
+        H, h, k = _debevec._pair_sums(jnp.asarray(idx, jnp.int32), jnp.asarray(val, jnp.float64),
+                                      jnp.asarray(omega), jnp.asarray(t), basis.size)
+        H, h, k = 0.5 * (np.asarray(H) + np.asarray(H).T), np.asarray(h), float(k)
+    scale = np.abs(H).max()
+    # same sums in another order, float64: differences at rounding level (~1e-15 relative)
+    np.testing.assert_allclose(eq.H, H, atol=1e-12 * scale)
+    np.testing.assert_allclose(eq.h, h, atol=1e-12 * np.abs(h).max())
+    assert eq.kappa == pytest.approx(k, rel=1e-12)
+    if kind == "code":
+        table = _debevec.hat_weight(np, np.arange(levels, dtype=float), levels) ** 2
+        fast, _ = _debevec.assemble_codes(z, table, np.ones(p, bool), t)
+        usable = (table[z] > 0).sum(axis=1) >= 2
+        eq2 = _debevec.assemble(z[:, :, None], None, table[z] * usable[:, None], t, levels)
+        np.testing.assert_allclose(fast.H, eq2.H, atol=1e-12 * scale)
+        np.testing.assert_allclose(fast.h, eq2.h, atol=1e-12 * np.abs(h).max())
+        assert fast.H @ np.ones(levels) == pytest.approx(np.zeros(levels), abs=1e-12 * scale)
 
 
 def _dorf_case(data_dir, hdr, curve):
