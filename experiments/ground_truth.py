@@ -10,11 +10,14 @@ camera (orbit azimuth 30°, elevation 15°, distance 2.4, vertical fov 40°, tar
   plus ``max_depth`` 2 (direct lighting with exact shadows, no interreflection), the quantity sonda's
   SH × AO and shadowed transfer approximate, to separate their error from the missing bounce.
 * sonda: ``render.Renderer.render_hdr`` (linear RGBA16F, before the post chain) at SH order 2/4/8,
-  AO off/on at 16/64/256 bake directions, bent normals, shadowed transfer (PRT, order 2), and two
-  analysis rows that are not renderer features: the bake without the ground's occlusion (the probe's
-  lower hemisphere stands in for the plane's bounce) and the same bake with the probe's lower
-  hemisphere replaced by the plane's radiance (:func:`ground_proxy_probe`), so that SH × AO is
-  consistent with a plane that both hides the sky below and reflects light back.
+  AO off/on at 16/64/256 bake directions, bent normals, shadowed transfer (PRT, order 2), each with
+  the renderer's default "local ground" (:mod:`render.ground`: the object lit by SH of the probe whose
+  directions meeting the plane carry the plane's radiance, AO/transfer baked without the ground) and
+  with the old model (AO baked with the ground occluding, the probe's own SH; the old default is
+  "SH2 + AO 64 (old default)"), plus analysis rows that are not renderer features: the bake without
+  the ground's occlusion under the probe's own SH, and the same bake with the probe's lower hemisphere
+  replaced by the plane's unshadowed radiance (:func:`ground_proxy_probe`, the emulation that led to
+  the local ground).
 * Error: the mean over pixels of |ΣI − ΣR| / ΣR (RGB sums), on the object (sonda's coverage alpha = 1)
   and on the plane (plane coverage minus the object), both eroded by one pixel so antialiased edges
   do not count; also on 4 × 4 blocks (sums over the masked pixels of each block), where the
@@ -72,12 +75,30 @@ class Setting:
     supersample: int = 1
     analysis: bool = False    # not a renderer feature: an emulation for the analysis
     env: str = "probe"        # "probe", or "proxy": ground_proxy_probe (lower hemisphere := the plane)
+    local_ground: bool = False  # RenderSettings.local_ground (render.ground), with a ground=False bake
+    plane_shadows: bool = True  # RenderSettings.local_ground_shadows
+    bleeding: bool = True       # RenderSettings.local_ground_bleeding
 
 
 def settings_for(cfg: Config) -> list[Setting]:
+    """The rows. "local ground" (the renderer's default since render.ground): the object is lit by SH of
+    the probe with the plane in its lower hemisphere, AO/transfer baked without the ground (``nog``
+    bakes); the other rows are the old model (AO baked with the ground occluding, the probe's own SH)."""
     d = DEFAULT_DIRECTIONS if DEFAULT_DIRECTIONS in cfg.ao_directions else cfg.ao_directions[-1]
-    out = [Setting("SH2, no AO", 2, None), Setting("SH4, no AO", 4, None), Setting("SH8, no AO", 8, None)]
-    out += [Setting(f"SH2 + AO {n}" + (" (default)" if n == d else ""), 2, f"ao{n}") for n in cfg.ao_directions]
+    lg = dict(local_ground=True)
+    out = [Setting(f"SH2 + AO {n}, local ground" + (" (default)" if n == d else ""), 2, f"nog{n}", **lg)
+           for n in cfg.ao_directions]
+    out += [Setting(f"SH2 + AO {d}, local ground, unshadowed plane", 2, f"nog{d}", plane_shadows=False, **lg),
+            Setting(f"SH2 + AO {d}, local ground, shadows without bleeding", 2, f"nog{d}", bleeding=False, **lg),
+            Setting("SH2, no AO, local ground", 2, None, **lg),
+            Setting(f"SH8 + AO {d}, local ground", 8, f"nog{d}", **lg),
+            Setting(f"SH2 + AO {d} + bent normals, local ground", 2, f"nog{d}", bent=True, **lg),
+            Setting(f"SH2 + AO {d}, local ground, supersample 2", 2, f"nog{d}", supersample=2, **lg)]
+    out += [Setting(f"PRT {n}, local ground", 2, f"nog{n}", prt=True, **lg) for n in cfg.ao_directions[-2:]]
+    out += [Setting(f"PRT {d}, local ground, unshadowed plane", 2, f"nog{d}", prt=True, plane_shadows=False, **lg),
+            Setting(f"PRT {d}, local ground, shadows without bleeding", 2, f"nog{d}", prt=True, bleeding=False, **lg)]
+    out += [Setting("SH2, no AO", 2, None), Setting("SH4, no AO", 4, None), Setting("SH8, no AO", 8, None)]
+    out += [Setting(f"SH2 + AO {n}" + (" (old default)" if n == d else ""), 2, f"ao{n}") for n in cfg.ao_directions]
     out += [Setting(f"SH2 + AO {d}, supersample 2", 2, f"ao{d}", supersample=2),
             Setting(f"SH8 + AO {d}", 8, f"ao{d}"),
             Setting(f"SH2 + AO {d} + bent normals", 2, f"ao{d}", bent=True)]
@@ -207,6 +228,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
     settings = settings_for(cfg)
     rows = []  # (probe, setting label, region, mre, block mre, signed, mre vs direct, block vs direct, wall, gpu)
     bake_rows = []
+    ground_ms = []  # ms to compute the ground-aware SH of one object position (default setting), per probe
     refs, examples = {}, {}
     try:
         # --- bakes (probe-independent): GPU depth-map AO at each direction count, with/without ground
@@ -219,8 +241,8 @@ def run(out: Path, *, quick: bool = False) -> Result:
             bake_ms[n] = (time.perf_counter() - t0) * 1e3
             bake_rows.append((n, cfg.ao_resolution, bake_ms[n]))
             log_progress(NAME, f"baked AO from {n} directions in {bake_ms[n] / 1e3:.1f} s")
-        bakes[f"nog{d_default}"] = bake_ao(ctx, mesh, AOSettings(directions=d_default, resolution=cfg.ao_resolution,
-                                                                 ground=False), cache=False)
+            bakes[f"nog{n}"] = bake_ao(ctx, mesh, AOSettings(directions=n, resolution=cfg.ao_resolution, ground=False),
+                                       cache=False)
         for probe_name in cfg.probes:
             image = read_hdr(irradiance.sample_data("equirect", probe_name + ".hdr"))[..., :3]
             desc = ms.SceneDescription(mesh, image, camera, cfg.size, name=probe_name)
@@ -240,12 +262,15 @@ def run(out: Path, *, quick: bool = False) -> Result:
                     renderer, env, obj = scenes[s.env]
                     bake = bakes[s.bake] if s.bake else None
                     obj.set_ao(bake)
-                    # the plane's contact shadows: the ground-occluding bake (identical plane part) or none
-                    plane_bake = bakes[f"ao{d_default}"] if (s.bake or "").startswith("nog") else bake
+                    # the plane's contact shadows: the ground-occluding bake (identical plane part: `ground`
+                    # only changes the vertices' visibility), or none without AO
+                    plane_bake = (bakes["ao" + s.bake[3:]] if s.bake.startswith("nog") else bake) if s.bake else None
                     if renderer.plane.ao is not plane_bake:
                         renderer.plane.set_ao(plane_bake)
                     rs = RenderSettings(sh_order=s.sh_order, ao=bake is not None, prt=s.prt, bent_normals=s.bent,
-                                        supersample=s.supersample)
+                                        supersample=s.supersample, local_ground=s.local_ground,
+                                        local_ground_shadows=s.plane_shadows, local_ground_bleeding=s.bleeding)
+                    assert renderer.uses_local_ground(obj, rs) == s.local_ground
                     wall, cpu, gpu, hdr = _frame_ms(ctx, renderer, camera, cfg.size, rs, cfg.frames)
                     if masks is None:
                         masks = ms.region_masks(hdr[..., 3], camera, cfg.size, desc.plane_half_size)
@@ -257,10 +282,19 @@ def run(out: Path, *, quick: bool = False) -> Result:
                                          mre_direct=mre_d, block_direct=block_relative_error(hdr, direct.image, m),
                                          signed_direct=signed_d, wall_ms=wall, cpu_ms=cpu, gpu_ms=gpu,
                                          analysis=s.analysis))
-                    if probe_name == cfg.probes[-1] and ("(default)" in s.label
-                                                         or s.label == f"PRT (order-2 transfer) {d_default}"
-                                                         or s.label == f"SH2 + AO {d_default}, ground in the probe"):
+                    if probe_name == cfg.probes[-1] and ("default)" in s.label
+                                                         or s.label == f"PRT {d_default}, local ground"):
                         examples[s.label] = hdr
+                    if "(default)" in s.label:
+                        # the ground-aware SH is computed on the CPU when the object (or the light) moves,
+                        # not per frame: time a fresh computation (cache emptied), median of 3
+                        times = []
+                        for _ in range(3):
+                            renderer._ground_sh.clear()
+                            t0 = time.perf_counter()
+                            renderer.object_lighting(obj, rs)
+                            times.append((time.perf_counter() - t0) * 1e3)
+                        ground_ms.append(statistics.median(times))
                 refs[probe_name] = (ref, direct, masks)
             finally:
                 for renderer, env, _ in scenes.values():
@@ -271,7 +305,8 @@ def run(out: Path, *, quick: bool = False) -> Result:
         release_programs(ctx)
         ctx.release()
 
-    return _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, time.perf_counter() - start)
+    return _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, time.perf_counter() - start,
+                   ground_ms)
 
 
 def _mean_over_probes(rows, setting, region, key):
@@ -279,7 +314,7 @@ def _mean_over_probes(rows, setting, region, key):
     return float(np.mean(vals)), float(np.max(vals)) if key != "signed" else float(np.min(vals))
 
 
-def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, elapsed):
+def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, elapsed, ground_ms):
     probes = cfg.probes
     path_s = np.mean([refs[p][0].seconds for p in probes])
     path_cpu = np.mean([refs[p][0].cpu_seconds for p in probes])
@@ -308,6 +343,7 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
                "object 4×4 vs direct", "plane 4×4 vs direct", "object bias vs direct", "frame ms (wall)", "frame ms (CPU)",
                "frame ms (GL timer)", "speed-up (wall)", "speed-up (CPU)"]
     default = next(s for s in settings if "(default)" in s.label)
+    old = next(s for s in settings if "(old default)" in s.label)
     per_probe = []
     prt = next((s for s in settings if s.prt and not s.analysis and s.bake == default.bake), None)
     proxy_ao = next((s for s in settings if s.env == "proxy" and not s.prt), None)
@@ -318,13 +354,15 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
         cell = lambda st, region, key="block": get[(st.label, region)][key] if st else None  # noqa: E731
         ref, direct, masks = refs[p]
         per_probe.append([p, o["block"], o["signed"], o["signed_direct"], pl["block"], pl["signed"],
-                          cell(prt, "object"), cell(prt, "object", "signed_direct"), cell(prt, "plane"),
-                          cell(proxy_ao, "object"), cell(proxy_prt, "object"), cell(proxy_prt, "plane"),
+                          cell(prt, "object"), cell(prt, "object", "signed"), cell(prt, "plane"),
+                          cell(old, "object"), cell(old, "object", "signed"), cell(old, "plane"),
+                          cell(proxy_ao, "object"), cell(proxy_prt, "object"),
                           noise_floor(ref, masks["object"]), noise_floor(ref, masks["object"], 4),
                           ref.seconds, ref.cpu_seconds, o["cpu_ms"], ref.cpu_seconds * 1e3 / max(o["cpu_ms"], 1e-6)])
     per_probe_headers = ["probe", "default: object 4×4", "object bias", "object bias vs direct", "plane 4×4",
-                         "plane bias", "PRT: object 4×4", "object bias vs direct", "plane 4×4",
-                         "AO, ground in probe †: object 4×4", "PRT, ground in probe †: object 4×4", "plane 4×4",
+                         "plane bias", f"{prt.label if prt else 'PRT'}: object 4×4", "object bias", "plane 4×4",
+                         "old default: object 4×4", "object bias", "plane 4×4",
+                         "AO, ground in probe †: object 4×4", "PRT, ground in probe †: object 4×4",
                          "MC floor (pixel)", "MC floor (4×4)", "Mitsuba path s (wall)", "Mitsuba path s (CPU)",
                          "sonda default ms (CPU)", "speed-up (CPU)"]
     # interreflection: path vs direct, on the reference itself
@@ -338,24 +376,27 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
     bounce_pl = np.mean([b[2] for b in bounce if b[1] == "plane"])
 
     d_row = table[settings.index(default)]
+    o_row = table[settings.index(old)]
     target_acc = d_row[2] <= 0.05 and d_row[5] <= 0.05
     target_speed = min(d_row[-1], d_row[-2]) >= 1000
     best = min(table, key=lambda t: max(t[2], t[5]))
     proxy_row = next(t for s, t in zip(settings, table) if s.env == "proxy" and not s.prt)
     proxy_prt = next(t for s, t in zip(settings, table) if s.env == "proxy" and s.prt)
+    prt_row = table[settings.index(prt)] if prt is not None else None
     findings = (
-        f"sonda's default ({default.label.replace(' (default)', '')}) is {d_row[2] * 100:.1f} % (object) and "
+        f"sonda's default ({default.label.replace(' (default)', '')}: the object lit by SH of the probe with the "
+        f"plane's radiance in its lower hemisphere, AO baked without the ground) is {d_row[2] * 100:.1f} % (object) and "
         f"{d_row[5] * 100:.1f} % (plane) from the path-traced image (mean relative error on 4×4 blocks, "
         f"mean over {len(probes)} probes; bias {d_row[3] * 100:+.1f} % / {d_row[6] * 100:+.1f} %), "
         f"{'meeting' if target_acc else 'missing'} the 5 % target, and {d_row[-2]:.0f}× (wall) / {d_row[-1]:.0f}× (CPU "
         f"time) faster than Mitsuba's {cfg.spp}-spp render ({'meeting' if target_speed else 'missing'} the 1000× "
-        f"target). "
-        f"The main gap is the ground: the path-traced image is {(-bounce_obj) * 100:.0f} % brighter than direct "
-        f"lighting on the object ({(-bounce_pl) * 100:.0f} % on the plane) from light the plane bounces back, and SH × AO "
-        f"with the ground occluding removes the probe's lower hemisphere without adding that bounce. "
-        f"Putting the plane into the probe's lower hemisphere (analysis rows †) brings the object to "
-        f"{proxy_row[2] * 100:.1f} % (SH × AO) / {proxy_prt[2] * 100:.1f} % (PRT). Best setting: {best[0]} "
-        f"({best[2] * 100:.1f} % / {best[5] * 100:.1f} %).")
+        f"target). The old default ({old.label.replace(' (old default)', '')}, ground occluding in the AO) scores "
+        f"{o_row[2] * 100:.1f} % / {o_row[5] * 100:.1f} % (object bias {o_row[3] * 100:+.1f} %); the analysis emulation "
+        f"it replaces (ground in the probe †) {proxy_row[2] * 100:.1f} % / {proxy_row[5] * 100:.1f} %"
+        + (f"; {prt.label}: {prt_row[2] * 100:.1f} % / {prt_row[5] * 100:.1f} %" if prt_row else "")
+        + f". Best setting: {best[0]} ({best[2] * 100:.1f} % / {best[5] * 100:.1f} %). "
+        f"The plane's error (its radiance is unchanged: the local ground lights only the object) is the "
+        f"missing bounce ({(-bounce_pl) * 100:.0f} % in the reference) and the sun's sharp shadow.")
 
     setup = f"""
 - Scene: data/meshes/bunny.obj (normalised to a unit box, on y = 0), diffuse albedo 0.5; ground square
@@ -371,9 +412,19 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
   (direct reference on 4×4: {floors_d['object'] * 100:.2f} % / {floors_d['plane'] * 100:.2f} %). The 4×4 columns are therefore
   the renderer's bias; the per-pixel columns add the reference's noise to it.
 - sonda: `Renderer.render_hdr` (linear RGBA16F before the post chain), probe cube 128², SH from the
-  1024×512 probe; AO baked on the GPU (`render.ao.bake_ao`, depth maps {cfg.ao_resolution}², ground occludes),
-  {', '.join(map(str, cfg.ao_directions))} directions. Bake times (one-off, not in the frame time):
+  1024×512 probe; AO baked on the GPU (`render.ao.bake_ao`, depth maps {cfg.ao_resolution}²),
+  {', '.join(map(str, cfg.ao_directions))} directions, with the ground occluding (old rows) and without it
+  (`AOSettings(ground=False)`, the "local ground" rows). Bake times (one-off, not in the frame time):
   {', '.join(f'{n} dirs {ms_ / 1e3:.1f} s' for n, _, ms_ in bake_rows)}.
+- "local ground" (`RenderSettings(local_ground=True)`, the default since `render.ground`): the object is
+  lit by SH coefficients of the environment in which every direction that meets the plane square, seen
+  from the object's centre, carries the plane's radiance ρ_p E_up/π times its contact-shadow AO at the
+  hit point, refilled by the light the bunny bounces into its own shadow, ρ_p (1 − A) L̄ (L̄ the bunny's
+  mean exit radiance towards the ground, one fixed-point step) — projected from the cut 128² cube map
+  with exact texel solid angles; "unshadowed plane" leaves the AO out (`local_ground_shadows=False`),
+  "shadows without bleeding" the refill (`local_ground_bleeding=False`). Sky and plane are drawn as before. Computing those
+  coefficients is CPU work done when the object moves, not per frame: {np.median(ground_ms) if ground_ms else float('nan'):.0f} ms
+  (median over probes; excluded from the frame time).
 - Error: mean over pixels of |ΣI − ΣR|/ΣR (RGB sums); object = sonda's coverage alpha = 1, plane = the
   plane's coverage minus any object coverage, both eroded by 1 pixel. "4×4": the same on 4×4 blocks
   of masked pixel sums. Bias: the signed mean (negative = sonda darker). "vs direct": against the
@@ -390,20 +441,31 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
   probe's lower hemisphere, i.e. the photographed ground, stands in for the plane's bounce); "ground in
   the probe" uses that bake with a probe whose lower hemisphere is the plane's unshadowed radiance
   ρ_p E_up/π (E_up the probe's brute-force irradiance of +Y), for the object only
-  (`ground_proxy_probe`): SH × AO then sees the sky above, the plane's bounce below, and the
-  bunny's self-occlusion.
+  (`ground_proxy_probe`): the emulation that the "local ground" rows now do in the renderer (which
+  differs in cutting at the plane's edge rather than at y = 0, in the contact shadows, and in E_up
+  from SH order 2).
 """
     prt_note = ""
-    if prt is not None:
-        sd = {r["probe"]: r["signed_direct"] for r in rows if r["setting"] == prt.label and r["region"] == "object"}
+    old_prt = next((s for s in settings if s.prt and not s.analysis and s.bake == old.bake), None)
+    if old_prt is not None:
+        prt_ = old_prt
+        sd = {r["probe"]: r["signed_direct"] for r in rows if r["setting"] == prt_.label and r["region"] == "object"}
         hi, lo = max(sd, key=sd.get), min(sd, key=sd.get)
-        prt_note = (f"- Per probe, {prt.label}'s object bias against direct lighting runs from {sd[lo] * 100:+.0f} % "
+        prt_note = (f"- Per probe, {prt_.label}'s object bias against direct lighting runs from {sd[lo] * 100:+.0f} % "
                     f"({lo}) to {sd[hi] * 100:+.0f} % ({hi}): the mean over probes hides opposite signs. Order 2 "
                     "represents both the sun and each vertex's visibility × cosine (with its sharp horizon cut) "
                     "by 9 smooth coefficients, and the error of their product integral grows with the sun's "
                     "share of the light: royal_esplanade's sun stands 83° high (over-lit: the blurred transfer "
                     "of side-facing vertices still sees the zenith), quarry's 10° above the horizon, inside the "
                     "blurred horizon cut (under-lit); the two overcast/sunset probes sit between.")
+    per_default = {r["probe"]: r["block"] for r in rows if r["setting"] == default.label and r["region"] == "object"}
+    per_plane = {r["probe"]: r["block"] for r in rows if r["setting"] == default.label and r["region"] == "plane"}
+    within = [p for p in probes if per_default[p] <= 0.05]
+    prt_note += ("\n- Per probe, the default's object error: "
+                 + ", ".join(f"{p} {per_default[p] * 100:.1f} % (plane {per_plane[p] * 100:.1f} %)" for p in probes)
+                 + f". Within 5 % on the object: {', '.join(within) if within else 'none'}; the probes with a "
+                 "strong sun miss it (the bunny's sun shadow on itself and the plane's sharp sun shadow are "
+                 "beyond order-2 SH × AO).")
     # equal error: Mitsuba's per-pixel MC error falls as 1/√spp; the spp at which it equals a setting's error
     def equal_error(row):
         e = max(row[1], 1e-6)
@@ -421,10 +483,11 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
              f"(whose error is noise, not bias).")
     sections = [
         ("Settings (mean over probes)", markdown_table(headers, table)),
-        ("Per probe (default, PRT and the ground-in-the-probe rows)", markdown_table(per_probe_headers, per_probe)),
+        ("Per probe (default, PRT, old default and the ground-in-the-probe rows)",
+         markdown_table(per_probe_headers, per_probe)),
         ("Interreflection in the reference (direct vs path, signed mean relative difference)",
          markdown_table(["probe", "region", "direct − path (relative)"], bounce)),
-        ("Analysis", _analysis(table, settings, default, bounce_obj, bounce_pl, cfg, path_s) + "\n" + prt_note
+        ("Analysis", _analysis(table, settings, default, old, bounce_obj, bounce_pl, cfg, path_s) + "\n" + prt_note
          + "\n" + equal),
     ]
     md = write_report(out, NAME, title="Accuracy against a path tracer (Mitsuba 3)", setup=setup, sections=sections,
@@ -433,50 +496,68 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
     return Result(NAME, md, plot, findings, rows)
 
 
-def _analysis(table, settings, default, bounce_obj, bounce_pl, cfg, path_s):
+def _analysis(table, settings, default, old, bounce_obj, bounce_pl, cfg, path_s):
     by = {s.label: t for s, t in zip(settings, table)}
-    d = by[default.label]
+    d, o = by[default.label], by[old.label]
     no_ao = by["SH2, no AO"]
     pct = lambda v: f"{v * 100:.1f} %"  # noqa: E731
+    sgn = lambda v: f"{v * 100:+.1f} %"  # noqa: E731
     lines = [
-        f"- Two errors add up on the object. (1) No interreflection: the path-traced object is "
+        f"- The old model's two errors on the object. (1) No interreflection: the path-traced object is "
         f"{-bounce_obj * 100:.0f} % brighter than the direct-lighting one (max_depth 2), the plane {-bounce_pl * 100:.0f} %: "
-        f"with albedo 0.5 the plane below sends back about half of its irradiance, and sonda has no bounce. "
-        f"(2) Against direct lighting itself, SH × AO is {pct(d[7])} off (bias {d[9] * 100:+.1f} %): AO scales the "
+        f"with albedo 0.5 the plane below sends back about half of its irradiance. (2) Against direct lighting "
+        f"itself, SH × AO with the ground occluding is {pct(o[7])} off (bias {sgn(o[9])}): AO scales the "
         f"*whole-sphere* irradiance E(n), which includes the probe's photographed ground below the horizon, by the "
-        f"visible fraction, while the plane really hides that dim lower half and the brighter sky stays; the "
-        f"product is wrong wherever the light is not uniform. Against the path tracer: {pct(d[2])} object, "
-        f"{pct(d[5])} plane (bias {d[3] * 100:+.1f} % / {d[6] * 100:+.1f} %).",
-        f"- AO off (SH2) scores {pct(no_ao[2])} on the object (bias {no_ao[3] * 100:+.1f} %): the probe's lower "
-        f"hemisphere (a photographed ground) stands in, by luck of its brightness, for the plane's bounce; AO with "
-        f"the ground occluding removes that light and adds nothing back.",
+        f"visible fraction, while the plane really hides that dim lower half and the brighter sky stays. Against the "
+        f"path tracer: {pct(o[2])} object, {pct(o[5])} plane (bias {sgn(o[3])} / {sgn(o[6])}).",
+        f"- The local ground (the default now) fixes both at once for the object: the lower hemisphere is the "
+        f"plane's radiance (its first bounce), and the AO no longer counts the ground: {pct(o[2])} → {pct(d[2])} "
+        f"on the object (bias {sgn(o[3])} → {sgn(d[3])}); the plane is drawn exactly as before "
+        f"({pct(o[5])} → {pct(d[5])}). Against direct lighting the object is now {sgn(d[9])} too bright, as it "
+        f"should be: the default includes the plane's bounce that max_depth 2 leaves out.",
+        f"- AO off (SH2, old) scores {pct(no_ao[2])} on the object (bias {sgn(no_ao[3])}): the probe's lower "
+        f"hemisphere (a photographed ground) stands in, by luck of its brightness, for the plane's bounce.",
         f"- SH order barely matters for a diffuse object (order 2 → 8: {pct(by['SH2, no AO'][2])} → "
         f"{pct(by['SH8, no AO'][2])} object): the clamped-cosine kernel attenuates l > 2 (Ramamoorthi & Hanrahan 2001). "
-        f"AO direction count barely matters either (16 → 256: {pct(by[[s.label for s in settings if s.label.startswith('SH2 + AO')][0]][2])}"
-        f" → {pct(d[2])} …): the error is the model, not the bake's sampling (see ao.md).",
+        f"AO direction count barely matters either (local ground, {cfg.ao_directions[0]} → {cfg.ao_directions[-1]}: "
+        f"{pct(by[settings[0].label][2])} → {pct(by[settings[len(cfg.ao_directions) - 1].label][2])}): the error is the "
+        f"model, not the bake's sampling (see ao.md).",
     ]
-    prt_rows = [s for s in settings if s.prt and not s.analysis]
+    lg_unshadowed = next((s for s in settings if s.local_ground and not s.plane_shadows and not s.prt), None)
+    lg_dark = next((s for s in settings if s.local_ground and not s.bleeding and not s.prt), None)
+    if lg_unshadowed is not None and lg_dark is not None:
+        u, k = by[lg_unshadowed.label], by[lg_dark.label]
+        lines.append(f"- The plane's radiance the object sees: unshadowed {pct(u[2])} object (bias {sgn(u[3])}); "
+                     f"darkened by its contact shadow alone {pct(k[2])} (bias {sgn(k[3])}); shadowed and refilled "
+                     f"by the bunny's own bounce (default) {pct(d[2])} (bias {sgn(d[3])}). Physically the plane "
+                     "under and beside the bunny is in its shadow, and the bunny's bounce partly relights it (in "
+                     "the path tracer both happen); seen from the object's centre the shadow is mapped with "
+                     "parallax (each vertex sees the plane from its own position), so each is an approximation.")
+    prt_rows = [s for s in settings if s.prt and not s.analysis and not s.local_ground]
     if prt_rows:
         p = by[prt_rows[-1].label]
-        lines.append(f"- Shadowed transfer ({prt_rows[-1].label}): {pct(p[2])} object, {pct(p[5])} plane; against direct "
-                     f"lighting {pct(p[7])} (bias {p[9] * 100:+.1f} %). Transfer gets the light's direction right "
-                     "(the plane's error drops most), but order 2 (9 coefficients) cannot hold the sharp cut the "
-                     "horizon makes in V(ω)·cos, nor a sun's shadow, and there is still no bounce.")
+        lines.append(f"- Shadowed transfer, old model ({prt_rows[-1].label}): {pct(p[2])} object, {pct(p[5])} plane; "
+                     f"against direct lighting {pct(p[7])} (bias {sgn(p[9])}). Transfer gets the light's direction "
+                     "right (the plane's error drops most), but order 2 (9 coefficients) cannot hold the sharp cut "
+                     "the horizon makes in V(ω)·cos, nor a sun's shadow.")
+    for s in [s for s in settings if s.prt and s.local_ground]:
+        t = by[s.label]
+        lines.append(f"- {s.label}: {pct(t[2])} object (bias {sgn(t[3])}), {pct(t[5])} plane.")
     for s in [s for s in settings if s.env == "proxy"]:
         t = by[s.label]
-        lines.append(f"- {s.label} †: {pct(t[2])} object (bias {t[3] * 100:+.1f} %), {pct(t[5])} plane.")
+        lines.append(f"- {s.label} † (the emulation the local ground replaces): {pct(t[2])} object "
+                     f"(bias {sgn(t[3])}), {pct(t[5])} plane.")
     lines.append(
-        "- What would close the gap: light the object with SH coefficients of the probe whose lower hemisphere "
-        "is the plane's radiance ρ_p E_up/π, and bake its AO / transfer without the ground's occlusion (what "
-        "the † rows do: a renderer option, a few lines in `render.environment` and `render.ao`); it removes "
-        "the bias, and what is left is directional: sun shadows on the plane (quarry: the plane's error is the "
-        "bunny's sharp sun shadow) and on the bunny, which need higher-order transfer or a shadow map for the "
-        "sun, the shadowed (not uniform) plane radiance under the bunny, and the bunny's bounce onto the plane "
-        "(interreflected transfer, Sloan 2002 §5). float16 (the RGBA16F target, 2⁻¹¹ relative) is negligible "
-        "at this level.")
+        "- What is left is directional and second-order: sun shadows on the plane (quarry: the plane's error "
+        "is the bunny's sharp sun shadow) and on the bunny, which need higher-order transfer or a shadow map "
+        "for the sun; the parallax of a single SH environment per object (the plane's shadowed radiance "
+        "seen from the centre, not from each vertex); the bunny's bounce onto the plane (interreflected "
+        "transfer, Sloan 2002 §5; the compositor's one-bounce term, not in these rows) and the plane's "
+        "missing bounce from the bunny. float16 (the RGBA16F target, 2⁻¹¹ relative) is negligible at this level.")
     lines.append(
         f"- Speed: the reference costs {path_s:.0f} s wall at {cfg.spp} spp on these 2 shared cores; the CPU-time "
-        "ratio is the steadier measure (the plot's dashed lines: Mitsuba's MC error against its CPU time).")
+        "ratio is the steadier measure (the plot's dashed lines: Mitsuba's MC error against its CPU time). The "
+        "local ground costs nothing per frame (9 or 81 other SH coefficients in the same uniforms).")
     return "\n".join(lines)
 
 
