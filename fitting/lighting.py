@@ -534,8 +534,18 @@ def inverse_lighting_jax(normals, pixel_values, visibility=None, *, order: int, 
 
 @functools.partial(jax.jit, static_argnums=(4, 5, 6, 7))
 def _inverse_lighting_jit(normals, values, visibility, albedo, order, unknown, regularization, laplacian_power):
-    return inverse_lighting_jax(normals, values, visibility, order=order, albedo=albedo, unknown_albedo=unknown,
-                                regularization=regularization, laplacian_power=laplacian_power)
+    """The solve and the model's pixel values ``ρ/π · V · Σ_k Â_l L_k Y_k(n)`` (for the residual),
+    in one compilation (evaluating the basis outside the jit ran its scans op by op)."""
+    coeffs, alb, ok = inverse_lighting_jax(normals, values, visibility, order=order, albedo=albedo,
+                                           unknown_albedo=unknown, regularization=regularization,
+                                           laplacian_power=laplacian_power)
+    keep = np.nonzero(_even_bands_mask(order))[0]
+    a_l = clamped_cosine_coefficients(order)[band_of_index(order)]
+    basis = _basis(normals, order)[:, keep] * jnp.asarray(a_l[keep] / math.pi, values.dtype)
+    model = (basis @ coeffs[keep]) * alb[None, :]
+    if visibility is not None:
+        model = model * visibility[:, None]
+    return coeffs, alb, ok, model
 
 
 def inverse_lighting(normals, pixel_values, order: int, *, visibility=None, albedo_scale: str = "known",
@@ -575,18 +585,12 @@ def inverse_lighting(normals, pixel_values, order: int, *, visibility=None, albe
     if albedo_scale == "known" and np.any(albedo_arr <= 0):
         raise InputError("albedo must be > 0")
     with jax.enable_x64(True):
-        coeffs, alb, ok = _inverse_lighting_jit(
+        coeffs, alb, ok, model = _inverse_lighting_jit(
             jnp.asarray(n), jnp.asarray(v), None if vis is None else jnp.asarray(vis), jnp.asarray(albedo_arr),
             order, albedo_scale == "unknown", float(regularization), float(laplacian_power))
-        coeffs, alb, ok = np.asarray(coeffs), np.asarray(alb), bool(ok)
-        keep = np.nonzero(_even_bands_mask(order))[0]
-        a_l = clamped_cosine_coefficients(order)[band_of_index(order)]
-        basis = np.asarray(_basis(jnp.asarray(n), order))
+        coeffs, alb, ok, model = np.asarray(coeffs), np.asarray(alb), bool(ok), np.asarray(model)
     if not ok or not np.all(np.isfinite(coeffs)):
         raise InputError(
             f"inverse_lighting: the normals do not determine order-{order} lighting (too few or too clustered); "
             "add regularization > 0 or lower the order")
-    model = (basis[:, keep] * a_l[keep] / math.pi) @ coeffs[keep] * alb[None, :]
-    if vis is not None:
-        model = model * vis[:, None]
     return InverseLighting(coefficients=coeffs, albedo=alb, residual_rms=float(np.sqrt(np.mean((model - v) ** 2))))
