@@ -7,8 +7,12 @@ shadowed transfer) → objects (diffuse = albedo/π · SH irradiance · AO, spec
 analytic lights; alpha 1 marks the object). Each part can be left out of a pass
 (``objects=``, ``plane=``, ``background=``), which is what differential
 rendering needs: the local scene with and without the object, in linear HDR,
-before the post chain. Supersampling (render at k× and box-filter down)
-replaces multisampling, which headless drivers do unreliably.
+before the post chain. Objects above a drawn plane are lit, by default, by the
+SH of the environment with the plane in place of the probe's photographed
+ground (``RenderSettings.local_ground``, :mod:`render.ground`; their AO is then
+baked with ``AOSettings(ground=False)``); sky and plane use the probe as is.
+Supersampling (render at k× and box-filter down) replaces multisampling, which
+headless drivers do unreliably.
 
 Public: :class:`Material`, :class:`Light`, :class:`SceneObject`, :class:`GroundPlane`,
 :class:`RenderSettings`, :class:`Renderer`, :class:`Frame`.
@@ -443,8 +447,8 @@ class Renderer(Releasable):
         shadows = settings.local_ground_shadows and settings.ao and p.ao is not None
         prt = shadows and settings.prt
         key = (tuple(np.round(obj.centre, 9)), p.half_size, p.albedo, tuple(float(v) for v in sky),
-               id(p.ao) if shadows else None, tuple(float(v) for v in p.ao_offset) if shadows else None, prt,
-               settings.local_ground_bleeding, obj.material, obj.model.tobytes(), id(obj.ao))
+               p.ao if shadows else None, tuple(float(v) for v in p.ao_offset) if shadows else None, prt,
+               settings.local_ground_bleeding, obj.material, obj.model.tobytes(), obj.ao)  # bakes compare by identity
         cached = self._ground_sh.get(id(obj))
         if cached is not None and cached[0] == key:
             return cached[1], cached[2]
