@@ -11,10 +11,18 @@ lit by the environment's sky that radiance is
 plane shader uses; S(p) the plane's contact-shadow factor at the hit point p:
 its baked AO, or with shadowed transfer ``ρ_p Σ_k T_k(p) L_k`` in place of the
 product; S = 1 outside the bake). Darkening by S is what is physically right
-for the first bounce: the object stands in its own shadow, and the plane under
-and beside it sends back less light; it is exactly the radiance the renderer
-draws for the plane, so the object sees the plane it stands on. (The object's
-own light bounced onto the plane and back, a third-order term, is left out.)
+for the plane's direct light: the object stands in its own shadow, and the plane
+under and beside it receives less sky; it is the radiance the renderer draws for
+the plane, so the object sees the plane it stands on. But the object also bounces
+light into that shadow (in a path tracer both happen), so by default the shadow
+is refilled by ``ρ_p (1 − A(p)) L̄`` (L̄ the object's mean exit radiance towards
+the ground, "AO with bleeding", the compositor's bounce term), computed in one
+fixed-point step from the shadowed ground (``RenderSettings.local_ground_bleeding``).
+Against Mitsuba (experiments/results/ground_truth.md) the three choices score
+unshadowed 7.3 %, shadowed 7.9 %, shadowed + refilled 7.4 % on the bunny (SH2 × AO)
+and 6.0 / 6.2 / 5.8 % with shadowed transfer. One environment per object, seen
+from its centre, maps the shadow with parallax (each vertex really sees the plane
+from where it is): an approximation either way.
 
 The modified environment ``L'(ω) = L_plane(hit(ω))`` where the ray from the
 object's centre c along ω meets the plane square |x|, |z| ≤ h (a footprint cut,
