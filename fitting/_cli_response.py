@@ -113,57 +113,79 @@ def merge_codes(response) -> tuple[int, int] | tuple[None, None]:
     return (lo, hi) if lo <= hi else (None, None)
 
 
+def weighted_median(values: np.ndarray, weights: np.ndarray, *, bins: int = 1 << 14) -> float:
+    """Exact weighted median (the smallest v with Σ_{values ≤ v} w ≥ ½ Σ w) without a full sort.
+
+    One weighted histogram finds the bin that holds the half-weight point; only
+    that bin's values are sorted.
+    """
+    lo, hi = float(values.min()), float(values.max())
+    if hi <= lo:
+        return lo
+    scale = bins / (hi - lo)
+    b = np.minimum(((values - lo) * scale).astype(np.intp), bins - 1)
+    hist = np.bincount(b, weights, minlength=bins)
+    cum = np.cumsum(hist)
+    half = 0.5 * cum[-1]
+    k = int(np.searchsorted(cum, half))
+    inside = b == k
+    v, w = values[inside], weights[inside]
+    order = np.argsort(v, kind="stable")
+    before = cum[k - 1] if k > 0 else 0.0
+    pos = int(np.searchsorted(before + np.cumsum(w[order]), half))
+    return float(v[order][min(pos, v.size - 1)])
+
+
 def self_consistency(stack, response, radiance, min_code, max_code) -> tuple[dict, dict]:
     """Median ``|g(Z_ij) − ln Δt_j − ln E_i|`` in stops per channel over the equations the merge used.
 
-    Returns ``(median, weighted)``: the plain median over every (pixel,
-    exposure) whose code lies in ``[min_code, max_code]``, and the median
-    weighted by the merge's hat weights (the residual as the merge sees it).
+    ``E_i`` is the merged radiance of pixel i, ``Z_ij`` its code in exposure j;
+    the equations are every (pixel, exposure) whose code the merge gives a
+    non-zero weight (``min_code ≤ Z ≤ max_code``). Returns ``(median,
+    weighted)``: the plain median over those equations (a dark, noisy code
+    counts as much as a mid-grey one), and the median weighted by the merge's
+    hat weights, i.e. each equation counted as much as it counts in ``E_i``
+    (the residual as the merge sees it).
     """
     from irradiance.merge import merge_weights
 
     weights = merge_weights(response, "hat", min_code=min_code, max_code=max_code)
-    ln_e = np.log(radiance.astype(np.float64))
+    n = stack.count
     plain, weighted = {}, {}
     for ch, name in enumerate(response.channels):
         g = response.log_exposure[:, ch]
-        rs, ws = [], []
-        for j in range(stack.count):
-            z = stack.images[j, ..., ch]
-            w = weights[:, ch][z]
-            use = w > 0
-            rs.append(np.abs(g[z[use]] - stack.log_times[j] - ln_e[..., ch][use]))
-            ws.append(w[use])
-        r, w = np.concatenate(rs) / math.log(2.0), np.concatenate(ws)
+        z = stack.images[..., ch].reshape(n, -1)
+        w = weights[:, ch][z]
+        use = w > 0
+        ln_e = np.log(radiance[..., ch].astype(np.float64).reshape(1, -1))
+        r = np.abs(g[z] - stack.log_times[:, None] - ln_e)[use] / math.log(2.0)
         if not r.size:
             plain[name] = weighted[name] = None
             continue
         plain[name] = float(np.median(r))
-        order = np.argsort(r)
-        cum = np.cumsum(w[order])
-        weighted[name] = float(r[order][np.searchsorted(cum, 0.5 * cum[-1])])
+        weighted[name] = weighted_median(r, w[use])
     return plain, weighted
 
 
 def plot_response(path: Path, response, stack, radiance, seed: int = 0) -> None:
     """The curves ``g(z)`` per channel over a seeded sample of ``ln E + ln Δt`` of merged pixels."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     rng = np.random.default_rng(seed)
     colours = {"R": "tab:red", "G": "tab:green", "B": "tab:blue"}
-    fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=100)
+    fig = Figure(figsize=(6.4, 4.4), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
     h, w, c = stack.shape
     pick = rng.choice(h * w, size=min(h * w, 400), replace=False)
     codes = np.arange(response.levels)
     for ch, name in enumerate(response.channels):
         colour = colours.get(name, None)
         ln_e = np.log(radiance.reshape(-1, c)[pick, ch].astype(np.float64))
-        for j in range(stack.count):
-            z = stack.images[j].reshape(-1, c)[pick, ch]
-            ax.scatter(z, ln_e + stack.log_times[j], s=1, alpha=0.15, color=colour, linewidths=0)
+        z = stack.images.reshape(stack.count, -1, c)[:, pick, ch]          # (N, 400)
+        ax.scatter(z.ravel(), (ln_e[None, :] + stack.log_times[:, None]).ravel(), s=1, alpha=0.15,
+                   color=colour, linewidths=0)
         ax.plot(codes, response.log_exposure[:, ch], color=colour, lw=1.5, label=f"g ({name})")
     ax.set_xlabel("code value z")
     ax.set_ylabel("g(z) = ln(E·Δt)")
@@ -171,7 +193,6 @@ def plot_response(path: Path, response, stack, radiance, seed: int = 0) -> None:
     ax.legend(loc="upper left")
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)
 
 
 def run_calibrate(args) -> int:
