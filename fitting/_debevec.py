@@ -49,6 +49,7 @@ maps from photographs", SIGGRAPH 1997, Eqs. 2–4 and appendix ``gsolve``.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 
@@ -147,13 +148,13 @@ def _runs(nz: np.ndarray):
     exposures carry no information about ``g`` (their ``x_i`` absorbs the one
     equation) and are skipped: they contribute exactly zero.
     """
-    n = np.count_nonzero(nz, axis=1)
+    j = nz.shape[1]
+    n = nz.sum(axis=1, dtype=np.uint8 if j < 256 else np.intp)
     keep = np.flatnonzero(n >= 2)
     if keep.size == 0:
         return
-    order = keep[np.argsort(n[keep], kind="stable")]
+    order = keep[np.argsort(n[keep], kind="stable")]   # radix sort of small counts
     counts = n[order]
-    j = nz.shape[1]
     bounds = np.searchsorted(counts, np.arange(2, j + 2))
     for k in range(2, j + 1):
         rows = order[bounds[k - 2]:bounds[k - 1]]
@@ -255,11 +256,16 @@ def assemble_codes(codes: np.ndarray, table: np.ndarray, usable: np.ndarray, log
     """
     size = table.size
     t = np.asarray(log_times, dtype=np.float64)
-    nz = (table > 0)[codes]
+    inside = np.flatnonzero(table > 0)
+    if inside.size and inside[-1] - inside[0] + 1 == inside.size:   # one interval: two compares
+        nz = (codes >= inside[0]) & (codes <= inside[-1])
+    else:
+        nz = (table > 0)[codes]
     nz &= usable[:, None]
     edges = np.zeros(size * size)
     h = np.zeros(size)
     kappa = count = w_sum = w2_sum = 0.0
+    key_buf, val_buf = np.empty(0, np.intp), np.empty(0)
     for k, rows, cols in _runs(nz):
         z = np.take_along_axis(codes[rows], cols, axis=1).astype(np.intp)   # (n_k, k)
         om = table[z]
@@ -271,16 +277,75 @@ def assemble_codes(codes: np.ndarray, table: np.ndarray, usable: np.ndarray, log
         w_sum += float(W.sum())
         w2_sum += float((W * W).sum())
         h += np.bincount(z.ravel(), (om * (tk - (T / W)[:, None])).ravel(), minlength=size)
-        s = om / np.sqrt(W)[:, None]
-        zh = z * size
+        # exposure-major (k, n_k) so that the pair slices below are long contiguous rows
+        s = np.ascontiguousarray((om / np.sqrt(W)[:, None]).T)
+        zt = np.ascontiguousarray(z.T)
+        zh = zt * size
+        rows_k = zt.shape[1]
+        if key_buf.size < (k - 1) * rows_k:  # reused buffers: fresh pages cost more than the adds
+            key_buf = np.empty((k - 1) * rows_k, np.intp)
+            val_buf = np.empty((k - 1) * rows_k)
         for d in range(1, k):  # exposure pairs (j, j + d) of the run: slices, no gathers
-            edges += np.bincount((zh[:, :-d] + z[:, d:]).ravel(), (s[:, :-d] * s[:, d:]).ravel(),
-                                 minlength=size * size)
+            m = (k - d) * rows_k
+            keys = key_buf[:m].reshape(k - d, rows_k)
+            vals = val_buf[:m].reshape(k - d, rows_k)
+            np.add(zh[:-d], zt[d:], out=keys)
+            np.multiply(s[:-d], s[d:], out=vals)
+            edges += np.bincount(key_buf[:m], val_buf[:m], minlength=size * size)
     edges = edges.reshape(size, size)
     edges = edges + edges.T
     np.fill_diagonal(edges, 0.0)
     H = np.diag(edges.sum(axis=1)) - edges
     return NormalEquations(H, h, kappa, count), (w_sum, w2_sum)
+
+
+@functools.lru_cache(maxsize=1)
+def _openblas_controls() -> tuple:
+    """``(get, set)`` thread-count functions of every OpenBLAS loaded in this process (Linux), cached."""
+    import ctypes
+
+    found = []
+    try:
+        with open("/proc/self/maps") as maps:
+            paths = sorted({line.split()[-1] for line in maps if "openblas" in line.lower()})
+    except OSError:
+        return ()
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for prefix in ("scipy_openblas", "openblas"):
+            for suffix in ("64_", ""):
+                get = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
+                put = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
+                if get is not None and put is not None:
+                    found.append((get, put))
+                    break
+            else:
+                continue
+            break
+    return tuple(found)
+
+
+@contextlib.contextmanager
+def single_blas_thread():
+    """Run the enclosed small dense LAPACK calls (K ≤ a few hundred) on one OpenBLAS thread.
+
+    Why: once JAX is imported, OpenBLAS's worker threads compete with XLA's and
+    a 256×256 eigvalsh or Cholesky takes ~0.5 s of CPU instead of 4 ms (measured
+    on the 2-core machine; ``OPENBLAS_NUM_THREADS=1`` gives the same 4 ms). The
+    previous thread counts are restored on exit.
+    """
+    controls = _openblas_controls()
+    previous = [get() for get, _ in controls]
+    for _, put in controls:
+        put(1)
+    try:
+        yield
+    finally:
+        for (_, put), n in zip(controls, previous):
+            put(n)
 
 
 class SolveError(InputError):
@@ -308,7 +373,7 @@ def solve_normal(eq: NormalEquations, R: np.ndarray, smoothness: float, anchor: 
                  *, what: str = "response") -> np.ndarray:
     """Minimise ``(cᵀHc − 2hᵀc + κ)/N + λ cᵀRc`` with ``aᵀc = 0``: one Cholesky solve (module doc)."""
     n = max(eq.count, 1.0)
-    with jax.enable_x64(True):
+    with jax.enable_x64(True), single_blas_thread():
         M = jnp.asarray(eq.H / n + smoothness * R)
         c, ok = _cholesky_solve(M, jnp.asarray(eq.h / n), jnp.asarray(anchor, jnp.float64))
         c = np.asarray(c)
@@ -326,7 +391,8 @@ def condition_number(eq: NormalEquations, R: np.ndarray, smoothness: float, anch
     M = eq.H / n + smoothness * R
     A = M + (np.trace(M) / M.shape[0]) * np.outer(anchor, anchor)
     # LAPACK divide and conquer (no JAX compile): a K×K symmetric eigenvalue problem
-    ev = scipy.linalg.eigvalsh(0.5 * (A + A.T), driver="evd")
+    with single_blas_thread():
+        ev = scipy.linalg.eigvalsh(0.5 * (A + A.T), driver="evd")
     return float(ev[-1] / ev[0]) if ev[0] > 0 else math.inf
 
 
@@ -336,7 +402,8 @@ def effective_parameters(eq: NormalEquations, R: np.ndarray, smoothness: float, 
     Hn = eq.H / n
     M = Hn + smoothness * R
     A = M + (np.trace(M) / M.shape[0]) * np.outer(anchor, anchor)
-    return float(np.trace(np.linalg.solve(A, Hn)))
+    with single_blas_thread():
+        return float(np.trace(np.linalg.solve(A, Hn)))
 
 
 # ----------------------------------------------------------------------------
