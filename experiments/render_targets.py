@@ -158,9 +158,16 @@ def main(argv=None) -> int:
     parser.add_argument("--mesh", default="bunny.obj")
     parser.add_argument("--tag", default="llvmpipe", help="suffix for the result files (e.g. the GPU)")
     parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--quick", action="store_true",
+                        help="two small sizes, one frame each (a smoke run of the whole pipeline)")
     args = parser.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
-    sizes = SIZES if not args.sizes else tuple(tuple(int(v) for v in s.split("x")) for s in args.sizes.split(","))
+    if args.quick:
+        sizes, args.frames, args.warmup = ((320, 240), (640, 480)), 1, 1
+    elif args.sizes:
+        sizes = tuple(tuple(int(v) for v in s.split("x")) for s in args.sizes.split(","))
+    else:
+        sizes = SIZES
     args.load_before = os.getloadavg()[0]
     rows, info = measure(sizes, args.frames, args.warmup, args.probe, args.mesh)
     args.out.mkdir(parents=True, exist_ok=True)
