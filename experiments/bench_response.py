@@ -3,7 +3,8 @@
 Prints one table, on the same data in one run:
 
 - wall time on the Memorial bracket (16 × 768 × 512, 8-bit): first call (compile
-  included) and the median of warm calls;
+  included) and the median of warm calls, wall and CPU (process) time: the machine
+  is shared, so CPU time is the steadier number;
 - curve error on a simulated DoRF bracket (a measured DoRF curve over a real
   equirect HDRI, 8 exposures one stop apart, half a code of noise): RMS of
   ``g − g_true`` over codes seen ≥ 20 times (the two end codes on each side
@@ -18,6 +19,7 @@ written to ``experiments/results/bench_response.md``.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 from pathlib import Path
@@ -36,12 +38,13 @@ def _timed(fn, repeats):
     t0 = time.perf_counter()
     out = fn()
     first = time.perf_counter() - t0
-    warm = []
+    warm, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         warm.append(time.perf_counter() - t0)
-    return out, first, statistics.median(warm)
+        cpu.append(time.process_time() - c0)
+    return out, first, statistics.median(warm), statistics.median(cpu)
 
 
 def _opencv_response(stack) -> Response:
@@ -92,22 +95,25 @@ def main() -> None:
     }
     rows = []
     for name, fn in methods.items():
-        response, first, warm = _timed(lambda: fn(memorial), args.repeats)
+        response, first, warm, cpu = _timed(lambda: fn(memorial), args.repeats)
         pixels = response.diagnostics.get("pixels_used", 70)
         err = _curve_error(fn(simulated), truth, simulated)
         plain, weighted = _consistency(memorial, response)
-        rows.append((name, pixels, first, warm, err, plain, weighted))
+        rows.append((name, pixels, first, warm, cpu, err, plain, weighted))
 
-    header = ("| method | Memorial pixels | first call s | warm median s | DoRF #80 curve error (ln RMS) "
-              "| Memorial self-consistency median, stops R/G/B | hat-weighted |")
-    lines = [header, "|" + "---|" * 7]
-    for name, pixels, first, warm, err, plain, weighted in rows:
-        lines.append(f"| {name} | {pixels} | {first:.3f} | {warm:.3f} | {err:.4f} | {plain} | {weighted} |")
+    header = ("| method | Memorial pixels | first call s | warm median s | warm CPU s "
+              "| DoRF #80 curve error (ln RMS) | Memorial self-consistency median, stops R/G/B | hat-weighted |")
+    lines = [header, "|" + "---|" * 8]
+    for name, pixels, first, warm, cpu, err, plain, weighted in rows:
+        lines.append(f"| {name} | {pixels} | {first:.3f} | {warm:.3f} | {cpu:.3f} | {err:.4f} | {plain} "
+                     f"| {weighted} |")
     table = "\n".join(lines)
     print(table)
     out = Path(__file__).resolve().parent / "results" / "bench_response.md"
     out.parent.mkdir(exist_ok=True)
-    out.write_text(f"# bench_response ({time.strftime('%Y-%m-%d %H:%M')}, repeats={args.repeats})\n\n"
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    out.write_text(f"# bench_response ({time.strftime('%Y-%m-%d %H:%M')}, repeats={args.repeats}, "
+                   f"load average {load:.1f} on {os.cpu_count()} cores)\n\n"
                    + table + "\n")
 
 

@@ -17,7 +17,8 @@ failure leaves nothing in DIR:
 
 It prints a short summary, including the median self-consistency residual
 ``|g(Z_ij) − ln Δt_j − ln E_i|`` per channel in stops over every equation the
-merge used. ``merge INPUTS... --response response.json --out radiance.exr``
+merge used, plain and weighted by the merge's hat weights
+(:data:`SELF_CONSISTENCY_DEFINITION`, also in ``response.json``). ``merge INPUTS... --response response.json --out radiance.exr``
 merges a bracket with a saved response.
 """
 
@@ -111,6 +112,16 @@ def merge_codes(response) -> tuple[int, int] | tuple[None, None]:
     lo = max(int(v[0]) for v in ranges.values())
     hi = min(int(v[1]) for v in ranges.values())
     return (lo, hi) if lo <= hi else (None, None)
+
+
+#: What the self-consistency numbers mean (printed in the summary's wording and stored in response.json).
+SELF_CONSISTENCY_DEFINITION = (
+    "r_ij = |g(Z_ij) - ln dt_j - ln E_i| / ln 2 (stops) of the merged radiance E over every (pixel i, "
+    "exposure j) the merge used (codes in merge_code_range); 'median_stops' counts each such equation "
+    "once, so it is dominated by the darkest usable codes, whose sensor noise sets it; "
+    "'hat_weighted_median_stops' counts each equation with the merge's hat weight, i.e. as much as it "
+    "counts in E_i (the residual of the merge itself)"
+)
 
 
 def weighted_median(values: np.ndarray, weights: np.ndarray, *, bins: int = 1 << 14) -> float:
@@ -237,6 +248,13 @@ def run_calibrate(args) -> int:
         diagnostics = dict(response.diagnostics)
         diagnostics["self_consistency_median_stops"] = consistency
         diagnostics["self_consistency_weighted_median_stops"] = weighted
+        if consistency:
+            diagnostics["self_consistency"] = {
+                "definition": SELF_CONSISTENCY_DEFINITION,
+                "merge_code_range": [lo, hi],
+                "median_stops": consistency,
+                "hat_weighted_median_stops": weighted,
+            }
         diagnostics["wall_time_s"] = round(time.perf_counter() - t0, 3)
         response = type(response)(response.log_exposure, response.bit_depth, response.channels,
                                   response.model, response.parameters, response.smoothness, diagnostics)
@@ -254,7 +272,8 @@ def run_calibrate(args) -> int:
         sc, sw = consistency.get(name), weighted.get(name)
         print(f"  {name}: fit residual median {fit:.4f} stops"
               + (f"; merged self-consistency |g(Z) − ln Δt − ln E| median {sc:.4f} stops"
-                 f" (hat-weighted {sw:.4f})" if sc is not None else ""))
+                 f" over every merged equation, {sw:.4f} weighted as the merge weights them"
+                 if sc is not None else ""))
     print(f"wrote {out / 'response.json'}, {out / 'response.png'}, {out / 'radiance.exr'} "
           f"in {time.perf_counter() - t0:.2f} s")
     return 0
