@@ -148,8 +148,18 @@ def _runs(nz: np.ndarray):
     exposures carry no information about ``g`` (their ``x_i`` absorbs the one
     equation) and are skipped: they contribute exactly zero.
     """
-    j = nz.shape[1]
-    n = nz.sum(axis=1, dtype=np.uint8 if j < 256 else np.intp)
+    p, j = nz.shape
+    small = np.uint8 if j < 256 else np.intp
+    # per-pixel count, first and last weighted exposure: J vector passes over the pixels
+    # (a reduction along the short exposure axis would loop per pixel)
+    n = np.zeros(p, small)
+    first = np.full(p, j, small)
+    last = np.zeros(p, small)
+    for e in range(j):
+        col = nz[:, e]
+        n += col
+        np.minimum(first, np.where(col, e, j).astype(small), out=first)
+        last[col] = e
     keep = np.flatnonzero(n >= 2)
     if keep.size == 0:
         return
@@ -160,15 +170,13 @@ def _runs(nz: np.ndarray):
         rows = order[bounds[k - 2]:bounds[k - 1]]
         if rows.size == 0:
             continue
-        sub = nz[rows]
         # Usable exposures are almost always one contiguous run (codes grow with Δt):
         # then the columns are first + 0..k−1; otherwise take them from the mask.
-        first = np.argmax(sub, axis=1)
-        cols = first[:, None] + np.arange(k)[None, :]
-        contiguous = np.take_along_axis(sub, np.minimum(cols, j - 1), axis=1).all(axis=1)
-        if not contiguous.all():
-            bad = np.flatnonzero(~contiguous)
-            cols[bad] = np.nonzero(sub[bad])[1].reshape(bad.size, k)
+        f = first[rows].astype(np.intp)
+        cols = f[:, None] + np.arange(k)[None, :]
+        broken = np.flatnonzero(last[rows].astype(np.intp) - f + 1 != k)
+        if broken.size:
+            cols[broken] = np.nonzero(nz[rows[broken]])[1].reshape(broken.size, k)
         yield k, rows, cols
 
 
@@ -267,19 +275,21 @@ def assemble_codes(codes: np.ndarray, table: np.ndarray, usable: np.ndarray, log
     kappa = count = w_sum = w2_sum = 0.0
     key_buf, val_buf = np.empty(0, np.intp), np.empty(0)
     for k, rows, cols in _runs(nz):
-        z = np.take_along_axis(codes[rows], cols, axis=1).astype(np.intp)   # (n_k, k)
-        om = table[z]
-        W = om.sum(axis=1)
-        tk = t[cols]
-        T = (om * tk).sum(axis=1)
-        kappa += float((om * tk * tk).sum() - (T * T / W).sum())
+        # exposure-major (k, n_k): every sum below runs over long contiguous rows
+        cols_t = np.ascontiguousarray(cols.T)
+        zt = codes[rows[None, :], cols_t].astype(np.intp)
+        om = table[zt]
+        W = om.sum(axis=0)
+        tk = t[cols_t]
+        omt = om * tk
+        T = omt.sum(axis=0)
+        inv_w = 1.0 / W
+        kappa += float((omt * tk).sum() - (T * T * inv_w).sum())
         count += om.size
         w_sum += float(W.sum())
         w2_sum += float((W * W).sum())
-        h += np.bincount(z.ravel(), (om * (tk - (T / W)[:, None])).ravel(), minlength=size)
-        # exposure-major (k, n_k) so that the pair slices below are long contiguous rows
-        s = np.ascontiguousarray((om / np.sqrt(W)[:, None]).T)
-        zt = np.ascontiguousarray(z.T)
+        h += np.bincount(zt.ravel(), (omt - om * (T * inv_w)[None, :]).ravel(), minlength=size)
+        s = om * np.sqrt(inv_w)[None, :]
         zh = zt * size
         rows_k = zt.shape[1]
         if key_buf.size < (k - 1) * rows_k:  # reused buffers: fresh pages cost more than the adds
