@@ -87,6 +87,15 @@ def _check_smoothness(smoothness) -> float:
     return lam
 
 
+def _usable(codes: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """(P,) True where ≥ 2 of a pixel's (P, J) codes satisfy ``lo < z < hi`` (J vector passes)."""
+    n = np.zeros(codes.shape[0], np.uint8 if codes.shape[1] < 256 else np.intp)
+    for e in range(codes.shape[1]):
+        col = codes[:, e]
+        n += (col > lo) & (col < hi)
+    return n >= 2
+
+
 class Prepared:
     """The data a solve works on: chosen pixels' codes, weights and the basis (NumPy).
 
@@ -112,7 +121,7 @@ class Prepared:
         inside = (z[None, :] > self.lo[:, None]) & (z[None, :] < self.hi[:, None])   # (C, levels)
         self.weight_table = np.where(inside, w2[None, :], 0.0)                          # (C, levels)
         channel_codes = [np.ascontiguousarray(codes[:, :, ch]) for ch in range(codes.shape[2])]
-        usable = np.stack([np.count_nonzero(inside[ch][zc], axis=1) >= 2
+        usable = np.stack([_usable(zc, int(self.lo[ch]), int(self.hi[ch]))
                            for ch, zc in enumerate(channel_codes)], axis=1)              # (P_all, C)
         any_usable = usable.any(axis=1)
         if isinstance(samples, str) and samples == "all":
