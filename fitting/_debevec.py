@@ -20,13 +20,17 @@ Substituting leaves a quadratic in ``c`` only::
     h = Σ_ij ω_ij t_j φ_ij − Σ_i (T_i / W_i) s_i,        T_i = Σ_j ω_ij t_j
     κ = Σ_ij ω_ij t_j² − Σ_i T_i² / W_i
 
-(all divided by ``N``). ``H``, ``h`` and ``κ`` are sums over pixels of their
-exposure pairs (:func:`_pair_sums` gives the pairwise form that is assembled),
-accumulated by scatter-adds (``segment_sum``): cost ``O(P·J²·m²)`` for P
-pixels, J exposures and m non-zeros per code (the elimination couples every
-pair of a pixel's exposures; with one unknown per code it is one add per
-pair), then ``O(K³)`` for the solve, instead of the ``O((P·J)·(P + K)²)`` of a
-dense SVD of the stacked system (Debevec & Malik's ``gsolve``, OpenCV). Sums over pixels are additive, which the
+(all divided by ``N``). ``H``, ``h`` and ``κ`` are sums over pixels, assembled
+exactly in float64 NumPy by :func:`assemble` / :func:`assemble_codes`: each
+pixel contributes only over its run of ``n_i`` weighted exposures (ω > 0; ~5–8
+of Memorial's 16), the cross terms ``s_ij s_ik φ_ij φ_ikᵀ`` (``s = ω/√W``) as
+weighted histograms of index pairs (``np.bincount``), so the cost is
+``O(Σ_i n_i² m²)`` for m non-zeros per code, then ``O(K³)`` for the solve,
+instead of the ``O((P·J)·(P + K)²)`` of a dense SVD of the stacked system
+(Debevec & Malik's ``gsolve``, OpenCV). No JAX compile is involved in the
+assembly; the K×K solve is one jitted lineax Cholesky (one compile per K).
+:func:`_pair_sums` is the same statistics in JAX (pairwise form), used by the
+differentiable :func:`debevec_curve`. Sums over pixels are additive, which the
 cross-validation of :mod:`fitting._selection` uses: the statistics of a fold
 are those of its pixels.
 
