@@ -23,7 +23,7 @@ from _gl import gl_context, gl_module_context  # noqa: F401  (fixtures)
 from experiments import _mitsuba_scene as ms
 
 mi = ms.import_mitsuba(threads=2)
-needs_mitsuba = pytest.mark.skipif(mi is None, reason="Mitsuba 3 not installed (pip install -e '.[experiments]')")
+needs_mitsuba = pytest.mark.skipif(mi is None, reason="Mitsuba 3 not installed (pip install -e '.[test]')")
 
 A = np.array([1.0, 0.8, 0.6])               # constant part per channel
 B = np.array([[0.5, 0.3, -0.2],             # b per channel: rows R, G, B; columns x, y, z
