@@ -159,11 +159,13 @@ def _runs(nz: np.ndarray):
     n = np.zeros(p, small)
     first = np.full(p, j, small)
     last = np.zeros(p, small)
-    for e in range(j):
-        col = nz[:, e]
+    nz_t = np.ascontiguousarray(nz.T)
+    for e in range(j - 1, -1, -1):
+        col = nz_t[e]
         n += col
-        np.minimum(first, np.where(col, e, j).astype(small), out=first)
-        last[col] = e
+        first[col] = e   # the last write (smallest e) wins
+    for e in range(j):
+        last[nz_t[e]] = e
     keep = np.flatnonzero(n >= 2)
     if keep.size == 0:
         return
