@@ -1,4 +1,4 @@
-"""``model="auto"``: choose the response model, its order and λ by cross-validation.
+"""``model="auto"``: choose the response model and its order by cross-validation.
 
 The pixels are split into ``folds`` seeded folds, grouped by scene value
 (:func:`_folds`; K-fold cross-validation over samples, Hastie, Tibshirani & Friedman, *The Elements of Statistical
@@ -14,10 +14,15 @@ Candidates: ``gamma``; ``emor`` with K ∈ :data:`EMOR_COMPONENTS`;
 ``polynomial`` with degree ∈ :data:`POLY_DEGREES`; ``debevec`` over a λ grid
 (or the given λ). Complexity is the parameter count (gamma 1, EMoR K,
 polynomial N − 1) and, for Debevec, the effective degrees of freedom
-``tr((H + λR)⁻¹H)`` of the smoother. The **one-standard-error rule**
-(ibid. §7.10.1) picks the least complex candidate whose mean validation error
-is within one standard error (over the folds) of the best one, so a bracket
-that cannot tell models apart (few distinct code values) gets a simple one.
+``tr((H + λR)⁻¹H)`` of the smoother. The choice is the least complex candidate
+whose mean validation error is within one standard error (over the folds) of
+the best one (the one-SE rule, ibid. §7.10.1) *or* within
+:data:`SELECTION_TOLERANCE` times it, whichever is wider, so a bracket that
+cannot tell models apart (few distinct code values) gets a simple one. The
+relative tolerance is needed because the held-out misfit is biased towards
+flexible models (:data:`SELECTION_TOLERANCE`); Debevec's λ is not searched but
+taken from the exposure spacing (:func:`fitting._smoothness.auto_smoothness`),
+since the misfit cannot see the curve's unconstrained periodic mode.
 """
 
 from __future__ import annotations
@@ -29,10 +34,10 @@ import numpy as np
 from irradiance import InputError
 
 from . import _debevec, _parametric
+from ._smoothness import auto_smoothness
 
 EMOR_COMPONENTS = (1, 2, 3, 5, 8, 12, 25)
 POLY_DEGREES = (2, 3, 4, 6, 8)
-SMOOTHNESS_GRID = (1e-3, 1e-2, 3e-2, 1e-1, 1.0, 10.0)
 
 
 def _folds(codes: np.ndarray, folds: int, seed: int, *, width: int = 8) -> list[np.ndarray]:
@@ -72,6 +77,28 @@ def one_standard_error(results: list[dict]) -> tuple[dict, dict, float]:
     return best, chosen, threshold
 
 
+#: Relative tolerance of the choice: the least complex candidate whose validation error is within
+#: this factor of the best (or within one SE, whichever is wider). Measured on simulated DoRF
+#: brackets (experiments/response.py): the held-out misfit keeps falling with model freedom
+#: (EMoR 25 below EMoR 5, Debevec λ = 0.001 lowest) while the true error rises — systematic
+#: effects (quantisation, noise clipped at the end codes, weights of noisy codes) are absorbed by
+#: directions the data barely constrain (:mod:`fitting._smoothness`). The SE over folds measures
+#: only sampling noise; these effects are the same in every fold. 1.3 picks polynomial 4
+#: (0.0042 ln, the oracle) on quarry/DoRF 20 and EMoR 12 (0.035; oracle EMoR 5 0.028) on
+#: pedestrian_overpass/DoRF 140, where the one-SE rule picked EMoR 25 / Debevec λ = 0.001.
+SELECTION_TOLERANCE = 1.3
+
+
+def tolerant_choice(results: list[dict], factor: float = SELECTION_TOLERANCE) -> tuple[dict, dict, float]:
+    """``(best, chosen, threshold)``: the least complex candidate with validation error ≤
+    ``max(best + SE, factor · best)`` (the one-SE rule widened by a relative tolerance)."""
+    best, _, threshold = one_standard_error(results)
+    threshold = max(threshold, factor * best["cv_error"])
+    eligible = [r for r in results if r["cv_error"] <= threshold]
+    chosen = min(eligible, key=lambda r: (r["complexity"], r["cv_error"]))
+    return best, chosen, threshold
+
+
 def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refine_exposures: bool):
     from .response import _check_smoothness, fit_debevec
 
@@ -86,7 +113,9 @@ def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refi
     if any(rows.size == 0 for rows in split):
         raise InputError(f"the bracket has too few distinct scene values for {folds}-fold "
                          "cross-validation; give fewer folds or choose a model")
-    lams = SMOOTHNESS_GRID if smoothness is None else (_check_smoothness(smoothness),)
+    # The data misfit cannot choose λ (it always prefers the smallest: fitting._smoothness), so the
+    # Debevec candidate takes λ from the exposure spacing unless one is given.
+    lams = (auto_smoothness(prep.log_times),) if smoothness is None else (_check_smoothness(smoothness),)
     with timer("assemble"):
         fold_stats = {}  # (basis, ch) -> list of per-fold statistics
         for basis in {prep.basis, fine}:
@@ -145,8 +174,9 @@ def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refi
             se = float(per_fold.std(ddof=1) / math.sqrt(len(split))) if finite else math.inf
             results.append({"model": model, "order" if model != "debevec" else "smoothness": order,
                             "complexity": round(complexity, 3), "cv_error": mean, "cv_se": se})
-    best, chosen, threshold = one_standard_error(results)
-    selection = {"rule": "one-standard-error", "folds": int(folds), "seed": int(seed),
+    best, chosen, threshold = tolerant_choice(results)
+    selection = {"rule": f"one-standard-error or within {SELECTION_TOLERANCE}x of the best",
+                 "folds": int(folds), "seed": int(seed),
                  "candidates": results, "best": {k: best[k] for k in best},
                  "chosen": {k: chosen[k] for k in chosen}, "threshold": threshold}
     if chosen["model"] == "debevec":

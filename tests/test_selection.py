@@ -118,3 +118,32 @@ def test_data_misfit_cannot_see_the_periodic_mode():
     # ... invisible to the data: float64 rounding only (measured 2e-27; terms are O(1))
     assert misfit(periodic(np.log(k))) < 1e-20
     assert misfit(periodic(0.7 * np.log(k))) > 10.0         # another period is seen at once (111)
+
+
+def test_tolerant_choice_widens_the_one_se_rule():
+    from fitting._selection import SELECTION_TOLERANCE, one_standard_error, tolerant_choice
+
+    rows = [{"model": "emor", "complexity": 25, "cv_error": 1.00, "cv_se": 0.01},
+            {"model": "polynomial", "complexity": 3, "cv_error": 1.25, "cv_se": 0.02},
+            {"model": "gamma", "complexity": 1, "cv_error": 2.00, "cv_se": 0.05},
+            {"model": "emor", "complexity": 2, "cv_error": math.inf, "cv_se": math.inf}]
+    assert one_standard_error(rows)[1]["complexity"] == 25           # SE alone: the flexible model
+    best, chosen, threshold = tolerant_choice(rows)
+    assert best["complexity"] == 25 and threshold == pytest.approx(SELECTION_TOLERANCE)
+    assert chosen["model"] == "polynomial"                            # 1.25 ≤ 1.3 × best
+    rows[0]["cv_se"] = 1.5                                            # a wide SE still wins
+    assert tolerant_choice(rows)[2] == pytest.approx(2.5) and tolerant_choice(rows)[1]["model"] == "gamma"
+
+
+@pytest.mark.slow  # ~40 s of auto cross-validation plus six reference fits on 2 cores
+def test_auto_is_near_the_oracle_on_a_two_stop_bracket(data_dir):
+    import fitting
+
+    stack, truth = _experiment_bracket(data_dir)
+    err = lambda r: _curve_error(r.log_exposure, truth, stack)
+    oracle = min(err(fitting.recover_response(stack, **kw)) for kw in (
+        {"smoothness": 0.003}, {"smoothness": 0.03}, {"smoothness": 0.3}, {"model": "gamma"},
+        {"model": "polynomial", "degree": 4}, {"model": "emor", "components": 5}))
+    auto = fitting.recover_response(stack, model="auto")
+    # the brief's target, on experiments/response.py's oracle set (measured: polynomial 4, 1.0x)
+    assert err(auto) <= 1.5 * oracle
