@@ -16,6 +16,9 @@ metric of ``tests/test_recover_response.py``; for b > 8 bits, codes seen
 *every* observed code but 0 and the top one, where the rarely seen codes of
 the toe and shoulder, set by the smoothness term, dominate.
 
+The λ sweep has one more row, ``auto (0.1·s⁴)``: λ from the bracket's median
+exposure spacing s in stops (:mod:`fitting._smoothness`), passed as ``smoothness``.
+
 Sweeps, one factor at a time around the default (8-bit, ``samples="all"``,
 λ = ``fitting.response.DEFAULT_SMOOTHNESS``, ``model="debevec"``): samples,
 λ, knots (12-bit data), model, bit depth. Each point is the median over the
@@ -165,6 +168,23 @@ def _median(values):
     return float(np.median(v)) if v else None
 
 
+def _auto_smoothness_row(runner, combos, brackets):
+    """λ from the exposure spacing (:func:`fitting._smoothness.auto_smoothness`, λ = 0.1·s⁴) per bracket."""
+    from fitting._smoothness import auto_smoothness
+
+    errs, times, every, used = [], [], [], set()
+    for scene, curve in combos:
+        stack, truth = brackets[(scene, curve, 8)]
+        lam = auto_smoothness(np.log(stack.times))
+        used.add(f"{lam:.3g}")
+        err, t, _, note = runner.fit((scene, curve, 8), stack, truth, smoothness=lam)
+        errs.append(err)
+        every.append(runner.last_every)
+        times.append(t)
+    return ("λ", "auto (0.1·s⁴)", 8, _median(errs), max((e for e in errs if e is not None), default=None),
+            _median(times), f"λ = {', '.join(sorted(used))}", _median(every))
+
+
 def run(out: Path, *, quick: bool = False) -> Result:
     start_all = time.perf_counter()
     scenes = SCENES_QUICK if quick else SCENES_FULL
@@ -203,6 +223,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
     rows = []
     rows += sweep("samples", samples, 8, lambda v: {"samples": v})
     rows += sweep("λ", lams, 8, lambda v: {"smoothness": v})
+    rows.append(_auto_smoothness_row(runner, combos, brackets))
     rows += sweep("knots (12-bit)", knots, 12, lambda v: {"knots": v})
     depth_rows = []
     for bits in depths:
@@ -263,7 +284,8 @@ def run(out: Path, *, quick: bool = False) -> Result:
     panels = [("samples", "samples", False), ("λ", "λ (normalised)", True), ("knots (12-bit)", "knots", True),
               ("bit depth", "bit depth", False)]
     for ax, (label, xlabel, logx) in zip(axes.flat, panels):
-        pts = [(r[1], r[3]) for r in rows if r[0] == label and r[3] is not None]
+        pts = [(r[1], r[3]) for r in rows if r[0] == label and r[3] is not None
+               and (not isinstance(r[1], str) or r[1] == "all")]   # the auto-λ row is not a grid point
         if not pts:
             continue
         xs = [(width * height if p[0] == "all" else p[0]) for p in pts]
@@ -308,6 +330,9 @@ def run(out: Path, *, quick: bool = False) -> Result:
                 f"the well-observed codes ({default_every:.3g} over every observed code; 8-bit, half a code of "
                 f"noise; median over {len(combos)} brackets)"
                 if default_err is not None else "the default solve failed")
+    auto_lam = next((r for r in rows if r[0] == "λ" and r[1] == "auto (0.1·s⁴)" and r[3] is not None), None)
+    if auto_lam is not None:
+        findings += f"; λ from the exposure spacing ({auto_lam[6]}) gives {auto_lam[3]:.3g}"
     if best_model is not None:
         findings += f"; the best model here is {best_model[1]} ({best_model[3]:.3g})"
     if auto_ok:
