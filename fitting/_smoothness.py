@@ -23,10 +23,15 @@ fourth power of the spacing in stops ``s = ln k / ln 2``::
     λ_auto = λ₁ · s⁴,     λ₁ = REFERENCE_SMOOTHNESS (the λ that suits 1-stop brackets)
 
 with ``s`` the median spacing of neighbouring exposures. Measured (ln RMS
-error over well-observed codes, see ``tests/test_selection.py``): 1 stop
-(8 exposures, royal_esplanade, DoRF 80): best fixed λ ≈ 0.06–0.1 → 0.0098;
-2 stops (5 exposures, quarry / pedestrian_overpass, DoRF 20 / 140): best
-λ ≈ 1.8–5.6 → 0.020 / 0.025, where λ = 0.03 gives 0.097 / 0.111.
+error over well-observed codes, ``tests/test_selection.py``; fixed λ on a
+half-decade grid 1e-3..1e2): test-suite set-up (royal_esplanade ::4, 8
+exposures 1 stop apart, DoRF 80 / 0, quarry DoRF 80): λ_auto = 0.1 is the
+best grid λ (0.0101 / 0.0107 / 0.0155; λ = 0.03: 0.0107 / 0.0114 / 0.0170);
+experiment brackets (5 exposures 2 stops apart, quarry / pedestrian_overpass,
+DoRF 20 / 140): λ_auto = 1.6 gives 0.0255 / 0.0254, the best grid λ (3.16)
+0.021 / 0.029, λ = 0.03 0.098 / 0.112. Known gap: the best λ also depends on
+the curve and scene (pedestrian_overpass, 1 stop ×5, DoRF 20: best λ ≈ 3,
+0.003, where λ_auto = 0.1 gives 0.022), which the data cannot reveal.
 """
 
 from __future__ import annotations
