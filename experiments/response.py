@@ -16,7 +16,7 @@ metric of ``tests/test_recover_response.py``; for b > 8 bits, codes seen
 *every* observed code but 0 and the top one, where the rarely seen codes of
 the toe and shoulder, set by the smoothness term, dominate.
 
-The λ sweep has one more row, ``auto (0.1·s⁴)``: λ from the bracket's median
+The λ sweep has one more row, ``auto (0.03·s⁶)``: λ from the bracket's median
 exposure spacing s in stops (:mod:`fitting._smoothness`), passed as ``smoothness``.
 
 Sweeps, one factor at a time around the default (8-bit, ``samples="all"``,
@@ -169,7 +169,7 @@ def _median(values):
 
 
 def _auto_smoothness_row(runner, combos, brackets):
-    """λ from the exposure spacing (:func:`fitting._smoothness.auto_smoothness`, λ = 0.1·s⁴) per bracket."""
+    """λ from the exposure spacing (:func:`fitting._smoothness.auto_smoothness`, λ = 0.03·s⁶) per bracket."""
     from fitting._smoothness import auto_smoothness
 
     errs, times, every, used = [], [], [], set()
@@ -181,7 +181,7 @@ def _auto_smoothness_row(runner, combos, brackets):
         errs.append(err)
         every.append(runner.last_every)
         times.append(t)
-    return ("λ", "auto (0.1·s⁴)", 8, _median(errs), max((e for e in errs if e is not None), default=None),
+    return ("λ", "auto (0.03·s⁶)", 8, _median(errs), max((e for e in errs if e is not None), default=None),
             _median(times), f"λ = {', '.join(sorted(used))}", _median(every))
 
 
@@ -330,7 +330,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
                 f"the well-observed codes ({default_every:.3g} over every observed code; 8-bit, half a code of "
                 f"noise; median over {len(combos)} brackets)"
                 if default_err is not None else "the default solve failed")
-    auto_lam = next((r for r in rows if r[0] == "λ" and r[1] == "auto (0.1·s⁴)" and r[3] is not None), None)
+    auto_lam = next((r for r in rows if r[0] == "λ" and r[1] == "auto (0.03·s⁶)" and r[3] is not None), None)
     if auto_lam is not None:
         findings += f"; λ from the exposure spacing ({auto_lam[6]}) gives {auto_lam[3]:.3g}"
     if best_model is not None:

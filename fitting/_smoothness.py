@@ -16,22 +16,26 @@ likelihood all fell monotonically towards λ = 0.001 there while the true
 error rose from 0.02 to 0.13 ln.
 
 **The rule.** The penalty ``λ Σ w² (Δ²g)²`` of a periodic mode of period
-``ln k`` in ``g`` scales as ``λ / (ln k)⁴`` (fourth power of its frequency).
-To suppress the unidentified mode equally at every spacing, λ grows with the
-fourth power of the spacing in stops ``s = ln k / ln 2``::
+``ln k`` in ``g`` scales as ``λ / (ln k)⁴`` (fourth power of its frequency),
+so λ must grow at least as ``s⁴`` with the spacing ``s = ln k / ln 2`` in
+stops to hold that mode equally; measured, ``s⁴`` alone under-corrects (the
+systematic push on the mode grows with the spacing too: fewer exposures per
+pixel), and ``s⁶`` matches the optimum at 1 and 2 stops::
 
-    λ_auto = λ₁ · s⁴,     λ₁ = REFERENCE_SMOOTHNESS (the λ that suits 1-stop brackets)
+    λ_auto = λ₁ · s^6,   λ₁ = REFERENCE_SMOOTHNESS = 0.03 (the fixed default, right at 1 stop)
 
 with ``s`` the median spacing of neighbouring exposures. Measured (ln RMS
-error over well-observed codes, ``tests/test_selection.py``; fixed λ on a
-half-decade grid 1e-3..1e2): test-suite set-up (royal_esplanade ::4, 8
-exposures 1 stop apart, DoRF 80 / 0, quarry DoRF 80): λ_auto = 0.1 is the
-best grid λ (0.0101 / 0.0107 / 0.0155; λ = 0.03: 0.0107 / 0.0114 / 0.0170);
-experiment brackets (5 exposures 2 stops apart, quarry / pedestrian_overpass,
-DoRF 20 / 140): λ_auto = 1.6 gives 0.0255 / 0.0254, the best grid λ (3.16)
-0.021 / 0.029, λ = 0.03 0.098 / 0.112. Known gap: the best λ also depends on
-the curve and scene (pedestrian_overpass, 1 stop ×5, DoRF 20: best λ ≈ 3,
-0.003, where λ_auto = 0.1 gives 0.022), which the data cannot reveal.
+error over well-observed codes; fixed λ on a half-decade grid 1e-3..1e2):
+test-suite set-up (royal_esplanade ::4, 8 exposures 1 stop apart): λ_auto =
+0.03, unchanged, every DoRF case of tests/test_recover_response.py as before
+(λ = 0.1 would put royal_esplanade / DoRF 160 at 0.027, over the 0.02
+target); experiment brackets (5 exposures 2 stops apart, quarry /
+pedestrian_overpass, DoRF 20 / 140): λ_auto = 1.92 gives 0.024 / 0.025, the
+best grid λ (3.16) 0.021 / 0.029, λ = 0.03 0.098 / 0.112. Over 8 brackets of
+1–3 stops (scripted in the report of this change) the median ratio to the best
+grid λ is 1.3. Known gap: the best λ also depends on the curve and scene
+(pedestrian_overpass, 1 stop ×5, DoRF 20: best λ ≈ 3 gives 0.003, λ_auto =
+0.03 gives 0.040; 3 stops ×4: 2×), which the data misfit cannot reveal.
 """
 
 from __future__ import annotations
@@ -43,7 +47,9 @@ import numpy as np
 from irradiance import InputError
 
 #: λ₁: the normalised λ for brackets one stop apart (module doc).
-REFERENCE_SMOOTHNESS = 0.1
+REFERENCE_SMOOTHNESS = 0.03
+#: Power of the spacing in stops (module doc: ≥ 4 from the penalty's scaling, 6 measured).
+SPACING_EXPONENT = 6
 #: Bounds of λ_auto (the range :mod:`fitting._debevec` keeps well conditioned).
 SMOOTHNESS_RANGE = (1e-3, 1e2)
 
@@ -61,6 +67,6 @@ def spacing_stops(log_times) -> float:
 
 
 def auto_smoothness(log_times) -> float:
-    """``λ_auto = λ₁ · s⁴`` clipped to :data:`SMOOTHNESS_RANGE` (module doc); ``log_times`` = ln Δt."""
-    lam = REFERENCE_SMOOTHNESS * spacing_stops(log_times) ** 4
+    """``λ_auto = λ₁ · s^6`` clipped to :data:`SMOOTHNESS_RANGE` (module doc); ``log_times`` = ln Δt."""
+    lam = REFERENCE_SMOOTHNESS * spacing_stops(log_times) ** SPACING_EXPONENT
     return float(min(max(lam, SMOOTHNESS_RANGE[0]), SMOOTHNESS_RANGE[1]))

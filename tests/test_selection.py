@@ -1,4 +1,4 @@
-"""Data-driven choices of the response solve: ``fitting._smoothness`` (λ from the exposure spacing).
+"""Choices of the response solve: ``fitting._smoothness`` (λ from the exposure spacing), model='auto'.
 
 Ground truth: simulated DoRF brackets (half a code of noise) at two spacings, the test suite's
 (8 exposures 1 stop apart) and the response experiment's (5 exposures 2 stops apart).
@@ -69,9 +69,9 @@ def test_auto_smoothness_is_near_the_best_fixed_lambda(data_dir, make):
     lam = _smoothness.auto_smoothness(np.log(stack.times))
     _, fixed = _errors(stack, truth, FIXED_GRID)
     _, (auto,) = _errors(stack, truth, [lam])
-    # the brief's target: within 1.5x of the oracle λ of a half-decade grid (measured 1.0x and 1.22x)
+    # the brief's target: within 1.5x of the oracle λ of a half-decade grid (measured 1.08x and ~1.1x)
     assert auto <= 1.5 * min(fixed)
-    # and far better than the old default where the spacing is wide (measured 0.026 vs 0.098)
+    # and far better than the old default where the spacing is wide (measured ~0.024 vs 0.098)
     if _smoothness.spacing_stops(np.log(stack.times)) > 1.5:
         _, (old,) = _errors(stack, truth, [0.03])
         assert auto < 0.5 * old
@@ -81,8 +81,8 @@ def test_auto_smoothness_rule_and_errors():
     t1 = np.log(2.0 ** np.arange(5))
     assert _smoothness.spacing_stops(t1) == pytest.approx(1.0)
     assert _smoothness.auto_smoothness(t1) == pytest.approx(_smoothness.REFERENCE_SMOOTHNESS)
-    # λ ∝ s⁴: two stops is 16 times one stop (the periodic mode's penalty scales as 1/(ln k)⁴)
-    assert _smoothness.auto_smoothness(2 * t1) == pytest.approx(16 * _smoothness.REFERENCE_SMOOTHNESS)
+    # λ ∝ s^6: two stops is 64 times one stop (module doc)
+    assert _smoothness.auto_smoothness(2 * t1) == pytest.approx(64 * _smoothness.REFERENCE_SMOOTHNESS)
     # unsorted times and a repeated exposure: the median of the positive steps
     assert _smoothness.spacing_stops(t1[[3, 0, 1, 1, 2, 4]]) == pytest.approx(1.0)
     # clipped to the solver's well-conditioned range
