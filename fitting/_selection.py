@@ -115,7 +115,8 @@ def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refi
                          "cross-validation; give fewer folds or choose a model")
     # The data misfit cannot choose λ (it always prefers the smallest: fitting._smoothness), so the
     # Debevec candidate takes λ from the exposure spacing unless one is given.
-    lams = (auto_smoothness(prep.log_times),) if smoothness is None else (_check_smoothness(smoothness),)
+    lams = ((auto_smoothness(prep.log_times),) if smoothness is None or smoothness == "auto"
+            else (_check_smoothness(smoothness),))
     with timer("assemble"):
         fold_stats = {}  # (basis, ch) -> list of per-fold statistics
         for basis in {prep.basis, fine}:
