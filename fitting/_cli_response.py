@@ -59,6 +59,10 @@ def _nonnegative(text: str) -> float:
     return v
 
 
+def _smoothness(text: str):
+    return "auto" if text.strip().lower() == "auto" else _nonnegative(text)
+
+
 def _add_inputs(p: argparse.ArgumentParser) -> None:
     p.add_argument("inputs", nargs="+", metavar="INPUTS",
                    help="a folder holding the bracket, or its image/RAW files")
@@ -74,8 +78,9 @@ def add_parser(subparsers) -> None:
     _add_inputs(p)
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if needed)")
     p.add_argument("--model", default="debevec", choices=_MODELS, help="response model (default debevec)")
-    p.add_argument("--smoothness", type=_nonnegative, default=None, metavar="λ",
-                   help="smoothness λ of the normalised Debevec–Malik objective (default 0.03)")
+    p.add_argument("--smoothness", type=_smoothness, default=None, metavar="λ|auto",
+                   help="smoothness λ of the normalised Debevec–Malik objective (default auto: "
+                        "0.03·s⁶ for exposures s stops apart, 0.03 at one stop)")
     p.add_argument("--samples", type=_samples, default="all", metavar="N|all",
                    help="pixels used by the solve (default: all usable pixels)")
     p.add_argument("--seed", type=int, default=0, help="seed of sampling and cross-validation (default 0)")
@@ -200,7 +205,7 @@ def plot_response(path: Path, response, stack, radiance, seed: int = 0) -> None:
         ax.plot(codes, response.log_exposure[:, ch], color=colour, lw=1.5, label=f"g ({name})")
     ax.set_xlabel("code value z")
     ax.set_ylabel("g(z) = ln(E·Δt)")
-    ax.set_title(f"response ({response.model}), λ = {response.smoothness}")
+    ax.set_title(f"response ({response.model}), λ = {response.smoothness:.3g}")
     ax.legend(loc="upper left")
     fig.tight_layout()
     fig.savefig(path)
@@ -266,7 +271,7 @@ def run_calibrate(args) -> int:
     residuals = response.diagnostics.get("residuals", {})
     print(f"calibrated {stack.count} exposures of {stack.shape[1]}×{stack.shape[0]} "
           f"({stack.bit_depth}-bit, {stack.times[0]:g}…{stack.times[-1]:g} s): model {response.model}, "
-          f"λ = {response.smoothness}, {response.diagnostics.get('pixels_used')} pixels")
+          f"λ = {response.smoothness:.3g}, {response.diagnostics.get('pixels_used')} pixels")
     for name in response.channels:
         fit = residuals.get(name, {}).get("median_abs_stops")
         sc, sw = consistency.get(name), weighted.get(name)

@@ -283,7 +283,7 @@ def _debevec_fit(prep: Prepared, smoothness: float, monotone: bool, timer: _Time
     return np.stack(coefs, axis=1), conds, eqs
 
 
-def recover_response(stack: Stack, *, model: str = "debevec", smoothness: float | None = None,
+def recover_response(stack: Stack, *, model: str = "debevec", smoothness: float | str | None = None,
                      samples: int | str = "all", seed: int = 0, monotone: bool = False,
                      knots: int | None = None, interpolation: str | None = None,
                      refine_exposures: bool = False, degree: int | None = None,
@@ -296,8 +296,10 @@ def recover_response(stack: Stack, *, model: str = "debevec", smoothness: float 
         model: ``"debevec"`` (default), ``"gamma"``, ``"polynomial"``,
             ``"emor"`` or ``"auto"`` (module doc).
         smoothness: λ of the normalised Debevec–Malik objective
-            (:mod:`fitting._debevec`; default :data:`DEFAULT_SMOOTHNESS`). For
-            ``"auto"``, None searches a grid of λ.
+            (:mod:`fitting._debevec`), or ``"auto"``/None (the default): λ from
+            the bracket's exposure spacing s in stops, ``0.03·s⁶``
+            (:mod:`fitting._smoothness`: the data misfit cannot choose λ for
+            equally spaced brackets; :data:`DEFAULT_SMOOTHNESS` = 0.03 at 1 stop).
         samples: ``"all"`` usable pixels (default), or a number of pixels
             chosen by stratified seeded sampling (:mod:`fitting._sampling`).
         seed: seed of the sampling and of the cross-validation folds.
@@ -338,7 +340,12 @@ def recover_response(stack: Stack, *, model: str = "debevec", smoothness: float 
 
         return _parametric.fit(prep, model, timer=timer, finish=_finish, degree=degree,
                                components=components, refine_exposures=refine_exposures)
-    lam = DEFAULT_SMOOTHNESS if smoothness is None else _check_smoothness(smoothness)
+    if smoothness is None or (isinstance(smoothness, str) and smoothness == "auto"):
+        from ._smoothness import auto_smoothness
+
+        lam = auto_smoothness(prep.log_times)
+    else:
+        lam = _check_smoothness(smoothness)
     return fit_debevec(prep, lam, monotone=monotone, refine_exposures=refine_exposures, timer=timer)
 
 

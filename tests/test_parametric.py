@@ -77,7 +77,7 @@ def test_auto_prefers_simple_models_with_few_code_values():
                                     code_noise=0.5, seed=0)
     r = fitting.recover_response(stack, model="auto", folds=4)
     sel = r.diagnostics["model_selection"]
-    assert len(sel["candidates"]) == 1 + 7 + 5 + 6
+    assert len(sel["candidates"]) == 1 + 7 + 5 + 1  # gamma, 7 polynomial degrees, 5 EMoR K, Debevec at λ_auto
     assert math.isfinite(sel["best"]["cv_error"])  # failed candidates are reported as None
     assert sel["chosen"]["complexity"] <= 5
     assert not (r.model == "emor" and r.parameters["channels"]["G"]["components"] == 25)
