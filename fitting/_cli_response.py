@@ -59,6 +59,11 @@ def _nonnegative(text: str) -> float:
     return v
 
 
+def _lambda_text(response) -> str:
+    """``", λ = 0.03"`` for smoothed models, ``""`` for parametric ones (no λ)."""
+    return "" if response.smoothness is None else f", λ = {response.smoothness:.3g}"
+
+
 def _smoothness(text: str):
     return "auto" if text.strip().lower() == "auto" else _nonnegative(text)
 
@@ -205,7 +210,7 @@ def plot_response(path: Path, response, stack, radiance, seed: int = 0) -> None:
         ax.plot(codes, response.log_exposure[:, ch], color=colour, lw=1.5, label=f"g ({name})")
     ax.set_xlabel("code value z")
     ax.set_ylabel("g(z) = ln(E·Δt)")
-    ax.set_title(f"response ({response.model}), λ = {response.smoothness:.3g}")
+    ax.set_title(f"response ({response.model})" + _lambda_text(response))
     ax.legend(loc="upper left")
     fig.tight_layout()
     fig.savefig(path)
@@ -270,8 +275,8 @@ def run_calibrate(args) -> int:
     steps.close()
     residuals = response.diagnostics.get("residuals", {})
     print(f"calibrated {stack.count} exposures of {stack.shape[1]}×{stack.shape[0]} "
-          f"({stack.bit_depth}-bit, {stack.times[0]:g}…{stack.times[-1]:g} s): model {response.model}, "
-          f"λ = {response.smoothness:.3g}, {response.diagnostics.get('pixels_used')} pixels")
+          f"({stack.bit_depth}-bit, {stack.times[0]:g}…{stack.times[-1]:g} s): model {response.model}"
+          f"{_lambda_text(response)}, {response.diagnostics.get('pixels_used')} pixels")
     for name in response.channels:
         fit = residuals.get(name, {}).get("median_abs_stops")
         sc, sw = consistency.get(name), weighted.get(name)
