@@ -108,3 +108,19 @@ def test_merge_subcommand(bracket, tmp_path, capsys):
     bad.write_text("{not json")
     assert main(["merge", str(folder), "--response", str(bad), "--out", str(tmp_path / "x.exr")]) == 2
     assert "not valid JSON" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("model", ["gamma", "polynomial"])
+def test_calibrate_with_a_parametric_model(bracket, tmp_path, capsys, model):
+    """Parametric models have no λ: the summary, plot and JSON must say so, not crash."""
+    folder, _ = bracket
+    out = tmp_path / model
+    assert main(["calibrate", str(folder), "--out", str(out), "--model", model, "--samples", "2000"]) == 0
+    printed = capsys.readouterr().out
+    assert f"model {model}," in printed and "λ" not in printed.splitlines()[0]
+    doc = json.loads((out / "response.json").read_text())
+    assert doc["model"] == model and doc["smoothness"] is None
+    # the bracket is sRGB: a degree-4 polynomial follows it as closely as Debevec's curve (< 0.1 stops,
+    # half a code of noise); a pure power law misses sRGB's linear toe, measured 0.10-0.16 stops
+    bound = {"polynomial": 0.1, "gamma": 0.25}[model]
+    assert max(doc["diagnostics"]["self_consistency_median_stops"].values()) < bound
