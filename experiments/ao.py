@@ -401,11 +401,9 @@ def _plot(out, bake_rows, keys, img_table, ref_err):
     return save_figure(fig, out, NAME)
 
 
-if __name__ == "__main__":
-    import argparse
+if __name__ == "__main__":  # same as ``python -m experiments NAME [--quick] [--out DIR]``
+    import sys
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
-    a = parser.parse_args()
-    print(run(a.out, quick=a.quick).summary)
+    from experiments.__main__ import main
+
+    raise SystemExit(main([NAME, *sys.argv[1:]]))

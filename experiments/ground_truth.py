@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._common import Result, Skip, fmt, log_progress, markdown_table, new_figure, save_figure, write_report
+from ._common import Result, Skip, log_progress, markdown_table, new_figure, save_figure, write_report
 from . import _mitsuba_scene as ms
 
 NAME = "ground_truth"
@@ -620,12 +620,9 @@ def _plot(out, cfg, settings, table, refs, examples, path_cpu, floors_b):
     return save_figure(fig, out, NAME)
 
 
-if __name__ == "__main__":
-    import argparse
+if __name__ == "__main__":  # same as ``python -m experiments NAME [--quick] [--out DIR]``
+    import sys
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
-    a = parser.parse_args()
-    r = run(a.out, quick=a.quick)
-    print(r.summary)
+    from experiments.__main__ import main
+
+    raise SystemExit(main([NAME, *sys.argv[1:]]))

@@ -7,13 +7,13 @@ import json
 
 import cv2
 import numpy as np
-import OpenEXR
 import pytest
 
 import irradiance
 from irradiance import Response, camera
 
 from fitting.cli import main as _main
+from _exr import read_exr_rgb
 
 
 def main(argv):
@@ -37,11 +37,6 @@ def bracket(tmp_path_factory, data_dir):
     return folder, stack
 
 
-def _read_exr(path):
-    with OpenEXR.File(str(path)) as f:
-        return np.asarray(f.channels()["RGB"].pixels, dtype=np.float32)
-
-
 def test_calibrate_writes_response_png_and_exr(bracket, tmp_path, capsys):
     folder, stack = bracket
     out = tmp_path / "calib"
@@ -58,7 +53,7 @@ def test_calibrate_writes_response_png_and_exr(bracket, tmp_path, capsys):
     assert response.log_exposure[128].tolist() == [0.0, 0.0, 0.0]
     png = cv2.imread(str(out / "response.png"))
     assert png is not None and png.shape[0] > 100
-    radiance = _read_exr(out / "radiance.exr")
+    radiance = read_exr_rgb(out / "radiance.exr")
     expected = irradiance.merge(stack, response, min_code=max(v[0] for v in doc["diagnostics"]["code_range"].values()),
                                 max_code=min(v[1] for v in doc["diagnostics"]["code_range"].values()))
     np.testing.assert_allclose(radiance, expected, rtol=1e-3)  # half-float EXR: 2^-11 relative
@@ -101,7 +96,7 @@ def test_merge_subcommand(bracket, tmp_path, capsys):
     assert main(["calibrate", str(folder), "--out", str(out), "--samples", "1000"]) == 0
     exr = tmp_path / "merged.exr"
     assert main(["merge", str(folder), "--response", str(out / "response.json"), "--out", str(exr)]) == 0
-    np.testing.assert_allclose(_read_exr(exr), _read_exr(out / "radiance.exr"), rtol=0)  # same merge
+    np.testing.assert_allclose(read_exr_rgb(exr), read_exr_rgb(out / "radiance.exr"), rtol=0)  # same merge
     assert main(["merge", str(folder), "--response", str(out / "response.json"), "--out", str(exr)]) == 2
     assert "already exists" in capsys.readouterr().err
     bad = tmp_path / "bad.json"

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from _gl import gl_context, gl_module_context, sonda_cache  # noqa: F401  (fixtures)
+from _exr import read_exr_rgb
 from fitting import PlaneFitError, fit_plane_albedo
 from irradiance import InputError, probe, read_hdr
 from render.ao import AOSettings, bake_ao
@@ -316,16 +317,6 @@ def _cli(argv, capsys):
     return rc, out, err
 
 
-def _read_exr(path):
-    import OpenEXR
-
-    with OpenEXR.File(str(path)) as f:
-        channels = f.channels()
-        if "RGB" in channels:
-            return np.asarray(channels["RGB"].pixels, np.float32)
-        return np.stack([np.asarray(channels[c].pixels, np.float32) for c in "RGB"], -1)
-
-
 def test_cli_composite_writes_files(tmp_path, capsys, data_dir, sonda_cache, _keep_context):
     import cv2
 
@@ -338,13 +329,13 @@ def test_cli_composite_writes_files(tmp_path, capsys, data_dir, sonda_cache, _ke
     assert "wrote" in stdout and "plane albedo" in stdout
     png = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
     assert png.shape == (48, 64, 3) and png.dtype == np.uint8 and png.std() > 1
-    linear, background = _read_exr(hdr), _read_exr(plate)
+    linear, background = read_exr_rgb(hdr), read_exr_rgb(plate)
     assert linear.shape == background.shape == (48, 64, 3)
     assert np.all(linear >= 0) and np.any(linear != background)  # the sphere is in it
     rc, _, err = _cli(["composite", *common, "--no-object", "--out", tmp_path / "n.png",
                        "--hdr-out", tmp_path / "n.exr"], capsys)
     assert rc == 0, err
-    np.testing.assert_array_equal(_read_exr(tmp_path / "n.exr"), background)  # same half floats
+    np.testing.assert_array_equal(read_exr_rgb(tmp_path / "n.exr"), background)  # same half floats
 
 
 def test_cli_composite_ldr_background(tmp_path, capsys, data_dir, sonda_cache, _keep_context):
@@ -356,7 +347,7 @@ def test_cli_composite_ldr_background(tmp_path, capsys, data_dir, sonda_cache, _
             "--camera-fov", "40", "--camera", "20,20,2.6", "--cube-size", "16", "--ao", "16"]
     rc, stdout, err = _cli([*base, "--out", tmp_path / "c.png", "--background-out", tmp_path / "p.exr"], capsys)
     assert rc == 0, err
-    plate = _read_exr(tmp_path / "p.exr")
+    plate = read_exr_rgb(tmp_path / "p.exr")
     assert plate.shape == (40, 56, 3)
     code = photo[10, 10] / 255.0
     srgb = code / 12.92 if code <= 0.04045 else ((code + 0.055) / 1.055) ** 2.4

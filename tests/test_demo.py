@@ -10,18 +10,9 @@ import numpy as np
 import pytest
 
 from render import demo as demo_module
+from _exr import read_exr_rgb
 
 pytestmark = pytest.mark.gl
-
-
-def _read_exr(path):
-    import OpenEXR
-
-    with OpenEXR.File(str(path)) as f:
-        channels = f.channels()
-        if "RGB" in channels:
-            return np.asarray(channels["RGB"].pixels, np.float32)
-        return np.stack([np.asarray(channels[c].pixels, np.float32) for c in "RGB"], -1)
 
 
 @pytest.fixture(scope="module")
@@ -44,10 +35,10 @@ def test_demo_writes_every_file(demo_run):
             image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
             assert image is not None and image.dtype == np.uint8 and image.std() > 1, name
         elif name.endswith(".exr"):
-            image = _read_exr(path)
+            image = read_exr_rgb(path)
             assert np.all(np.isfinite(image)) and np.all(image >= 0) and image.max() > 0, name
-    assert _read_exr(demo_run / "composite.exr").shape == (72, 96, 3)
-    assert _read_exr(demo_run / "memorial_radiance.exr").shape == (768, 512, 3)
+    assert read_exr_rgb(demo_run / "composite.exr").shape == (72, 96, 3)
+    assert read_exr_rgb(demo_run / "memorial_radiance.exr").shape == (768, 512, 3)
     response = json.loads((demo_run / "memorial_response.json").read_text())
     assert response  # a Response JSON (schema checked by irradiance.Response.load below)
     from irradiance import Response
