@@ -89,7 +89,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--samples", type=_samples, default="all", metavar="N|all",
                    help="pixels used by the solve (default: all usable pixels)")
     p.add_argument("--seed", type=int, default=0, help="seed of sampling and cross-validation (default 0)")
-    p.add_argument("--knots", type=int, default=None, help="spline knots for 10–16-bit data (default 64)")
+    p.add_argument("--knots", type=int, default=None,
+                   help="spline knots for 10–16-bit data and RAW (default 64, log-spaced: fitting._knots)")
     p.add_argument("--monotone", action="store_true", help="constrain the curve to be non-decreasing")
     p.add_argument("--refine-exposures", action="store_true",
                    help="also estimate the true exposure ratios (nominal EXIF times)")
