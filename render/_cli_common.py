@@ -71,6 +71,8 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--plane-albedo", default="0.5", help="ground plane albedo (one value or R,G,B)")
     g.add_argument("--no-local-ground", action="store_true",
                    help="objects on the plane see the probe's photographed ground below the horizon (the old model: AO baked with the ground occluding) instead of the plane's own radiance (render.ground)")
+    g.add_argument("--no-sun-shadows", action="store_true",
+                   help="no sun shadow map: the probe's dominant light (render.sun) stays in the diffuse SH, softly shadowed by AO only (the model before render.shadow)")
     g.add_argument("--no-ibl", action="store_true", help="no image-based lighting (analytic lights only)")
     g.add_argument("--light", action="append", default=[], type=str, metavar="KIND:X,Y,Z:R,G,B",
                    help="analytic light (Blinn-Phong), repeatable: directional:0.3,1,0.5:3,3,3")
@@ -109,7 +111,7 @@ def settings_from_args(args, **overrides):
     lights = tuple(parse_light(t) for t in args.light)
     kw = dict(sh_order=args.sh_order, ao=args.ao > 0, bent_normals=args.bent_normals, prt=args.prt,
               ibl=not args.no_ibl, lights=lights, dynamic_env=args.dynamic_env, env_scale=args.env_scale,
-              local_ground=not args.no_local_ground)
+              local_ground=not args.no_local_ground, sun_shadows=not getattr(args, "no_sun_shadows", False))
     kw.update(overrides)
     return RenderSettings(**kw)
 

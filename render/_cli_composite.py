@@ -77,6 +77,8 @@ def add_composite_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--plane-size", type=float, default=3.0, help="half size of the ground-plane proxy")
     s.add_argument("--no-local-ground", action="store_true",
                    help="objects on the plane see the probe's photographed ground below the horizon (the old model: AO baked with the ground occluding) instead of the plane's own radiance (render.ground)")
+    s.add_argument("--no-sun-shadows", action="store_true",
+                   help="no sun shadow map: the probe's dominant light (render.sun) stays in the diffuse SH, softly shadowed by AO only (the model before render.shadow)")
     s.add_argument("--robust", choices=("none", "huber", "trimmed"), default="huber",
                    help="plane-albedo fit: ordinary, Huber or trimmed least squares")
     s.add_argument("--supersample", type=int, default=2, metavar="K", help="antialias edges: K x K samples")
@@ -114,7 +116,8 @@ class Setup:
         if not 4 <= args.cube_size <= 4096:
             raise InputError(f"--cube-size {args.cube_size}: give a face size in 4..4096")
         self.settings = RenderSettings(sh_order=args.sh_order, ao=args.ao > 0, prt=args.prt,
-                                       supersample=args.supersample, local_ground=not args.no_local_ground)
+                                       supersample=args.supersample, local_ground=not args.no_local_ground,
+                                       sun_shadows=not getattr(args, "no_sun_shadows", False))
         material = Material(common.parse_albedo(args.albedo), args.specular, args.roughness)
         plane_albedo = None
         if args.plane_albedo is not None:
@@ -277,7 +280,8 @@ def composite_preview_factory(args, *, progress=lambda m: None):
         roughness=0.0 if mirror else args.roughness, ao=args.ao, prt=args.prt, sh_order=args.sh_order,
         plane_albedo=args.composite_plane_albedo, plane_size=3.0, robust=args.robust, supersample=1,
         cube_size=args.cube_size, cache_dir=args.cache_dir,
-        no_local_ground=getattr(args, "no_local_ground", False))
+        no_local_ground=getattr(args, "no_local_ground", False),
+        no_sun_shadows=getattr(args, "no_sun_shadows", False))
     setup = Setup(namespace, say=progress)
     factory = preview_factory(setup.probe_image, setup.mapping, setup.scene, mesh=setup.mesh,
                               ao_directions=setup.ao, plate=setup.plate, settings=setup.settings,

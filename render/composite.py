@@ -42,8 +42,10 @@ meaning, the tone map's log-average would take its log, and EXR viewers show it 
 garbage, so the final radiance is clamped at 0 (the plate is clamped at 0 on load
 for the same reason, so the no-object identity holds for the plate used).
 
-Shadows: the plane's contact shadows from the object's AO bake (``render.ao``), or
-its shadowed SH transfer when ``settings.prt`` is on (the ``without`` pass then
+Shadows: the sun's soft shadow where the probe has a dominant light (``settings.sun_shadows``,
+:mod:`render.sun`, :mod:`render.shadow`: the ``with`` pass's object casts it, the ``without`` pass has
+no caster, so the difference carries it onto the plate); the plane's contact shadows from the object's
+AO bake (``render.ao``), or its shadowed SH transfer when ``settings.prt`` is on (the ``without`` pass then
 uses the transfer of an unoccluded texel, the same quadrature, so far from the
 object the two passes agree exactly). The light the object bounces onto the plane is
 added to the ``with`` pass in the one-bounce "AO with bleeding" approximation
@@ -467,13 +469,19 @@ class Compositor(Releasable):
 
     def plane_irradiance(self, settings: RenderSettings) -> np.ndarray:
         """E(+Y) (3,) as the unshadowed plane shader uses it: the SH irradiance at the renderer's order,
-        or π Σ_k T_k L_k of the unoccluded transfer under PRT (so ρ/π·E is what the proxy renders)."""
+        or π Σ_k T_k L_k of the unoccluded transfer under PRT (so ρ/π·E is what the proxy renders); with
+        the sun drawn as a light (``settings.sun_shadows``, :mod:`render.sun`) the SH part is the probe's
+        remainder and the sun adds ``E_sun max(l_y, 0)``."""
         env = self.environment
+        sun = self.without_object.active_sun(settings)
+        rem = sun is not None
+        sun_e = sun.irradiance * max(float(sun.direction[1]), 0.0) if rem else np.zeros(3)
         if settings.prt and self._clear is not None:
             t = self._clear.plane_transfer[0, 0].astype(np.float64)
-            return math.pi * (t @ env.radiance_uniform(2).astype(np.float64)) * settings.env_scale
-        e = np.asarray(env.irradiance_at((0.0, 1.0, 0.0), settings.sh_order), np.float64)
-        return np.maximum(e, 0.0) * settings.env_scale
+            sky = math.pi * (t @ env.radiance_uniform(2, without_sun=rem).astype(np.float64))
+            return (sky + sun_e) * settings.env_scale
+        e = np.asarray(env.irradiance_at((0.0, 1.0, 0.0), settings.sh_order, without_sun=rem), np.float64)
+        return (np.maximum(e, 0.0) + sun_e) * settings.env_scale
 
     def plane_mask(self, size, settings: RenderSettings, camera: OrbitCamera | None = None) -> np.ndarray:
         """(H, W) bool: pixels wholly covered by the proxy plane (its normal AOV, supersampled)."""
@@ -497,8 +505,9 @@ class Compositor(Releasable):
     # -- light the object bounces onto the plane ------------------------------------------
 
     def bounce_radiance(self, settings: RenderSettings) -> np.ndarray:
-        """L̄ (3,): the object's mean exit radiance towards the ground, ρ_obj/π · E(n_v) · AO_v (the diffuse
-        shading at each vertex, SH irradiance at the frame's order) averaged with weight (1 − n_y)/2 (the
+        """L̄ (3,): the object's mean exit radiance towards the ground, ρ_obj/π · (E(n_v) · AO_v + E_sun,v) (the
+        diffuse shading at each vertex, SH irradiance at the frame's order, the shadowed sun when it is drawn
+        as a light) averaged with weight (1 − n_y)/2 (the
         faces the ground can see: sides and underside, not the top)."""
         if self.mesh is None or self.bake is None:
             return np.zeros(3)
@@ -506,12 +515,17 @@ class Compositor(Releasable):
         obj = self.with_object.objects[0]
         irradiance = self.with_object.object_lighting(obj, settings)[1][: (settings.sh_order + 1) ** 2]
         key = ("bounce", settings.sh_order, settings.env_scale, self.scene.material, irradiance.tobytes())
+        sun = self.with_object.active_sun(settings)
+        if sun is not None:
+            key = key + (sun.key(), settings.shadow_resolution, obj.model.tobytes())
         cached = getattr(self, "_bounce_cache", None)
         if cached is not None and cached[0] == key:
             return cached[1]
         n = self.mesh.normals.astype(np.float64)
         e = _adapters.sh_basis(n, settings.sh_order) @ irradiance.astype(np.float32).astype(np.float64)
         shade = np.maximum(e, 0.0) * self.bake.vertex_ao[:, None]
+        if sun is not None:  # the sun with the object's own shadow instead of AO (renderer.scene.glsl)
+            shade = shade + self.with_object.vertex_sun_irradiance(obj, settings)
         weight = (1.0 - n[:, 1]) / 2.0
         material = self.scene.material
         value = (np.asarray(material.albedo) * (1.0 - material.specular) / math.pi
@@ -592,7 +606,7 @@ class Compositor(Releasable):
         flat = dataclasses.replace(settings, dynamic_env=False)
         without_tex = self.without_object.render_hdr_texture(cam, size, flat, objects=False, background=False)
         bounce_key = (size, tuple(cam.target), settings.sh_order, settings.ao, self.scene.plane_albedo,
-                      settings.local_ground, settings.local_ground_shadows)
+                      settings.local_ground, settings.local_ground_shadows, settings.sun_shadows)
         if self._bounce_key != bounce_key:  # CPU, once per object position (cheap: rays and one lookup)
             bounce = self.bounce_map(size, settings, cam)
             self.upload(bounce, slot="bounce")

@@ -16,6 +16,13 @@
   projected from the probe (``fitting.project_sh``) and their irradiance
   ``E_k = Â_l L_k`` (``fitting.irradiance_sh``, Ramamoorthi & Hanrahan 2001);
   the shaders evaluate ``E(n) = Σ E_k Y_k(n)`` per pixel at the chosen order.
+* Sun: :meth:`Environment.from_probe` also extracts the probe's dominant compact light
+  (:func:`render.sun.extract_sun`) as ``sun`` and keeps the SH of the rest of the probe
+  (``remainder_sh_radiance``/``remainder_sh_irradiance``, the hole refilled with the sky around
+  the sun: remainder + sun = probe) and, on first use, its cube faces
+  (``remainder_cube_faces``, for :mod:`render.ground`). The renderer's diffuse terms use the
+  remainder when it draws the sun as a shadowed light (``RenderSettings.sun_shadows``); the
+  skybox and the specular reflections always use the whole probe (``cube``, ``specular``).
 
 Public: :class:`Environment`, :data:`MAX_SH_ORDER`.
 """
@@ -39,11 +46,17 @@ class Environment(Releasable):
 
     Attributes: ``cube`` (RGBA16F cube map, mipmapped), ``specular`` (prefiltered
     cube, ``levels`` mips), ``brdf_lut`` (RG16F), ``sh_radiance`` ((MAX+1)², 3)
-    float64 L_k, ``sh_irradiance`` E_k, ``cube_faces`` the float32 faces uploaded.
+    float64 L_k, ``sh_irradiance`` E_k, ``cube_faces`` the float32 faces uploaded;
+    ``sun`` (:class:`render.sun.Sun` or None) and the remainder without it (module docstring).
+
+    ``sun``/``remainder_sh_radiance``/``remainder_faces``: the dominant light and the SH radiance and
+    cube faces (or a function returning them, computed on first use) of the probe without it; all
+    None for an environment without a dominant light.
     """
 
     def __init__(self, ctx: moderngl.Context, faces: np.ndarray, sh_radiance: np.ndarray, *,
-                 levels: int = 6, samples: int = 128, lut_size: int = 64, lut_samples: int = 256):
+                 levels: int = 6, samples: int = 128, lut_size: int = 64, lut_samples: int = 256,
+                 sun=None, remainder_sh_radiance=None, remainder_faces=None):
         faces = np.asarray(faces, dtype=np.float32)
         if faces.ndim != 4 or faces.shape[0] != 6 or faces.shape[1] != faces.shape[2]:
             raise InputError(f"cube faces must be (6, S, S, 3), got {faces.shape}")
@@ -61,6 +74,15 @@ class Environment(Releasable):
         self.cube.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
         self.sh_radiance = np.asarray(sh_radiance, dtype=np.float64)
         self.sh_irradiance = _adapters.irradiance_sh(self.sh_radiance)
+        if (sun is None) != (remainder_sh_radiance is None):
+            raise InputError("give the sun and the remainder's SH together (or neither)")
+        self.sun = sun
+        if sun is None:
+            self.remainder_sh_radiance, self.remainder_sh_irradiance = self.sh_radiance, self.sh_irradiance
+        else:
+            self.remainder_sh_radiance = np.asarray(remainder_sh_radiance, np.float64)
+            self.remainder_sh_irradiance = _adapters.irradiance_sh(self.remainder_sh_radiance)
+        self._remainder_faces = remainder_faces
         self.specular = self._res.add(self._prefilter())
         self.brdf_lut = self._res.add(self._integrate_brdf(lut_size, lut_samples))
         self.timings_ms: dict[str, float] = {}
@@ -70,8 +92,9 @@ class Environment(Releasable):
     @classmethod
     def from_probe(cls, ctx: moderngl.Context, image: np.ndarray, mapping: str = "equirect", *,
                    cube_size: int = 128, levels: int = 6, samples: int = 128,
-                   sh_order: int = MAX_SH_ORDER, distance=None) -> "Environment":
-        """From a probe image in any :mod:`irradiance.probe` mapping (equirect, angular, mirrorball, cross)."""
+                   sh_order: int = MAX_SH_ORDER, distance=None, sun: bool = True) -> "Environment":
+        """From a probe image in any :mod:`irradiance.probe` mapping (equirect, angular, mirrorball, cross).
+        ``sun``: extract the dominant light (:func:`render.sun.extract_sun`; False: ``self.sun`` is None)."""
         from irradiance import probe
 
         image = np.asarray(image, dtype=np.float32)
@@ -81,7 +104,16 @@ class Environment(Releasable):
         check_finite("probe", image)
         faces = probe.cube_faces(image, mapping, cube_size, distance=distance)
         coeffs = _adapters.project_sh(image, sh_order, mapping, distance=distance)
-        return cls(ctx, faces, coeffs, levels=levels, samples=samples)
+        sun_kw = {}
+        if sun:
+            from .sun import extract_sun
+
+            light, remainder = extract_sun(image, mapping, distance=distance)
+            if light is not None:
+                sun_kw = dict(sun=light, remainder_sh_radiance=_adapters.project_sh(remainder, sh_order, mapping,
+                                                                                   distance=distance),
+                              remainder_faces=lambda: probe.cube_faces(remainder, mapping, cube_size, distance=distance))
+        return cls(ctx, faces, coeffs, levels=levels, samples=samples, **sun_kw)
 
     @classmethod
     def uniform(cls, ctx: moderngl.Context, radiance=(1.0, 1.0, 1.0), *, cube_size: int = 16,
@@ -150,17 +182,40 @@ class Environment(Releasable):
             raise InputError(f"SH order {order} must be in 0..{MAX_SH_ORDER}")
         return self.sh_irradiance[: (order + 1) ** 2].astype("f4")
 
-    def irradiance_at(self, direction, order: int) -> np.ndarray:
-        """E(n) = Σ_k E_k Y_k(n) at one unit direction with the first (order+1)² coefficients, (3,)."""
-        key = (tuple(float(v) for v in np.ravel(direction)), int(order))
+    @property
+    def remainder_cube_faces(self) -> np.ndarray:
+        """The cube faces (6, S, S, 3) of the probe without its sun (``cube_faces`` when there is none)."""
+        if self.sun is None:
+            return self.cube_faces
+        if callable(self._remainder_faces):
+            self._remainder_faces = np.asarray(self._remainder_faces(), np.float32)[..., :3]
+        if self._remainder_faces is None:
+            raise InputError("this environment has a sun but no remainder cube faces: give remainder_faces")
+        return self._remainder_faces
+
+    def diffuse_sh(self, without_sun: bool) -> tuple[np.ndarray, np.ndarray]:
+        """``(L_k, E_k)`` of the whole probe, or of the remainder when ``without_sun`` and there is a sun."""
+        if without_sun and self.sun is not None:
+            return self.remainder_sh_radiance, self.remainder_sh_irradiance
+        return self.sh_radiance, self.sh_irradiance
+
+    def irradiance_at(self, direction, order: int, *, without_sun: bool = False) -> np.ndarray:
+        """E(n) = Σ_k E_k Y_k(n) at one unit direction with the first (order+1)² coefficients, (3,)
+        (of the remainder when ``without_sun``; the sun itself is not in it)."""
+        rem = bool(without_sun and self.sun is not None)
+        key = (tuple(float(v) for v in np.ravel(direction)), int(order), rem)
         cache = self.__dict__.setdefault("_irradiance_cache", {})
         if key not in cache:  # once per direction and order: the coefficients do not change
+            if not 0 <= order <= MAX_SH_ORDER:
+                raise InputError(f"SH order {order} must be in 0..{MAX_SH_ORDER}")
             n = np.asarray(key[0], np.float64).reshape(1, 3)
-            cache[key] = (_adapters.sh_basis(n, order) @ self.irradiance_uniform(order).astype(np.float64))[0]
+            e = self.diffuse_sh(rem)[1][: (order + 1) ** 2].astype("f4").astype(np.float64)
+            cache[key] = (_adapters.sh_basis(n, order) @ e)[0]
         return cache[key]
 
-    def radiance_uniform(self, order: int = 2) -> np.ndarray:
-        return self.sh_radiance[: (order + 1) ** 2].astype("f4")
+    def radiance_uniform(self, order: int = 2, *, without_sun: bool = False) -> np.ndarray:
+        return self.diffuse_sh(without_sun)[0][: (order + 1) ** 2].astype("f4")
+
 
     def read_specular_face(self, face: int, level: int) -> np.ndarray:
         """A prefiltered face at ``level`` as float32 (S, S, 3) (for tests and inspection)."""

@@ -122,19 +122,30 @@ class GroundLighting:
 
 
 def plane_radiance_function(albedo, sky_irradiance, *, ao=None, ao_offset=(0.0, 0.0), prt_radiance=None,
-                            occluder_radiance=None):
+                            occluder_radiance=None, sun_irradiance=None, sun_visibility=None):
     """``points (M, 3) -> (M, 3)``: the plane's outgoing radiance as ``shaders/plane.glsl`` draws it
     (image-based part only): ``ρ/π · max(E_up, 0)`` times the bake's plane AO at the point (bilinear,
     clamped to the edge, 1 outside the baked square), or with ``prt_radiance`` (9, 3) the shadowed
     transfer ``ρ · max(Σ_k T_k(p) L_k, 0)`` inside the bake. ``ao``: an :class:`render.ao.AOBake` or None.
     ``occluder_radiance`` L̄ (3,): the mean exit radiance of the object that casts the contact shadow; the
     part 1 − A(p) of the plane's hemisphere it hides then sends ``ρ (1 − A) L̄`` ("AO with bleeding": the
-    occluder's bounce refills its shadow, the same term as the compositor's bounce)."""
+    occluder's bounce refills its shadow, the same term as the compositor's bounce).
+    ``sun_irradiance`` (3,) ``E_sun max(l_y, 0)``, the sun's irradiance of the plane when the renderer draws
+    it as a light (:mod:`render.sun`; ``sky_irradiance`` is then the remainder's), adds ``ρ/π E_sun l_y V(p)``
+    with ``sun_visibility(points) -> (M,)`` its soft shadow (None: unshadowed)."""
     rho = np.broadcast_to(np.asarray(albedo, np.float64), (3,))
     unshadowed = rho / np.pi * np.maximum(np.asarray(sky_irradiance, np.float64), 0.0)
 
     def radiance(points):
         points = np.asarray(points, np.float64)
+        out = sky_radiance(points)
+        if sun_irradiance is not None and points.shape[0]:
+            sun = rho / np.pi * np.maximum(np.asarray(sun_irradiance, np.float64), 0.0)
+            vis = np.ones(points.shape[0]) if sun_visibility is None else np.asarray(sun_visibility(points), np.float64)
+            out += vis.reshape(-1, 1) * sun[None, :]
+        return out
+
+    def sky_radiance(points):
         out = np.broadcast_to(unshadowed, (points.shape[0], 3)).copy()
         if ao is None or points.shape[0] == 0:
             return out

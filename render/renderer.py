@@ -11,6 +11,10 @@ before the post chain. Objects above a drawn plane are lit, by default, by the
 SH of the environment with the plane in place of the probe's photographed
 ground (``RenderSettings.local_ground``, :mod:`render.ground`; their AO is then
 baked with ``AOSettings(ground=False)``); sky and plane use the probe as is.
+Where the probe has a dominant compact light (:mod:`render.sun`), it is drawn as a
+disk light with a soft shadow map (:mod:`render.shadow`, ``RenderSettings.sun_shadows``)
+on the objects and the plane, and the diffuse SH (and the local ground) are those of
+the probe without it; reflections and the sky keep the whole probe.
 Supersampling (render at k× and box-filter down) replaces multisampling, which
 headless drivers do unreliably.
 
@@ -32,6 +36,7 @@ from .context import (Releasable, RenderError, ResourceList, StageTimer, attach_
 from .environment import MAX_SH_ORDER, Environment
 from .mesh import Mesh, OrbitCamera, look_at, perspective
 from .post import PostChain, PostSettings
+from .shadow import shadow_defines
 
 _STRIDE = 19  # floats per vertex: position 3, normal 3, ao 1, bent normal 3, transfer 9
 _LAYOUT = (("in_position", 3), ("in_normal", 3), ("in_ao", 1), ("in_bent", 3),
@@ -105,7 +110,14 @@ class RenderSettings:
     (ρ_p (1 − A) L̄, L̄ the object's mean exit radiance towards the ground: the compositor's bounce term).
     The object's AO/transfer must then be baked with ``AOSettings(ground=False)``; an object whose bake
     has the ground occluding (``ground=True``) keeps the probe's own SH when AO or PRT is on (its AO
-    already removes the lower hemisphere). Sky and plane always use the original environment."""
+    already removes the lower hemisphere). Sky and plane always use the original environment.
+
+    ``sun_shadows`` (default on): where the environment has a dominant light (``Environment.sun``,
+    :func:`render.sun.extract_sun`), the objects and the plane get it as a disk light, ``ρ/π E_sun
+    max(n·l, 0) V(p)`` with V the soft shadow of every visible object (:class:`render.shadow.ShadowMap`,
+    ``shadow_resolution``² texels), and their SH (ground-aware or not) is that of the probe without the
+    sun (the remainder); the plane radiance the local ground feeds the object includes the sun with
+    its shadow. Off, or without a dominant light, the frame is the SH of the whole probe as before."""
 
     sh_order: int = 2
     ao: bool = True
@@ -120,6 +132,8 @@ class RenderSettings:
     local_ground: bool = True
     local_ground_shadows: bool = True
     local_ground_bleeding: bool = True
+    sun_shadows: bool = True
+    shadow_resolution: int = 1024
 
     def __post_init__(self):
         if not (isinstance(self.sh_order, int) and 0 <= self.sh_order <= MAX_SH_ORDER):
@@ -130,6 +144,8 @@ class RenderSettings:
             raise RenderError(f"at most {MAX_LIGHTS} analytic lights, got {len(self.lights)}")
         if not (math.isfinite(self.env_scale) and self.env_scale >= 0):
             raise RenderError(f"env_scale {self.env_scale!r} must be finite and non-negative")
+        if not (isinstance(self.shadow_resolution, int) and 16 <= self.shadow_resolution <= 8192):
+            raise RenderError(f"shadow_resolution {self.shadow_resolution!r} must be an integer in 16..8192")
 
 
 def _sh_defines(order: int) -> dict:
@@ -285,7 +301,8 @@ class Renderer(Releasable):
         self._targets: dict[tuple, tuple] = {}
         self._posts: dict[tuple, PostChain] = {}
         self._res = ResourceList()
-        self._ground: tuple | None = None  # (environment, GroundLighting)
+        self._ground: tuple | None = None  # (environment, without sun, GroundLighting)
+        self._shadow = None  # render.shadow.ShadowMap, made on first use
         self._ground_sh: dict[int, tuple] = {}  # id(object) -> (key, L' radiance, E' irradiance)
         self._skybox = load_program(ctx, "skybox")
         self._skybox_vao = self._res.add(ctx.vertex_array(self._skybox, []))
@@ -326,6 +343,15 @@ class Renderer(Releasable):
                     env_override: dict | None = None) -> None:
         ctx = self.ctx
         env = self.environment
+        sun = self.active_sun(settings) if aov is None else None
+        if sun is not None:
+            if objects and settings.ibl:
+                # the objects' ground-aware SH first: it reads the sun's shadow of every object back on the CPU
+                # (may draw the map), so it must not run once this pass's target is bound
+                for obj in self._casters(True, exclude):
+                    self.object_lighting(obj, settings)
+            # the sun's depth pass (before the target is bound): the objects this pass draws cast
+            self.shadow_map(settings).render(self._casters(objects, exclude), sun.direction)
         fbo.use()
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         ctx.disable(moderngl.BLEND | moderngl.CULL_FACE)
@@ -348,6 +374,8 @@ class Renderer(Releasable):
             defines = {"LIGHT_COUNT": len(lights)}
             if settings.prt and p.ao is not None and settings.ibl:
                 defines["USE_PRT"] = 1
+            if sun is not None:
+                defines.update(USE_SUN=1, **shadow_defines())
             if aov:
                 defines["OUTPUT_NORMAL"] = 1
             prog = load_program(ctx, "plane", defines)
@@ -361,10 +389,12 @@ class Renderer(Releasable):
             self._set(prog, "u_ao_offset", tuple(float(v) for v in p.ao_offset))
             p.ao_texture.use(1)
             self._set(prog, "u_ao", 1)
-            sky = env.irradiance_at((0.0, 1.0, 0.0), sh_order) if settings.ibl else np.zeros(3)
+            sky = env.irradiance_at((0.0, 1.0, 0.0), sh_order, without_sun=sun is not None) if settings.ibl else np.zeros(3)
             self._set(prog, "u_sky_irradiance", tuple(float(v) for v in sky))
+            if sun is not None:
+                self._shadow.set_uniforms(prog, 5, sun)
             if "u_sh_radiance" in prog:
-                prog["u_sh_radiance"].write(env.radiance_uniform(2).tobytes())
+                prog["u_sh_radiance"].write(env.radiance_uniform(2, without_sun=sun is not None).tobytes())
                 for i, t in enumerate(p.transfer_textures):
                     t.use(2 + i)
                     self._set(prog, f"u_transfer{i}", 2 + i)
@@ -388,6 +418,8 @@ class Renderer(Releasable):
                         defines["USE_PRT"] = 1
                     elif settings.bent_normals:
                         defines["USE_BENT_NORMALS"] = 1
+                if sun is not None:
+                    defines.update(USE_SUN=1, **shadow_defines())
             if aov:
                 defines["OUTPUT_NORMAL"] = 1
             prog = load_program(ctx, "scene", defines)
@@ -418,6 +450,8 @@ class Renderer(Releasable):
                 self._set(prog, "u_specular_max_lod", max_lod)
                 env.brdf_lut.use(2)
                 self._set(prog, "u_brdf_lut", 2)
+            if sun is not None:
+                self._shadow.set_uniforms(prog, 5, sun)
             if lights:
                 self._write_lights(prog, lights)
             obj.vertex_array(prog).render(moderngl.TRIANGLES)
@@ -431,29 +465,89 @@ class Renderer(Releasable):
             return False  # its bake already has the ground occluding: the old model, consistently
         return bool(obj.centre[1] > 0.0)
 
+    def active_sun(self, settings: RenderSettings):
+        """The environment's sun (:class:`render.sun.Sun`) when ``settings`` draw it as a shadowed light, else None."""
+        sun = getattr(self.environment, "sun", None)
+        return sun if (settings.sun_shadows and settings.ibl and sun is not None) else None
+
+    def shadow_map(self, settings: RenderSettings):
+        """The sun's :class:`render.shadow.ShadowMap` at ``settings.shadow_resolution`` (made on first use)."""
+        from .shadow import ShadowMap
+
+        if self._shadow is None or self._shadow.resolution != settings.shadow_resolution:
+            if self._shadow is not None:
+                self._shadow.release()
+            self._shadow = ShadowMap(self.ctx, settings.shadow_resolution)
+        return self._shadow
+
+    def _casters(self, objects: bool = True, exclude=None) -> list:
+        return [o for o in self.objects if o.visible and o is not exclude] if objects else []
+
+    def sun_visibility(self, points, normals, settings: RenderSettings) -> np.ndarray:
+        """The sun's lit fraction (M,) at world ``points`` (M, 3) with ``normals`` (M, 3), every visible
+        object casting (the CPU twin of the shaders' lookup); ones without an active sun."""
+        sun = self.active_sun(settings)
+        points = np.asarray(points, np.float64).reshape(-1, 3)
+        if sun is None:
+            return np.ones(points.shape[0])
+        shadow = self.shadow_map(settings)
+        casters = self._casters()
+        key_now = (tuple(np.round(sun.direction, 12)),
+                   tuple((id(o.mesh), np.asarray(o.model, np.float64).tobytes()) for o in casters))
+        if shadow.key != key_now:
+            shadow.render(casters, sun.direction)
+        return shadow.visibility(points, normals, sun.angular_radius, sun.direction)
+
+    def vertex_sun_irradiance(self, obj: SceneObject, settings: RenderSettings) -> np.ndarray:
+        """(V, 3): the sun's irradiance ``E_sun max(n·l, 0) V`` at each vertex of ``obj`` (world normals,
+        shadowed by every visible object); zeros without an active sun."""
+        sun = self.active_sun(settings)
+        n = obj.mesh.normals.astype(np.float64) @ np.linalg.inv(obj.model[:3, :3])  # (M⁻ᵀ n)ᵀ = nᵀ M⁻¹
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        if sun is None:
+            return np.zeros((n.shape[0], 3))
+        p = (np.c_[obj.mesh.positions.astype(np.float64), np.ones(n.shape[0])] @ obj.model.T)[:, :3]
+        e = sun.irradiance_at(n)
+        lit = e[:, 0] + e[:, 1] + e[:, 2] > 0
+        vis = np.zeros(n.shape[0])
+        vis[lit] = self.sun_visibility(p[lit], n[lit], settings)
+        return e * vis[:, None]
+
     def object_lighting(self, obj: SceneObject, settings: RenderSettings) -> tuple[np.ndarray, np.ndarray]:
         """The SH lighting ``obj`` is drawn with: radiance ``L_k`` and irradiance ``E_k`` coefficients,
-        ((MAX_SH_ORDER+1)², 3) float64 each (the environment's own, or the ground-aware ones)."""
+        ((MAX_SH_ORDER+1)², 3) float64 each (the environment's own, or the ground-aware ones; of the
+        probe without its sun when the sun is drawn as a light, :meth:`active_sun`)."""
         env = self.environment
+        sun = self.active_sun(settings)
         if not self.uses_local_ground(obj, settings):
-            return env.sh_radiance, env.sh_irradiance
+            return env.diffuse_sh(sun is not None)
         from .ground import GroundLighting, plane_radiance_function
 
-        if self._ground is None or self._ground[0] is not env:
-            self._ground = (env, GroundLighting(env.cube_faces, env.sh_radiance))
+        if self._ground is None or self._ground[0] is not env or self._ground[1] != (sun is not None):
+            faces = env.remainder_cube_faces if sun is not None else env.cube_faces
+            self._ground = (env, sun is not None, GroundLighting(faces, env.diffuse_sh(sun is not None)[0]))
             self._ground_sh.clear()
         p = self.plane
-        sky = env.irradiance_at((0.0, 1.0, 0.0), settings.sh_order)
+        sky = env.irradiance_at((0.0, 1.0, 0.0), settings.sh_order, without_sun=sun is not None)
         shadows = settings.local_ground_shadows and settings.ao and p.ao is not None
         prt = shadows and settings.prt
+        casters = self._casters() if sun is not None else []
         key = (tuple(np.round(obj.centre, 9)), p.half_size, p.albedo, tuple(float(v) for v in sky),
                p.ao if shadows else None, tuple(float(v) for v in p.ao_offset) if shadows else None, prt,
-               settings.local_ground_bleeding, obj.material, obj.model.tobytes(), obj.ao)  # bakes compare by identity
+               settings.local_ground_bleeding, obj.material, obj.model.tobytes(), obj.ao,  # bakes compare by identity
+               sun.key() if sun is not None else None, settings.shadow_resolution if sun is not None else None,
+               tuple((id(o.mesh), o.model.tobytes(), o.ao) for o in casters))
         cached = self._ground_sh.get(id(obj))
         if cached is not None and cached[0] == key:
             return cached[1], cached[2]
-        kw = dict(ao=p.ao if shadows else None, ao_offset=p.ao_offset, prt_radiance=env.sh_radiance[:9] if prt else None)
-        ground = self._ground[1]
+        kw = dict(ao=p.ao if shadows else None, ao_offset=p.ao_offset,
+                  prt_radiance=env.diffuse_sh(sun is not None)[0][:9] if prt else None)
+        if sun is not None:
+            # the plane's sun term with the objects' soft shadow at each hit point (the plane as drawn)
+            kw.update(sun_irradiance=sun.irradiance * max(float(sun.direction[1]), 0.0),
+                      sun_visibility=lambda pts: self.sun_visibility(pts, np.tile([0.0, 1.0, 0.0], (len(pts), 1)),
+                                                                     settings))
+        ground = self._ground[2]
         coeffs = ground.coefficients(obj.centre, p.half_size, plane_radiance_function(p.albedo, sky, **kw))
         irradiance = _adapters.irradiance_sh(coeffs)
         # the plane's contact shadow is this object's when it was baked with it, or when it is the only baked one
@@ -461,7 +555,8 @@ class Renderer(Releasable):
                                    and [o for o in self.objects if o.visible and o.ao is not None] == [obj])
         if shadows and settings.local_ground_bleeding and casts:
             # one fixed-point step: the object, lit by its shadowed ground, bounces light into that shadow
-            exit_radiance = _mean_downward_exit_radiance(obj, irradiance, settings.sh_order)
+            exit_radiance = _mean_downward_exit_radiance(obj, irradiance, settings.sh_order,
+                                                         self.vertex_sun_irradiance(obj, settings))
             coeffs = ground.coefficients(obj.centre, p.half_size, plane_radiance_function(
                 p.albedo, sky, occluder_radiance=exit_radiance, **kw))
             irradiance = _adapters.irradiance_sh(coeffs)
@@ -628,16 +723,23 @@ class Renderer(Releasable):
             for obj in (value if isinstance(value, tuple) else (value,)):
                 obj.release()
         self._targets.clear()
+        if self._shadow is not None:
+            self._shadow.release()
+            self._shadow = None
         self._res.release()
 
 
-def _mean_downward_exit_radiance(obj: SceneObject, irradiance: np.ndarray, order: int) -> np.ndarray:
-    """L̄ (3,): the object's diffuse exit radiance ρ(1 − F0)/π · E(n_v) · AO_v averaged over its vertices with
-    weight (1 − n_y)/2 (the faces the ground sees), as :meth:`render.composite.Compositor.bounce_radiance`."""
+def _mean_downward_exit_radiance(obj: SceneObject, irradiance: np.ndarray, order: int, sun=None) -> np.ndarray:
+    """L̄ (3,): the object's diffuse exit radiance ρ(1 − F0)/π · (E(n_v) · AO_v + E_sun,v) averaged over its
+    vertices with weight (1 − n_y)/2 (the faces the ground sees), as
+    :meth:`render.composite.Compositor.bounce_radiance`; ``sun`` (V, 3) the shadowed sun irradiance or None."""
     n = obj.mesh.normals.astype(np.float64) @ np.linalg.inv(obj.model[:3, :3])  # (M⁻ᵀ n)ᵀ = nᵀ M⁻¹
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     e = np.maximum(_adapters.sh_basis(n, order) @ irradiance[: (order + 1) ** 2], 0.0)
     ao = obj.ao.vertex_ao.astype(np.float64) if obj.ao is not None else np.ones(n.shape[0])
+    if sun is not None:
+        e = e * ao[:, None] + sun
+        ao = np.ones(n.shape[0])
     w = (1.0 - n[:, 1]) / 2.0
     m = obj.material
     return np.asarray(m.albedo) * (1.0 - m.specular) / math.pi * (w @ (e * ao[:, None])) / max(w.sum(), 1e-12)

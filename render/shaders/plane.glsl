@@ -2,6 +2,8 @@
 // irradiance of the up direction (one value for the whole plane: E(+Y) = sum_k E_k Y_k(+Y), evaluated
 // once on the CPU at the frame's SH order), times the contact-shadow AO texture baked from the object (render.ao),
 // or with shadowed SH transfer (Sloan 2002) from three transfer textures when USE_PRT is defined.
+// USE_SUN: the probe's sun as a disk light with its soft shadow (_shadow.glsl); the SH irradiance and
+// radiance are then those of the probe's remainder without the sun.
 #if defined VERTEX_SHADER
 in vec2 in_xz;
 uniform mat4 u_view_proj;
@@ -13,6 +15,9 @@ void main() {
 }
 #elif defined FRAGMENT_SHADER
 #include "_common.glsl"
+#ifdef USE_SUN
+#include "_shadow.glsl"
+#endif
 in vec3 v_world;
 out vec4 f_color;
 uniform vec3 u_albedo;
@@ -52,6 +57,9 @@ void main() {
         color = unshadowed * mix(1.0, texture(u_ao, uv).r, u_ao_amount);
 #endif
     }
+#ifdef USE_SUN
+    color += u_albedo / PI * u_sun_irradiance * max(u_sun_direction.y, 0.0) * sun_visibility(v_world, vec3(0.0, 1.0, 0.0));
+#endif
     color *= u_env_scale;
 #if LIGHT_COUNT > 0
     // Analytic lights on the plane: Lambert, unshadowed (the AO texture is ambient occlusion only).

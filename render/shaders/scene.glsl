@@ -7,7 +7,9 @@
 //  [4] Sloan, Kautz & Snyder 2002, "Precomputed Radiance Transfer": diffuse shadowed transfer
 //      L_o = albedo * sum_k T_k L_k with T_k = (1/pi) int V(w) max(n.w, 0) Y_k(w) dw (order 2, 9 terms).
 //  [5] Blinn 1977, "Models of Light Reflection for Computer Synthesized Pictures": analytic lights.
-// Defines: SH_ORDER (0..8), SH_NORMS, USE_BENT_NORMALS, USE_PRT, USE_SPECULAR, USE_IBL,
+//  [6] _shadow.glsl: the probe's sun as a disk light with a soft shadow map (render/sun.py, shadow.py);
+//      the SH coefficients are then the probe's remainder without the sun.
+// Defines: SH_ORDER (0..8), SH_NORMS, USE_BENT_NORMALS, USE_PRT, USE_SPECULAR, USE_IBL, USE_SUN,
 //          LIGHT_COUNT (0..8), OUTPUT_NORMAL (an AOV: world normal instead of radiance).
 #if defined VERTEX_SHADER
 in vec3 in_position;
@@ -38,6 +40,9 @@ void main() {
 }
 #elif defined FRAGMENT_SHADER
 #include "_common.glsl"
+#ifdef USE_SUN
+#include "_shadow.glsl"
+#endif
 in vec3 v_world;
 in vec3 v_normal;
 in vec3 v_bent;
@@ -101,6 +106,12 @@ void main() {
     vec3 irradiance = max(sh_eval(u_sh, n_diffuse), vec3(0.0));
     float ao = mix(1.0, v_ao, u_ao_amount);
     color += diffuse_weight * u_albedo / PI * irradiance * ao * u_env_scale;
+#endif
+#ifdef USE_SUN
+    // the sun [6]: Lambert with its shadow instead of AO (the AO is the remainder's occlusion)
+    float sun_cos = max(dot(n, u_sun_direction), 0.0);
+    if (sun_cos > 0.0)
+        color += diffuse_weight * u_albedo / PI * u_sun_irradiance * sun_cos * sun_visibility(v_world, n) * u_env_scale;
 #endif
 #ifdef USE_SPECULAR
     vec3 r = reflect(-v, n);
