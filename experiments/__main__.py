@@ -26,6 +26,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 EXPERIMENTS: dict[str, str] = {
     "response": "response recovery: samples, λ, knots, model, bit depth → curve error vs DoRF truth, time",
     "merge": "merging: weighting × exposures × noise → radiance error, time; OpenCV, colour-hdri",
+    "self_consistency": "Memorial self-consistency: weighting × code range → residual; its noise floor",
     "lighting": "SH lighting: order 1–16 × probe → irradiance error vs brute force, ringing, windows, lights",
     "ao": "ambient occlusion: samples and bake method → error vs high-sample reference, bake time",
     "render_targets": "renderer: fps and per-stage time against render-target size",
