@@ -166,7 +166,7 @@ def make_basis(levels: int, knots: int | None, kind: str | None = None, warp: st
     if kind == "code":
         return Basis("code", levels, levels)
     if warp is None:
-        warp = "uniform"
+        warp = "log" if levels > 256 else "uniform"
     return Basis(kind, levels, knots, warp)
 
 
