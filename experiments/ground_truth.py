@@ -17,7 +17,9 @@ camera (orbit azimuth 30°, elevation 15°, distance 2.4, vertical fov 40°, tar
   "SH2 + AO 64 (old default)"), plus analysis rows that are not renderer features: the bake without
   the ground's occlusion under the probe's own SH, and the same bake with the probe's lower hemisphere
   replaced by the plane's unshadowed radiance (:func:`ground_proxy_probe`, the emulation that led to
-  the local ground).
+  the local ground). The local-ground rows draw the probe's sun (where it has one) as a disk light with a
+  soft shadow map (``RenderSettings.sun_shadows``, :mod:`render.sun`, :mod:`render.shadow`; the default),
+  and "no sun shadows" rows (the previous default) leave it in the SH.
 * Error: the mean over pixels of |ΣI − ΣR| / ΣR (RGB sums), on the object (sonda's coverage alpha = 1)
   and on the plane (plane coverage minus the object), both eroded by one pixel so antialiased edges
   do not count; also on 4 × 4 blocks (sums over the masked pixels of each block), where the
@@ -65,6 +67,11 @@ QUICK = Config(size=(64, 64), spp=32, spp_direct=16, probes=("venice_sunset_1k",
 DEFAULT_DIRECTIONS = 64  # `python -m render still`'s --ao default
 
 
+def _example_probe(cfg: Config) -> str:
+    """The probe the plot shows: quarry (a low sun, a long sharp shadow) when it is in the run."""
+    return "quarry_01_1k" if "quarry_01_1k" in cfg.probes else cfg.probes[-1]
+
+
 @dataclasses.dataclass(frozen=True)
 class Setting:
     label: str
@@ -78,6 +85,7 @@ class Setting:
     local_ground: bool = False  # RenderSettings.local_ground (render.ground), with a ground=False bake
     plane_shadows: bool = True  # RenderSettings.local_ground_shadows
     bleeding: bool = True       # RenderSettings.local_ground_bleeding
+    sun: bool = False           # RenderSettings.sun_shadows (render.sun, render.shadow)
 
 
 def settings_for(cfg: Config) -> list[Setting]:
@@ -85,18 +93,21 @@ def settings_for(cfg: Config) -> list[Setting]:
     the probe with the plane in its lower hemisphere, AO/transfer baked without the ground (``nog``
     bakes); the other rows are the old model (AO baked with the ground occluding, the probe's own SH)."""
     d = DEFAULT_DIRECTIONS if DEFAULT_DIRECTIONS in cfg.ao_directions else cfg.ao_directions[-1]
-    lg = dict(local_ground=True)
-    out = [Setting(f"SH2 + AO {n}, local ground" + (" (default)" if n == d else ""), 2, f"nog{n}", **lg)
+    lg = dict(local_ground=True, sun=True)
+    out = [Setting(f"SH2 + AO {n}, local ground + sun" + (" (default)" if n == d else ""), 2, f"nog{n}", **lg)
            for n in cfg.ao_directions]
-    out += [Setting(f"SH2 + AO {d}, local ground, unshadowed plane", 2, f"nog{d}", plane_shadows=False, **lg),
-            Setting(f"SH2 + AO {d}, local ground, shadows without bleeding", 2, f"nog{d}", bleeding=False, **lg),
-            Setting("SH2, no AO, local ground", 2, None, **lg),
-            Setting(f"SH8 + AO {d}, local ground", 8, f"nog{d}", **lg),
-            Setting(f"SH2 + AO {d} + bent normals, local ground", 2, f"nog{d}", bent=True, **lg),
-            Setting(f"SH2 + AO {d}, local ground, supersample 2", 2, f"nog{d}", supersample=2, **lg)]
-    out += [Setting(f"PRT {n}, local ground", 2, f"nog{n}", prt=True, **lg) for n in cfg.ao_directions[-2:]]
-    out += [Setting(f"PRT {d}, local ground, unshadowed plane", 2, f"nog{d}", prt=True, plane_shadows=False, **lg),
-            Setting(f"PRT {d}, local ground, shadows without bleeding", 2, f"nog{d}", prt=True, bleeding=False, **lg)]
+    out += [Setting(f"SH2 + AO {d}, local ground, no sun shadows (previous default)", 2, f"nog{d}", local_ground=True),
+            Setting(f"SH2 + AO {d}, local ground + sun, unshadowed plane", 2, f"nog{d}", plane_shadows=False, **lg),
+            Setting(f"SH2 + AO {d}, local ground + sun, shadows without bleeding", 2, f"nog{d}", bleeding=False, **lg),
+            Setting("SH2, no AO, local ground + sun", 2, None, **lg),
+            Setting(f"SH8 + AO {d}, local ground + sun", 8, f"nog{d}", **lg),
+            Setting(f"SH2 + AO {d} + bent normals, local ground + sun", 2, f"nog{d}", bent=True, **lg),
+            Setting(f"SH2 + AO {d}, local ground + sun, supersample 2", 2, f"nog{d}", supersample=2, **lg)]
+    out += [Setting(f"PRT {n}, local ground + sun", 2, f"nog{n}", prt=True, **lg) for n in cfg.ao_directions[-2:]]
+    out += [Setting(f"PRT {d}, local ground, no sun shadows", 2, f"nog{d}", prt=True, local_ground=True),
+            Setting(f"PRT {d}, local ground + sun, unshadowed plane", 2, f"nog{d}", prt=True, plane_shadows=False, **lg),
+            Setting(f"PRT {d}, local ground + sun, shadows without bleeding", 2, f"nog{d}", prt=True, bleeding=False,
+                    **lg)]
     out += [Setting("SH2, no AO", 2, None), Setting("SH4, no AO", 4, None), Setting("SH8, no AO", 8, None)]
     out += [Setting(f"SH2 + AO {n}" + (" (old default)" if n == d else ""), 2, f"ao{n}") for n in cfg.ao_directions]
     out += [Setting(f"SH2 + AO {d}, supersample 2", 2, f"ao{d}", supersample=2),
@@ -228,8 +239,11 @@ def run(out: Path, *, quick: bool = False) -> Result:
     settings = settings_for(cfg)
     rows = []  # (probe, setting label, region, mre, block mre, signed, mre vs direct, block vs direct, wall, gpu)
     bake_rows = []
+    shadow_ms = []  # ms of the sun's depth pass (redrawn when the object or the light moves), per sunny probe
     ground_ms = []  # ms to compute the ground-aware SH of one object position (default setting), per probe
     refs, examples = {}, {}
+    example_probe = _example_probe(cfg)
+    suns = {}  # probe -> render.sun.Sun or None
     try:
         # --- bakes (probe-independent): GPU depth-map AO at each direction count, with/without ground
         bakes, bake_ms = {}, {}
@@ -253,6 +267,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
             refs[probe_name] = (ref, direct)
             log_progress(NAME, f"{probe_name}: path {ref.seconds:.1f} s, direct {direct.seconds:.1f} s (as rendered)")
             scenes = {"probe": ms.sonda_renderer(ctx, desc, ao=None)}
+            suns[probe_name] = scenes["probe"][1].sun
             if any(s.env == "proxy" for s in settings):
                 proxy = dataclasses.replace(desc, probe=ground_proxy_probe(image, desc.plane_albedo))
                 scenes["proxy"] = ms.sonda_renderer(ctx, proxy, ao=None)
@@ -269,7 +284,8 @@ def run(out: Path, *, quick: bool = False) -> Result:
                         renderer.plane.set_ao(plane_bake)
                     rs = RenderSettings(sh_order=s.sh_order, ao=bake is not None, prt=s.prt, bent_normals=s.bent,
                                         supersample=s.supersample, local_ground=s.local_ground,
-                                        local_ground_shadows=s.plane_shadows, local_ground_bleeding=s.bleeding)
+                                        local_ground_shadows=s.plane_shadows, local_ground_bleeding=s.bleeding,
+                                        sun_shadows=s.sun)
                     assert renderer.uses_local_ground(obj, rs) == s.local_ground
                     wall, cpu, gpu, hdr = _frame_ms(ctx, renderer, camera, cfg.size, rs, cfg.frames)
                     if masks is None:
@@ -282,8 +298,8 @@ def run(out: Path, *, quick: bool = False) -> Result:
                                          mre_direct=mre_d, block_direct=block_relative_error(hdr, direct.image, m),
                                          signed_direct=signed_d, wall_ms=wall, cpu_ms=cpu, gpu_ms=gpu,
                                          analysis=s.analysis))
-                    if probe_name == cfg.probes[-1] and ("default)" in s.label
-                                                         or s.label == f"PRT {d_default}, local ground"):
+                    if probe_name == example_probe and ("(default)" in s.label or "(previous default)" in s.label
+                                                        or s.label == f"PRT {d_default}, local ground + sun"):
                         examples[s.label] = hdr
                     if "(default)" in s.label:
                         # the ground-aware SH is computed on the CPU when the object (or the light) moves,
@@ -295,6 +311,16 @@ def run(out: Path, *, quick: bool = False) -> Result:
                             renderer.object_lighting(obj, rs)
                             times.append((time.perf_counter() - t0) * 1e3)
                         ground_ms.append(statistics.median(times))
+                        if renderer.active_sun(rs) is not None:
+                            # the sun's depth pass, redrawn only when the object or the light moves: time it
+                            shadow, casters, times = renderer.shadow_map(rs), renderer._casters(), []
+                            for _ in range(5):
+                                ctx.finish()
+                                t0 = time.perf_counter()
+                                shadow.render(casters, renderer.active_sun(rs).direction)
+                                ctx.finish()
+                                times.append((time.perf_counter() - t0) * 1e3)
+                            shadow_ms.append(statistics.median(times))
                 refs[probe_name] = (ref, direct, masks)
             finally:
                 for renderer, env, _ in scenes.values():
@@ -306,7 +332,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
         ctx.release()
 
     return _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, time.perf_counter() - start,
-                   ground_ms)
+                   ground_ms, suns, shadow_ms)
 
 
 def _mean_over_probes(rows, setting, region, key):
@@ -314,7 +340,7 @@ def _mean_over_probes(rows, setting, region, key):
     return float(np.mean(vals)), float(np.max(vals)) if key != "signed" else float(np.min(vals))
 
 
-def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, elapsed, ground_ms):
+def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, elapsed, ground_ms, suns, shadow_ms):
     probes = cfg.probes
     path_s = np.mean([refs[p][0].seconds for p in probes])
     path_cpu = np.mean([refs[p][0].cpu_seconds for p in probes])
@@ -344,6 +370,7 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
                "frame ms (GL timer)", "speed-up (wall)", "speed-up (CPU)"]
     default = next(s for s in settings if "(default)" in s.label)
     old = next(s for s in settings if "(old default)" in s.label)
+    prev = next(s for s in settings if "(previous default)" in s.label)
     per_probe = []
     prt = next((s for s in settings if s.prt and not s.analysis and s.bake == default.bake), None)
     proxy_ao = next((s for s in settings if s.env == "proxy" and not s.prt), None)
@@ -353,14 +380,20 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
         o, pl = get[(default.label, "object")], get[(default.label, "plane")]
         cell = lambda st, region, key="block": get[(st.label, region)][key] if st else None  # noqa: E731
         ref, direct, masks = refs[p]
-        per_probe.append([p, o["block"], o["signed"], o["signed_direct"], pl["block"], pl["signed"],
+        sun = suns.get(p)
+        sun_text = (f"{math.degrees(math.asin(sun.direction[1])):.0f}° high, {sun.share:.2f}, "
+                    f"{math.degrees(sun.angular_radius):.2f}°") if sun is not None else "none"
+        per_probe.append([p, sun_text, o["block"], o["signed"], o["signed_direct"], pl["block"], pl["signed"],
+                          cell(prev, "object"), cell(prev, "plane"),
                           cell(prt, "object"), cell(prt, "object", "signed"), cell(prt, "plane"),
                           cell(old, "object"), cell(old, "object", "signed"), cell(old, "plane"),
                           cell(proxy_ao, "object"), cell(proxy_prt, "object"),
                           noise_floor(ref, masks["object"]), noise_floor(ref, masks["object"], 4),
                           ref.seconds, ref.cpu_seconds, o["cpu_ms"], ref.cpu_seconds * 1e3 / max(o["cpu_ms"], 1e-6)])
-    per_probe_headers = ["probe", "default: object 4×4", "object bias", "object bias vs direct", "plane 4×4",
-                         "plane bias", f"{prt.label if prt else 'PRT'}: object 4×4", "object bias", "plane 4×4",
+    per_probe_headers = ["probe", "sun (elevation, share of E facing it, angular radius)", "default: object 4×4",
+                         "object bias", "object bias vs direct", "plane 4×4", "plane bias",
+                         "previous default (no sun shadows): object 4×4", "plane 4×4",
+                         f"{prt.label if prt else 'PRT'}: object 4×4", "object bias", "plane 4×4",
                          "old default: object 4×4", "object bias", "plane 4×4",
                          "AO, ground in probe †: object 4×4", "PRT, ground in probe †: object 4×4",
                          "MC floor (pixel)", "MC floor (4×4)", "Mitsuba path s (wall)", "Mitsuba path s (CPU)",
@@ -377,6 +410,7 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
 
     d_row = table[settings.index(default)]
     o_row = table[settings.index(old)]
+    v_row = table[settings.index(prev)]
     target_acc = d_row[2] <= 0.05 and d_row[5] <= 0.05
     target_speed = min(d_row[-1], d_row[-2]) >= 1000
     best = min(table, key=lambda t: max(t[2], t[5]))
@@ -384,19 +418,19 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
     proxy_prt = next(t for s, t in zip(settings, table) if s.env == "proxy" and s.prt)
     prt_row = table[settings.index(prt)] if prt is not None else None
     findings = (
-        f"sonda's default ({default.label.replace(' (default)', '')}: the object lit by SH of the probe with the "
-        f"plane's radiance in its lower hemisphere, AO baked without the ground) is {d_row[2] * 100:.1f} % (object) and "
+        f"sonda's default ({default.label.replace(' (default)', '')}: the probe's sun, where it has one, drawn as a "
+        f"disk light with a soft shadow map on the bunny and the plane, the rest of the probe as SH with the plane's "
+        f"radiance in its lower hemisphere, AO baked without the ground) is {d_row[2] * 100:.1f} % (object) and "
         f"{d_row[5] * 100:.1f} % (plane) from the path-traced image (mean relative error on 4×4 blocks, "
         f"mean over {len(probes)} probes; bias {d_row[3] * 100:+.1f} % / {d_row[6] * 100:+.1f} %), "
         f"{'meeting' if target_acc else 'missing'} the 5 % target, and {d_row[-2]:.0f}× (wall) / {d_row[-1]:.0f}× (CPU "
         f"time) faster than Mitsuba's {cfg.spp}-spp render ({'meeting' if target_speed else 'missing'} the 1000× "
-        f"target). The old default ({old.label.replace(' (old default)', '')}, ground occluding in the AO) scores "
+        f"target). Without the sun's shadow map (the previous default) it scores {v_row[2] * 100:.1f} % / "
+        f"{v_row[5] * 100:.1f} %. The old default ({old.label.replace(' (old default)', '')}, ground occluding in the AO) scores "
         f"{o_row[2] * 100:.1f} % / {o_row[5] * 100:.1f} % (object bias {o_row[3] * 100:+.1f} %); the analysis emulation "
         f"it replaces (ground in the probe †) {proxy_row[2] * 100:.1f} % / {proxy_row[5] * 100:.1f} %"
         + (f"; {prt.label}: {prt_row[2] * 100:.1f} % / {prt_row[5] * 100:.1f} %" if prt_row else "")
-        + f". Best setting: {best[0]} ({best[2] * 100:.1f} % / {best[5] * 100:.1f} %). "
-        f"The plane's error (its radiance is unchanged: the local ground lights only the object) is the "
-        f"missing bounce ({(-bounce_pl) * 100:.0f} % in the reference) and the sun's sharp shadow.")
+        + f". Best setting: {best[0]} ({best[2] * 100:.1f} % / {best[5] * 100:.1f} %).")
 
     setup = f"""
 - Scene: data/meshes/bunny.obj (normalised to a unit box, on y = 0), diffuse albedo 0.5; ground square
@@ -416,6 +450,19 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
   {', '.join(map(str, cfg.ao_directions))} directions, with the ground occluding (old rows) and without it
   (`AOSettings(ground=False)`, the "local ground" rows). Bake times (one-off, not in the frame time):
   {', '.join(f'{n} dirs {ms_ / 1e3:.1f} s' for n, _, ms_ in bake_rows)}.
+- "+ sun" (`RenderSettings(sun_shadows=True)`, the default since `render.shadow`): where the probe has a
+  dominant compact light (`render.sun.extract_sun`: the disk of 2° round the brightest pixel, minus the
+  median of the ring 2°–4° round it, is the light; the disk is refilled with that median, so probe =
+  remainder + sun pixel by pixel; dominant when above the horizon and ≥ 10 % of the irradiance of the
+  normal facing it) the bunny and the plane get it as a directional light E_sun max(n·l, 0) V(p) with V
+  a soft shadow map (`render.shadow`: orthographic depth map 1024² fitted to the bunny, PCSS-style
+  blocker search and a percentage-closer filter of radius (z_r − z_b) tan a, a the sun's angular radius
+  from the second moment of its pixels; 8 search and 24 filter taps per pixel, in the frame time); the
+  depth pass is redrawn only when the object or the light moves, like the local ground's SH (not in the
+  frame time: {np.median(shadow_ms) if shadow_ms else float('nan'):.1f} ms, median over the sunny probes); the diffuse SH, the local
+  ground and the plane's SH term are those of the remainder, and the plane radiance the local ground
+  feeds the bunny carries the sun with that shadow. Sun per probe: the per-probe table. Sky and
+  reflections keep the whole probe.
 - "local ground" (`RenderSettings(local_ground=True)`, the default since `render.ground`): the object is
   lit by SH coefficients of the environment in which every direction that meets the plane square, seen
   from the object's centre, carries the plane's radiance ρ_p E_up/π times its contact-shadow AO at the
@@ -461,11 +508,11 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
     per_default = {r["probe"]: r["block"] for r in rows if r["setting"] == default.label and r["region"] == "object"}
     per_plane = {r["probe"]: r["block"] for r in rows if r["setting"] == default.label and r["region"] == "plane"}
     within = [p for p in probes if per_default[p] <= 0.05]
+    both = [p for p in within if per_plane[p] <= 0.05]
     prt_note += ("\n- Per probe, the default's object error: "
                  + ", ".join(f"{p} {per_default[p] * 100:.1f} % (plane {per_plane[p] * 100:.1f} %)" for p in probes)
-                 + f". Within 5 % on the object: {', '.join(within) if within else 'none'}; the probes with a "
-                 "strong sun miss it (the bunny's sun shadow on itself and the plane's sharp sun shadow are "
-                 "beyond order-2 SH × AO).")
+                 + f". Within 5 % on the object: {', '.join(within) if within else 'none'}; on both object and "
+                 f"plane: {', '.join(both) if both else 'none'}.")
     # equal error: Mitsuba's per-pixel MC error falls as 1/√spp; the spp at which it equals a setting's error
     def equal_error(row):
         e = max(row[1], 1e-6)
@@ -487,18 +534,54 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
          markdown_table(per_probe_headers, per_probe)),
         ("Interreflection in the reference (direct vs path, signed mean relative difference)",
          markdown_table(["probe", "region", "direct − path (relative)"], bounce)),
-        ("Analysis", _analysis(table, settings, default, old, bounce_obj, bounce_pl, cfg, path_s) + "\n" + prt_note
+        ("Analysis", _analysis(table, settings, default, old, bounce_obj, bounce_pl, cfg, path_s, rows, suns)
+         + "\n" + prt_note
          + "\n" + equal),
     ]
+    sections.insert(2, ("The sun's shadow map, per probe (4×4 MRE, object / plane)", _sun_table(rows, settings, probes,
+                                                                                             suns)))
     md = write_report(out, NAME, title="Accuracy against a path tracer (Mitsuba 3)", setup=setup, sections=sections,
                       findings=findings, quick=quick, gl=True, elapsed_s=elapsed)
     plot = _plot(out, cfg, settings, table, refs, examples, path_cpu, floors_b)
     return Result(NAME, md, plot, findings, rows)
 
 
-def _analysis(table, settings, default, old, bounce_obj, bounce_pl, cfg, path_s):
+def _sun_pairs(settings):
+    """(with sun, without) pairs of otherwise equal local-ground settings: the default and the previous default,
+    and shadowed transfer at the default direction count."""
+    by = {x.label: x for x in settings}
+    default = next(x for x in settings if "(default)" in x.label)
+    prev = next(x for x in settings if "(previous default)" in x.label)
+    pairs = [(default, prev)]
+    prt = [x for x in settings if x.prt and x.local_ground and x.bake == default.bake and x.plane_shadows and x.bleeding]
+    prt_sun, prt_off = next((x for x in prt if x.sun), None), next((x for x in prt if not x.sun), None)
+    if prt_sun is not None and prt_off is not None:
+        pairs.append((by[prt_sun.label], by[prt_off.label]))
+    return pairs
+
+
+def _sun_table(rows, settings, probes, suns):
+    """Per probe: the local-ground settings with and without the sun's shadow map (4×4 MRE object / plane)."""
+    get = {(r["probe"], r["setting"], r["region"]): r["block"] for r in rows}
+    pairs = _sun_pairs(settings)
+    headers = ["probe", "sun"]
+    for a, b in pairs:
+        headers += [a.label, b.label]
+    out = []
+    for p in probes:
+        cells = [p, "yes" if suns.get(p) is not None else "none"]
+        for a, b in pairs:
+            for x in (a, b):
+                cells.append(f"{get[(p, x.label, 'object')]:.3f} / {get[(p, x.label, 'plane')]:.3f}")
+        out.append(cells)
+    return markdown_table(headers, out)
+
+
+def _analysis(table, settings, default, old, bounce_obj, bounce_pl, cfg, path_s, rows, suns):
     by = {s.label: t for s, t in zip(settings, table)}
     d, o = by[default.label], by[old.label]
+    prev = next(s for s in settings if "(previous default)" in s.label)
+    v = by[prev.label]
     no_ao = by["SH2, no AO"]
     pct = lambda v: f"{v * 100:.1f} %"  # noqa: E731
     sgn = lambda v: f"{v * 100:+.1f} %"  # noqa: E731
@@ -510,11 +593,11 @@ def _analysis(table, settings, default, old, bounce_obj, bounce_pl, cfg, path_s)
         f"*whole-sphere* irradiance E(n), which includes the probe's photographed ground below the horizon, by the "
         f"visible fraction, while the plane really hides that dim lower half and the brighter sky stays. Against the "
         f"path tracer: {pct(o[2])} object, {pct(o[5])} plane (bias {sgn(o[3])} / {sgn(o[6])}).",
-        f"- The local ground (the default now) fixes both at once for the object: the lower hemisphere is the "
-        f"plane's radiance (its first bounce), and the AO no longer counts the ground: {pct(o[2])} → {pct(d[2])} "
-        f"on the object (bias {sgn(o[3])} → {sgn(d[3])}); the plane is drawn exactly as before "
-        f"({pct(o[5])} → {pct(d[5])}). Against direct lighting the object is now {sgn(d[9])} too bright, as it "
-        f"should be: the default includes the plane's bounce that max_depth 2 leaves out.",
+        f"- The local ground (the previous default, {prev.label.replace(' (previous default)', '')}) fixes both at once "
+        f"for the object: the lower hemisphere is the plane's radiance (its first bounce), and the AO no longer counts "
+        f"the ground: {pct(o[2])} → {pct(v[2])} on the object (bias {sgn(o[3])} → {sgn(v[3])}); the plane is drawn "
+        f"exactly as before ({pct(o[5])} → {pct(v[5])}). Against direct lighting the object is {sgn(v[9])} too "
+        f"bright, as it should be: it includes the plane's bounce that max_depth 2 leaves out.",
         f"- AO off (SH2, old) scores {pct(no_ao[2])} on the object (bias {sgn(no_ao[3])}): the probe's lower "
         f"hemisphere (a photographed ground) stands in, by luck of its brightness, for the plane's bounce.",
         f"- SH order barely matters for a diffuse object (order 2 → 8: {pct(by['SH2, no AO'][2])} → "
@@ -547,13 +630,28 @@ def _analysis(table, settings, default, old, bounce_obj, bounce_pl, cfg, path_s)
         t = by[s.label]
         lines.append(f"- {s.label} † (the emulation the local ground replaces): {pct(t[2])} object "
                      f"(bias {sgn(t[3])}), {pct(t[5])} plane.")
+    get = {(r["probe"], r["setting"], r["region"]): r["block"] for r in rows}
+    sunny = [p for p in cfg.probes if suns.get(p) is not None]
+    plain = [p for p in cfg.probes if suns.get(p) is None]
+    for a, b in _sun_pairs(settings):
+        ta, tb = by[a.label], by[b.label]
+        per = ", ".join(f"{p} {pct(get[(p, b.label, 'object')])} / {pct(get[(p, b.label, 'plane')])} → "
+                        f"{pct(get[(p, a.label, 'object')])} / {pct(get[(p, a.label, 'plane')])}" for p in sunny)
+        same = all(get[(p, a.label, r)] == get[(p, b.label, r)] for p in plain for r in ("object", "plane"))
+        lines.append(f"- The sun's shadow map, {a.label.replace(' (default)', '')} against {b.label.replace(' (previous default)', '')}: "
+                     f"mean {pct(tb[2])} / {pct(tb[5])} → {pct(ta[2])} / {pct(ta[5])} (object / plane); on the probes "
+                     f"with a sun ({per})"
+                     + (f"; {', '.join(plain)} have no dominant light and render "
+                        f"{'bit for bit as without it' if same else 'differently (check!)'}" if plain else "") + ".")
     lines.append(
-        "- What is left is directional and second-order: sun shadows on the plane (quarry: the plane's error "
-        "is the bunny's sharp sun shadow) and on the bunny, which need higher-order transfer or a shadow map "
-        "for the sun; the parallax of a single SH environment per object (the plane's shadowed radiance "
-        "seen from the centre, not from each vertex); the bunny's bounce onto the plane (interreflected "
-        "transfer, Sloan 2002 §5; the compositor's one-bounce term, not in these rows) and the plane's "
-        "missing bounce from the bunny. float16 (the RGBA16F target, 2⁻¹¹ relative) is negligible at this level.")
+        "- What is left: on the sunny probes, the plane's contact shadow from AO where the bunny hides the sky "
+        "round a low sun (quarry: the bunny blocks the bright sky near the sun, AO assumes the hidden sky is "
+        "average; shadowed transfer gets the direction right, hence PRT's lower plane error), and the "
+        "bunny's self-occlusion of the remainder; everywhere the parallax of a single SH environment per object "
+        "(the plane's shadowed radiance seen from the centre, not from each vertex), the bunny's bounce onto the "
+        "plane (interreflected transfer, Sloan 2002 §5; the compositor's one-bounce term, not in these rows) "
+        "and the plane's missing bounce from the bunny. float16 (the RGBA16F target, 2⁻¹¹ relative) is "
+        "negligible at this level.")
     lines.append(
         f"- Speed: the reference costs {path_s:.0f} s wall at {cfg.spp} spp on these 2 shared cores; the CPU-time "
         "ratio is the steadier measure (the plot's dashed lines: Mitsuba's MC error against its CPU time). The "
@@ -595,7 +693,7 @@ def _plot(out, cfg, settings, table, refs, examples, path_cpu, floors_b):
     ax.set_title(f"speed vs accuracy, {cfg.size[0]}×{cfg.size[1]}, mean over {len(cfg.probes)} probes")
     ax.legend(fontsize=7)
     # example images, one probe, one tone map; then the default's relative error map
-    p = cfg.probes[-1]
+    p = _example_probe(cfg)
     ref, direct, masks = refs[p]
     labels = list(examples)
     imgs = [examples[k] for k in labels] + [direct.image, ref.image]

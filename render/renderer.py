@@ -351,7 +351,7 @@ class Renderer(Releasable):
                 for obj in self._casters(True, exclude):
                     self.object_lighting(obj, settings)
             # the sun's depth pass (before the target is bound): the objects this pass draws cast
-            self.shadow_map(settings).render(self._casters(objects, exclude), sun.direction)
+            self.shadow_map(settings).update(self._casters(objects, exclude), sun.direction)
         fbo.use()
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         ctx.disable(moderngl.BLEND | moderngl.CULL_FACE)
@@ -491,11 +491,7 @@ class Renderer(Releasable):
         if sun is None:
             return np.ones(points.shape[0])
         shadow = self.shadow_map(settings)
-        casters = self._casters()
-        key_now = (tuple(np.round(sun.direction, 12)),
-                   tuple((id(o.mesh), np.asarray(o.model, np.float64).tobytes()) for o in casters))
-        if shadow.key != key_now:
-            shadow.render(casters, sun.direction)
+        shadow.update(self._casters(), sun.direction)
         return shadow.visibility(points, normals, sun.angular_radius, sun.direction)
 
     def vertex_sun_irradiance(self, obj: SceneObject, settings: RenderSettings) -> np.ndarray:

@@ -37,8 +37,8 @@ import numpy as np
 from .context import Releasable, RenderError, load_program, mat_bytes, park_framebuffer
 from .mesh import look_at, orthographic
 
-SEARCH_TAPS = 16
-PCF_TAPS = 32
+SEARCH_TAPS = 8
+PCF_TAPS = 24
 MAX_KERNEL_TEXELS = 32.0
 NORMAL_OFFSET_TEXELS = 1.5
 DEPTH_BIAS_TEXELS = 2.0
@@ -98,14 +98,28 @@ class ShadowMap(Releasable):
         r = float(np.max(np.linalg.norm(centres - c, axis=1) + radii))
         return c, max(r * 1.02, 1e-6)
 
+    @staticmethod
+    def key_for(casters, direction) -> tuple:
+        """What the map's content depends on: the light's direction and each caster's mesh and model matrix."""
+        l = np.asarray(direction, np.float64)
+        l = l / max(np.linalg.norm(l), 1e-30)
+        return (tuple(np.round(l, 12)), tuple((id(o.mesh), np.asarray(o.model, np.float64).tobytes()) for o in casters))
+
+    def update(self, casters, direction) -> bool:
+        """:meth:`render` unless the map already holds these casters under this light (a static scene draws
+        it once, like a bake; a moving object or light redraws it). Returns whether there are casters."""
+        casters = list(casters)
+        if self.key != self.key_for(casters, direction):
+            self.render(casters, direction)
+        return self.has_casters
+
     def render(self, casters, direction) -> bool:
         """Draw ``casters`` (visible objects) into the map seen along −``direction``; False when there
         are none (every lookup is then lit)."""
         casters = list(casters)
         l = np.asarray(direction, np.float64)
         l = l / max(np.linalg.norm(l), 1e-30)
-        key = (tuple(np.round(l, 12)), tuple((id(o.mesh), np.asarray(o.model, np.float64).tobytes()) for o in casters))
-        self.key = key
+        self.key = self.key_for(casters, l)
         self.has_casters = bool(casters)
         if not casters:
             return False

@@ -1,0 +1,251 @@
+"""The probe's sun as a shadowed disk light (render.sun, render.shadow): energy, a known shadow, the flag."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from _gl import gl_context, gl_module_context  # noqa: F401  (fixtures)
+from irradiance import InputError, probe, read_hdr
+from render import Environment, Material, OrbitCamera, Renderer, RenderSettings, sphere_mesh
+from render.composite import CompositeScene, Compositor
+from render.ground import plane_radiance_function
+from render.sun import extract_sun
+
+SKY = 0.1          # uniform sky radiance of the synthetic probe
+SUN_RADIANCE = 2e3  # radiance of its sun disk
+SUN_RADIUS_DEG = 1.0
+SUN_ELEVATION_DEG = 50.0
+SUN_AZIMUTH_DEG = 30.0
+F16_REL = 2.0 ** -10  # the RGBA16F target's relative spacing just below 1 (as in test_render_shading)
+
+
+def _direction(elevation_deg, azimuth_deg):
+    el, az = math.radians(elevation_deg), math.radians(azimuth_deg)
+    return np.array([math.cos(el) * math.sin(az), math.sin(el), -math.cos(el) * math.cos(az)])
+
+
+def _sun_probe(h=256, w=512):
+    """Uniform sky SKY plus a disk of radius SUN_RADIUS_DEG and radiance SUN_RADIANCE (equirect)."""
+    d = probe.directions(h, w, "equirect")
+    img = np.full((h, w, 3), SKY, np.float32)
+    disk = d @ _direction(SUN_ELEVATION_DEG, SUN_AZIMUTH_DEG) > math.cos(math.radians(SUN_RADIUS_DEG))
+    img[disk] = SUN_RADIANCE
+    return img, disk
+
+
+def _irradiance_up(img, mapping="equirect"):
+    h, w = img.shape[:2]
+    d = probe.directions(h, w, mapping)
+    omega = probe.solid_angle(h, w, mapping)
+    return (np.asarray(img, np.float64) * (np.maximum(d[..., 1], 0.0) * omega)[..., None]).reshape(-1, 3).sum(0)
+
+
+# --------------------------------------------------------------------------- extraction (no GL)
+
+
+def test_extraction_conserves_power_on_a_synthetic_sun():
+    img, disk = _sun_probe()
+    sun, rem = extract_sun(img)
+    assert sun is not None
+    # pixel by pixel the remainder is the probe less the light, and the hole is refilled with the sky
+    np.testing.assert_array_equal(rem[~disk], img[~disk])
+    np.testing.assert_allclose(rem[disk], SKY, rtol=1e-6)
+    h, w = img.shape[:2]
+    omega = probe.solid_angle(h, w, "equirect")
+    expected_power = (SUN_RADIANCE - SKY) * omega[disk].sum()
+    np.testing.assert_allclose(sun.irradiance, expected_power, rtol=1e-6)  # float64 sums of float32 pixels
+    # direction within a pixel (0.7° at 512 columns) of the disk's centre
+    angle = math.degrees(math.acos(min(1.0, float(sun.direction @ _direction(SUN_ELEVATION_DEG, SUN_AZIMUTH_DEG)))))
+    assert angle < 0.7
+    # a uniform disk of radius a has rms angle a/√2: the estimate within a pixel of the drawn 1°
+    assert abs(math.degrees(sun.angular_radius) - SUN_RADIUS_DEG) < 0.35
+    # remainder + sun = probe in irradiance of +Y; the only loss is the cosine's variation over the disk,
+    # 1 − cos a < 1.6e-4 at a = 1°
+    total = _irradiance_up(img)
+    recon = _irradiance_up(rem) + sun.irradiance * sun.direction[1]
+    np.testing.assert_allclose(recon, total, rtol=2e-4)
+
+
+def test_extraction_conserves_power_on_a_real_probe(data_dir):
+    img = read_hdr(data_dir / "equirect" / "quarry_01_1k.hdr")[..., :3]
+    sun, rem = extract_sun(img)
+    assert sun is not None and sun.direction[1] > 0
+    assert sun.share > 0.3  # quarry's sun is most of the light facing it
+    total = _irradiance_up(img)
+    recon = _irradiance_up(rem) + sun.irradiance * sun.direction[1]
+    # cosine variation over a disk of < 2° (the extraction radius): 1 − cos 2° = 6e-4, with float32 pixels
+    np.testing.assert_allclose(recon, total, rtol=1e-3)
+
+
+def test_no_dominant_light_keeps_the_probe():
+    rng = np.random.default_rng(3)
+    img = (0.5 + 0.1 * rng.random((128, 256, 3))).astype(np.float32)  # overcast: no compact source
+    sun, rem = extract_sun(img)
+    assert sun is None
+    np.testing.assert_array_equal(rem, img)
+
+
+def test_sun_below_the_horizon_is_not_a_sun():
+    h, w = 256, 512
+    d = probe.directions(h, w, "equirect")
+    img = np.full((h, w, 3), SKY, np.float32)
+    img[d @ _direction(-30.0, 0.0) > math.cos(math.radians(1.0))] = SUN_RADIANCE
+    assert extract_sun(img)[0] is None
+
+
+def test_extraction_rejects_bad_parameters():
+    img, _ = _sun_probe(64, 128)
+    with pytest.raises(InputError, match="radius_deg"):
+        extract_sun(img, radius_deg=0.0)
+    with pytest.raises(InputError, match="min_share"):
+        extract_sun(img, min_share=2.0)
+
+
+def test_plane_radiance_adds_the_shadowed_sun():
+    rho = np.array([0.5, 0.4, 0.3])
+    sky = np.array([1.0, 2.0, 3.0])
+    sun_e = np.array([4.0, 5.0, 6.0])
+    points = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    f = plane_radiance_function(rho, sky, sun_irradiance=sun_e, sun_visibility=lambda p: np.array([0.0, 1.0]))
+    out = f(points)
+    np.testing.assert_allclose(out[0], rho / np.pi * sky)            # in the umbra: the remainder alone
+    np.testing.assert_allclose(out[1], rho / np.pi * (sky + sun_e))  # lit: remainder + sun
+
+
+# --------------------------------------------------------------------------- the shadow map (GL)
+
+SPHERE_R = 0.4
+SPHERE_C = np.array([0.0, 1.2, 0.0])  # floating: the shadow is the sun's alone, no contact
+RHO = 0.5
+
+
+def _ground_points(camera, size):
+    d = camera.ray_directions(size)
+    eye = camera.eye
+    t = -eye[1] / d[..., 1]
+    return eye + t[..., None] * d
+
+
+def test_shadow_of_a_floating_sphere_matches_the_projection(gl_context):
+    img, _ = _sun_probe()
+    size = (160, 160)
+    with Environment.from_probe(gl_context, img, "equirect", cube_size=32) as env, \
+            Renderer(gl_context, env, timer=None) as r:
+        sun = env.sun
+        assert sun is not None
+        r.add_object(sphere_mesh(SPHERE_R, centre=tuple(SPHERE_C)), Material.diffuse(0.5))
+        r.set_plane(4.0, RHO)
+        cam = OrbitCamera(azimuth=0.0, elevation=89.0, distance=5.0, fov=50.0, target=(0.0, 0.0, 0.0))
+        hdr = r.render_hdr(cam, size, RenderSettings(ao=False), objects=True)
+        cpu_check = r.sun_visibility(np.array([[0.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]), RenderSettings())
+    l = sun.direction
+    # where the ray from each ground point towards the sun passes the sphere's centre
+    g = _ground_points(cam, size)
+    rel = SPHERE_C[None, None, :] - g
+    along = rel @ l
+    miss = np.linalg.norm(rel - along[..., None] * l, axis=-1)
+    # penumbra half width (z_r − z_b) tan a ≤ 2R·tan a of the sphere's depth plus the filter's texel, and one
+    # pixel of ground (5 units · tan 25° · 2 / 160 ≈ 0.03): the classes stay clear of it
+    margin = along * math.tan(sun.angular_radius) + 0.05
+    umbra = (miss < SPHERE_R - margin) & (hdr[..., 3] == 0)
+    lit = (miss > SPHERE_R + margin) & (hdr[..., 3] == 0) & (np.abs(g[..., 0]) < 3.5) & (np.abs(g[..., 2]) < 3.5)
+    assert umbra.sum() > 100 and lit.sum() > 1000
+    value = hdr[..., :3].mean(-1)
+    remainder = RHO * SKY                     # ρ/π · π SKY: the refilled sky is uniform
+    full = remainder + RHO / np.pi * float(sun.irradiance.mean()) * l[1]
+    # float16 target (2^-10 relative); the remainder's SH is exact for a uniform sky
+    np.testing.assert_allclose(value[umbra], remainder, rtol=2 * F16_REL)
+    np.testing.assert_allclose(value[lit], full, rtol=2 * F16_REL)
+    # the shadow's centre is the sphere's centre projected along the light: c − (c_y / l_y) l
+    dark = (value < (remainder + full) / 2) & (hdr[..., 3] == 0)
+    centroid = g[dark].mean(0)
+    expected = SPHERE_C - SPHERE_C[1] / l[1] * l
+    pixel = 2 * cam.distance * math.tan(math.radians(cam.fov / 2)) / size[1]  # ground size of a pixel
+    assert np.linalg.norm(centroid[[0, 2]] - expected[[0, 2]]) < 2 * pixel
+    # the CPU twin agrees at the plane's origin (lit: the shadow falls away from it)
+    assert cpu_check[0] == 1.0 and np.linalg.norm(expected[[0, 2]]) > SPHERE_R / l[1] + 0.1
+
+
+def test_cpu_visibility_matches_the_shader(gl_context):
+    img, _ = _sun_probe()
+    size = (96, 96)
+    with Environment.from_probe(gl_context, img, "equirect", cube_size=32) as env, \
+            Renderer(gl_context, env, timer=None) as r:
+        r.add_object(sphere_mesh(SPHERE_R, centre=tuple(SPHERE_C)), Material.diffuse(0.5))
+        r.set_plane(4.0, RHO)
+        cam = OrbitCamera(azimuth=0.0, elevation=89.0, distance=5.0, fov=50.0, target=(0.0, 0.0, 0.0))
+        hdr = r.render_hdr(cam, size, RenderSettings(ao=False))
+        g = _ground_points(cam, size)
+        vis = r.sun_visibility(g.reshape(-1, 3), np.tile([0.0, 1.0, 0.0], (g.size // 3, 1)),
+                               RenderSettings()).reshape(size[1], size[0])
+        sun = env.sun
+    remainder = RHO * SKY
+    sun_part = RHO / np.pi * float(sun.irradiance.mean()) * sun.direction[1]
+    gpu = (hdr[..., :3].mean(-1) - remainder) / sun_part
+    plane = hdr[..., 3] == 0
+    # same taps, float32 vs float64 positions: a tap may fall in the neighbouring texel at a shadow edge,
+    # 1/PCF_TAPS each; the bulk agrees to float16
+    diff = np.abs(gpu[plane] - vis[plane])
+    assert np.mean(diff) < 0.01
+    assert np.quantile(diff, 0.99) < 0.1
+
+
+def test_flag_off_and_no_sun_render_as_before(gl_context):
+    img, _ = _sun_probe(128, 256)
+    size = (64, 64)
+    cam = OrbitCamera(azimuth=30.0, elevation=20.0, distance=3.0, fov=45.0, target=(0.0, 0.6, 0.0))
+    mesh = sphere_mesh(SPHERE_R, centre=tuple(SPHERE_C))
+    images = {}
+    for label, with_sun, settings in [("off", True, RenderSettings(sun_shadows=False)),
+                                      ("no sun", False, RenderSettings()),
+                                      ("on", True, RenderSettings())]:
+        with Environment.from_probe(gl_context, img, "equirect", cube_size=32, sun=with_sun) as env, \
+                Renderer(gl_context, env, timer=None) as r:
+            r.add_object(mesh, Material.diffuse(0.5))
+            r.set_plane(3.0, RHO)
+            images[label] = r.render_hdr(cam, size, settings)
+    # sun_shadows=False is the renderer without a sun (the model before render.shadow), bit for bit
+    np.testing.assert_array_equal(images["off"], images["no sun"])
+    assert not np.array_equal(images["on"], images["off"])
+
+
+def test_settings_validate_shadow_resolution():
+    from render.context import RenderError
+
+    with pytest.raises(RenderError, match="shadow_resolution"):
+        RenderSettings(shadow_resolution=8)
+
+
+def test_composite_carries_the_sun_shadow(gl_context):
+    img, _ = _sun_probe()
+    size = (96, 96)
+    cam = OrbitCamera(azimuth=0.0, elevation=89.0, distance=5.0, fov=50.0, target=(0.0, 0.0, 0.0))
+    scene = CompositeScene(camera=cam, size=size, plane_half_size=4.0, plane_albedo=(RHO,) * 3,
+                           material=Material.diffuse(0.5))
+    with Environment.from_probe(gl_context, img, "equirect", cube_size=32) as env, \
+            Compositor(gl_context, env, scene, mesh=sphere_mesh(SPHERE_R, centre=tuple(SPHERE_C))) as comp:
+        settings = RenderSettings(ao=False)
+        with_pass, without_pass = comp.passes(size, settings)
+        e_up = comp.plane_irradiance(settings)
+        sun = env.sun
+    l = sun.direction
+    g = _ground_points(cam, size)
+    rel = SPHERE_C[None, None, :] - g
+    along = rel @ l
+    miss = np.linalg.norm(rel - along[..., None] * l, axis=-1)
+    margin = along * math.tan(sun.angular_radius) + 0.05
+    plane = with_pass[..., 3] == 0
+    umbra = (miss < SPHERE_R - margin) & plane
+    lit = (miss > SPHERE_R + margin) & plane & (np.abs(g[..., 0]) < 3.5) & (np.abs(g[..., 2]) < 3.5)
+    diff = (with_pass[..., :3] - without_pass[..., :3]).mean(-1)
+    sun_part = RHO / np.pi * float(sun.irradiance.mean()) * l[1]
+    # the difference the composite adds to the plate: minus the sun in the umbra, nothing where lit
+    # (float16 of each pass: 2^-10 of the lit value)
+    np.testing.assert_allclose(diff[umbra], -sun_part, atol=2 * F16_REL * (sun_part + RHO * SKY))
+    np.testing.assert_allclose(diff[lit], 0.0, atol=2 * F16_REL * (sun_part + RHO * SKY))
+    # the albedo fit's irradiance is the remainder's plus the unshadowed sun: what the proxy renders lit
+    np.testing.assert_allclose(RHO / np.pi * e_up.mean(), without_pass[lit][:, :3].mean(), rtol=2 * F16_REL)
