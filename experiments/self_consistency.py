@@ -13,7 +13,15 @@ varies:
   code's measured mean squared residual (bias² + variance, three
   re-weightings), the best a per-code weight can do on these data;
 - the merge's code range: the calibrated range ``[21, 254]``, then narrowed
-  to leave out the toe and shoulder codes, where the residual is biased.
+  to leave out the toe and shoulder codes, where the residual is biased,
+  and the range :func:`fitting._consistency.consistent_code_range` chooses
+  from the per-code median residual (the calibrate CLI's merge: codes off by
+  more than 0.05 stops are left out).
+
+The chosen range is also checked where the truth is known: brackets simulated
+through DoRF curve 80 over quarry_01 (×4 downsampled), 7 exposures 1 stop
+apart and 5 exposures 2 stops apart, at three noise levels; error = RMS of
+``ln Ê − ln E`` (median removed) over the pixels the true curve can merge.
 
 The noise floor: per channel, the median ``|r|`` over mid-grey codes 60–200 in
 the three longest exposures (where most pixels are well exposed) — a residual
@@ -34,6 +42,8 @@ import numpy as np
 import fitting
 import irradiance
 from fitting._cli_response import merge_codes, self_consistency, weighted_median
+from fitting._consistency import consistent_code_range, merge_bracket
+from irradiance import camera
 from irradiance.merge import merge_weights
 
 from ._common import Result, fmt, have, log_progress, markdown_table, new_figure, save_figure, write_report
@@ -125,6 +135,41 @@ def run(out: Path, *, quick: bool = False) -> Result:
             rows.append((f"[{lo}, {hi}]", weighting, *plain, *weighted, share[2]))
         log_progress(NAME, f"range [{lo}, {hi}] done")
 
+    chosen_radiance, chosen = merge_bracket(stack, response)
+    chosen_range = tuple(chosen["merge_code_range"])
+    if chosen_range not in ranges:
+        lo, hi = chosen_range
+        for weighting in ("hat", "noise"):
+            noise = 1.0 if weighting == "noise" else 0.0
+            radiance = irradiance.merge(stack, response, weighting=weighting, min_code=lo, max_code=hi,
+                                        code_noise=noise)
+            weights = merge_weights(response, weighting, min_code=lo, max_code=hi, code_noise=noise)
+            plain, weighted = _scores(stack, response, radiance, weights, lo, hi)
+            share = [float(np.mean(stack.images[..., c][(stack.images[..., c] >= lo) & (stack.images[..., c] <= hi)]
+                                   < 40)) for c in range(3)]
+            rows.append((f"[{lo}, {hi}] (consistent range)", weighting, *plain, *weighted, share[2]))
+
+    # the consistent range against ground truth
+    truth_rows = []
+    scene = irradiance.read_hdr(irradiance.sample_data("equirect", "quarry_01_1k.hdr"))[::4, ::4]
+    dorf = irradiance.load_dorf(bit_depth=8)[80]
+    for stops, count in ((1.0, 7), (2.0, 5)):
+        times = camera.bracket_times(center=1.0 / float(np.median(scene)), stops=stops, count=count)
+        for noise in ((0.5, 2.0) if quick else (0.0, 0.5, 2.0)):
+            sim = camera.simulate_bracket(scene, times, dorf, code_noise=noise, seed=1)
+            fit = fitting.recover_response(sim)
+            _, mask = irradiance.merge(sim, dorf, return_mask=True)
+            ok = np.all(mask == 0, axis=-1)
+            errs = []
+            for tolerance in (None, 0.05):
+                est, info = merge_bracket(sim, fit, tolerance=tolerance)
+                d = (np.log(est) - np.log(scene))[ok]
+                d -= np.median(d)
+                errs += [f"[{info['merge_code_range'][0]}, {info['merge_code_range'][1]}]",
+                         float(np.sqrt(np.mean(d * d)))]
+            truth_rows.append((f"{count} × {stops:g} stops", noise, *errs))
+    log_progress(NAME, "ground truth done")
+
     # noise floor: mid-grey codes in the three longest exposures
     hat = merge_weights(response, "hat", min_code=calibrated[0], max_code=calibrated[1])
     radiance = irradiance.merge(stack, response, min_code=calibrated[0], max_code=calibrated[1])
@@ -151,8 +196,8 @@ def run(out: Path, *, quick: bool = False) -> Result:
     best_b = min(rows, key=lambda r: r[7])
     best_accurate = min((r for r in rows if r[1] in ("hat", "noise")), key=lambda r: r[7])
     floor_b = next(r for r in floor_rows if r[0] == "B")
-    findings = (f"B's merge-weighted median is {fmt(peer_rows[-1][6])} stops with the default merge (hat, codes "
-                f"{list(calibrated)}); over {len(rows)} merges the least is {fmt(best_b[7])} (weighting {best_b[1]}, "
+    findings = (f"B's merge-weighted median is {fmt(peer_rows[-1][6])} stops with a hat merge over the solve's "
+                f"range {list(calibrated)}; over {len(rows)} merges the least is {fmt(best_b[7])} (weighting {best_b[1]}, "
                 f"codes {best_b[0]}), but with the weightings that are accurate on simulated ground truth (hat told "
                 f"σ, noise: merge.md) it stays at ≥ {fmt(best_accurate[7])} ({best_accurate[1]}, {best_accurate[0]}); "
                 f"the Gaussian weights that score lower are the least accurate there, so they are not made the "
@@ -163,6 +208,16 @@ def run(out: Path, *, quick: bool = False) -> Result:
                 f"1.6× noisier than R and G, and its residual sits at that floor")
     if len(peer_rows) == 2:
         findings += f"; OpenCV Robertson scores B {fmt(peer_rows[0][3])} plain / {fmt(peer_rows[0][6])} weighted"
+    cr = [r for r in rows if "consistent" in r[0] and r[1] == "hat"]
+    if cr:
+        findings += (f". The calibrate CLI now merges over the codes whose median residual is within 0.05 stops "
+                     f"({cr[0][0].split(' ')[0]} {cr[0][0].split(' ')[1]}): hat-weighted {fmt(cr[0][5])}/"
+                     f"{fmt(cr[0][6])}/{fmt(cr[0][7])}, plain {fmt(cr[0][2])}/{fmt(cr[0][3])}/{fmt(cr[0][4])} "
+                     f"(R/G/B), so R and G meet 0.06 on both measures and B does not")
+    best = min(truth_rows, key=lambda r: r[5] / r[3])
+    findings += (f"; against simulated ground truth the chosen range changes the merge's error by "
+                 f"{min(r[5] - r[3] for r in truth_rows):+.3g} to {max(r[5] - r[3] for r in truth_rows):+.3g} ln "
+                 f"RMS (best {fmt(best[3])} → {fmt(best[5])} at {best[0]}, {best[1]} codes of noise)")
     findings += "."
 
     fig, axes = new_figure(1, 2, (11, 4))
@@ -182,6 +237,9 @@ def run(out: Path, *, quick: bool = False) -> Result:
         ("Merges (stops; 'weighted' = weighted by that merge's own weights)",
          markdown_table(["codes", "weighting", "median R", "median G", "median B", "weighted R", "weighted G",
                          "weighted B", "B equations at codes < 40"], rows)),
+        ("The consistent range against ground truth (DoRF 80 over quarry_01)",
+         markdown_table(["bracket", "code noise", "calibrated range", "ln error RMS", "consistent range",
+                         "ln error RMS"], truth_rows)),
         ("Noise floor (mid-grey codes, three longest exposures)",
          markdown_table(["channel", "median |r| (stops)", "equations", "share of merged equations at codes < 40"],
                         floor_rows)),

@@ -2,14 +2,17 @@
 
 ``calibrate INPUTS... --out DIR`` reads a bracket (a folder, image files or RAW
 files), recovers its response (:func:`fitting.recover_response`), merges it
-(:func:`irradiance.merge`) and writes, through a staging folder so that a
-failure leaves nothing in DIR:
+over the codes its own residuals support (:func:`fitting._consistency.merge_bracket`:
+codes whose median residual is off by more than 0.05 stops, such as a black
+pedestal or noisy clipping, are left out) and writes, through a staging folder
+so that a failure leaves nothing in DIR:
 
 - ``DIR/response.json``: the :class:`irradiance.Response` document (schema
   ``sonda.response`` v1: ``model``, ``parameters``, ``bit_depth``,
   ``channels``, ``smoothness`` (λ), ``g`` per channel, ``diagnostics`` with the
-  residuals, pixels used, condition numbers, timings, the usable code range
-  ``code_range`` and the merged radiance's ``self_consistency``);
+  residuals, pixels used, condition numbers, timings, the solve's usable code
+  range ``code_range``, the merge's ``merge_code_range`` and the merged
+  radiance's ``self_consistency``);
 - ``DIR/response.png``: the curves per channel over a sample of the data
   (``g(Z) = ln E + ln Δt`` of merged pixels);
 - ``DIR/radiance.exr``: the merged radiance (half float, via
@@ -19,7 +22,7 @@ It prints a short summary, including the median self-consistency residual
 ``|g(Z_ij) − ln Δt_j − ln E_i|`` per channel in stops over every equation the
 merge used, plain and weighted by the merge's hat weights
 (:data:`SELF_CONSISTENCY_DEFINITION`, also in ``response.json``). ``merge INPUTS... --response response.json --out radiance.exr``
-merges a bracket with a saved response.
+merges a bracket with a saved response over its ``merge_code_range``.
 """
 
 from __future__ import annotations
@@ -33,6 +36,9 @@ from pathlib import Path
 import numpy as np
 
 from irradiance import InputError
+
+from ._consistency import (SELF_CONSISTENCY_DEFINITION, calibrated_code_range, merge_bracket,  # noqa: F401
+                           self_consistency, weighted_median)
 
 _MODELS = ("debevec", "gamma", "polynomial", "emor", "auto")
 
@@ -115,78 +121,8 @@ def _load(args):
     return load_stack(source, times=times, min_exposures=2)
 
 
-def merge_codes(response) -> tuple[int, int] | tuple[None, None]:
-    """Usable code range for :func:`irradiance.merge` from the response's diagnostics (one range for all channels)."""
-    ranges = response.diagnostics.get("code_range")
-    if not isinstance(ranges, dict) or not ranges:
-        return None, None
-    lo = max(int(v[0]) for v in ranges.values())
-    hi = min(int(v[1]) for v in ranges.values())
-    return (lo, hi) if lo <= hi else (None, None)
-
-
-#: What the self-consistency numbers mean (printed in the summary's wording and stored in response.json).
-SELF_CONSISTENCY_DEFINITION = (
-    "r_ij = |g(Z_ij) - ln dt_j - ln E_i| / ln 2 (stops) of the merged radiance E over every (pixel i, "
-    "exposure j) the merge used (codes in merge_code_range); 'median_stops' counts each such equation "
-    "once, so it is dominated by the darkest usable codes, whose sensor noise sets it; "
-    "'hat_weighted_median_stops' counts each equation with the merge's hat weight, i.e. as much as it "
-    "counts in E_i (the residual of the merge itself)"
-)
-
-
-def weighted_median(values: np.ndarray, weights: np.ndarray, *, bins: int = 1 << 14) -> float:
-    """Exact weighted median (the smallest v with Σ_{values ≤ v} w ≥ ½ Σ w) without a full sort.
-
-    One weighted histogram finds the bin that holds the half-weight point; only
-    that bin's values are sorted.
-    """
-    lo, hi = float(values.min()), float(values.max())
-    if hi <= lo:
-        return lo
-    scale = bins / (hi - lo)
-    b = np.minimum(((values - lo) * scale).astype(np.intp), bins - 1)
-    hist = np.bincount(b, weights, minlength=bins)
-    cum = np.cumsum(hist)
-    half = 0.5 * cum[-1]
-    k = int(np.searchsorted(cum, half))
-    inside = b == k
-    v, w = values[inside], weights[inside]
-    order = np.argsort(v, kind="stable")
-    before = cum[k - 1] if k > 0 else 0.0
-    pos = int(np.searchsorted(before + np.cumsum(w[order]), half))
-    return float(v[order][min(pos, v.size - 1)])
-
-
-def self_consistency(stack, response, radiance, min_code, max_code) -> tuple[dict, dict]:
-    """Median ``|g(Z_ij) − ln Δt_j − ln E_i|`` in stops per channel over the equations the merge used.
-
-    ``E_i`` is the merged radiance of pixel i, ``Z_ij`` its code in exposure j;
-    the equations are every (pixel, exposure) whose code the merge gives a
-    non-zero weight (``min_code ≤ Z ≤ max_code``). Returns ``(median,
-    weighted)``: the plain median over those equations (a dark, noisy code
-    counts as much as a mid-grey one), and the median weighted by the merge's
-    hat weights, i.e. each equation counted as much as it counts in ``E_i``
-    (the residual as the merge sees it).
-    """
-    from irradiance.merge import merge_weights
-
-    weights = merge_weights(response, "hat", min_code=min_code, max_code=max_code)
-    n = stack.count
-    plain, weighted = {}, {}
-    for ch, name in enumerate(response.channels):
-        g = response.log_exposure[:, ch]
-        z = stack.images[..., ch].reshape(n, -1)
-        w = weights[:, ch][z]
-        use = w > 0
-        ln_e = np.log(radiance[..., ch].astype(np.float64).reshape(1, -1))
-        r = np.abs(g[z] - stack.log_times[:, None] - ln_e)[use] / math.log(2.0)
-        if not r.size:
-            plain[name] = weighted[name] = None
-            continue
-        plain[name] = float(np.median(r))
-        weighted[name] = weighted_median(r, w[use])
-    return plain, weighted
+# the merge helpers live in fitting._consistency; these names stay importable from here
+merge_codes = calibrated_code_range
 
 
 def plot_response(path: Path, response, stack, radiance, seed: int = 0) -> None:
@@ -247,22 +183,27 @@ def run_calibrate(args) -> int:
         steps.set_postfix_str("merging")
         if "exposure_times" in response.parameters:
             stack = stack.with_times(response.parameters["exposure_times"])
+        radiance, merge_info = merge_bracket(stack, response)
         if stack.linear:
-            radiance = irradiance.merge(stack)
             consistency, weighted = {}, {}
         else:
-            lo, hi = merge_codes(response)
-            radiance = irradiance.merge(stack, response, min_code=lo, max_code=hi)
+            lo, hi = merge_info["merge_code_range"]
             consistency, weighted = self_consistency(stack, response, radiance, lo, hi)
         steps.update()
         steps.set_postfix_str("writing")
         diagnostics = dict(response.diagnostics)
+        if merge_info:
+            diagnostics["merge_code_range"] = merge_info["merge_code_range"]
         diagnostics["self_consistency_median_stops"] = consistency
         diagnostics["self_consistency_weighted_median_stops"] = weighted
         if consistency:
             diagnostics["self_consistency"] = {
                 "definition": SELF_CONSISTENCY_DEFINITION,
                 "merge_code_range": [lo, hi],
+                "calibrated_code_range": merge_info["calibrated_code_range"],
+                "merge_code_range_rule": (
+                    f"the widest run of codes around mid-grey whose median residual is within "
+                    f"{merge_info['tolerance_stops']} stops in every channel (fitting._consistency)"),
                 "median_stops": consistency,
                 "hat_weighted_median_stops": weighted,
             }
@@ -302,7 +243,7 @@ def run_merge(args) -> int:
     if stack.linear:
         radiance = irradiance.merge(stack)
     else:
-        lo, hi = merge_codes(response)
+        lo, hi = calibrated_code_range(response)   # the range calibrate chose (merge_code_range)
         radiance = irradiance.merge(stack, response, min_code=lo, max_code=hi)
     irradiance.write_hdr(args.out, radiance, overwrite=args.force)
     print(f"merged {stack.count} exposures into {args.out} ({radiance.shape[1]}×{radiance.shape[0]})")

@@ -54,8 +54,13 @@ def test_calibrate_writes_response_png_and_exr(bracket, tmp_path, capsys):
     png = cv2.imread(str(out / "response.png"))
     assert png is not None and png.shape[0] > 100
     radiance = read_exr_rgb(out / "radiance.exr")
-    expected = irradiance.merge(stack, response, min_code=max(v[0] for v in doc["diagnostics"]["code_range"].values()),
-                                max_code=min(v[1] for v in doc["diagnostics"]["code_range"].values()))
+    # the merge used the codes whose median residual is within 0.05 stops (fitting._consistency),
+    # inside the solve's usable range
+    lo, hi = doc["diagnostics"]["merge_code_range"]
+    assert max(v[0] for v in doc["diagnostics"]["code_range"].values()) <= lo < 128 < hi
+    assert hi <= min(v[1] for v in doc["diagnostics"]["code_range"].values())
+    assert doc["diagnostics"]["self_consistency"]["merge_code_range"] == [lo, hi]
+    expected = irradiance.merge(stack, response, min_code=lo, max_code=hi)
     np.testing.assert_allclose(radiance, expected, rtol=1e-3)  # half-float EXR: 2^-11 relative
 
 
