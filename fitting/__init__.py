@@ -10,6 +10,7 @@ chose, and every Optimistix/Lineax result code is checked.
 from .response import recover_response as recover_response, SolveError as SolveError
 from .response import DEFAULT_SMOOTHNESS as DEFAULT_SMOOTHNESS
 from ._debevec import debevec_curve as debevec_curve
+from ._consistency import merge_bracket as merge_bracket, self_consistency as self_consistency
 # --- spherical harmonics (sh.py) --------------------------------------------
 from .sh import (
     clamped_cosine_coefficients as clamped_cosine_coefficients,
