@@ -505,9 +505,9 @@ class Compositor(Releasable):
     # -- light the object bounces onto the plane ------------------------------------------
 
     def bounce_radiance(self, settings: RenderSettings) -> np.ndarray:
-        """L̄ (3,): the object's mean exit radiance towards the ground, ρ_obj/π · (E(n_v) · AO_v + E_sun,v) (the
-        diffuse shading at each vertex, SH irradiance at the frame's order, the shadowed sun when it is drawn
-        as a light) averaged with weight (1 − n_y)/2 (the
+        """L̄ (3,): the object's mean exit radiance towards the ground, ρ_obj/π · E(n_v) · AO_v (the diffuse
+        shading at each vertex, SH irradiance at the frame's order: the remainder's when the sun is drawn as a
+        light) averaged with weight (1 − n_y)/2 (the
         faces the ground can see: sides and underside, not the top)."""
         if self.mesh is None or self.bake is None:
             return np.zeros(3)
@@ -515,17 +515,15 @@ class Compositor(Releasable):
         obj = self.with_object.objects[0]
         irradiance = self.with_object.object_lighting(obj, settings)[1][: (settings.sh_order + 1) ** 2]
         key = ("bounce", settings.sh_order, settings.env_scale, self.scene.material, irradiance.tobytes())
-        sun = self.with_object.active_sun(settings)
-        if sun is not None:
-            key = key + (sun.key(), settings.shadow_resolution, obj.model.tobytes())
         cached = getattr(self, "_bounce_cache", None)
         if cached is not None and cached[0] == key:
             return cached[1]
         n = self.mesh.normals.astype(np.float64)
         e = _adapters.sh_basis(n, settings.sh_order) @ irradiance.astype(np.float32).astype(np.float64)
         shade = np.maximum(e, 0.0) * self.bake.vertex_ao[:, None]
-        if sun is not None:  # the sun with the object's own shadow instead of AO (renderer.scene.glsl)
-            shade = shade + self.with_object.vertex_sun_irradiance(obj, settings)
+        # With the sun drawn as a light (render.sun) this is the remainder's bounce only: a uniform L̄ would
+        # spread the sunlit side's light round the object, into its sun shadow (a directional bounce is
+        # not modelled here; the renderer's local-ground bleeding does include the sun).
         weight = (1.0 - n[:, 1]) / 2.0
         material = self.scene.material
         value = (np.asarray(material.albedo) * (1.0 - material.specular) / math.pi

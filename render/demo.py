@@ -256,13 +256,14 @@ def _render_steps(stage: Path, numbers: dict, steps: _Steps, quick: bool, size, 
             res0 = composite(ctx, env, scene, plate=plate, mesh=None,
                              settings=RenderSettings(supersample=2))
             _save_png(stage / "plate.png", res0.image)
+            sun = env.sun
         finally:
             env.release()
         res, seconds = results["composite"]
         camera = scene.render_camera()
-        ratio = _shadow_ratio(res, plate, camera, scene.plane_half_size, bake.plane_extent)
+        ratio = _shadow_ratio(res, plate, camera, scene.plane_half_size, bake.plane_extent, sun=sun, mesh=mesh)
         ratio_prt = _shadow_ratio(results["composite_prt"][0], plate, camera, scene.plane_half_size,
-                                  bake.plane_extent)
+                                  bake.plane_extent, sun=sun, mesh=mesh)
         fit = res.albedo_fit
         numbers["composite"] = {
             "view": list(VIEW), "camera_height": CAMERA_HEIGHT, "scene": scene.describe(),
@@ -275,10 +276,12 @@ def _render_steps(stage: Path, numbers: dict, steps: _Steps, quick: bool, size, 
         steps.done()
 
 
-def _shadow_ratio(res, plate, camera, half_size: float, extent: float) -> dict:
+def _shadow_ratio(res, plate, camera, half_size: float, extent: float, *, sun=None, mesh=None) -> dict:
     """Composite / plate luminance over ground pixels not covered by the object: ``near`` within 0.45
     units of the bunny's foot (its contact shadow), ``far`` beyond the baked contact-shadow square
-    (``extent`` < max(|x|, |z|) < 0.95 ``half_size``), where differential rendering must leave the plate;
+    (``extent`` < max(|x|, |z|) < 0.95 ``half_size``) and outside the sun's shadow (``sun``, render.sun: the
+    ray towards it misses ``mesh``'s bounding sphere by more than its penumbra), where differential
+    rendering must leave the plate;
     ``darkest`` the 2nd percentile of the per-pixel ratio inside the square (the core of the shadow)."""
     h, w = res.alpha.shape
     d = camera.ray_directions((w, h))
@@ -294,10 +297,17 @@ def _shadow_ratio(res, plate, camera, half_size: float, extent: float) -> dict:
     def mean_ratio(mask):
         return float(comp_y[mask].sum() / max(plate_y[mask].sum(), 1e-30)) if mask.any() else float("nan")
 
+    sunlit = np.ones_like(free)
+    if sun is not None and mesh is not None:
+        g = np.stack([gx, np.zeros_like(gx), gz], -1)
+        rel = np.asarray(mesh.centre, np.float64)[None, None, :] - np.where(free[..., None], g, 0.0)
+        along = rel @ sun.direction
+        miss = np.linalg.norm(rel - along[..., None] * sun.direction, axis=-1)
+        sunlit = (along < 0) | (miss > mesh.bounding_radius + along * np.tan(sun.angular_radius) + 0.05)
     baked = free & (reach < extent) & (plate_y > 0)
     darkest = float(np.percentile(comp_y[baked] / plate_y[baked], 2)) if baked.any() else float("nan")
     return {"near": mean_ratio(free & (np.hypot(gx, gz) < 0.45)),
-            "far": mean_ratio(free & (reach > extent * 1.05) & (reach < 0.95 * half_size)),
+            "far": mean_ratio(free & sunlit & (reach > extent * 1.05) & (reach < 0.95 * half_size)),
             "darkest": darkest}
 
 
@@ -340,7 +350,7 @@ def _report(n: dict) -> str:
         f"{comp['albedo_pixels']} plate pixels (Huber): "
         f"{', '.join(f'{v:.3f}' for v in comp['plane_albedo'])} (RGB).",
         f"Shadow: composite/plate luminance next to the bunny {comp['shadow_ratio_ao']['near']:.3f} (AO), "
-        f"{comp['shadow_ratio_prt']['near']:.3f} (shadowed transfer); far away (beyond the baked "
+        f"{comp['shadow_ratio_prt']['near']:.3f} (shadowed transfer); far away (outside the sun's shadow, beyond the baked "
         f"contact-shadow square) {comp['shadow_ratio_ao']['far']:.4f} (AO), {comp['shadow_ratio_prt']['far']:.4f} (PRT); "
         f"darkest 2 % of the baked square {comp['shadow_ratio_ao']['darkest']:.3f} (AO), "
         f"{comp['shadow_ratio_prt']['darkest']:.3f} (PRT). The object's bounced light is included (it can "
