@@ -21,18 +21,26 @@ Substituting leaves a quadratic in ``c`` only::
     κ = Σ_ij ω_ij t_j² − Σ_i T_i² / W_i
 
 (all divided by ``N``). ``H``, ``h`` and ``κ`` are sums over pixels, assembled
-exactly in float64 NumPy by :func:`assemble` / :func:`assemble_codes`: each
-pixel contributes only over its run of ``n_i`` weighted exposures (ω > 0; ~5–8
-of Memorial's 16), the cross terms ``s_ij s_ik φ_ij φ_ikᵀ`` (``s = ω/√W``) as
-weighted histograms of index pairs (``np.bincount``), so the cost is
-``O(Σ_i n_i² m²)`` for m non-zeros per code, then ``O(K³)`` for the solve,
-instead of the ``O((P·J)·(P + K)²)`` of a dense SVD of the stacked system
-(Debevec & Malik's ``gsolve``, OpenCV). No JAX compile is involved in the
-assembly; the K×K solve is one jitted lineax Cholesky (one compile per K).
-:func:`_pair_sums` is the same statistics in JAX (pairwise form), used by the
-differentiable :func:`debevec_curve`. Sums over pixels are additive, which the
-cross-validation of :mod:`fitting._selection` uses: the statistics of a fold
-are those of its pixels.
+exactly in float64 NumPy by :func:`assemble` (any basis) and, for one unknown
+per code, :func:`assemble_planes`: each pixel contributes only over its run of
+``n_i`` weighted exposures (ω > 0; ~7–9 of Memorial's 16), and the cross terms
+``ω_ij ω_ik / W_i`` of its exposure pairs are scattered into a code-pair
+histogram, so the cost is ``O(Σ_i n_i² m²)`` for m non-zeros per code, then
+``O(K³)`` for the solve, instead of the ``O((P·J)·(P + K)²)`` of a dense SVD of
+the stacked system (Debevec & Malik's ``gsolve``, OpenCV). No JAX compile is
+involved in the assembly; the K×K solve is one jitted lineax Cholesky (one
+compile per K). :func:`_pair_sums` is the same statistics in JAX (pairwise
+form), used by the differentiable :func:`debevec_curve`. Sums over pixels are
+additive, which the cross-validation of :mod:`fitting._selection` uses: the
+statistics of a fold are those of its pixels (:func:`assemble_planes` sums
+per pixel label in one pass).
+
+**Work units and determinism.** :func:`assemble_planes` splits the pixels into
+fixed blocks of :data:`BLOCK_PIXELS`; each (channel, block) is one task with
+its own accumulators, run on a small thread pool (:func:`parallel_map`; NumPy
+releases the GIL in its loops), and the partial sums are added in block order.
+The partition depends only on the data's shape, never on the thread count or
+scheduling, so the result is bitwise the same on 1 or many threads.
 
 **Gauge.** Both terms are invariant under ``c → c + α·1`` (the bases are
 partitions of unity), so ``(H + λR)·1 = 0`` and ``1ᵀh = 0``. Solving
@@ -56,6 +64,9 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -67,7 +78,46 @@ from irradiance import InputError
 
 from ._knots import Basis, basis_entries
 
-__all__ = ["hat_weight", "assemble", "solve_normal", "debevec_curve", "NormalEquations"]
+__all__ = ["hat_weight", "assemble", "assemble_planes", "solve_normal", "debevec_curve", "NormalEquations"]
+
+#: Pixels per work unit of the plane passes and the assembly (fixed: results never depend on threads).
+BLOCK_PIXELS = 1 << 16
+#: Exposure-pair entries scattered per call (keys and values of one chunk stay in the cache).
+CHUNK_PAIRS = 1 << 17
+#: Exposure pairs per assembly work unit (one accumulator each; units are added in order).
+UNIT_PAIRS = 1 << 21
+#: Threads of :func:`parallel_map` (``SONDA_THREADS`` overrides; 1 runs in the calling thread).
+def _default_threads() -> int:
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    try:
+        return max(1, int(os.environ.get("SONDA_THREADS", "") or min(cores, 4)))
+    except ValueError:
+        return max(1, min(cores, 4))
+
+
+THREADS = _default_threads()
+
+_pool: ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
+
+
+def parallel_map(fn, items, *, threads: int | None = None) -> list:
+    """``[fn(x) for x in items]`` on a shared thread pool, results in input order.
+
+    For NumPy work that releases the GIL (ufunc loops, ``np.add.at``,
+    ``bincount``, ``take``). Each item must own its outputs (no shared
+    accumulators), so the results do not depend on scheduling; ``fn`` must
+    not call :func:`parallel_map` itself.
+    """
+    global _pool
+    items = list(items)
+    threads = THREADS if threads is None else int(threads)
+    if threads <= 1 or len(items) <= 1 or threading.current_thread().name.startswith("sonda-"):
+        return [fn(x) for x in items]
+    with _pool_lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(max_workers=THREADS, thread_name_prefix="sonda-")
+    return list(_pool.map(fn, items))
 
 
 def hat_weight(xp, codes, levels: int):
@@ -259,60 +309,191 @@ def assemble(idx: np.ndarray, val: np.ndarray | None, omega: np.ndarray, log_tim
     return NormalEquations(H, h, kappa, count)
 
 
+def _run_groups(runs, j: int) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
+    """Pixels of one channel grouped by their (first, last) weighted exposure (``j`` exposures).
+
+    Returns the pixel order (grouped, increasing pixel index inside a group)
+    and the groups as ``(first, last, start, end)`` slices of it, for pixels
+    with ≥ 2 weighted exposures (the others carry no information on g).
+    """
+    n, first, last = runs
+    # key first·J + last in the narrowest type (one radix pass for J ≤ 16); the sentinel of unusable
+    # pixels is the largest key, never a real one (a run of ≥ 2 exposures has first < last)
+    group_dtype = np.uint8 if j * j <= 256 else (np.uint16 if j < 256 else np.int64)
+    unused = j * j - 1 if j * j <= 256 else int(np.iinfo(group_dtype).max)
+    group = first.astype(group_dtype) * group_dtype(j) + last.astype(group_dtype)
+    group[n < 2] = unused
+    order = np.argsort(group, kind="stable")    # radix sort of small keys
+    sorted_group = group[order]
+    starts = np.flatnonzero(np.r_[True, sorted_group[1:] != sorted_group[:-1]])
+    ends = np.r_[starts[1:], sorted_group.size]
+    groups = []
+    for g0, g1 in zip(starts.tolist(), ends.tolist()):
+        code = int(sorted_group[g0])
+        if code == unused:
+            break
+        f, l = divmod(code, j)
+        groups.append((f, l, g0, g1))
+    return order, groups
+
+
+def _work_units(groups, *, unit_pairs: int) -> list[list[tuple[int, int, int, int]]]:
+    """Split the groups' pixel slices into units of about ``unit_pairs`` exposure pairs each.
+
+    Depends only on the data (never on the thread count): the unit sums are added in order.
+    """
+    units, current, filled = [], [], 0
+    for f, l, g0, g1 in groups:
+        k = l - f + 1
+        per_pixel = k * (k - 1) // 2 + k
+        while g0 < g1:
+            take = min(g1 - g0, max(1, (unit_pairs - filled) // per_pixel))
+            current.append((f, l, g0, g0 + take))
+            filled += take * per_pixel
+            g0 += take
+            if filled >= unit_pairs:
+                units.append(current)
+                current, filled = [], 0
+    if current:
+        units.append(current)
+    return units
+
+
+def _unit_sums(plane, table, t, n, order, unit, labels, n_labels):
+    """Unnormalised sums of one work unit (slices of grouped pixels of one channel), per label.
+
+    Returns ``(acc, kappa, count, w_sum, w2_sum)``: ``acc`` holds the code-pair
+    weights ``Σ_i [z_ij = a][z_ik = b]/W_i`` (j < k) of each label (``L²``
+    each) followed by ``Σ_ij [z_ij = a](t_j − x̄_i)`` (``L`` each), ``x̄_i =
+    T_i/W_i``; the code weights ``ω_a ω_b`` and ``ω_a`` are applied by the
+    caller. A group's codes are one contiguous slice of exposure rows
+    (``take`` of its pixel columns); zero-weight holes inside a run add exactly zero.
+    """
+    size = table.size
+    j = plane.shape[0]
+    pair_cells = n_labels * size * size
+    acc = np.zeros(pair_cells + n_labels * size)
+    kappa = np.zeros(n_labels)
+    count = np.zeros(n_labels)
+    w_sum = np.zeros(n_labels)
+    w2_sum = np.zeros(n_labels)
+    key_buf = np.empty(CHUNK_PAIRS + j * j, np.intp)
+    val_buf = np.empty(CHUNK_PAIRS + j * j)
+    for f, l, g0, g1 in unit:
+        k = l - f + 1
+        n_pairs = k * (k - 1) // 2
+        per_chunk = max(1, CHUNK_PAIRS // n_pairs)
+        t_run = t[f:l + 1, None]
+        run_plane = plane[f:l + 1]
+        for c0 in range(g0, g1, per_chunk):
+            rows = order[c0:min(g1, c0 + per_chunk)]
+            m = rows.size
+            z = np.take(run_plane, rows, axis=1).astype(np.intp)       # (k, m) codes of the run
+            om = table.take(z)                                           # ω_ij (0 at holes)
+            W = om.sum(axis=0)
+            omt = om * t_run
+            T = omt.sum(axis=0)
+            inv_w = 1.0 / W
+            xbar = T * inv_w
+            kap = (omt * t_run).sum(axis=0) - T * xbar                  # Σ_j ω t² − T²/W per pixel
+            cnt = n[rows]                                                # weighted exposures
+            if labels is None:
+                kappa[0] += kap.sum()
+                count[0] += cnt.sum(dtype=np.int64)
+                w_sum[0] += W.sum()
+                w2_sum[0] += (W * W).sum()
+                zh = z * size
+                h_keys = z + pair_cells
+            else:
+                li = labels[rows].astype(np.intp)
+                kappa += np.bincount(li, kap, minlength=n_labels)
+                count += np.bincount(li, cnt, minlength=n_labels)
+                w_sum += np.bincount(li, W, minlength=n_labels)
+                w2_sum += np.bincount(li, W * W, minlength=n_labels)
+                zh = z * size + (li * (size * size))[None, :]
+                h_keys = z + (pair_cells + li * size)[None, :]
+            keys = key_buf[: n_pairs * m].reshape(n_pairs, m)
+            vals = val_buf[: n_pairs * m].reshape(n_pairs, m)
+            o = 0
+            for d in range(1, k):  # exposure pairs (j, j + d) of the run: row slices, no gathers
+                np.add(zh[:-d], z[d:], out=keys[o:o + k - d])
+                o += k - d
+            np.copyto(vals, inv_w[None, :])
+            # 1-D index and value arrays of equal length: NumPy 2.4's np.add.at adds a broadcast
+            # (lower-dimensional) value array only once per index row, not per element
+            np.add.at(acc, key_buf[: n_pairs * m], val_buf[: n_pairs * m])   # Σ 1/W_i per code pair
+            np.add.at(acc, h_keys.reshape(-1), (t_run - xbar).reshape(-1))   # Σ (t_j − x̄_i) per code
+    return acc, kappa, count, w_sum, w2_sum
+
+
+def assemble_planes(planes, tables, log_times, runs, *, labels=None, n_labels: int = 1,
+                    threads: int | None = None):
+    """Normal equations of every channel for one unknown per code, from exposure-major planes.
+
+    ``planes``: per channel ``(J, P)`` codes; ``tables``: (C, L) weights, ``ω_ij
+    = table[Z_ij]``; ``runs``: per channel ``(n, first, last)`` of
+    :func:`fitting._sampling.plane_runs` (pixels with ``n < 2`` are skipped:
+    unusable); ``labels``: optional (P,) ints in ``[0, n_labels)`` (folds).
+    Exact float64, the same sums as :func:`assemble` with ``φ = e_Z`` (module doc)::
+
+        C_ab = ω_a ω_b Σ_i Σ_{j<k} [Z_ij = a][Z_ik = b] / W_i,   H = diag(C1) − C   (C symmetrised)
+        h_a  = ω_a Σ_ij [Z_ij = a] (t_j − T_i/W_i),        κ = Σ_i (Σ_j ω_ij t_j² − T_i²/W_i)
+
+    so ``H·1 = 0`` holds exactly in floating point. Returns per channel a list
+    (per label) of ``(NormalEquations, (Σ_i W_i, Σ_i W_i²))``. Work units:
+    slices of about :data:`UNIT_PAIRS` exposure pairs of one channel's pixels
+    grouped by run (:func:`_work_units`), added in order (module doc).
+    """
+    t = np.asarray(log_times, dtype=np.float64)
+    tables = [np.asarray(tb, dtype=np.float64) for tb in tables]
+    size = tables[0].size
+    j = planes[0].shape[0]
+    plans = parallel_map(lambda r: _run_groups(r, j), runs, threads=threads)
+    units = [_work_units(groups, unit_pairs=UNIT_PAIRS) for _, groups in plans]
+    tasks = [(ch, u) for ch in range(len(planes)) for u in range(len(units[ch]))]
+
+    def work(task):
+        ch, u = task
+        return _unit_sums(planes[ch], tables[ch], t, runs[ch][0], plans[ch][0], units[ch][u], labels, n_labels)
+
+    parts = parallel_map(work, tasks, threads=threads)
+    empty = (np.zeros(n_labels * (size * size + size)),) + tuple(np.zeros(n_labels) for _ in range(4))
+    out = []
+    for ch in range(len(planes)):
+        mine = [empty] + [part for (c, _), part in zip(tasks, parts) if c == ch]
+        acc, kappa, count, w_sum, w2_sum = (functools.reduce(np.add, [m[i] for m in mine]) for i in range(5))
+        pair = acc[: n_labels * size * size].reshape(n_labels, size, size)
+        hsum = acc[n_labels * size * size:].reshape(n_labels, size)
+        table = tables[ch]
+        per_label = []
+        for lbl in range(n_labels):
+            edges = pair[lbl] * np.outer(table, table)
+            edges = edges + edges.T
+            np.fill_diagonal(edges, 0.0)  # a pair of equal codes has d = e_a − e_a = 0
+            H = np.diag(edges.sum(axis=1)) - edges  # H·1 = 0 exactly
+            eq = NormalEquations(H, table * hsum[lbl], float(kappa[lbl]), float(count[lbl]))
+            per_label.append((eq, (float(w_sum[lbl]), float(w2_sum[lbl]))))
+        out.append(per_label)
+    return out
+
+
 def assemble_codes(codes: np.ndarray, table: np.ndarray, usable: np.ndarray, log_times: np.ndarray
                    ) -> tuple[NormalEquations, tuple[float, float]]:
     """:func:`assemble` for one unknown per code, from (P, J) codes and a per-code weight table.
 
     ``ω_ij = table[Z_ij]`` where ``usable[i]``, else 0: the same numbers as
     ``assemble(codes[..., None], None, ω, log_times, levels)`` without building
-    the (P, J) float weights. Also returns ``(Σ_i W_i, Σ_i W_i²)`` for the Kish
-    effective sample size.
+    the (P, J) float weights (:func:`assemble_planes` on the transposed codes).
+    Also returns ``(Σ_i W_i, Σ_i W_i²)`` for the Kish effective sample size.
     """
-    size = table.size
-    t = np.asarray(log_times, dtype=np.float64)
-    inside = np.flatnonzero(table > 0)
-    if inside.size and inside[-1] - inside[0] + 1 == inside.size:   # one interval: two compares
-        nz = (codes >= inside[0]) & (codes <= inside[-1])
-    else:
-        nz = (table > 0)[codes]
-    nz &= usable[:, None]
-    edges = np.zeros(size * size)
-    h = np.zeros(size)
-    kappa = count = w_sum = w2_sum = 0.0
-    key_buf, val_buf = np.empty(0, np.intp), np.empty(0)
-    for k, rows, cols in _runs(nz):
-        # exposure-major (k, n_k): every sum below runs over long contiguous rows
-        cols_t = np.ascontiguousarray(cols.T)
-        zt = codes[rows[None, :], cols_t].astype(np.intp)
-        om = table[zt]
-        W = om.sum(axis=0)
-        tk = t[cols_t]
-        omt = om * tk
-        T = omt.sum(axis=0)
-        inv_w = 1.0 / W
-        kappa += float((omt * tk).sum() - (T * T * inv_w).sum())
-        count += om.size
-        w_sum += float(W.sum())
-        w2_sum += float((W * W).sum())
-        h += np.bincount(zt.ravel(), (omt - om * (T * inv_w)[None, :]).ravel(), minlength=size)
-        s = om * np.sqrt(inv_w)[None, :]
-        zh = zt * size
-        rows_k = zt.shape[1]
-        if key_buf.size < (k - 1) * rows_k:  # reused buffers: fresh pages cost more than the adds
-            key_buf = np.empty((k - 1) * rows_k, np.intp)
-            val_buf = np.empty((k - 1) * rows_k)
-        for d in range(1, k):  # exposure pairs (j, j + d) of the run: slices, no gathers
-            m = (k - d) * rows_k
-            keys = key_buf[:m].reshape(k - d, rows_k)
-            vals = val_buf[:m].reshape(k - d, rows_k)
-            np.add(zh[:-d], zt[d:], out=keys)
-            np.multiply(s[:-d], s[d:], out=vals)
-            edges += np.bincount(key_buf[:m], val_buf[:m], minlength=size * size)
-    edges = edges.reshape(size, size)
-    edges = edges + edges.T
-    np.fill_diagonal(edges, 0.0)
-    H = np.diag(edges.sum(axis=1)) - edges
-    return NormalEquations(H, h, kappa, count), (w_sum, w2_sum)
+    from ._sampling import plane_runs
+
+    plane = np.ascontiguousarray(np.asarray(codes).T)
+    table = np.asarray(table, dtype=np.float64)
+    runs = plane_runs(plane, table)
+    runs[0][~np.asarray(usable, bool)] = 0
+    ((eq, moments),), = assemble_planes([plane], [table], log_times, [runs])
+    return eq, moments
 
 
 @functools.lru_cache(maxsize=1)

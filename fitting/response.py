@@ -26,6 +26,7 @@ Gauge: ``g(z_mid) = 0`` exactly, ``z_mid = levels // 2``.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from typing import Any
@@ -87,13 +88,12 @@ def _check_smoothness(smoothness) -> float:
     return lam
 
 
-def _usable(codes: np.ndarray, lo: int, hi: int) -> np.ndarray:
-    """(P,) True where ≥ 2 of a pixel's (P, J) codes satisfy ``lo < z < hi`` (J vector passes)."""
-    n = np.zeros(codes.shape[0], np.uint8 if codes.shape[1] < 256 else np.intp)
-    for e in range(codes.shape[1]):
-        col = codes[:, e]
-        n += (col > lo) & (col < hi)
-    return n >= 2
+@functools.lru_cache(maxsize=8)
+def _hat_smoothness(basis) -> np.ndarray:
+    """``R`` of :meth:`fitting._knots.Basis.smoothness_operator` with the hat weight (cached, read-only)."""
+    R = basis.smoothness_operator(lambda u: hat_weight(np, u, basis.levels))
+    R.flags.writeable = False
+    return R
 
 
 class Prepared:
@@ -102,42 +102,52 @@ class Prepared:
     Per channel the weight of a code is ``ω(z) = w(z)²`` for ``lo < z < hi``
     (0 for end, noise-floor and saturated codes), and a pixel's equations count
     only where it is *usable* in that channel (≥ 2 weighted exposures).
-    ``channel_codes(ch)`` / ``channel_weights(ch)`` give the (P, J) arrays of
-    one channel (what the Debevec path works on); ``codes`` / ``omega`` are the
-    (P, J, C) stacks, built on first use (parametric models, selection,
-    exposure refinement).
+
+    The bracket is held as one exposure-major ``(J, P)`` plane per channel over
+    *all* pixels (:func:`fitting._sampling.channel_planes`) with each pixel's
+    run of weighted exposures (:func:`fitting._sampling.plane_runs`); the
+    per-code Debevec statistics are assembled from them directly
+    (:meth:`code_statistics`). ``pixels`` are the chosen pixels (every usable
+    one for ``samples="all"``); ``channel_codes(ch)`` / ``channel_weights(ch)``
+    give their (P, J) arrays and ``codes`` / ``omega`` the (P, J, C) stacks,
+    built on first use (spline bases, parametric refinement, exposure
+    refinement).
     """
 
     def __init__(self, stack: Stack, samples, seed: int, knots, interpolation):
         self.stack = stack
         self.seed = int(seed)
         self._stats: dict = {}
-        codes, levels = _sampling.pixel_codes(stack)
+        samples = _sampling.check_samples(samples)
+        planes, levels = _sampling.channel_planes(stack)
         self.levels = levels
         self.log_times = np.log(stack.times)
-        self.lo, self.hi = _sampling.valid_range(codes, levels)
-        w2 = hat_weight(np, np.arange(levels, dtype=np.float64), levels) ** 2   # ω = w² per code
-        z = np.arange(levels)
-        inside = (z[None, :] > self.lo[:, None]) & (z[None, :] < self.hi[:, None])   # (C, levels)
-        self.weight_table = np.where(inside, w2[None, :], 0.0)                          # (C, levels)
-        channel_codes = [np.ascontiguousarray(codes[:, :, ch]) for ch in range(codes.shape[2])]
-        usable = np.stack([_usable(zc, int(self.lo[ch]), int(self.hi[ch]))
-                           for ch, zc in enumerate(channel_codes)], axis=1)              # (P_all, C)
-        any_usable = usable.any(axis=1)
-        if isinstance(samples, str) and samples == "all":
-            self.pixels = np.flatnonzero(any_usable)
+        self.lo, self.hi = _sampling.planes_valid_range(planes, levels)
+        self.weight_table = _sampling.weight_tables(self.lo, self.hi, levels)     # (C, levels)
+        runs = _sampling.planes_runs(planes, self.weight_table)
+        usable_all = [r[0] >= 2 for r in runs]                                     # per channel (P_all,)
+        any_usable = np.logical_or.reduce(usable_all)
+        usable_idx = np.flatnonzero(any_usable)
+        if isinstance(samples, str):
+            self.pixels = usable_idx
         else:
-            valid = _sampling.valid_entries(codes, self.lo, self.hi)
-            self.pixels = _sampling.select_pixels(codes, valid, levels, samples, seed)
+            self.pixels = _sampling.select_from_planes(planes, self.lo, self.hi, usable_idx, levels,
+                                                       samples, seed)
         if self.pixels.size == 0:
             raise InputError(
                 "no pixel of the bracket is well exposed (codes strictly between the end codes) "
                 "in two or more exposures; add exposures that overlap"
             )
-        self.total_pixels = codes.shape[0]
-        full = self.pixels.size == codes.shape[0]
-        self._channel_codes = [zc if full else zc[self.pixels] for zc in channel_codes]
-        self.usable = usable if full else usable[self.pixels]                            # (P, C)
+        self.total_pixels = planes[0].shape[1]
+        # "all": the planes themselves (pixels unusable in every channel add nothing); else the subset
+        self._all = isinstance(samples, str)
+        if self._all:
+            self._planes, self._runs = planes, runs
+        else:
+            self._planes = [np.take(pl, self.pixels, axis=1) for pl in planes]   # C order (not [:, idx])
+            self._runs = [tuple(r[self.pixels] for r in run) for run in runs]
+        self.usable = np.stack([u[self.pixels] for u in usable_all], axis=1)         # (P, C)
+        self._channel_codes: dict = {}
         self._codes = None
         self._omega = None
         self._weights: dict = {}
@@ -147,20 +157,33 @@ class Prepared:
         anchor_idx, anchor_val = self.basis.entries(np.array([levels // 2]))
         self.anchor = np.zeros(self.basis.size)
         np.add.at(self.anchor, anchor_idx[0], anchor_val[0])
-        self.R = self.basis.smoothness_operator(lambda u: hat_weight(np, u, levels))
+        self.R = _hat_smoothness(self.basis)
 
     @property
     def channel_count(self) -> int:
-        return len(self._channel_codes)
+        return len(self._planes)
+
+    def pixel_rows(self, rows=None) -> np.ndarray:
+        """Columns of the held planes of the chosen pixels (or of ``pixels[rows]``)."""
+        base = self.pixels if self._all else np.arange(self.pixels.size)
+        return base if rows is None else base[rows]
+
+    def plane(self, ch: int, rows=None) -> np.ndarray:
+        """(J, P) exposure-major codes of channel ``ch`` of the chosen pixels (or of ``pixels[rows]``)."""
+        if rows is None and not self._all:
+            return self._planes[ch]
+        return np.take(self._planes[ch], self.pixel_rows(rows), axis=1)   # C order, unlike [:, idx]
 
     def channel_codes(self, ch: int) -> np.ndarray:
-        """(P, J) codes of channel ``ch``."""
+        """(P, J) codes of channel ``ch``, cached."""
+        if ch not in self._channel_codes:
+            self._channel_codes[ch] = np.ascontiguousarray(self.plane(ch).T)
         return self._channel_codes[ch]
 
     def channel_weights(self, ch: int) -> np.ndarray:
         """(P, J) weights ω of channel ``ch`` (0 for unusable codes and pixels), cached."""
         if ch not in self._weights:
-            om = self.weight_table[ch][self._channel_codes[ch]]
+            om = self.weight_table[ch].take(self.channel_codes(ch).astype(np.intp))
             om[~self.usable[:, ch]] = 0.0
             self._weights[ch] = om
         return self._weights[ch]
@@ -169,7 +192,7 @@ class Prepared:
     def codes(self) -> np.ndarray:
         """(P, J, C) codes of the chosen pixels."""
         if self._codes is None:
-            self._codes = np.stack(self._channel_codes, axis=2)
+            self._codes = np.stack([self.channel_codes(ch) for ch in range(self.channel_count)], axis=2)
         return self._codes
 
     @property
@@ -188,15 +211,38 @@ class Prepared:
     def normal_equations(self, ch: int, rows=None, log_times=None) -> "_debevec.NormalEquations":
         return self.statistics(ch, None, rows, log_times)
 
+    def code_statistics(self, log_times=None) -> list:
+        """Per-code statistics of every channel (:func:`fitting._debevec.assemble_planes`, cached)."""
+        key = ("code-planes", None if log_times is None else np.asarray(log_times).tobytes())
+        if key not in self._stats:
+            lt = self.log_times if log_times is None else log_times
+            per_channel = _debevec.assemble_planes(self._planes, self.weight_table, lt, self._runs)
+            self._stats[key] = [eq for ((eq, _),) in per_channel]
+            for ch, ((_, moments),) in enumerate(per_channel):   # W_i does not depend on the times
+                self.weight_moments[ch] = moments
+        return self._stats[key]
+
+    def labelled_statistics(self, basis, labels: np.ndarray, n_labels: int) -> list[list]:
+        """``[ch][label]`` statistics of the chosen pixels grouped by ``labels`` (P,) (folds)."""
+        labels = np.asarray(labels)
+        if basis.kind == "code" and basis.size == self.levels:
+            if self._all:
+                full = np.zeros(self.total_pixels, np.int32)
+                full[self.pixels] = labels
+                labels = full
+            per_channel = _debevec.assemble_planes(self._planes, self.weight_table, self.log_times,
+                                                   self._runs, labels=labels, n_labels=n_labels)
+            return [[eq for eq, _ in per_label] for per_label in per_channel]
+        rows = [np.flatnonzero(labels == lbl) for lbl in range(n_labels)]
+        return [[self.statistics(ch, basis, rows=r) for r in rows] for ch in range(self.channel_count)]
+
     def statistics(self, ch: int, basis=None, rows=None, log_times=None) -> "_debevec.NormalEquations":
         """Eliminated statistics of channel ``ch`` over ``basis`` (default the solve's), cached."""
         basis = self.basis if basis is None else basis
+        if rows is None and basis.kind == "code" and basis.size == self.levels:
+            return self.code_statistics(log_times)[ch]
         key = (ch, basis, None if rows is None else hash(np.asarray(rows).tobytes()),
                None if log_times is None else hash(np.asarray(log_times).tobytes()))
-        if key not in self._stats and rows is None and basis.kind == "code":
-            lt = self.log_times if log_times is None else log_times
-            self._stats[key], self.weight_moments[ch] = _debevec.assemble_codes(
-                self.channel_codes(ch), self.weight_table[ch], self.usable[:, ch], lt)
         if key not in self._stats:
             z = self.channel_codes(ch) if rows is None else self.channel_codes(ch)[rows]
             om = self.channel_weights(ch) if rows is None else self.channel_weights(ch)[rows]
@@ -214,31 +260,36 @@ RESIDUAL_PIXELS = 1 << 16
 def _residual_stats(g: np.ndarray, codes: np.ndarray, omega: np.ndarray, log_times: np.ndarray) -> dict:
     """Per-pixel-eliminated residuals ``r_ij = g(Z_ij) − t_j − x_i`` over equations with ω > 0.
 
-    The caller passes at most ``RESIDUAL_PIXELS`` pixels (an evenly strided,
+    ``codes``/``omega`` are exposure-major ``(J, P)``; ``x_i`` is the ω-weighted
+    mean of ``g(Z_ij) − t_j`` (pixels without weight have no equations). The
+    caller passes at most ``RESIDUAL_PIXELS`` pixels (an evenly strided,
     deterministic subset of the solve's pixels); ``equations`` counts them.
     """
-    W = omega.sum(axis=1)
-    ok = W > 0
-    y = g[codes] - log_times[None, :]
-    x = (omega * y).sum(axis=1)[ok] / W[ok]
-    mask = omega[ok] > 0
-    r = y[ok][mask] - np.repeat(x, np.count_nonzero(mask, axis=1))
-    wr = omega[ok][mask]
-    rms = float(np.sqrt((wr * r * r).sum() / max(wr.sum(), 1e-300))) if r.size else 0.0
-    med = float(np.median(np.abs(r))) if r.size else 0.0
-    return {"weighted_rms_ln": rms, "median_abs_ln": med, "median_abs_stops": med / math.log(2.0),
-            "equations": int(r.size)}
+    y = g.take(codes)
+    y -= log_times[:, None]
+    W = omega.sum(axis=0)
+    x = (omega * y).sum(axis=0) / np.where(W > 0, W, 1.0)
+    y -= x[None, :]                                          # r_ij
+    w_total = float(W.sum())
+    rms = float(np.sqrt((omega * y * y).sum() / max(w_total, 1e-300)))
+    r = np.abs(y[omega > 0])
+    med = float(np.median(r)) if r.size else 0.0
+    return {"weighted_rms_ln": rms if r.size else 0.0, "median_abs_ln": med,
+            "median_abs_stops": med / math.log(2.0), "equations": int(r.size)}
 
 
 def _finish(prep: Prepared, curves: np.ndarray, model: str, parameters: dict, smoothness,
             diagnostics: dict, timer: _Timer, log_times=None) -> Response:
     lt = prep.log_times if log_times is None else log_times
-    per_channel = {}
-    for ch, name in enumerate(prep.channels):
-        step = -(-prep.pixels.size // RESIDUAL_PIXELS)
-        z = prep.channel_codes(ch)[::step]
-        om = prep.weight_table[ch][z] * prep.usable[::step, ch, None]
-        per_channel[name] = _residual_stats(curves[:, ch], z, om, lt)
+    step = -(-prep.pixels.size // RESIDUAL_PIXELS)
+    rows = np.arange(0, prep.pixels.size, step)
+
+    def residuals(ch):
+        z = prep.plane(ch, rows).astype(np.intp)   # intp: NumPy's uint8 fancy indexing is ~10x slower
+        om = prep.weight_table[ch].take(z) * prep.usable[rows, ch][None, :]
+        return _residual_stats(curves[:, ch], z, om, lt)
+
+    per_channel = dict(zip(prep.channels, _debevec.parallel_map(residuals, range(prep.channel_count))))
     diagnostics = dict(diagnostics)
     diagnostics["residuals"] = per_channel
     diagnostics["pixels_used"] = int(prep.pixels.size)
@@ -266,6 +317,9 @@ def _debevec_fit(prep: Prepared, smoothness: float, monotone: bool, timer: _Time
                  log_times=None) -> tuple[np.ndarray, list, list]:
     """Per-channel coefficients, condition numbers, cached normal equations."""
     coefs, conds, eqs = [], [], []
+    if prep.basis.kind == "code" and prep.basis.size == prep.levels:
+        with timer("assemble"):  # every channel at once (work units on the thread pool)
+            prep.code_statistics(log_times)
     for ch in range(prep.channel_count):
         with timer("assemble"):
             eq = prep.normal_equations(ch, log_times=log_times)
