@@ -50,8 +50,13 @@ uses the transfer of an unoccluded texel, the same quadrature, so far from the
 object the two passes agree exactly). The light the object bounces onto the plane is
 added to the ``with`` pass in the one-bounce "AO with bleeding" approximation
 (:meth:`Compositor.bounce_map`: the occluded fraction 1 − A of the plane's sky is
-filled with the object's mean exit radiance), so a coloured object tints its
-shadow; ``Compositor(bounce=False)`` leaves it out.
+filled with the object's exit radiance), so a coloured object tints its
+shadow; ``Compositor(bounce=False)`` leaves it out. Exactly one bounce: by default the
+renderer draws it on the plane of the ``with`` pass (``RenderSettings.plane_bounce``,
+:meth:`render.Renderer.plane_bounce`: L̄(x) as seen from each plane point, the sun included;
+the ``without`` pass has no object, hence no bounce), and the compositor adds nothing; with
+``plane_bounce=False`` the compositor adds its own CPU term to the ``with`` pass instead (a
+uniform L̄ of the remainder, the composite as before the renderer had the bounce).
 
 The plane's albedo is fitted (:func:`fitting.fit_plane_albedo`) from the plate
 pixels that see the plane and the probe's irradiance at +Y, the same SH
@@ -508,7 +513,8 @@ class Compositor(Releasable):
         """L̄ (3,): the object's mean exit radiance towards the ground, ρ_obj/π · E(n_v) · AO_v (the diffuse
         shading at each vertex, SH irradiance at the frame's order: the remainder's when the sun is drawn as a
         light) averaged with weight (1 − n_y)/2 (the
-        faces the ground can see: sides and underside, not the top)."""
+        faces the ground can see: sides and underside, not the top): the compositor's own bounce term, used
+        with ``RenderSettings(plane_bounce=False)`` (the renderer's per-point L̄(x) otherwise)."""
         if self.mesh is None or self.bake is None:
             return np.zeros(3)
         # the SH the object is drawn with: with the local ground (render.ground) it depends on the plane
@@ -531,18 +537,53 @@ class Compositor(Releasable):
         self._bounce_cache = (key, value)
         return value
 
+    def with_settings(self, settings: RenderSettings) -> RenderSettings:
+        """The settings the ``with`` pass is drawn with: the renderer's plane bounce only if this compositor
+        has the bounce on (``Compositor(bounce=False)`` leaves out both the renderer's and its own)."""
+        if settings.plane_bounce and not self.bounce:
+            return dataclasses.replace(settings, plane_bounce=False)
+        return settings
+
     def bounce_map(self, size, settings: RenderSettings, camera: OrbitCamera | None = None) -> np.ndarray:
-        """The one-bounce light the object adds to the plane, (H, W, 3) exit radiance at each pixel's
-        ground point: ``ρ_plane · (1 − A(p)) · L̄``.
+        """The one-bounce light the object adds to the plane in the composite, (H, W, 3) exit radiance at
+        each pixel's ground point: ``ρ_plane · (1 − A(p)) · L̄``.
 
         Where the object hides the fraction 1 − A(p) of the cosine-weighted sky (A: the baked contact
-        AO), the plane sees the object instead; taking the object as a uniform emitter of radiance L̄
-        (:meth:`bounce_radiance`), that part of the hemisphere adds the irradiance π L̄ (1 − A), and the
-        Lambertian plane reflects ρ/π of it (the "ambient occlusion with bleeding" approximation). Zero
-        outside the baked square (A = 1), with no object, or with AO off."""
+        AO), the plane sees the object instead; taking the object as a diffuse emitter of radiance L̄,
+        that part of the hemisphere adds the irradiance π L̄ (1 − A), and the Lambertian plane reflects
+        ρ/π of it (the "ambient occlusion with bleeding" approximation). With ``settings.plane_bounce``
+        (the default) this is the term the renderer draws into the ``with`` pass
+        (:meth:`render.Renderer.plane_bounce_at`, L̄(x) per plane point, sun included; the CPU twin of the
+        shader, float32 where the pass is float16); without it, the compositor's own term that
+        :meth:`passes` adds (L̄ uniform, :meth:`bounce_radiance`). Zero outside the baked square (A = 1),
+        with no object, with AO off, or with ``Compositor(bounce=False)``."""
         w, h = (int(v) for v in size)
         if not (self.bounce and settings.ao and settings.ibl and self.mesh is not None and self.bake is not None):
             return np.zeros((h, w, 3), np.float32)
+        if settings.plane_bounce:
+            cam = camera or self.scene.render_camera()
+            d = cam.ray_directions((w, h))
+            eye = cam.eye
+            down = d[..., 1] < -1e-9
+            t = np.where(down, -eye[1] / np.where(down, d[..., 1], -1.0), 0.0)
+            gx, gz = eye[0] + t * d[..., 0], eye[2] + t * d[..., 2]
+            half = self.scene.plane_half_size
+            on = down & (np.abs(gx) <= half) & (np.abs(gz) <= half)
+            out = np.zeros((h, w, 3))
+            points = np.stack([gx[on], np.zeros(int(on.sum())), gz[on]], -1)
+            out[on] = self.with_object.plane_bounce_at(points, settings) * settings.env_scale
+            return out.astype(np.float32)
+        return self._uniform_bounce_map((w, h), settings, camera)
+
+    def _added_bounce(self, size, settings: RenderSettings, camera: OrbitCamera | None = None) -> np.ndarray:
+        """The bounce :meth:`passes` adds to the ``with`` pass on the CPU: none when the renderer draws it."""
+        w, h = (int(v) for v in size)
+        if settings.plane_bounce:
+            return np.zeros((h, w, 3), np.float32)
+        return self.bounce_map(size, settings, camera)
+
+    def _uniform_bounce_map(self, size, settings: RenderSettings, camera: OrbitCamera | None = None) -> np.ndarray:
+        w, h = (int(v) for v in size)
         cam = camera or self.scene.render_camera()
         d = cam.ray_directions((w, h))
         eye = cam.eye
@@ -572,11 +613,12 @@ class Compositor(Releasable):
         includes the light the object bounces onto it (:meth:`bounce_map`, unless ``bounce=False``)."""
         cam = camera or self.scene.render_camera()
         self._prepare(settings)
-        with_pass = self.with_object.render_hdr(cam, size, settings, background=False)
+        with_pass = self.with_object.render_hdr(cam, size, self.with_settings(settings), background=False)
         flat = dataclasses.replace(settings, dynamic_env=False)
         without_pass = self.without_object.render_hdr(cam, size, flat, objects=False, background=False)
-        bounce = self.bounce_map(size, settings, cam)
-        with_pass[..., :3] += (1.0 - np.clip(with_pass[..., 3:], 0.0, 1.0)) * bounce
+        if not settings.plane_bounce:  # else the renderer drew it (or, bounce=False, nothing)
+            bounce = self.bounce_map(size, settings, cam)
+            with_pass[..., :3] += (1.0 - np.clip(with_pass[..., 3:], 0.0, 1.0)) * bounce
         return with_pass, without_pass
 
     def composite_linear(self, plate: np.ndarray, settings: RenderSettings, camera: OrbitCamera | None = None):
@@ -600,13 +642,14 @@ class Compositor(Releasable):
             return plate_texture
         cam = camera or self.scene.render_camera()
         self._prepare(settings)
-        with_tex = self.with_object.render_hdr_texture(cam, size, settings, background=False)
+        with_tex = self.with_object.render_hdr_texture(cam, size, self.with_settings(settings), background=False)
         flat = dataclasses.replace(settings, dynamic_env=False)
         without_tex = self.without_object.render_hdr_texture(cam, size, flat, objects=False, background=False)
         bounce_key = (size, tuple(cam.target), settings.sh_order, settings.ao, self.scene.plane_albedo,
-                      settings.local_ground, settings.local_ground_shadows, settings.sun_shadows)
+                      settings.local_ground, settings.local_ground_shadows, settings.sun_shadows,
+                      settings.plane_bounce, settings.prt, settings.ibl, settings.env_scale)
         if self._bounce_key != bounce_key:  # CPU, once per object position (cheap: rays and one lookup)
-            bounce = self.bounce_map(size, settings, cam)
+            bounce = self._added_bounce(size, settings, cam)
             self.upload(bounce, slot="bounce")
             self._bounce_key = bounce_key
         bounce_tex = self._upload[("bounce", size[0], size[1])]

@@ -117,7 +117,12 @@ class RenderSettings:
     max(n·l, 0) V(p)`` with V the soft shadow of every visible object (:class:`render.shadow.ShadowMap`,
     ``shadow_resolution``² texels), and their SH (ground-aware or not) is that of the probe without the
     sun (the remainder); the plane radiance the local ground feeds the object includes the sun with
-    its shadow. Off, or without a dominant light, the frame is the SH of the whole probe as before."""
+    its shadow. Off, or without a dominant light, the frame is the SH of the whole probe as before.
+
+    ``plane_bounce`` (default on): the drawn plane gets the light the object casting its contact shadow
+    bounces onto it, ``ρ_p (1 − A_p(x)) L̄(x)`` (A_p the plane's baked AO, L̄(x) the object's exit
+    radiance as seen from x, sun included: :meth:`Renderer.plane_bounce`), wherever the contact shadows
+    are drawn (AO on, a plane bake, the object in the pass). Off: the plane as before, bit for bit."""
 
     sh_order: int = 2
     ao: bool = True
@@ -134,6 +139,7 @@ class RenderSettings:
     local_ground_bleeding: bool = True
     sun_shadows: bool = True
     shadow_resolution: int = 1024
+    plane_bounce: bool = True
 
     def __post_init__(self):
         if not (isinstance(self.sh_order, int) and 0 <= self.sh_order <= MAX_SH_ORDER):
@@ -304,6 +310,7 @@ class Renderer(Releasable):
         self._ground: tuple | None = None  # (environment, without sun, GroundLighting)
         self._shadow = None  # render.shadow.ShadowMap, made on first use
         self._ground_sh: dict[int, tuple] = {}  # id(object) -> (key, L' radiance, E' irradiance)
+        self._bounce: tuple | None = None  # (key, L̄(x) grid (R, R, 3) float32, its texture): plane_bounce
         self._skybox = load_program(ctx, "skybox")
         self._skybox_vao = self._res.add(ctx.vertex_array(self._skybox, []))
 
@@ -344,6 +351,12 @@ class Renderer(Releasable):
         ctx = self.ctx
         env = self.environment
         sun = self.active_sun(settings) if aov is None else None
+        bounce = None
+        if plane and objects and aov is None and self.plane is not None and self.plane.visible:
+            # before the target is bound and before this pass's shadow map (it may read the sun's shadow back)
+            caster = self.plane_bounce_caster()
+            if caster is not None and caster is not exclude and self.plane_bounce(settings) is not None:
+                bounce = self._bounce[2]
         if sun is not None:
             if objects and settings.ibl:
                 # the objects' ground-aware SH first: it reads the sun's shadow of every object back on the CPU
@@ -376,6 +389,8 @@ class Renderer(Releasable):
                 defines["USE_PRT"] = 1
             if sun is not None:
                 defines.update(USE_SUN=1, **shadow_defines())
+            if bounce is not None:
+                defines["USE_BOUNCE"] = 1
             if aov:
                 defines["OUTPUT_NORMAL"] = 1
             prog = load_program(ctx, "plane", defines)
@@ -393,6 +408,9 @@ class Renderer(Releasable):
             self._set(prog, "u_sky_irradiance", tuple(float(v) for v in sky))
             if sun is not None:
                 self._shadow.set_uniforms(prog, 5, sun)
+            if bounce is not None:
+                bounce.use(6)
+                self._set(prog, "u_bounce", 6)
             if "u_sh_radiance" in prog:
                 prog["u_sh_radiance"].write(env.radiance_uniform(2, without_sun=sun is not None).tobytes())
                 for i, t in enumerate(p.transfer_textures):
@@ -559,6 +577,116 @@ class Renderer(Releasable):
         self._ground_sh[id(obj)] = (key, coeffs, irradiance)
         return coeffs, irradiance
 
+    def plane_bounce_caster(self) -> SceneObject | None:
+        """The object whose contact shadow the plane draws: the one baked with the plane's bake, else the only
+        visible object with a bake (None: no plane bake, or no single such object)."""
+        p = self.plane
+        if p is None or p.ao is None:
+            return None
+        visible = [o for o in self.objects if o.visible]
+        same = [o for o in visible if o.ao is p.ao]
+        if same:
+            return same[0]
+        baked = [o for o in visible if o.ao is not None]
+        return baked[0] if len(baked) == 1 else None
+
+    def plane_bounce(self, settings: RenderSettings) -> np.ndarray | None:
+        """L̄(x) (R, R, 3) float32: the exit radiance of the object casting the plane's contact shadow
+        (:meth:`plane_bounce_caster`) as seen from each texel centre x of the plane's AO bake (row i: z_i,
+        column j: x_j, shifted by ``ao_offset``); None when ``settings`` draw no bounce
+        (``plane_bounce``, ``ao``, ``ibl`` off, no plane bake or no caster).
+
+        The plane shader adds ``ρ_p (1 − A_p(x)) L̄(x)`` (:meth:`plane_bounce_at` is its CPU twin): the
+        object hides the fraction 1 − A_p(x) of x's cosine-weighted hemisphere (the baked plane AO), so it
+        gives x the irradiance ``E_bounce = π (1 − A_p) L̄`` if it sends the radiance L̄ towards x, and the
+        Lambertian plane reflects ρ_p/π of it ("AO with bleeding"; the object as a diffuse emitter, one
+        bounce). L̄(x) is not one number for the object: it is the mean of the vertices' exit radiance L_v
+        weighted by the cosine-weighted solid angle each vertex patch subtends at x, unoccluded,
+
+            L̄(x) = Σ_v w_v L_v / Σ_v w_v,    w_v = a_v max(d_y, 0) max(−n_v·d, 0) / |d|⁴,   d = p_v − x
+
+        (a_v a third of the areas of the faces round v, n_v its normal; the form factor of a small patch to
+        a point, Cohen & Greenberg 1985), so the plane on the sunlit side gets the sunlit faces' light and
+        the sun's shadow side the shadowed faces'. The magnitude stays the bake's 1 − A_p (exact
+        occlusion); only the weights ignore the object's self-occlusion. L_v is the object's diffuse
+        shading as the scene shader draws it at env_scale 1: ρ(1 − F0)/π · max(E(n_v), 0) · AO_v (the
+        bent normal under ``bent_normals``), or ρ(1 − F0) · max(Σ_k T_k L_k, 0) under ``prt``, plus the
+        shadowed sun ρ(1 − F0)/π · E_sun max(n·l, 0) V where the sun is a light. Analytic lights and the
+        specular lobe are left out. Computed on the CPU when the object, its lighting or the light change
+        (cached, as the ground-aware SH), never per frame."""
+        p = self.plane
+        if not (settings.plane_bounce and settings.ao and settings.ibl and p is not None and p.ao is not None):
+            return None
+        obj = self.plane_bounce_caster()
+        if obj is None:
+            return None
+        radiance, irradiance = self.object_lighting(obj, settings)
+        sun = self.active_sun(settings)
+        prt = settings.prt and obj.ao is not None
+        order = settings.sh_order
+        key = (id(obj), id(obj.mesh), obj.model.tobytes(), obj.material, obj.ao, p.ao,
+               tuple(float(v) for v in p.ao_offset), order, prt, settings.bent_normals and obj.ao is not None,
+               radiance[:9].tobytes() if prt else irradiance[: (order + 1) ** 2].tobytes(),
+               sun.key() if sun is not None else None, settings.shadow_resolution if sun is not None else None,
+               tuple((id(o.mesh), o.model.tobytes(), o.ao) for o in self._casters()) if sun is not None else None)
+        if self._bounce is not None and self._bounce[0] == key:
+            return self._bounce[1]
+        m = obj.material
+        k = np.asarray(m.albedo, np.float64) * (1.0 - m.specular)
+        inv = np.linalg.inv(obj.model[:3, :3])
+        n = obj.mesh.normals.astype(np.float64) @ inv  # (M⁻ᵀ n)ᵀ = nᵀ M⁻¹
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        if prt:
+            t = obj.ao.vertex_transfer[:, :9].astype(np.float64)
+            shade = k * np.maximum(t @ radiance[:9], 0.0)
+        else:
+            nd = n
+            if settings.bent_normals and obj.ao is not None:
+                nd = obj.ao.bent_normals.astype(np.float64) @ inv
+                nd /= np.maximum(np.linalg.norm(nd, axis=1, keepdims=True), 1e-12)
+            e = np.maximum(_adapters.sh_basis(nd, order) @ irradiance[: (order + 1) ** 2], 0.0)
+            ao = obj.ao.vertex_ao.astype(np.float64) if obj.ao is not None else np.ones(n.shape[0])
+            shade = k / math.pi * e * ao[:, None]
+        if sun is not None:
+            shade = shade + k / math.pi * self.vertex_sun_irradiance(obj, settings)
+        positions = (np.c_[obj.mesh.positions.astype(np.float64), np.ones(n.shape[0])] @ obj.model.T)[:, :3]
+        r = p.ao.plane_ao.shape[0]
+        e = float(p.ao.plane_extent)
+        c = -e + (np.arange(r) + 0.5) * 2.0 * e / r
+        gx, gz = np.meshgrid(c + float(p.ao_offset[0]), c + float(p.ao_offset[1]))  # row i: z_i
+        grid = _seen_exit_radiance(positions, n, _vertex_areas(positions, obj.mesh.faces), shade,
+                                   gx.ravel(), gz.ravel()).reshape(r, r, 3).astype(np.float32)
+        if self._bounce is not None:
+            self._bounce[2].release()
+        tex = self.ctx.texture((r, r), 3, np.ascontiguousarray(grid).tobytes(), dtype="f4")
+        tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        tex.repeat_x = tex.repeat_y = False
+        self._bounce = (key, grid, tex)
+        return grid
+
+    def plane_bounce_at(self, points, settings: RenderSettings) -> np.ndarray:
+        """(M, 3): the exit radiance ``ρ_p (1 − A_p(x)) L̄(x)`` the plane shader adds at world ``points``
+        (M, 3) on y = 0 (:meth:`plane_bounce`; both textures bilinear as GL samples them, zero outside
+        the baked square or when no bounce is drawn), at env_scale 1 (the shader then scales it)."""
+        from .ground import _bilinear
+
+        points = np.asarray(points, np.float64).reshape(-1, 3)
+        out = np.zeros((points.shape[0], 3))
+        grid = self.plane_bounce(settings)
+        if grid is None or points.shape[0] == 0:
+            return out
+        p = self.plane
+        r = grid.shape[0]
+        e = float(p.ao.plane_extent)
+        u = ((points[:, 0] - p.ao_offset[0]) / e) * 0.5 + 0.5
+        v = ((points[:, 2] - p.ao_offset[1]) / e) * 0.5 + 0.5
+        inside = (u >= 0) & (u <= 1) & (v >= 0) & (v <= 1)
+        if np.any(inside):
+            row, col = v[inside] * r - 0.5, u[inside] * r - 0.5
+            a = _bilinear(p.ao.plane_ao[..., None], row, col)[:, 0]
+            out[inside] = np.asarray(p.albedo)[None, :] * (1.0 - a)[:, None] * _bilinear(grid, row, col)
+        return out
+
     @staticmethod
     def _write_lights(prog, lights) -> None:
         pos = np.stack([l.packed()[0] for l in lights])
@@ -722,6 +850,9 @@ class Renderer(Releasable):
         if self._shadow is not None:
             self._shadow.release()
             self._shadow = None
+        if self._bounce is not None:
+            self._bounce[2].release()
+            self._bounce = None
         self._res.release()
 
 
@@ -739,6 +870,40 @@ def _mean_downward_exit_radiance(obj: SceneObject, irradiance: np.ndarray, order
     w = (1.0 - n[:, 1]) / 2.0
     m = obj.material
     return np.asarray(m.albedo) * (1.0 - m.specular) / math.pi * (w @ (e * ao[:, None])) / max(w.sum(), 1e-12)
+
+
+def _vertex_areas(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V,): a third of the area of the triangles round each vertex (world units²)."""
+    f = np.asarray(faces, np.int64)
+    a, b, c = positions[f[:, 0]], positions[f[:, 1]], positions[f[:, 2]]
+    third = np.linalg.norm(np.cross(b - a, c - a), axis=1) / 6.0
+    out = np.zeros(positions.shape[0])
+    for i in range(3):
+        np.add.at(out, f[:, i], third)
+    return out
+
+
+def _seen_exit_radiance(positions, normals, areas, shade, gx, gz, chunk: int = 512) -> np.ndarray:
+    """(G, 3): at each plane point (gx, 0, gz) the vertices' exit radiance ``shade`` (V, 3) averaged with the
+    weights w_v = a_v max(d_y, 0) max(−n_v·d, 0)/|d|⁴, d = p_v − x (:meth:`Renderer.plane_bounce`); where no
+    vertex faces x (all w = 0) the mean over the faces the ground sees, weight (1 − n_y)/2."""
+    p = np.asarray(positions, np.float64)
+    n = np.asarray(normals, np.float64)
+    down = (1.0 - n[:, 1]) / 2.0
+    fallback = (down @ shade) / max(down.sum(), 1e-12)
+    pn = np.einsum("ij,ij->i", p, n)
+    pp = np.einsum("ij,ij->i", p, p)
+    dy = np.maximum(p[:, 1], 0.0)
+    out = np.empty((gx.shape[0], 3))
+    for s in range(0, gx.shape[0], chunk):
+        x, z = gx[s:s + chunk, None], gz[s:s + chunk, None]
+        facing = np.maximum(x * n[None, :, 0] + z * n[None, :, 2] - pn[None, :], 0.0)  # −n·(p − x)
+        r2 = np.maximum(pp[None, :] - 2.0 * (x * p[None, :, 0] + z * p[None, :, 2]) + x * x + z * z, 1e-12)
+        w = (areas * dy)[None, :] * facing / (r2 * r2)
+        total = w.sum(1)
+        mean = (w @ shade) / np.where(total > 0, total, 1.0)[:, None]
+        out[s:s + chunk] = np.where((total > 0)[:, None], mean, fallback[None, :])
+    return out
 
 
 def read_texture(tex: moderngl.Texture) -> np.ndarray:

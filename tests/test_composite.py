@@ -196,28 +196,39 @@ def test_object_pixels_and_shadow(gl_context, env, bunny, scene, plate, prt):
     assert np.all(final >= 0)
 
 
-def test_bounced_light_tints_the_shadow(gl_context, env, bunny, scene, plate):
+@pytest.mark.parametrize("plane_bounce", [False, True])
+def test_bounced_light_tints_the_shadow(gl_context, env, bunny, scene, plate, plane_bounce):
     mesh, bake = bunny
-    settings = RenderSettings(supersample=1)
+    # plane_bounce=False: the compositor's own CPU term (uniform L̄); True (the default): the renderer's
+    settings = RenderSettings(supersample=1, plane_bounce=plane_bounce)
     gx, gz = _ground_points(scene.render_camera(), SIZE)
-    finals, maps, radiance = {}, {}, {}
+    finals, maps, radiance, passes = {}, {}, {}, {}
     for name, albedo, bounce in (("red", (0.9, 0.1, 0.1), True), ("off", (0.9, 0.1, 0.1), False),
                                  ("black", (0.0, 0.0, 0.0), True)):
         s = dataclasses.replace(scene, material=Material.diffuse(albedo))
         with Compositor(gl_context, env, s, mesh=mesh, bake=bake, bounce=bounce) as comp:
             finals[name] = comp.composite_linear(plate, settings)
+            passes[name] = comp.passes(SIZE, settings)[0]
             maps[name] = comp.bounce_map(SIZE, settings)
             radiance[name] = comp.bounce_radiance(settings)
     final_red, alpha = finals["red"]
     near = (np.hypot(gx, gz) < 0.6) & (alpha == 0)
     assert near.sum() > 20
     extra = (final_red - finals["off"][0])[near]
-    # the same passes with and without the bounce term: the difference is ρ_plane (1 − A) L̄ itself
-    # (float32 sums of float16 passes: a few ulps), except where the dark shadow was clamped at 0
+    # the same passes with and without the bounce term: the difference is ρ_plane (1 − A) L̄ itself,
+    # except where the dark shadow was clamped at 0. The compositor's term is added in float32 to the
+    # float16 pass (a few ulps); the renderer's is inside the float16 pass, so the difference of two
+    # RGBA16F values, each rounded to half its spacing: one spacing of the plane's value (2⁻¹⁰ relative
+    # below its power of two), plus GL's bilinear weights (8-bit fractions in llvmpipe: 2⁻⁹ of the term)
     unclamped = np.all(finals["off"][0][near] > 0, axis=-1)
     assert unclamped.sum() > 20
-    np.testing.assert_allclose(extra[unclamped], maps["red"][near][unclamped], rtol=1e-5, atol=1e-7)
-    assert np.all(extra >= 0)
+    if plane_bounce:
+        spacing = np.spacing(passes["red"][..., :3][near][unclamped].astype(np.float16)).astype(np.float64)
+        atol = spacing + 2.0 ** -9 * maps["red"][near][unclamped]
+        assert np.all(np.abs(extra[unclamped] - maps["red"][near][unclamped]) <= atol)
+    else:
+        np.testing.assert_allclose(extra[unclamped], maps["red"][near][unclamped], rtol=1e-5, atol=1e-7)
+    assert np.all(extra >= -np.spacing(passes["red"][..., :3][near].astype(np.float16)))
     # the red bunny lights the sand next to it, red far more than blue
     assert extra[:, 0].mean() > 3 * extra[:, 2].mean() > 0
     assert radiance["red"][0] > 5 * radiance["red"][2]

@@ -135,8 +135,10 @@ def test_plane_and_sky_are_untouched_and_objects_are_lit_by_the_plane(gl_context
             Renderer(gl_context, env, timer=None) as r:
         obj = r.add_object(mesh, Material.diffuse(0.5), ao=bake)
         r.set_plane(3.0, 0.5, ao=bake)
-        new = r.render_hdr(cam, (96, 96), RenderSettings())
-        off = r.render_hdr(cam, (96, 96), RenderSettings(local_ground=False))
+        # (the plane's bounce from the object follows the object's lighting: left out here, see
+        # tests/test_plane_bounce.py)
+        new = r.render_hdr(cam, (96, 96), RenderSettings(plane_bounce=False))
+        off = r.render_hdr(cam, (96, 96), RenderSettings(local_ground=False, plane_bounce=False))
         radiance, irradiance = r.object_lighting(obj, RenderSettings())
         # rules: a bake with the ground occluding keeps the probe's SH under AO (no double counting)
         obj.set_ao(bake_ground)
@@ -232,7 +234,9 @@ def test_composite_with_the_local_ground_keeps_the_differential_identities(gl_co
         passes = {}
         for local in (True, False):
             with Compositor(gl_context, env, scene, mesh=mesh, bake=bake) as comp:
-                s = RenderSettings(supersample=2, local_ground=local)
+                # the compositor's own CPU bounce (added in float32, so the identity below is exact to
+                # float32 sums); the renderer's float16 one: tests/test_composite.py, tests/test_plane_bounce.py
+                s = RenderSettings(supersample=2, local_ground=local, plane_bounce=False)
                 assert comp.with_object.uses_local_ground(comp.with_object.objects[0], s) == local
                 with_pass, without_pass = comp.passes(size, s)
                 passes[local] = (differential_composite(plate, with_pass, without_pass), with_pass,

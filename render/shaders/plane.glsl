@@ -4,6 +4,9 @@
 // or with shadowed SH transfer (Sloan 2002) from three transfer textures when USE_PRT is defined.
 // USE_SUN: the probe's sun as a disk light with its soft shadow (_shadow.glsl); the SH irradiance and
 // radiance are then those of the probe's remainder without the sun.
+// USE_BOUNCE: the light the object casting the contact shadow bounces onto the plane, albedo (1 - A) Lbar(x)
+// ("AO with bleeding": the object hides the fraction 1 - A of the cosine-weighted hemisphere and sends
+// Lbar(x), its exit radiance as seen from x, baked on the AO texture's grid; render.Renderer.plane_bounce).
 #if defined VERTEX_SHADER
 in vec2 in_xz;
 uniform mat4 u_view_proj;
@@ -31,6 +34,9 @@ uniform vec3 u_sky_irradiance;  // E(+Y), zero without image-based lighting
 uniform vec4 u_light_position[LIGHT_COUNT];  // as in scene.glsl: w = 0 direction, w = 1 point
 uniform vec3 u_light_radiance[LIGHT_COUNT];
 #endif
+#ifdef USE_BOUNCE
+uniform sampler2D u_bounce;     // rgb: Lbar(x), the object's exit radiance seen from x (same uv as u_ao)
+#endif
 #ifdef USE_PRT
 uniform vec3 u_sh_radiance[9];
 uniform sampler2D u_transfer0;
@@ -55,6 +61,9 @@ void main() {
         color = mix(unshadowed, u_albedo * max(shadowed, vec3(0.0)), u_ao_amount);
 #else
         color = unshadowed * mix(1.0, texture(u_ao, uv).r, u_ao_amount);
+#endif
+#ifdef USE_BOUNCE
+        color += u_albedo * ((1.0 - texture(u_ao, uv).r) * u_ao_amount) * texture(u_bounce, uv).rgb;
 #endif
     }
 #ifdef USE_SUN
