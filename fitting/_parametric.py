@@ -43,7 +43,7 @@ import optimistix as optx
 
 from irradiance import InputError
 
-from ._debevec import SolveError
+from ._debevec import SolveError, single_blas_thread
 
 MAX_DEGREE = 10
 MAX_COMPONENTS = 25
@@ -170,33 +170,6 @@ def least_squares_form(H: np.ndarray, h: np.ndarray, count: float) -> tuple[np.n
     return A, b
 
 
-def fit_batch(model: str, order: int, As: np.ndarray, bs: np.ndarray, tables: np.ndarray,
-              theta0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Fit one model to a batch of statistics ``(As[i], bs[i])`` at once (vmapped, one compile).
-
-    Returns ``(θ (B, P), ok (B,))``; failures are reported, not raised (cross-validation
-    scores them as infinite error).
-    """
-    mask = parameter_mask(model, order)
-    basis_at = np.eye(As.shape[-1])
-    empty_t, empty_n = np.zeros(0), np.zeros((0, 0))
-    with jax.enable_x64(True):
-        if model == "gamma":
-            M = jnp.asarray(tables[0][:, None])
-            v0 = jnp.zeros(tables.shape[1])
-            p, ok, _ = jax.vmap(_linear_fit, in_axes=(None, None, 0, 0))(M, v0, jnp.asarray(As),
-                                                                         jnp.asarray(bs))
-            return np.asarray(p), np.asarray(ok)
-        th0 = initial_theta(model) if theta0 is None else theta0
-        th0 = np.broadcast_to(th0, (As.shape[0], th0.shape[-1]))
-        fit = jax.vmap(functools.partial(_lm_fit, model=model), in_axes=(0, None, None, None, 0, 0, None, None))
-        y, ok, _, _ = fit(jnp.asarray(th0, jnp.float64), jnp.asarray(mask), jnp.asarray(tables),
-                          jnp.asarray(basis_at), jnp.asarray(As), jnp.asarray(bs),
-                          jnp.asarray(empty_t), jnp.asarray(empty_n))
-        y, ok = np.asarray(y), np.asarray(ok) & np.all(np.isfinite(np.asarray(y)), axis=1)
-    return y, ok
-
-
 @functools.partial(jax.jit, static_argnames=("model",))
 def _lm_fit(theta0, mask, tables, basis_at, A, b, t_nom, t_basis, *, model: str):
     """Levenberg–Marquardt on ``r = A·[Φ g_θ ; t_nom + N δ] − b`` (Optimistix, implicit adjoint)."""
@@ -224,6 +197,58 @@ def _linear_fit(M, v0, A, b):
     return sol.value, sol.result == lx.RESULTS.successful, jnp.sum(r * r)
 
 
+def _lm_form(model: str, order: int, tables: np.ndarray, theta0):
+    """``(tables, mask, θ0)`` of the one Levenberg–Marquardt program both LM families share.
+
+    Both are ``f = base + (θ·mask)·rows`` before the log: EMoR directly; the
+    polynomial with ``Σ c_n = 1`` eliminated, ``f = b + Σ_{n≥2} c_n (bⁿ − b)``
+    (rows padded with zeros to :data:`MAX_COMPONENTS`, masked off). So one
+    compiled solver serves every order of both (the padded parameters have
+    zero Jacobian columns: they never move and do not change the steps).
+    """
+    if model == "emor":
+        th0 = initial_theta(model) if theta0 is None else np.asarray(theta0, np.float64)
+        return tables, parameter_mask(model, order), th0
+    b = tables[0]
+    rows = np.zeros((MAX_COMPONENTS, b.size))
+    rows[: MAX_DEGREE - 1] = tables[1:] - b[None, :]
+    mask = np.zeros(MAX_COMPONENTS)
+    mask[: MAX_DEGREE - 1] = parameter_mask(model, order)
+    th0 = np.zeros(MAX_COMPONENTS)
+    if theta0 is not None:
+        th0[: MAX_DEGREE - 1] = theta0
+    return np.concatenate([b[None], rows]), mask, th0
+
+
+def _lm_theta(model: str, y: np.ndarray) -> np.ndarray:
+    return y[: MAX_DEGREE - 1] if model == "polynomial" else y[:MAX_COMPONENTS]
+
+
+def fit_one(model: str, order: int, A: np.ndarray, b: np.ndarray, tables: np.ndarray,
+            theta0: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
+    """Fit one model to one least-squares form ``(A, b)`` (per-code samples), warm-started at ``θ0``.
+
+    Returns ``(θ, ok)``; a failure is reported, not raised (cross-validation scores
+    it as infinite error). Gamma is one lineax solve; the polynomial and EMoR share
+    one compiled Levenberg–Marquardt program (:func:`_lm_form`).
+    """
+    with jax.enable_x64(True):
+        if model == "gamma":
+            M = jnp.asarray(tables[0][:, None])
+            p, ok, _ = _linear_fit(M, jnp.zeros(tables.shape[1]), jnp.asarray(A), jnp.asarray(b))
+            p = np.asarray(p)
+            return p, bool(ok) and bool(np.all(np.isfinite(p)))
+        if theta0 is not None and not np.all(np.isfinite(theta0)):
+            theta0 = None
+        lm_tables, mask, th0 = _lm_form(model, order, tables, theta0)
+        empty_t, empty_n = np.zeros(0), np.zeros((0, 0))
+        y, ok, _, _ = _lm_fit(jnp.asarray(th0), jnp.asarray(mask), jnp.asarray(lm_tables),
+                              jnp.asarray(np.eye(A.shape[-1])), jnp.asarray(A), jnp.asarray(b),
+                              jnp.asarray(empty_t), jnp.asarray(empty_n), model="emor")
+        y = _lm_theta(model, np.asarray(y))
+    return y, bool(ok) and bool(np.all(np.isfinite(y)))
+
+
 def fit_statistics(model: str, order: int, A: np.ndarray, b: np.ndarray, tables: np.ndarray,
                    basis_at: np.ndarray, t_nom: np.ndarray | None = None,
                    t_basis: np.ndarray | None = None, theta0: np.ndarray | None = None):
@@ -247,14 +272,14 @@ def fit_statistics(model: str, order: int, A: np.ndarray, b: np.ndarray, tables:
             p, ok, loss = _linear_fit(jnp.asarray(M), jnp.asarray(v0), jnp.asarray(A), jnp.asarray(b))
             p, ok, loss, steps = np.asarray(p), bool(ok), float(loss), 1
             theta, delta = p[:1], p[1:]
-        else:
-            theta0 = initial_theta(model) if theta0 is None else theta0
-            y, ok, loss, steps = _lm_fit(jnp.asarray(theta0, jnp.float64), jnp.asarray(mask),
-                                         jnp.asarray(tables), jnp.asarray(basis_at), jnp.asarray(A),
+        else:  # one compiled LM program for the polynomial and EMoR (_lm_form)
+            lm_tables, lm_mask, th0 = _lm_form(model, order, tables, theta0)
+            y, ok, loss, steps = _lm_fit(jnp.asarray(th0, jnp.float64), jnp.asarray(lm_mask),
+                                         jnp.asarray(lm_tables), jnp.asarray(basis_at), jnp.asarray(A),
                                          jnp.asarray(b), jnp.asarray(t_nom), jnp.asarray(t_basis),
-                                         model=model)
+                                         model="emor")
             y, ok, loss, steps = np.asarray(y), bool(ok), float(loss), int(steps)
-            theta, delta = y[: theta0.size], y[theta0.size:]
+            theta, delta = _lm_theta(model, y[: th0.size]), y[th0.size:]
     if not ok or not np.all(np.isfinite(theta)):
         raise SolveError(
             f"the {model} fit did not converge (Optimistix result not successful); try model='debevec', "
@@ -292,7 +317,8 @@ def fit(prep, model: str, *, timer, finish, degree=None, components=None, refine
     deltas = []
     with timer("solve"):
         for ch, eq in enumerate(stats):
-            A, b = least_squares_form(eq.H, eq.h, eq.count)
+            with single_blas_thread():
+                A, b = least_squares_form(eq.H, eq.h, eq.count)
             theta, delta, loss, steps = fit_statistics(
                 model, order, A, b, tables, basis_at,
                 t_nom if refine_exposures else None, t_basis)

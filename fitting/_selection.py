@@ -8,7 +8,18 @@ f are ``total − fold_f`` and the validation error of a curve on the held-out
 pixels is exact and cheap: ``E_f(g) = gᵀH_f g − 2h_fᵀg + κ_f``, the weighted
 squared residual of the held-out pixels with each one's own ``ln E`` fitted
 (the residual does not depend on the gauge). Errors are summed over the
-channels and divided by the held-out equations.
+channels and divided by the held-out equations. All fold statistics come from
+one labelled pass over the pixels (:meth:`fitting.response.Prepared.labelled_statistics`).
+
+**Cost.** Each parametric candidate is first fitted to each channel's
+statistics of all pixels, warm-started at the channel's fit of the previous
+(lower) order of the same family (its parameters padded with zeros); each
+fold's fit then starts at that full-data fit. One compiled
+Levenberg–Marquardt program serves every order of both LM families
+(:func:`fitting._parametric.fit_one`), and the fits run one at a time (a
+``vmap`` over folds makes every fold iterate as long as the slowest one).
+On Memorial this takes the selection from ~32 s to ~7.5 s warm with the same
+validation errors (to ~1e-10) and the same choice.
 
 Candidates: ``gamma``; ``emor`` with K ∈ :data:`EMOR_COMPONENTS`;
 ``polynomial`` with degree ∈ :data:`POLY_DEGREES`; ``debevec`` over a λ grid
@@ -45,10 +56,19 @@ def _folds(codes: np.ndarray, folds: int, seed: int, *, width: int = 8) -> list[
     of ``width`` codes (8-bit scale). Random pixel folds leak when a scene repeats one value
     (flat patches, sky): every held-out pixel then has twins in training, and a curve that
     memorises each code looks perfect. Groups go to folds in seeded random order, balancing
-    the pixel count; a bin holding more than a fold's share is split at random."""
+    the pixel count; a bin holding more than a fold's share is split at random.
+
+    ``codes``: (P, J, C) codes of the pixels (see :func:`folds_of_values` for the core)."""
     n, j, _ = codes.shape
     levels_scale = max(1, (int(codes.max(initial=1)) + 1) // 256)
-    key = (codes[:, j // 2, :].mean(axis=1) // (width * levels_scale)).astype(np.int64)
+    return folds_of_values(codes[:, j // 2, :].mean(axis=1), levels_scale, folds, seed, width=width)
+
+
+def folds_of_values(middle: np.ndarray, levels_scale: int, folds: int, seed: int, *, width: int = 8
+                    ) -> list[np.ndarray]:
+    """:func:`_folds` from the (P,) channel-mean middle-exposure code of each pixel."""
+    n = middle.shape[0]
+    key = (middle // (width * levels_scale)).astype(np.int64)
     rng = np.random.default_rng(seed)
     groups = [np.flatnonzero(key == k) for k in np.unique(key)]
     share = -(-n // folds)
@@ -63,6 +83,17 @@ def _folds(codes: np.ndarray, folds: int, seed: int, *, width: int = 8) -> list[
         out[f].append(pieces[i])
         sizes[f] += pieces[i].size
     return [np.sort(np.concatenate(o)) if o else np.zeros(0, np.int64) for o in out]
+
+
+def _prep_folds(prep, folds: int, seed: int) -> list[np.ndarray]:
+    """:func:`_folds` of a :class:`fitting.response.Prepared` from its exposure-major planes."""
+    j = prep.log_times.size
+    middle = np.stack([prep.plane_row(ch, j // 2) for ch in range(prep.channel_count)], axis=1).mean(axis=1)
+    levels_scale = 1
+    if prep.levels > 256:  # the 8-bit scale of the codes' maximum (as _folds): only above 8 bits
+        top = max(int(prep.plane(ch).max(initial=1)) for ch in range(prep.channel_count))
+        levels_scale = max(1, (top + 1) // 256)
+    return folds_of_values(middle, levels_scale, folds, seed)
 
 
 def one_standard_error(results: list[dict]) -> tuple[dict, dict, float]:
@@ -99,29 +130,38 @@ def tolerant_choice(results: list[dict], factor: float = SELECTION_TOLERANCE) ->
     return best, chosen, threshold
 
 
+def _train(total, held):
+    train = total - held
+    return train.H, train.h, train.count
+
+
 def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refine_exposures: bool):
     from .response import _check_smoothness, fit_debevec
 
     if isinstance(folds, bool) or not isinstance(folds, (int, np.integer)) or folds < 2:
         raise InputError(f"folds={folds!r}; give at least 2 cross-validation folds")
-    n = prep.codes.shape[0]
+    n = prep.pixels.size
     if n < 2 * folds:
         raise InputError(f"model='auto' needs at least {2 * folds} usable pixels for {folds}-fold "
                          f"cross-validation; the bracket has {n}. Choose a model instead")
     fine = _parametric.fine_basis(prep.levels)
-    split = _folds(prep.codes, int(folds), seed)
+    split = _prep_folds(prep, int(folds), seed)
     if any(rows.size == 0 for rows in split):
         raise InputError(f"the bracket has too few distinct scene values for {folds}-fold "
                          "cross-validation; give fewer folds or choose a model")
+    labels = np.zeros(n, np.int32)
+    for f, rows in enumerate(split):
+        labels[rows] = f
     # The data misfit cannot choose λ (it always prefers the smallest: fitting._smoothness), so the
     # Debevec candidate takes λ from the exposure spacing unless one is given.
     lams = ((auto_smoothness(prep.log_times),) if smoothness is None or smoothness == "auto"
             else (_check_smoothness(smoothness),))
     with timer("assemble"):
-        fold_stats = {}  # (basis, ch) -> list of per-fold statistics
+        fold_stats = {}  # (basis, ch) -> list of per-fold statistics (one labelled pass per basis)
         for basis in {prep.basis, fine}:
+            per_channel = prep.labelled_statistics(basis, labels, len(split))
             for ch in range(prep.channel_count):
-                fold_stats[basis, ch] = [prep.statistics(ch, basis, rows=rows) for rows in split]
+                fold_stats[basis, ch] = per_channel[ch]
         totals = {key: sum(v[1:], v[0]) for key, v in fold_stats.items()}
 
     knots_b = _parametric.brightness(np.clip(fine.knot_codes(), 0, prep.levels - 1), prep.levels)
@@ -129,23 +169,20 @@ def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refi
                  [("polynomial", d) for d in POLY_DEGREES] + [("debevec", lam) for lam in lams]
     results = []
     with timer("cross_validation"):
-        # least-squares forms of every (channel, fold) training set, batched per candidate
-        forms = {}
-        for basis in {prep.basis, fine}:
-            for ch in range(prep.channel_count):
-                total = totals[basis, ch]
-                forms[basis, ch] = [total - held for held in fold_stats[basis, ch]]
-        fine_train = [(ch, f, tr) for ch in range(prep.channel_count)
-                      for f, tr in enumerate(forms[fine, ch])]
-        lsq = [_parametric.least_squares_form(tr.H, tr.h, tr.count) for _, _, tr in fine_train]
-        As = np.stack([a for a, _ in lsq])
-        bs = np.stack([b for _, b in lsq])
+        # least-squares forms of every channel's total and (channel, fold) training set
+        channels = range(prep.channel_count)
+        with _debevec.single_blas_thread():
+            total_lsq = [_parametric.least_squares_form(totals[fine, ch].H, totals[fine, ch].h,
+                                                        totals[fine, ch].count) for ch in channels]
+            train_lsq = {(ch, f): _parametric.least_squares_form(*_train(totals[fine, ch], held))
+                         for ch in channels for f, held in enumerate(fold_stats[fine, ch])}
+        previous = {}  # model -> per-channel θ of the last (lower) order: warm start of the next
         for model, order in candidates:
             errors = np.zeros(len(split))
             counts = np.zeros(len(split))
             dof = []
             if model == "debevec":
-                for ch in range(prep.channel_count):
+                for ch in channels:
                     total = totals[prep.basis, ch]
                     dof.append(_debevec.effective_parameters(total, prep.R, order, prep.anchor))
                     for f, held in enumerate(fold_stats[prep.basis, ch]):
@@ -158,15 +195,22 @@ def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refi
             else:
                 tables = _parametric.model_tables(model, knots_b)
                 mask = _parametric.parameter_mask(model, order)
-                thetas, oks = _parametric.fit_batch(model, order, As, bs, tables)
-                for (ch, f, _), theta, ok in zip(fine_train, thetas, oks):
-                    held = fold_stats[fine, ch][f]
-                    if ok:
-                        g = np.asarray(_parametric.model_curve(model, theta, mask, tables, xp=np))
-                        errors[f] += max(held.energy(g), 0.0)
-                    else:
-                        errors[f] += math.inf
-                    counts[f] += held.count
+                starts = []
+                for ch in channels:  # the channel's fit on all pixels: the folds start there
+                    theta, _ = _parametric.fit_one(model, order, *total_lsq[ch], tables,
+                                                   theta0=previous.get(model, [None] * prep.channel_count)[ch])
+                    starts.append(theta)
+                previous[model] = starts
+                for ch in channels:
+                    for f, held in enumerate(fold_stats[fine, ch]):
+                        theta, ok = _parametric.fit_one(model, order, *train_lsq[ch, f], tables,
+                                                        theta0=starts[ch])
+                        if ok:
+                            g = np.asarray(_parametric.model_curve(model, theta, mask, tables, xp=np))
+                            errors[f] += max(held.energy(g), 0.0)
+                        else:
+                            errors[f] += math.inf
+                        counts[f] += held.count
             per_fold = errors / np.maximum(counts, 1.0)
             complexity = float(np.mean(dof)) if model == "debevec" else \
                 float(_parametric.parameter_count(model, order))

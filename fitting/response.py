@@ -174,6 +174,11 @@ class Prepared:
             return self._planes[ch]
         return np.take(self._planes[ch], self.pixel_rows(rows), axis=1)   # C order, unlike [:, idx]
 
+    def plane_row(self, ch: int, exposure: int) -> np.ndarray:
+        """(P,) codes of one exposure of channel ``ch`` for the chosen pixels."""
+        row = self._planes[ch][exposure]
+        return row.take(self.pixels) if self._all else row
+
     def channel_codes(self, ch: int) -> np.ndarray:
         """(P, J) codes of channel ``ch``, cached."""
         if ch not in self._channel_codes:
