@@ -42,7 +42,7 @@ import numpy as np
 import fitting
 import irradiance
 from fitting._cli_response import merge_codes, self_consistency, weighted_median
-from fitting._consistency import consistent_code_range, merge_bracket
+from fitting._consistency import merge_bracket
 from irradiance import camera
 from irradiance.merge import merge_weights
 
@@ -118,36 +118,29 @@ def run(out: Path, *, quick: bool = False) -> Result:
     stack = irradiance.load_stack(irradiance.sample_data("memorial"))
     response = fitting.recover_response(stack)
     calibrated = merge_codes(response)
-    rows = []
-    ranges = RANGES[:2] if quick else RANGES
-    for lo, hi in ranges:
-        for weighting in ("hat", "gaussian", "noise", "empirical"):
-            if weighting == "empirical":
-                radiance, weights = _empirical(stack, response, lo, hi, rounds=1 if quick else 3)
-            else:
-                noise = 1.0 if weighting == "noise" else 0.0
-                radiance = irradiance.merge(stack, response, weighting=weighting, min_code=lo, max_code=hi,
-                                            code_noise=noise)
-                weights = merge_weights(response, weighting, min_code=lo, max_code=hi, code_noise=noise)
-            plain, weighted = _scores(stack, response, radiance, weights, lo, hi)
-            share = [float(np.mean(stack.images[..., c][(stack.images[..., c] >= lo) & (stack.images[..., c] <= hi)]
-                                   < 40)) for c in range(3)]
-            rows.append((f"[{lo}, {hi}]", weighting, *plain, *weighted, share[2]))
-        log_progress(NAME, f"range [{lo}, {hi}] done")
-
-    chosen_radiance, chosen = merge_bracket(stack, response)
-    chosen_range = tuple(chosen["merge_code_range"])
-    if chosen_range not in ranges:
-        lo, hi = chosen_range
-        for weighting in ("hat", "noise"):
+    def merge_row(lo, hi, weighting, label):
+        if weighting == "empirical":
+            radiance, weights = _empirical(stack, response, lo, hi, rounds=1 if quick else 3)
+        else:
             noise = 1.0 if weighting == "noise" else 0.0
             radiance = irradiance.merge(stack, response, weighting=weighting, min_code=lo, max_code=hi,
                                         code_noise=noise)
             weights = merge_weights(response, weighting, min_code=lo, max_code=hi, code_noise=noise)
-            plain, weighted = _scores(stack, response, radiance, weights, lo, hi)
-            share = [float(np.mean(stack.images[..., c][(stack.images[..., c] >= lo) & (stack.images[..., c] <= hi)]
-                                   < 40)) for c in range(3)]
-            rows.append((f"[{lo}, {hi}] (consistent range)", weighting, *plain, *weighted, share[2]))
+        plain, weighted = _scores(stack, response, radiance, weights, lo, hi)
+        blue = stack.images[..., 2]
+        dark_share = float(np.mean(blue[(blue >= lo) & (blue <= hi)] < 40))
+        return (label, weighting, *plain, *weighted, dark_share)
+
+    rows = []
+    ranges = RANGES[:2] if quick else RANGES
+    for lo, hi in ranges:
+        for weighting in ("hat", "gaussian", "noise", "empirical"):
+            rows.append(merge_row(lo, hi, weighting, f"[{lo}, {hi}]"))
+        log_progress(NAME, f"range [{lo}, {hi}] done")
+    chosen_range = tuple(merge_bracket(stack, response)[1]["merge_code_range"])
+    if chosen_range not in ranges:
+        for weighting in ("hat", "noise"):
+            rows.append(merge_row(*chosen_range, weighting, f"[{chosen_range[0]}, {chosen_range[1]}] (consistent range)"))
 
     # the consistent range against ground truth
     truth_rows = []
