@@ -4,7 +4,9 @@ Prints one table, on the same data in one run:
 
 - wall time on the Memorial bracket (16 × 768 × 512, 8-bit): first call (compile
   included) and the median of warm calls, wall and CPU (process) time: the machine
-  is shared, so CPU time is the steadier number;
+  is shared, so CPU time is the steadier number; ours with the assembly's thread
+  pool (``fitting._debevec.THREADS``) and with one thread, OpenCV with its own
+  thread count; the methods alternate within each repeat, so they share the load;
 - curve error on a simulated DoRF bracket (a measured DoRF curve over a real
   equirect HDRI, 8 exposures one stop apart, half a code of noise): RMS of
   ``g − g_true`` over codes seen ≥ 20 times (the two end codes on each side
@@ -31,20 +33,8 @@ import irradiance
 from irradiance import Response, camera
 
 import fitting
+from fitting import _debevec
 from fitting._cli_response import merge_codes, self_consistency
-
-
-def _timed(fn, repeats):
-    t0 = time.perf_counter()
-    out = fn()
-    first = time.perf_counter() - t0
-    warm, cpu = [], []
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        warm.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-    return out, first, statistics.median(warm), statistics.median(cpu)
 
 
 def _opencv_response(stack) -> Response:
@@ -88,18 +78,40 @@ def main() -> None:
     truth = irradiance.load_dorf()[80]
     simulated = camera.simulate_bracket(radiance, times, truth, code_noise=0.5, seed=80)
 
+    def one_thread(s):  # the same solve with the assembly's thread pool off (a loaded machine)
+        threads, _debevec.THREADS = _debevec.THREADS, 1
+        try:
+            return fitting.recover_response(s)
+        finally:
+            _debevec.THREADS = threads
+
     methods = {
-        "sonda, all usable pixels": lambda s: fitting.recover_response(s),
+        f"sonda, all usable pixels ({_debevec.THREADS} threads)": lambda s: fitting.recover_response(s),
+        "sonda, all usable pixels (1 thread)": one_thread,
         "sonda, 70 samples": lambda s: fitting.recover_response(s, samples=70),
-        "OpenCV CalibrateDebevec (70 samples)": _opencv_response,
+        f"OpenCV CalibrateDebevec (70 samples, {cv2.getNumThreads()} threads)": _opencv_response,
     }
+    first, out = {}, {}
+    for name, fn in methods.items():
+        t0 = time.perf_counter()
+        out[name] = fn(memorial)
+        first[name] = time.perf_counter() - t0
+    warm = {name: [] for name in methods}
+    cpu = {name: [] for name in methods}
+    for _ in range(args.repeats):  # interleaved: every method sees the same machine load
+        for name, fn in methods.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            fn(memorial)
+            warm[name].append(time.perf_counter() - t0)
+            cpu[name].append(time.process_time() - c0)
     rows = []
     for name, fn in methods.items():
-        response, first, warm, cpu = _timed(lambda: fn(memorial), args.repeats)
+        response = out[name]
         pixels = response.diagnostics.get("pixels_used", 70)
         err = _curve_error(fn(simulated), truth, simulated)
         plain, weighted = _consistency(memorial, response)
-        rows.append((name, pixels, first, warm, cpu, err, plain, weighted))
+        rows.append((name, pixels, first[name], statistics.median(warm[name]), statistics.median(cpu[name]),
+                     err, plain, weighted))
 
     header = ("| method | Memorial pixels | first call s | warm median s | warm CPU s "
               "| DoRF #80 curve error (ln RMS) | Memorial self-consistency median, stops R/G/B | hat-weighted |")
