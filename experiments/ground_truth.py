@@ -86,6 +86,7 @@ class Setting:
     plane_shadows: bool = True  # RenderSettings.local_ground_shadows
     bleeding: bool = True       # RenderSettings.local_ground_bleeding
     sun: bool = False           # RenderSettings.sun_shadows (render.sun, render.shadow)
+    bounce: bool = True         # RenderSettings.plane_bounce (the object's light bounced onto the plane)
 
 
 def settings_for(cfg: Config) -> list[Setting]:
@@ -96,7 +97,9 @@ def settings_for(cfg: Config) -> list[Setting]:
     lg = dict(local_ground=True, sun=True)
     out = [Setting(f"SH2 + AO {n}, local ground + sun" + (" (default)" if n == d else ""), 2, f"nog{n}", **lg)
            for n in cfg.ao_directions]
-    out += [Setting(f"SH2 + AO {d}, local ground, no sun shadows (previous default)", 2, f"nog{d}", local_ground=True),
+    out += [Setting(f"SH2 + AO {d}, local ground + sun, no plane bounce (previous default)", 2, f"nog{d}", bounce=False,
+                    **lg),
+            Setting(f"SH2 + AO {d}, local ground, no sun shadows", 2, f"nog{d}", local_ground=True),
             Setting(f"SH2 + AO {d}, local ground + sun, unshadowed plane", 2, f"nog{d}", plane_shadows=False, **lg),
             Setting(f"SH2 + AO {d}, local ground + sun, shadows without bleeding", 2, f"nog{d}", bleeding=False, **lg),
             Setting("SH2, no AO, local ground + sun", 2, None, **lg),
@@ -104,19 +107,24 @@ def settings_for(cfg: Config) -> list[Setting]:
             Setting(f"SH2 + AO {d} + bent normals, local ground + sun", 2, f"nog{d}", bent=True, **lg),
             Setting(f"SH2 + AO {d}, local ground + sun, supersample 2", 2, f"nog{d}", supersample=2, **lg)]
     out += [Setting(f"PRT {n}, local ground + sun", 2, f"nog{n}", prt=True, **lg) for n in cfg.ao_directions[-2:]]
-    out += [Setting(f"PRT {d}, local ground, no sun shadows", 2, f"nog{d}", prt=True, local_ground=True),
+    out += [Setting(f"PRT {d}, local ground + sun, no plane bounce", 2, f"nog{d}", prt=True, bounce=False, **lg),
+            Setting(f"PRT {d}, local ground, no sun shadows", 2, f"nog{d}", prt=True, local_ground=True),
             Setting(f"PRT {d}, local ground + sun, unshadowed plane", 2, f"nog{d}", prt=True, plane_shadows=False, **lg),
             Setting(f"PRT {d}, local ground + sun, shadows without bleeding", 2, f"nog{d}", prt=True, bleeding=False,
                     **lg)]
-    out += [Setting("SH2, no AO", 2, None), Setting("SH4, no AO", 4, None), Setting("SH8, no AO", 8, None)]
-    out += [Setting(f"SH2 + AO {n}" + (" (old default)" if n == d else ""), 2, f"ao{n}") for n in cfg.ao_directions]
-    out += [Setting(f"SH2 + AO {d}, supersample 2", 2, f"ao{d}", supersample=2),
-            Setting(f"SH8 + AO {d}", 8, f"ao{d}"),
-            Setting(f"SH2 + AO {d} + bent normals", 2, f"ao{d}", bent=True)]
-    out += [Setting(f"PRT (order-2 transfer) {n}", 2, f"ao{n}", prt=True) for n in cfg.ao_directions[-2:]]
-    out += [Setting(f"SH2 + AO {d}, ground not occluding", 2, f"nog{d}", analysis=True),
-            Setting(f"SH2 + AO {d}, ground in the probe", 2, f"nog{d}", analysis=True, env="proxy"),
-            Setting(f"PRT {d}, ground in the probe", 2, f"nog{d}", prt=True, analysis=True, env="proxy")]
+    # the old model and the analysis rows as they were measured (no plane bounce: it came later)
+    old = dict(bounce=False)
+    out += [Setting("SH2, no AO", 2, None, **old), Setting("SH4, no AO", 4, None, **old),
+            Setting("SH8, no AO", 8, None, **old)]
+    out += [Setting(f"SH2 + AO {n}" + (" (old default)" if n == d else ""), 2, f"ao{n}", **old)
+            for n in cfg.ao_directions]
+    out += [Setting(f"SH2 + AO {d}, supersample 2", 2, f"ao{d}", supersample=2, **old),
+            Setting(f"SH8 + AO {d}", 8, f"ao{d}", **old),
+            Setting(f"SH2 + AO {d} + bent normals", 2, f"ao{d}", bent=True, **old)]
+    out += [Setting(f"PRT (order-2 transfer) {n}", 2, f"ao{n}", prt=True, **old) for n in cfg.ao_directions[-2:]]
+    out += [Setting(f"SH2 + AO {d}, ground not occluding", 2, f"nog{d}", analysis=True, **old),
+            Setting(f"SH2 + AO {d}, ground in the probe", 2, f"nog{d}", analysis=True, env="proxy", **old),
+            Setting(f"PRT {d}, ground in the probe", 2, f"nog{d}", prt=True, analysis=True, env="proxy", **old)]
     return out
 
 
@@ -240,6 +248,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
     rows = []  # (probe, setting label, region, mre, block mre, signed, mre vs direct, block vs direct, wall, gpu)
     bake_rows = []
     shadow_ms = []  # ms of the sun's depth pass (redrawn when the object or the light moves), per sunny probe
+    bounce_ms = []  # ms to compute the plane bounce's L̄(x) grid of one object position (default setting), per probe
     ground_ms = []  # ms to compute the ground-aware SH of one object position (default setting), per probe
     refs, examples = {}, {}
     example_probe = _example_probe(cfg)
@@ -285,7 +294,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
                     rs = RenderSettings(sh_order=s.sh_order, ao=bake is not None, prt=s.prt, bent_normals=s.bent,
                                         supersample=s.supersample, local_ground=s.local_ground,
                                         local_ground_shadows=s.plane_shadows, local_ground_bleeding=s.bleeding,
-                                        sun_shadows=s.sun)
+                                        sun_shadows=s.sun, plane_bounce=s.bounce)
                     assert renderer.uses_local_ground(obj, rs) == s.local_ground
                     wall, cpu, gpu, hdr = _frame_ms(ctx, renderer, camera, cfg.size, rs, cfg.frames)
                     if masks is None:
@@ -311,6 +320,14 @@ def run(out: Path, *, quick: bool = False) -> Result:
                             renderer.object_lighting(obj, rs)
                             times.append((time.perf_counter() - t0) * 1e3)
                         ground_ms.append(statistics.median(times))
+                        times = []
+                        for _ in range(3):
+                            if renderer._bounce is not None:  # a stale key: recomputed, its texture replaced
+                                renderer._bounce = (None,) + renderer._bounce[1:]
+                            t0 = time.perf_counter()
+                            renderer.plane_bounce(rs)
+                            times.append((time.perf_counter() - t0) * 1e3)
+                        bounce_ms.append(statistics.median(times))
                         if renderer.active_sun(rs) is not None:
                             # the sun's depth pass, redrawn only when the object or the light moves: time it
                             shadow, casters, times = renderer.shadow_map(rs), renderer._casters(), []
@@ -332,7 +349,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
         ctx.release()
 
     return _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, time.perf_counter() - start,
-                   ground_ms, suns, shadow_ms)
+                   ground_ms, suns, shadow_ms, bounce_ms)
 
 
 def _mean_over_probes(rows, setting, region, key):
@@ -340,7 +357,8 @@ def _mean_over_probes(rows, setting, region, key):
     return float(np.mean(vals)), float(np.max(vals)) if key != "signed" else float(np.min(vals))
 
 
-def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, elapsed, ground_ms, suns, shadow_ms):
+def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, elapsed, ground_ms, suns, shadow_ms,
+            bounce_ms):
     probes = cfg.probes
     path_s = np.mean([refs[p][0].seconds for p in probes])
     path_cpu = np.mean([refs[p][0].cpu_seconds for p in probes])
@@ -371,8 +389,10 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
     default = next(s for s in settings if "(default)" in s.label)
     old = next(s for s in settings if "(old default)" in s.label)
     prev = next(s for s in settings if "(previous default)" in s.label)
+    nosun = _no_sun(settings, default)
     per_probe = []
-    prt = next((s for s in settings if s.prt and not s.analysis and s.bake == default.bake), None)
+    prt = next((s for s in settings if s.prt and not s.analysis and s.bake == default.bake and s.sun and s.bounce
+                and s.plane_shadows and s.bleeding), None)
     proxy_ao = next((s for s in settings if s.env == "proxy" and not s.prt), None)
     proxy_prt = next((s for s in settings if s.env == "proxy" and s.prt), None)
     for p in probes:
@@ -392,7 +412,7 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
                           ref.seconds, ref.cpu_seconds, o["cpu_ms"], ref.cpu_seconds * 1e3 / max(o["cpu_ms"], 1e-6)])
     per_probe_headers = ["probe", "sun (elevation, share of E facing it, angular radius)", "default: object 4×4",
                          "object bias", "object bias vs direct", "plane 4×4", "plane bias",
-                         "previous default (no sun shadows): object 4×4", "plane 4×4",
+                         f"{prev.label}: object 4×4", "plane 4×4",
                          f"{prt.label if prt else 'PRT'}: object 4×4", "object bias", "plane 4×4",
                          "old default: object 4×4", "object bias", "plane 4×4",
                          "AO, ground in probe †: object 4×4", "PRT, ground in probe †: object 4×4",
@@ -411,6 +431,7 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
     d_row = table[settings.index(default)]
     o_row = table[settings.index(old)]
     v_row = table[settings.index(prev)]
+    n_row = table[settings.index(nosun)]
     target_acc = d_row[2] <= 0.05 and d_row[5] <= 0.05
     target_speed = min(d_row[-1], d_row[-2]) >= 1000
     best = min(table, key=lambda t: max(t[2], t[5]))
@@ -425,11 +446,15 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
         f"mean over {len(probes)} probes; bias {d_row[3] * 100:+.1f} % / {d_row[6] * 100:+.1f} %), "
         f"{'meeting' if target_acc else 'missing'} the 5 % target, and {d_row[-2]:.0f}× (wall) / {d_row[-1]:.0f}× (CPU "
         f"time) faster than Mitsuba's {cfg.spp}-spp render ({'meeting' if target_speed else 'missing'} the 1000× "
-        f"target). Without the sun's shadow map (the previous default) it scores {v_row[2] * 100:.1f} % / "
-        f"{v_row[5] * 100:.1f} %. The old default ({old.label.replace(' (old default)', '')}, ground occluding in the AO) scores "
+        f"target). Without the plane bounce (the previous default) it scores {v_row[2] * 100:.1f} % / "
+        f"{v_row[5] * 100:.1f} % (plane bias {v_row[6] * 100:+.1f} %); without the sun's shadow map "
+        f"{n_row[2] * 100:.1f} % / {n_row[5] * 100:.1f} %. The old default ({old.label.replace(' (old default)', '')}, ground occluding in the AO) scores "
         f"{o_row[2] * 100:.1f} % / {o_row[5] * 100:.1f} % (object bias {o_row[3] * 100:+.1f} %); the analysis emulation "
         f"it replaces (ground in the probe †) {proxy_row[2] * 100:.1f} % / {proxy_row[5] * 100:.1f} %"
-        + (f"; {prt.label}: {prt_row[2] * 100:.1f} % / {prt_row[5] * 100:.1f} %" if prt_row else "")
+        + (f"; {prt.label}: {prt_row[2] * 100:.1f} % / {prt_row[5] * 100:.1f} % (bias {prt_row[3] * 100:+.1f} % / "
+           f"{prt_row[6] * 100:+.1f} %) at {prt_row[-1]:.0f}× (CPU), "
+           f"{'meeting' if max(prt_row[2], prt_row[5]) <= 0.05 and prt_row[-1] >= 1000 else 'missing'} both targets"
+           if prt_row else "")
         + f". Best setting: {best[0]} ({best[2] * 100:.1f} % / {best[5] * 100:.1f} %).")
 
     setup = f"""
@@ -472,6 +497,13 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
   "shadows without bleeding" the refill (`local_ground_bleeding=False`). Sky and plane are drawn as before. Computing those
   coefficients is CPU work done when the object moves, not per frame: {np.median(ground_ms) if ground_ms else float('nan'):.0f} ms
   (median over probes; excluded from the frame time).
+- "plane bounce" (`RenderSettings(plane_bounce=True)`, the default since `Renderer.plane_bounce`): the plane
+  gets the light the bunny bounces onto it, ρ_p (1 − A_p(x)) L̄(x), A_p the plane's baked contact AO (the part
+  of x's cosine-weighted sky the bunny hides), L̄(x) the bunny's exit radiance as drawn (SH × AO or
+  transfer, plus the shadowed sun) averaged over its vertices with the point-to-patch form factor seen
+  from x, on the bake's 64² grid; computed on the CPU when the object or the light moves ({np.median(bounce_ms) if bounce_ms else float('nan'):.0f} ms,
+  median over probes; not in the frame time). "no plane bounce" rows leave it out; the old-model and †
+  rows are drawn without it, as they were measured.
 - Error: mean over pixels of |ΣI − ΣR|/ΣR (RGB sums); object = sonda's coverage alpha = 1, plane = the
   plane's coverage minus any object coverage, both eroded by 1 pixel. "4×4": the same on 4×4 blocks
   of masked pixel sums. Bias: the signed mean (negative = sonda darker). "vs direct": against the
@@ -540,24 +572,61 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
     ]
     sections.insert(2, ("The sun's shadow map, per probe (4×4 MRE, object / plane)", _sun_table(rows, settings, probes,
                                                                                              suns)))
+    sections.insert(3, ("The plane bounce, per probe (4×4 MRE, object / plane, and the plane's bias)",
+                        _pair_table(rows, probes, suns, _bounce_pairs(settings))))
     md = write_report(out, NAME, title="Accuracy against a path tracer (Mitsuba 3)", setup=setup, sections=sections,
                       findings=findings, quick=quick, gl=True, elapsed_s=elapsed)
     plot = _plot(out, cfg, settings, table, refs, examples, path_cpu, floors_b)
     return Result(NAME, md, plot, findings, rows)
 
 
+def _no_sun(settings, default):
+    """The default without the sun's shadow map (everything else equal)."""
+    return next(x for x in settings if x.local_ground and not x.sun and not x.prt and x.bake == default.bake
+                and x.bounce == default.bounce and x.plane_shadows and x.bleeding)
+
+
 def _sun_pairs(settings):
-    """(with sun, without) pairs of otherwise equal local-ground settings: the default and the previous default,
-    and shadowed transfer at the default direction count."""
-    by = {x.label: x for x in settings}
+    """(with sun, without) pairs of otherwise equal local-ground settings: the default and the default without
+    the sun's shadow map, and shadowed transfer at the default direction count."""
     default = next(x for x in settings if "(default)" in x.label)
-    prev = next(x for x in settings if "(previous default)" in x.label)
-    pairs = [(default, prev)]
-    prt = [x for x in settings if x.prt and x.local_ground and x.bake == default.bake and x.plane_shadows and x.bleeding]
+    pairs = [(default, _no_sun(settings, default))]
+    prt = [x for x in settings if x.prt and x.local_ground and x.bake == default.bake and x.plane_shadows and x.bleeding
+           and x.bounce]
     prt_sun, prt_off = next((x for x in prt if x.sun), None), next((x for x in prt if not x.sun), None)
     if prt_sun is not None and prt_off is not None:
-        pairs.append((by[prt_sun.label], by[prt_off.label]))
+        pairs.append((prt_sun, prt_off))
     return pairs
+
+
+def _bounce_pairs(settings):
+    """(with the plane bounce, without) pairs: the default and shadowed transfer + sun at its direction count."""
+    default = next(x for x in settings if "(default)" in x.label)
+    pairs = []
+    for on in [default] + [x for x in settings if x.prt and x.local_ground and x.sun and x.bounce
+                           and x.bake == default.bake and x.plane_shadows and x.bleeding]:
+        off = next((x for x in settings if not x.bounce and x.analysis == on.analysis
+                    and dataclasses.replace(x, label=on.label, bounce=True) == on), None)
+        if off is not None:
+            pairs.append((on, off))
+    return pairs
+
+
+def _pair_table(rows, probes, suns, pairs, key="block"):
+    """Per probe: each pair's 4×4 MRE object / plane (and the plane's bias)."""
+    get = {(r["probe"], r["setting"], r["region"]): r for r in rows}
+    headers = ["probe", "sun"]
+    for a, b in pairs:
+        headers += [a.label, b.label]
+    out = []
+    for p in probes:
+        cells = [p, "yes" if suns.get(p) is not None else "none"]
+        for a, b in pairs:
+            for x in (a, b):
+                o, pl = get[(p, x.label, "object")], get[(p, x.label, "plane")]
+                cells.append(f"{o[key]:.3f} / {pl[key]:.3f} (plane bias {pl['signed'] * 100:+.1f} %)")
+        out.append(cells)
+    return markdown_table(headers, out)
 
 
 def _sun_table(rows, settings, probes, suns):
@@ -580,7 +649,7 @@ def _sun_table(rows, settings, probes, suns):
 def _analysis(table, settings, default, old, bounce_obj, bounce_pl, cfg, path_s, rows, suns):
     by = {s.label: t for s, t in zip(settings, table)}
     d, o = by[default.label], by[old.label]
-    prev = next(s for s in settings if "(previous default)" in s.label)
+    prev = _no_sun(settings, default)
     v = by[prev.label]
     no_ao = by["SH2, no AO"]
     pct = lambda v: f"{v * 100:.1f} %"  # noqa: E731
@@ -593,11 +662,12 @@ def _analysis(table, settings, default, old, bounce_obj, bounce_pl, cfg, path_s,
         f"*whole-sphere* irradiance E(n), which includes the probe's photographed ground below the horizon, by the "
         f"visible fraction, while the plane really hides that dim lower half and the brighter sky stays. Against the "
         f"path tracer: {pct(o[2])} object, {pct(o[5])} plane (bias {sgn(o[3])} / {sgn(o[6])}).",
-        f"- The local ground (the previous default, {prev.label.replace(' (previous default)', '')}) fixes both at once "
+        f"- The local ground ({prev.label}) fixes both at once "
         f"for the object: the lower hemisphere is the plane's radiance (its first bounce), and the AO no longer counts "
-        f"the ground: {pct(o[2])} → {pct(v[2])} on the object (bias {sgn(o[3])} → {sgn(v[3])}); the plane is drawn "
-        f"exactly as before ({pct(o[5])} → {pct(v[5])}). Against direct lighting the object is {sgn(v[9])} too "
-        f"bright, as it should be: it includes the plane's bounce that max_depth 2 leaves out.",
+        f"the ground: {pct(o[2])} → {pct(v[2])} on the object (bias {sgn(o[3])} → {sgn(v[3])}); the plane "
+        f"{pct(o[5])} → {pct(v[5])} (the same contact shadow, plus the plane bounce, below). Against direct lighting "
+        f"the object is {sgn(v[9])} too bright, as it should be: it includes the plane's bounce that max_depth 2 "
+        f"leaves out.",
         f"- AO off (SH2, old) scores {pct(no_ao[2])} on the object (bias {sgn(no_ao[3])}): the probe's lower "
         f"hemisphere (a photographed ground) stands in, by luck of its brightness, for the plane's bounce.",
         f"- SH order barely matters for a diffuse object (order 2 → 8: {pct(by['SH2, no AO'][2])} → "
@@ -638,24 +708,37 @@ def _analysis(table, settings, default, old, bounce_obj, bounce_pl, cfg, path_s,
         per = ", ".join(f"{p} {pct(get[(p, b.label, 'object')])} / {pct(get[(p, b.label, 'plane')])} → "
                         f"{pct(get[(p, a.label, 'object')])} / {pct(get[(p, a.label, 'plane')])}" for p in sunny)
         same = all(get[(p, a.label, r)] == get[(p, b.label, r)] for p in plain for r in ("object", "plane"))
-        lines.append(f"- The sun's shadow map, {a.label.replace(' (default)', '')} against {b.label.replace(' (previous default)', '')}: "
+        lines.append(f"- The sun's shadow map, {a.label.replace(' (default)', '')} against {b.label}: "
                      f"mean {pct(tb[2])} / {pct(tb[5])} → {pct(ta[2])} / {pct(ta[5])} (object / plane); on the probes "
                      f"with a sun ({per})"
                      + (f"; {', '.join(plain)} have no dominant light and render "
                         f"{'bit for bit as without it' if same else 'differently (check!)'}" if plain else "") + ".")
+    for a, b in _bounce_pairs(settings):
+        ta, tb = by[a.label], by[b.label]
+        per = ", ".join(f"{p} {pct(get[(p, b.label, 'plane')])} → {pct(get[(p, a.label, 'plane')])}"
+                        for p in cfg.probes)
+        same = all(get[(p, a.label, "object")] == get[(p, b.label, "object")] for p in cfg.probes)
+        lines.append(f"- The plane bounce, {a.label.replace(' (default)', '')} against {b.label.replace(' (previous default)', '')}: "
+                     f"plane {pct(tb[5])} → {pct(ta[5])} (bias {sgn(tb[6])} → {sgn(ta[6])}; per probe {per}); the object "
+                     f"{'renders bit for bit as without it' if same else f'{pct(tb[2])} → {pct(ta[2])}'}; "
+                     f"frame {tb[11]:.1f} → {ta[11]:.1f} ms CPU ({tb[14]:.0f}× → {ta[14]:.0f}×).")
     lines.append(
         "- What is left: on the sunny probes, the plane's contact shadow from AO where the bunny hides the sky "
         "round a low sun (quarry: the bunny blocks the bright sky near the sun, AO assumes the hidden sky is "
         "average; shadowed transfer gets the direction right, hence PRT's lower plane error), and the "
         "bunny's self-occlusion of the remainder; everywhere the parallax of a single SH environment per object "
-        "(the plane's shadowed radiance seen from the centre, not from each vertex), the bunny's bounce onto the "
-        "plane (interreflected transfer, Sloan 2002 §5; the compositor's one-bounce term, not in these rows) "
-        "and the plane's missing bounce from the bunny. float16 (the RGBA16F target, 2⁻¹¹ relative) is "
+        "(the plane's shadowed radiance seen from the centre, not from each vertex) and the plane bounce's own "
+        "approximations: one bounce, the bunny as a diffuse emitter whose faces are weighted by the form factor "
+        "to each plane point without their self-occlusion, and nothing outside the baked contact square "
+        "(|x|, |z| ≤ 1.5, where 1 − A is cut to 0). float16 (the RGBA16F target, 2⁻¹¹ relative) is "
         "negligible at this level.")
     lines.append(
         f"- Speed: the reference costs {path_s:.0f} s wall at {cfg.spp} spp on these 2 shared cores; the CPU-time "
         "ratio is the steadier measure (the plot's dashed lines: Mitsuba's MC error against its CPU time). The "
-        "local ground costs nothing per frame (9 or 81 other SH coefficients in the same uniforms).")
+        "local ground costs nothing per frame (9 or 81 other SH coefficients in the same uniforms); the plane "
+        "bounce costs one texture fetch per plane pixel (AO and L̄(x) in one RGBA texture) and a cached CPU "
+        "key check, less than the run-to-run spread of these llvmpipe frame times on a shared machine (compare "
+        "the two plane-bounce pairs above: one slower, one faster with the bounce).")
     return "\n".join(lines)
 
 

@@ -1,7 +1,8 @@
 """``python -m render demo``: the whole pipeline on bundled data, in one command.
 
 1. Calibrate the Memorial bracket (Debevec & Malik 1997: :func:`fitting.response.recover_response`),
-   plot the recovered curves ``g(z) = ln(E·Δt)`` and merge the radiance map (:func:`irradiance.merge`).
+   plot the recovered curves ``g(z) = ln(E·Δt)`` and merge the radiance map over the codes whose
+   residuals support the curve (:func:`fitting.merge_bracket`, as the calibrate CLI does).
 2. Fit SH lighting to a bundled probe (``data/equirect/quarry_01_1k.hdr``: projection
    :func:`fitting.sh.project_sh`, irradiance ``E_lm = Â_l L_lm``, Ramamoorthi & Hanrahan 2001) and
    measure its irradiance error against the brute-force sum over every probe pixel, per order.
@@ -132,15 +133,17 @@ def _calibrate(stage: Path, numbers: dict, steps: _Steps, quick: bool, sample_da
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from irradiance import load_stack, merge, write_hdr
-    from fitting import recover_response
+    from irradiance import load_stack, write_hdr
+    from fitting import merge_bracket, recover_response
 
     steps.start("calibrate", "calibrating the Memorial bracket (Debevec-Malik) and merging its radiance map")
     stack = load_stack(sample_data("memorial"))
-    samples = 500 if quick else 4000
+    # every usable pixel, as the calibrate CLI does (~1 s): a sampled solve (500-4000 pixels) leaves the
+    # blue curve ~0.1 stops off at mid-grey, and merge_bracket's residual test then keeps only code 128
+    samples = "all"
     response = recover_response(stack, samples=samples, seed=0)
     response.save(stage / "memorial_response.json")
-    radiance = merge(stack, response)
+    radiance, merge_info = merge_bracket(stack, response)
     write_hdr(stage / "memorial_radiance.exr", radiance)
     _save_png(stage / "memorial_radiance.png", _tonemap(radiance))
     g = response.log_exposure
@@ -161,6 +164,7 @@ def _calibrate(stage: Path, numbers: dict, steps: _Steps, quick: bool, sample_da
         "exposures": int(stack.count), "image": f"{stack.shape[1]}x{stack.shape[0]}", "samples": samples,
         "g_range": [float(g.min()), float(g.max())],
         "dynamic_range_stops": float(np.log2(np.percentile(positive, 99.9) / np.percentile(positive, 0.1))),
+        "merge_code_range": [int(v) for v in merge_info["merge_code_range"]],
     }
     steps.done()
 
@@ -322,9 +326,11 @@ def _report(n: dict) -> str:
         f"load average {', '.join(f'{v:.1f}' for v in os.getloadavg())}); "
         f"{'quick mode; ' if n['quick'] else ''}composite {n['size'][0]}x{n['size'][1]}.", "",
         "## 1. Calibration (Debevec & Malik 1997)", "",
-        f"Memorial bracket: {cal['exposures']} exposures of {cal['image']}, {cal['samples']} sampled pixels. "
+        f"Memorial bracket: {cal['exposures']} exposures of {cal['image']}, {cal['samples']} usable pixels in the solve. "
         f"g(z) spans {cal['g_range'][0]:.2f} .. {cal['g_range'][1]:.2f} (ln units, g(128) = 0); the merged "
-        f"radiance map covers {cal['dynamic_range_stops']:.1f} stops (0.1 to 99.9 percentile of luminance).",
+        f"radiance map covers {cal['dynamic_range_stops']:.1f} stops (0.1 to 99.9 percentile of luminance), "
+        f"merged over codes {cal['merge_code_range'][0]}..{cal['merge_code_range'][1]} (those whose "
+        "self-consistency residuals support the curve, `fitting.merge_bracket`).",
         "Files: `memorial_response.png` (curves), `memorial_response.json`, `memorial_radiance.exr` "
         "(linear), `memorial_radiance.png` (Reinhard preview).", "",
         "## 2. SH lighting", "",
@@ -353,9 +359,10 @@ def _report(n: dict) -> str:
         f"{comp['shadow_ratio_prt']['near']:.3f} (shadowed transfer); far away (outside the sun's shadow, beyond the baked "
         f"contact-shadow square) {comp['shadow_ratio_ao']['far']:.4f} (AO), {comp['shadow_ratio_prt']['far']:.4f} (PRT); "
         f"darkest 2 % of the baked square {comp['shadow_ratio_ao']['darkest']:.3f} (AO), "
-        f"{comp['shadow_ratio_prt']['darkest']:.3f} (PRT). The object's bounced light is included (it can "
-        "outweigh the sky it hides next to a sunlit object, above all under shadowed transfer, whose shadow "
-        "falls away from the sun).",
+        f"{comp['shadow_ratio_prt']['darkest']:.3f} (PRT). The object's bounced light is included "
+        "(`RenderSettings.plane_bounce`: its exit radiance as seen from each plane point, the sun included); next "
+        "to the sunlit side of the bunny under this low sun it outweighs the sky the bunny hides, so the sand "
+        "there can come out brighter than the plate, as in the path-traced reference (experiments/ground_truth).",
         f"Time per composite: {comp['seconds_ao']:.2f} s (AO), {comp['seconds_prt']:.2f} s (PRT), including the "
         "albedo fit and the post chain.",
         "Files: `plate.exr` / `plate.png` (the background), `composite.png` / `composite.exr` (AO contact "

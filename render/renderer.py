@@ -310,7 +310,7 @@ class Renderer(Releasable):
         self._ground: tuple | None = None  # (environment, without sun, GroundLighting)
         self._shadow = None  # render.shadow.ShadowMap, made on first use
         self._ground_sh: dict[int, tuple] = {}  # id(object) -> (key, L' radiance, E' irradiance)
-        self._bounce: tuple | None = None  # (key, L̄(x) grid (R, R, 3) float32, its texture): plane_bounce
+        self._bounce: tuple | None = None  # (key, L̄(x) grid (R, R, 3) float32, AO + L̄ texture): plane_bounce
         self._skybox = load_program(ctx, "skybox")
         self._skybox_vao = self._res.add(ctx.vertex_array(self._skybox, []))
 
@@ -402,15 +402,13 @@ class Renderer(Releasable):
             self._set(prog, "u_env_scale", settings.env_scale if settings.ibl else 0.0)
             self._set(prog, "u_ao_extent", p.ao_extent)
             self._set(prog, "u_ao_offset", tuple(float(v) for v in p.ao_offset))
-            p.ao_texture.use(1)
+            # with the bounce, its texture holds the AO in r (the same values) and L̄(x) in gba: one fetch
+            (bounce if bounce is not None else p.ao_texture).use(1)
             self._set(prog, "u_ao", 1)
             sky = env.irradiance_at((0.0, 1.0, 0.0), sh_order, without_sun=sun is not None) if settings.ibl else np.zeros(3)
             self._set(prog, "u_sky_irradiance", tuple(float(v) for v in sky))
             if sun is not None:
                 self._shadow.set_uniforms(prog, 5, sun)
-            if bounce is not None:
-                bounce.use(6)
-                self._set(prog, "u_bounce", 6)
             if "u_sh_radiance" in prog:
                 prog["u_sh_radiance"].write(env.radiance_uniform(2, without_sun=sun is not None).tobytes())
                 for i, t in enumerate(p.transfer_textures):
@@ -658,7 +656,9 @@ class Renderer(Releasable):
                                    gx.ravel(), gz.ravel()).reshape(r, r, 3).astype(np.float32)
         if self._bounce is not None:
             self._bounce[2].release()
-        tex = self.ctx.texture((r, r), 3, np.ascontiguousarray(grid).tobytes(), dtype="f4")
+        # the plane's AO in r (bitwise the AO texture's values) and L̄(x) in gba: the shader's one fetch
+        packed = np.concatenate([p.ao.plane_ao.astype(np.float32)[..., None], grid], -1)
+        tex = self.ctx.texture((r, r), 4, np.ascontiguousarray(packed).tobytes(), dtype="f4")
         tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
         tex.repeat_x = tex.repeat_y = False
         self._bounce = (key, grid, tex)

@@ -63,7 +63,11 @@ def test_demo_report_numbers_are_sane(demo_run):
     assert all(0.02 < a < 1.0 for a in albedo)  # sand: a plausible reflectance
     near = float(re.search(r"next to the bunny ([\d.]+) \(AO\)", text).group(1))
     far = [float(v) for v in re.search(r"square\) ([\d.]*\d) \(AO\), ([\d.]*\d) \(PRT\)", text).groups()]
-    assert near < 0.97  # the contact shadow darkens the sand under the bunny
+    # next to the bunny: its contact shadow plus the light it bounces onto the sand (the renderer's plane
+    # bounce, sun included). Under quarry's 10°-high sun the bunny's sunlit side is several times brighter
+    # than the sky it hides, so the mean comes out above the plate (quick mode measured 1.17 AO; 0.93 before
+    # the plane bounce, whose uniform L̄ left the sun out); the shadow's core is checked by `darkest` below
+    assert 0.8 < near < 1.5
     assert all(f > 0.98 for f in far)  # and the plate is left alone far from it
     darkest = [float(v) for v in re.search(r"square ([\d.]*\d) \(AO\), ([\d.]*\d) \(PRT\)\.", text).groups()]
     # both shadow models cast a real shadow somewhere; the bunny, lit from below by the plane (the local
@@ -72,6 +76,8 @@ def test_demo_report_numbers_are_sane(demo_run):
     total = float(re.search(r"\| total \| ([\d.]+) \|", text).group(1))
     assert 0 < total < 600
     stops = float(re.search(r"covers ([\d.]+) stops", text).group(1))
+    lo, hi = (int(v) for v in re.search(r"merged over codes (\d+)\.\.(\d+)", text).groups())
+    assert 0 <= lo < 64 and 192 < hi <= 255  # fitting.merge_bracket drops only a few codes at each end
     assert 8 < stops < 25  # Memorial spans about 18 stops (Debevec & Malik 1997)
 
 

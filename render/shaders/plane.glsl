@@ -7,6 +7,7 @@
 // USE_BOUNCE: the light the object casting the contact shadow bounces onto the plane, albedo (1 - A) Lbar(x)
 // ("AO with bleeding": the object hides the fraction 1 - A of the cosine-weighted hemisphere and sends
 // Lbar(x), its exit radiance as seen from x, baked on the AO texture's grid; render.Renderer.plane_bounce).
+// u_ao then holds the AO in r (the same values) and Lbar(x) in gba, so both come from one fetch.
 #if defined VERTEX_SHADER
 in vec2 in_xz;
 uniform mat4 u_view_proj;
@@ -28,14 +29,11 @@ uniform float u_ao_amount;
 uniform float u_env_scale;
 uniform float u_ao_extent;      // the AO texture covers |x - ox|, |z - oz| <= extent
 uniform vec2 u_ao_offset;       // (ox, oz): where the baked object now stands on the plane
-uniform sampler2D u_ao;         // r: AO
+uniform sampler2D u_ao;         // r: AO (USE_BOUNCE: gba Lbar(x), the object's exit radiance seen from x)
 uniform vec3 u_sky_irradiance;  // E(+Y), zero without image-based lighting
 #if LIGHT_COUNT > 0
 uniform vec4 u_light_position[LIGHT_COUNT];  // as in scene.glsl: w = 0 direction, w = 1 point
 uniform vec3 u_light_radiance[LIGHT_COUNT];
-#endif
-#ifdef USE_BOUNCE
-uniform sampler2D u_bounce;     // rgb: Lbar(x), the object's exit radiance seen from x (same uv as u_ao)
 #endif
 #ifdef USE_PRT
 uniform vec3 u_sh_radiance[9];
@@ -63,7 +61,8 @@ void main() {
         color = unshadowed * mix(1.0, texture(u_ao, uv).r, u_ao_amount);
 #endif
 #ifdef USE_BOUNCE
-        color += u_albedo * ((1.0 - texture(u_ao, uv).r) * u_ao_amount) * texture(u_bounce, uv).rgb;
+        vec4 ao_bounce = texture(u_ao, uv);
+        color += u_albedo * ((1.0 - ao_bounce.r) * u_ao_amount) * ao_bounce.gba;
 #endif
     }
 #ifdef USE_SUN
