@@ -15,13 +15,15 @@ A response ``g(z)`` over ``levels = 2**bit_depth`` codes is written as
 Spline knots are evenly spaced in a *warped code* ``x(z)`` (``Basis.warp``):
 ``"uniform"``: ``x = z``; ``"log"`` (the default above 8 bits):
 ``x(z) = (levels − 1) · ln(1 + z/z₀) / ln(1 + (levels − 1)/z₀)`` with
-``z₀ = levels/1024``, so knots are spaced by a constant *ratio* of exposure
-over the top ten stops and evenly below ``z₀``. A linear sensor's
+``z₀ = levels/4096``, so knots are spaced by a constant *ratio* of exposure
+over the top twelve stops and evenly below ``z₀``. A linear sensor's
 ``g = ln z + c`` and a gamma curve's ``γ ln z`` are then nearly linear in
 ``x``: with 64 linear hats the best fit of ``ln z`` over the top eight stops
-(``z ≥ levels/256``) is within 3·10⁻⁴ ln at 10–16 bits, against 0.2 ln for
+(``z ≥ levels/256``) is within 10⁻⁴ ln at 10–16 bits, against 0.2 ln for
 uniform knots, which put one knot per 260 codes (at 14 bits) over the dark
-codes where most pixels of a RAW frame lie.
+codes where most pixels of a RAW frame lie. Measured
+(``python -m experiments response``): DoRF curves at 10–16 bits 0.010–0.011
+ln RMS, against 0.023–0.028 with uniform knots.
 
 All three are partitions of unity (``Σ_k φ_k(z) = 1``), so adding a constant to
 ``c`` adds it to ``g``: the gauge of the Debevec–Malik problem stays one
@@ -52,7 +54,7 @@ SPLINE_SMOOTHNESS_WEIGHT_FLOOR = 0.05
 
 def _log_warp_scale(levels: int) -> tuple[float, float]:
     """``(z₀, (levels − 1)/ln(1 + (levels − 1)/z₀))`` of the ``"log"`` warp (module doc)."""
-    z0 = max(levels / 1024.0, 1.0)
+    z0 = max(levels / 4096.0, 1.0)
     return z0, (levels - 1) / float(np.log1p((levels - 1) / z0))
 
 
@@ -116,10 +118,18 @@ class Basis:
     def smoothness_operator(self, weight_of_code) -> np.ndarray:
         """``R`` (K, K) with ``cᵀ R c = Σ_k s · w(u_k)² (Δ²c_k / s²)²`` over interior knots.
 
+        For warped knots ``Δ²c_k / s²`` is the second derivative in the warped
+        code, ``g_xx``, and each term is multiplied by ``x'(u_k)³``: the sum is
+        then ``∫ w² (g_xx x'²)² dz``, as strong as the even-knot penalty
+        ``∫ w² g''(z)² dz`` where the warp is locally linear, but zero for
+        ``g`` linear in ``x`` (``g ≈ ln z``, a linear sensor), which a
+        penalty on ``g''(z)`` would bend at the dark end.
         ``s`` is the knot spacing in 8-bit code units and ``w`` the data weight
         at the knot (Debevec & Malik 1997, Eq. 3 weights the smoothness term by
-        ``w(z)`` too; for warped knots at least :data:`SPLINE_SMOOTHNESS_WEIGHT_FLOOR`); the factor ``s`` makes the sum a Riemann sum of
-        ``∫ w² g''²`` that does not change with the knot count.
+        ``w(z)`` too; for warped knots at least
+        :data:`SPLINE_SMOOTHNESS_WEIGHT_FLOOR`); the factor ``s`` makes the sum a
+        Riemann sum of ``∫ w² g''(z)² dz`` that does not change with the knot
+        count or spacing.
         """
         s = 255.0 * self.spacing / (self.levels - 1)
         k = np.arange(1, self.size - 1)
@@ -134,7 +144,13 @@ class Basis:
         d[np.arange(k.size), k] = -2.0
         d[np.arange(k.size), k + 1] = 1.0
         d /= s * s
-        return (d * (s * w * w)[:, None]).T @ d
+        density = s * w * w
+        if self.warp != "uniform":
+            # Δ²c/s² is g'' in the warped code x; weighting it by (dx/dz)³ gives the
+            # penalty ∫ w² (g_xx · x_z²)² dz: z-space strength, but blind to g ∝ ln z
+            z0, scale = _log_warp_scale(self.levels)
+            density = density * (scale / (z0 + u)) ** 3
+        return (d * density[:, None]).T @ d
 
 
 def make_basis(levels: int, knots: int | None, kind: str | None = None, warp: str | None = None) -> Basis:
