@@ -735,10 +735,14 @@ def _analysis(table, settings, default, old, bounce_obj, bounce_pl, cfg, path_s,
     lines.append(
         f"- Speed: the reference costs {path_s:.0f} s wall at {cfg.spp} spp on these 2 shared cores; the CPU-time "
         "ratio is the steadier measure (the plot's dashed lines: Mitsuba's MC error against its CPU time). The "
-        "local ground costs nothing per frame (9 or 81 other SH coefficients in the same uniforms); the plane "
-        "bounce costs one texture fetch per plane pixel (AO and L̄(x) in one RGBA texture) and a cached CPU "
-        "key check, less than the run-to-run spread of these llvmpipe frame times on a shared machine (compare "
-        "the two plane-bounce pairs above: one slower, one faster with the bounce).")
+        "local ground costs nothing per frame (9 or 81 other SH coefficients in the same uniforms). The plane "
+        "bounce's per-frame work is one texture fetch per plane pixel (AO and L̄(x) in one RGBA texture) and a "
+        "cached CPU key check; the CPU-time differences of the two plane-bounce pairs above ("
+        + "; ".join(f"{a.label.replace(' (default)', '')}: {by[a.label][11] - by[b.label][11]:+.1f} ms"
+                    for a, b in _bounce_pairs(settings))
+        + ") are larger than that work explains and not understood: on llvmpipe the same shader has been "
+        "seen to run either ~1 ms or ~8 ms slower with the bounce texture from one texture allocation to the "
+        "next, so treat the default's CPU speed-up as uncertain by that much.")
     return "\n".join(lines)
 
 
