@@ -453,7 +453,8 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
         f"it replaces (ground in the probe †) {proxy_row[2] * 100:.1f} % / {proxy_row[5] * 100:.1f} %"
         + (f"; {prt.label}: {prt_row[2] * 100:.1f} % / {prt_row[5] * 100:.1f} % (bias {prt_row[3] * 100:+.1f} % / "
            f"{prt_row[6] * 100:+.1f} %) at {prt_row[-1]:.0f}× (CPU), "
-           f"{'meeting' if max(prt_row[2], prt_row[5]) <= 0.05 and prt_row[-1] >= 1000 else 'missing'} both targets"
+           f"{'meeting' if max(prt_row[2], prt_row[5]) <= 0.05 else 'missing'} the 5 % target and "
+           f"{'meeting' if prt_row[-1] >= 1000 else 'missing'} the 1000× one"
            if prt_row else "")
         + f". Best setting: {best[0]} ({best[2] * 100:.1f} % / {best[5] * 100:.1f} %).")
 
