@@ -19,13 +19,17 @@ camera (orbit azimuth 30°, elevation 15°, distance 2.4, vertical fov 40°, tar
   replaced by the plane's unshadowed radiance (:func:`ground_proxy_probe`, the emulation that led to
   the local ground). The local-ground rows draw the probe's sun (where it has one) as a disk light with a
   soft shadow map (``RenderSettings.sun_shadows``, :mod:`render.sun`, :mod:`render.shadow`; the default),
-  and "no sun shadows" rows (the previous default) leave it in the SH.
+  and "no sun shadows" rows leave it in the SH; the default also looks the SH irradiance up along the
+  bake's bent normals (``RenderSettings.bent_normals``) and adds the bunny's bounce onto the plane
+  (``RenderSettings.plane_bounce``); "SH2 + AO 64, local ground + sun (previous default)" has no bent
+  normals.
 * Error: the mean over pixels of |ΣI − ΣR| / ΣR (RGB sums), on the object (sonda's coverage alpha = 1)
   and on the plane (plane coverage minus the object), both eroded by one pixel so antialiased edges
   do not count; also on 4 × 4 blocks (sums over the masked pixels of each block), where the
   reference's noise is 4× smaller, so the error left is the renderer's bias. The signed mean shows
   the direction (negative: sonda too dark).
-* Time: sonda's frame (scene pass, ``ctx.finish()`` before and after, median of 5, llvmpipe here:
+* Time: sonda's frame (scene pass, ``ctx.finish()`` before and after, median of 9 after 12 warm-up
+  frames, llvmpipe here:
   GPU time is CPU time) and GL_TIME_ELAPSED; Mitsuba's wall time on the same 2 cores.
 
 Writes experiments/results/ground_truth.md and .png. Entry point: :func:`run`.
@@ -56,7 +60,7 @@ class Config:
     probes: tuple[str, ...] = ("pedestrian_overpass_1k", "quarry_01_1k", "royal_esplanade_1k", "venice_sunset_1k")
     ao_directions: tuple[int, ...] = (16, 64, 256)
     ao_resolution: int = 256
-    frames: int = 5
+    frames: int = 9
     max_depth: int = 5
 
 
@@ -65,6 +69,11 @@ QUICK = Config(size=(64, 64), spp=32, spp_direct=16, probes=("venice_sunset_1k",
                ao_resolution=128, frames=2)
 
 DEFAULT_DIRECTIONS = 64  # `python -m render still`'s --ao default
+#: Frames drawn before timing. After a setting's first frame (shader compile, the cached bakes) llvmpipe
+#: keeps the next ~7 frames slow (measured, venice, default: 20-29 ms CPU, then a steady 14.5 ms; the
+#: cause is inside llvmpipe), which one warm-up frame missed: the plane bounce then looked 5-13 ms
+#: dearer per frame than its steady +0.6 ms.
+WARMUP_FRAMES = 12
 
 
 def _example_probe(cfg: Config) -> str:
@@ -95,17 +104,20 @@ def settings_for(cfg: Config) -> list[Setting]:
     bakes); the other rows are the old model (AO baked with the ground occluding, the probe's own SH)."""
     d = DEFAULT_DIRECTIONS if DEFAULT_DIRECTIONS in cfg.ao_directions else cfg.ao_directions[-1]
     lg = dict(local_ground=True, sun=True)
-    out = [Setting(f"SH2 + AO {n}, local ground + sun" + (" (default)" if n == d else ""), 2, f"nog{n}", **lg)
+    dflt = dict(bent=True, **lg)   # the default: bent normals, local ground, the sun's shadow map, plane bounce
+    bn = " + bent normals"
+    out = [Setting(f"SH2 + AO {n}{bn}, local ground + sun" + (" (default)" if n == d else ""), 2, f"nog{n}", **dflt)
            for n in cfg.ao_directions]
-    out += [Setting(f"SH2 + AO {d}, local ground + sun, no plane bounce (previous default)", 2, f"nog{d}", bounce=False,
-                    **lg),
-            Setting(f"SH2 + AO {d}, local ground, no sun shadows", 2, f"nog{d}", local_ground=True),
-            Setting(f"SH2 + AO {d}, local ground + sun, unshadowed plane", 2, f"nog{d}", plane_shadows=False, **lg),
-            Setting(f"SH2 + AO {d}, local ground + sun, shadows without bleeding", 2, f"nog{d}", bleeding=False, **lg),
+    out += [Setting(f"SH2 + AO {d}, local ground + sun (previous default)", 2, f"nog{d}", **lg),
+            Setting(f"SH2 + AO {d}{bn}, local ground + sun, no plane bounce", 2, f"nog{d}", bounce=False, **dflt),
+            Setting(f"SH2 + AO {d}{bn}, local ground, no sun shadows", 2, f"nog{d}", bent=True, local_ground=True),
+            Setting(f"SH2 + AO {d}{bn}, local ground + sun, unshadowed plane", 2, f"nog{d}", plane_shadows=False,
+                    **dflt),
+            Setting(f"SH2 + AO {d}{bn}, local ground + sun, shadows without bleeding", 2, f"nog{d}", bleeding=False,
+                    **dflt),
             Setting("SH2, no AO, local ground + sun", 2, None, **lg),
-            Setting(f"SH8 + AO {d}, local ground + sun", 8, f"nog{d}", **lg),
-            Setting(f"SH2 + AO {d} + bent normals, local ground + sun", 2, f"nog{d}", bent=True, **lg),
-            Setting(f"SH2 + AO {d}, local ground + sun, supersample 2", 2, f"nog{d}", supersample=2, **lg)]
+            Setting(f"SH8 + AO {d}{bn}, local ground + sun", 8, f"nog{d}", **dflt),
+            Setting(f"SH2 + AO {d}{bn}, local ground + sun, supersample 2", 2, f"nog{d}", supersample=2, **dflt)]
     out += [Setting(f"PRT {n}, local ground + sun", 2, f"nog{n}", prt=True, **lg) for n in cfg.ao_directions[-2:]]
     out += [Setting(f"PRT {d}, local ground + sun, no plane bounce", 2, f"nog{d}", prt=True, bounce=False, **lg),
             Setting(f"PRT {d}, local ground, no sun shadows", 2, f"nog{d}", prt=True, local_ground=True),
@@ -199,9 +211,10 @@ def _frame_ms(ctx, renderer, camera, size, settings, frames: int) -> tuple[float
     same span (llvmpipe's threads included), median GL_TIME_ELAPSED ms, HDR image)."""
     from render.renderer import read_texture
 
-    renderer.timer.begin_frame()
-    tex = renderer.render_hdr_texture(camera, size, settings)  # warm-up: shader compile, targets
-    ctx.finish()
+    for _ in range(WARMUP_FRAMES):  # shader compile, targets, and llvmpipe's lazily compiled variants
+        renderer.timer.begin_frame()
+        tex = renderer.render_hdr_texture(camera, size, settings)
+        ctx.finish()
     wall, cpu, gpu = [], [], []
     for _ in range(frames):
         renderer.timer.begin_frame()
@@ -432,6 +445,7 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
     o_row = table[settings.index(old)]
     v_row = table[settings.index(prev)]
     n_row = table[settings.index(nosun)]
+    b_row = table[settings.index(_bounce_pairs(settings)[0][1])]
     target_acc = d_row[2] <= 0.05 and d_row[5] <= 0.05
     target_speed = min(d_row[-1], d_row[-2]) >= 1000
     best = min(table, key=lambda t: max(t[2], t[5]))
@@ -446,8 +460,9 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
         f"mean over {len(probes)} probes; bias {d_row[3] * 100:+.1f} % / {d_row[6] * 100:+.1f} %), "
         f"{'meeting' if target_acc else 'missing'} the 5 % target, and {d_row[-2]:.0f}× (wall) / {d_row[-1]:.0f}× (CPU "
         f"time) faster than Mitsuba's {cfg.spp}-spp render ({'meeting' if target_speed else 'missing'} the 1000× "
-        f"target). Without the plane bounce (the previous default) it scores {v_row[2] * 100:.1f} % / "
-        f"{v_row[5] * 100:.1f} % (plane bias {v_row[6] * 100:+.1f} %); without the sun's shadow map "
+        f"target). Without bent normals (the previous default) it scores {v_row[2] * 100:.1f} % / "
+        f"{v_row[5] * 100:.1f} %; without the plane bounce {b_row[2] * 100:.1f} % / {b_row[5] * 100:.1f} % "
+        f"(plane bias {b_row[6] * 100:+.1f} %); without the sun's shadow map "
         f"{n_row[2] * 100:.1f} % / {n_row[5] * 100:.1f} %. The old default ({old.label.replace(' (old default)', '')}, ground occluding in the AO) scores "
         f"{o_row[2] * 100:.1f} % / {o_row[5] * 100:.1f} % (object bias {o_row[3] * 100:+.1f} %); the analysis emulation "
         f"it replaces (ground in the probe †) {proxy_row[2] * 100:.1f} % / {proxy_row[5] * 100:.1f} %"
@@ -509,7 +524,7 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
   plane's coverage minus any object coverage, both eroded by 1 pixel. "4×4": the same on 4×4 blocks
   of masked pixel sums. Bias: the signed mean (negative = sonda darker). "vs direct": against the
   max_depth-2 reference.
-- Time: sonda's scene pass, wall clock with `ctx.finish()` before and after, median of {cfg.frames} frames
+- Time: sonda's scene pass, wall clock with `ctx.finish()` before and after, median of {cfg.frames} frames after {WARMUP_FRAMES} warm-up frames
   (llvmpipe: GPU work runs on these CPU cores); "GL timer" is GL_TIME_ELAPSED (llvmpipe measures only
   part of the work); "CPU" is this process's CPU time over the same span (llvmpipe's threads
   included). Mitsuba: wall and CPU time of the {cfg.spp}-spp path render including scene load
@@ -584,7 +599,7 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
 def _no_sun(settings, default):
     """The default without the sun's shadow map (everything else equal)."""
     return next(x for x in settings if x.local_ground and not x.sun and not x.prt and x.bake == default.bake
-                and x.bounce == default.bounce and x.plane_shadows and x.bleeding)
+                and x.bounce == default.bounce and x.bent == default.bent and x.plane_shadows and x.bleeding)
 
 
 def _sun_pairs(settings):
@@ -677,6 +692,18 @@ def _analysis(table, settings, default, old, bounce_obj, bounce_pl, cfg, path_s,
         f"{pct(by[settings[0].label][2])} → {pct(by[settings[len(cfg.ao_directions) - 1].label][2])}): the error is the "
         f"model, not the bake's sampling (see ao.md).",
     ]
+    prev_default = next((s for s in settings if "(previous default)" in s.label), None)
+    if prev_default is not None:
+        pv = by[prev_default.label]
+        per = {r["probe"]: r["block"] for r in rows if r["region"] == "object"
+               and r["setting"] == prev_default.label}
+        per_d = {r["probe"]: r["block"] for r in rows if r["region"] == "object" and r["setting"] == default.label}
+        lines.append(f"- Bent normals (the default now; {prev_default.label.replace(' (previous default)', '')} "
+                     f"without them): the irradiance is looked up along each vertex's mean unoccluded direction "
+                     f"(Landis 2002) instead of its normal: object {pct(pv[2])} → {pct(d[2])} (bias {sgn(pv[3])} → "
+                     f"{sgn(d[3])}; per probe "
+                     + ", ".join(f"{p} {pct(per[p])} → {pct(per_d[p])}" for p in cfg.probes)
+                     + f"), plane {pct(pv[5])} → {pct(d[5])}, at no cost per frame (the bake stores it).")
     lg_unshadowed = next((s for s in settings if s.local_ground and not s.plane_shadows and not s.prt), None)
     lg_dark = next((s for s in settings if s.local_ground and not s.bleeding and not s.prt), None)
     if lg_unshadowed is not None and lg_dark is not None:
@@ -738,12 +765,11 @@ def _analysis(table, settings, default, old, bounce_obj, bounce_pl, cfg, path_s,
         "ratio is the steadier measure (the plot's dashed lines: Mitsuba's MC error against its CPU time). The "
         "local ground costs nothing per frame (9 or 81 other SH coefficients in the same uniforms). The plane "
         "bounce's per-frame work is one texture fetch per plane pixel (AO and L̄(x) in one RGBA texture) and a "
-        "cached CPU key check; the CPU-time differences of the two plane-bounce pairs above ("
+        "cached CPU key check; its CPU cost per frame in the plane-bounce pairs above: "
         + "; ".join(f"{a.label.replace(' (default)', '')}: {by[a.label][11] - by[b.label][11]:+.1f} ms"
                     for a, b in _bounce_pairs(settings))
-        + ") are larger than that work explains and not understood: on llvmpipe the same shader has been "
-        "seen to run either ~1 ms or ~8 ms slower with the bounce texture from one texture allocation to the "
-        "next, so treat the default's CPU speed-up as uncertain by that much.")
+        + f" (each setting's frames are timed after {WARMUP_FRAMES} warm-up frames: after a setting's first "
+        "frame llvmpipe keeps ~7 more frames slow, which a single warm-up frame had counted as the bounce's cost).")
     return "\n".join(lines)
 
 

@@ -65,7 +65,9 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--ao", type=int, default=64, metavar="N",
                    help="bake ambient occlusion from N directions (0: off)")
     g.add_argument("--prt", action="store_true", help="shadowed SH transfer (order 2) instead of AO")
-    g.add_argument("--bent-normals", action="store_true", help="look SH irradiance up along bent normals")
+    g.add_argument("--no-bent-normals", action="store_true",
+                   help="look SH irradiance up along the surface normal instead of the AO bake's bent normal "
+                        "(the model before bent normals became the default)")
     g.add_argument("--sh-order", type=int, default=2, help="SH order of the diffuse lighting (0..8)")
     g.add_argument("--no-plane", action="store_true", help="no ground plane")
     g.add_argument("--plane-albedo", default="0.5", help="ground plane albedo (one value or R,G,B)")
@@ -109,7 +111,7 @@ def settings_from_args(args, **overrides):
     from .renderer import RenderSettings
 
     lights = tuple(parse_light(t) for t in args.light)
-    kw = dict(sh_order=args.sh_order, ao=args.ao > 0, bent_normals=args.bent_normals, prt=args.prt,
+    kw = dict(sh_order=args.sh_order, ao=args.ao > 0, bent_normals=not args.no_bent_normals, prt=args.prt,
               ibl=not args.no_ibl, lights=lights, dynamic_env=args.dynamic_env, env_scale=args.env_scale,
               local_ground=not args.no_local_ground, sun_shadows=not getattr(args, "no_sun_shadows", False))
     kw.update(overrides)

@@ -97,8 +97,8 @@ class Light:
 @dataclasses.dataclass(frozen=True)
 class RenderSettings:
     """What a frame computes. ``sh_order`` 0..8 (the diffuse SH irradiance order), ``ao`` uses the
-    object's bake (per-vertex AO, contact shadows), ``bent_normals`` looks the irradiance up along
-    the bent normal, ``prt`` uses the shadowed order-2 transfer instead, ``ibl`` the probe lighting
+    object's bake (per-vertex AO, contact shadows), ``bent_normals`` (default on) looks the irradiance up
+    along the bake's bent normal, the mean unoccluded direction (Landis 2002), ``prt`` uses the shadowed order-2 transfer instead, ``ibl`` the probe lighting
     at all (off: analytic lights only), ``lights`` analytic lights, ``supersample`` k (render at
     k×, box filter down), ``dynamic_env`` re-renders each object's reflection cube every frame.
 
@@ -126,7 +126,7 @@ class RenderSettings:
 
     sh_order: int = 2
     ao: bool = True
-    bent_normals: bool = False
+    bent_normals: bool = True
     prt: bool = False
     ibl: bool = True
     lights: tuple[Light, ...] = ()
