@@ -194,6 +194,8 @@ def run_calibrate(args) -> int:
         diagnostics = dict(response.diagnostics)
         if merge_info:
             diagnostics["merge_code_range"] = merge_info["merge_code_range"]
+            if "note" in merge_info:
+                diagnostics["merge_note"] = merge_info["note"]
         diagnostics["self_consistency_median_stops"] = consistency
         diagnostics["self_consistency_weighted_median_stops"] = weighted
         if consistency:
@@ -226,6 +228,13 @@ def run_calibrate(args) -> int:
               + (f"; merged self-consistency |g(Z) − ln Δt − ln E| median {sc:.4f} stops"
                  f" over every merged equation, {sw:.4f} weighted as the merge weights them"
                  if sc is not None else ""))
+    if merge_info.get("merge_code_range"):
+        lo, hi = merge_info["merge_code_range"]
+        print(f"merged over codes {lo}..{hi} (those whose median residual is within "
+              f"{merge_info['tolerance_stops']:g} stops)" if "note" not in merge_info else
+              f"merged over codes {lo}..{hi}")
+    if "note" in merge_info:
+        print(f"warning: {merge_info['note']}", file=sys.stderr)
     print(f"wrote {out / 'response.json'}, {out / 'response.png'}, {out / 'radiance.exr'} "
           f"in {time.perf_counter() - t0:.2f} s")
     return 0

@@ -39,6 +39,9 @@ DEFAULT_TOLERANCE = 0.05
 #: A code needs this many merged readings before its median residual is judged.
 DEFAULT_MIN_COUNT = 50
 
+#: The consistent range must keep at least this share of the calibrated codes, else the merge keeps them all.
+MIN_KEPT_SHARE = 0.5
+
 #: Residual histogram used for the per-code medians: this many bins over ±RESIDUAL_SPAN stops.
 RESIDUAL_BINS = 1024
 RESIDUAL_SPAN = 2.0
@@ -188,8 +191,12 @@ def merge_bracket(stack, response, *, tolerance: float | None = DEFAULT_TOLERANC
 
     ``irradiance.merge`` (hat weights) over :func:`calibrated_code_range`, then,
     unless ``tolerance`` is None, again over :func:`consistent_code_range` of that
-    first merge. Returns ``(radiance, info)``: ``info`` has ``merge_code_range``
-    ``[lo, hi]``, ``calibrated_code_range`` and the ``tolerance``. A linear (RAW)
+    first merge — unless that range would keep fewer than :data:`MIN_KEPT_SHARE`
+    of the calibrated codes (the curve itself disagrees with the data near
+    mid-grey, e.g. one solved from a few hundred samples): then the calibrated
+    range stays and ``info["note"]`` says why. Returns ``(radiance, info)``:
+    ``info`` has ``merge_code_range`` ``[lo, hi]``, ``calibrated_code_range``
+    and the ``tolerance``. A linear (RAW)
     stack is merged by inverse variance and needs no range.
     """
     import irradiance
@@ -202,8 +209,16 @@ def merge_bracket(stack, response, *, tolerance: float | None = DEFAULT_TOLERANC
     info = {"calibrated_code_range": [int(lo), int(hi)], "tolerance_stops": tolerance}
     if tolerance is not None:
         lo2, hi2 = consistent_code_range(stack, response, radiance, lo, hi, tolerance=tolerance)
-        if (lo2, hi2) != (lo, hi):
-            radiance = irradiance.merge(stack, response, min_code=lo2, max_code=hi2)
-        lo, hi = lo2, hi2
+        if hi2 - lo2 + 1 < MIN_KEPT_SHARE * (hi - lo + 1):
+            # the curve disagrees with its data around mid-grey itself (a sampled or mismatched
+            # response): trimming would throw most codes away, so merge over the calibrated range
+            info["note"] = (
+                f"the response disagrees with this bracket by more than {tolerance:g} stops near mid-grey "
+                f"(only codes {lo2}..{hi2} pass), so the merge keeps the calibrated range {lo}..{hi}; a "
+                "solve over more pixels (samples='all') or the bracket's own response fixes this")
+        else:
+            if (lo2, hi2) != (lo, hi):
+                radiance = irradiance.merge(stack, response, min_code=lo2, max_code=hi2)
+            lo, hi = lo2, hi2
     info["merge_code_range"] = [int(lo), int(hi)]
     return radiance, info

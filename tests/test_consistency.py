@@ -98,3 +98,17 @@ def test_merge_bracket_options_and_errors(noisy):
     saved = irradiance.Response(response.log_exposure, 8, response.channels, "debevec",
                                 diagnostics={**response.diagnostics, "merge_code_range": [30, 220]})
     assert _consistency.calibrated_code_range(saved) == (30, 220)
+
+
+def test_a_curve_that_disagrees_near_mid_grey_keeps_the_calibrated_range(noisy):
+    _, _, stack, response = noisy
+    lo, hi = _consistency.calibrated_code_range(response)
+    # a curve off by 0.2 ln in a band round mid-grey (a mismatched response): its own residuals fail there
+    g = response.log_exposure.copy()
+    g[100:160] += 0.2
+    g -= g[128]
+    wrong = irradiance.Response(g, 8, response.channels, "debevec", diagnostics=response.diagnostics)
+    merged, info = _consistency.merge_bracket(stack, wrong)
+    assert info["merge_code_range"] == [lo, hi]
+    assert "disagrees with this bracket" in info["note"] and "samples='all'" in info["note"]
+    np.testing.assert_array_equal(merged, irradiance.merge(stack, wrong, min_code=lo, max_code=hi))
