@@ -75,6 +75,8 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
                    help="objects on the plane see the probe's photographed ground below the horizon (the old model: AO baked with the ground occluding) instead of the plane's own radiance (render.ground)")
     g.add_argument("--no-sun-shadows", action="store_true",
                    help="no sun shadow map: the probe's dominant light (render.sun) stays in the diffuse SH, softly shadowed by AO only (the model before render.shadow)")
+    g.add_argument("--no-plane-bounce", action="store_true",
+                   help="the plane does not get the light the object bounces onto it (RenderSettings.plane_bounce)")
     g.add_argument("--no-ibl", action="store_true", help="no image-based lighting (analytic lights only)")
     g.add_argument("--light", action="append", default=[], type=str, metavar="KIND:X,Y,Z:R,G,B",
                    help="analytic light (Blinn-Phong), repeatable: directional:0.3,1,0.5:3,3,3")
@@ -113,7 +115,8 @@ def settings_from_args(args, **overrides):
     lights = tuple(parse_light(t) for t in args.light)
     kw = dict(sh_order=args.sh_order, ao=args.ao > 0, bent_normals=not args.no_bent_normals, prt=args.prt,
               ibl=not args.no_ibl, lights=lights, dynamic_env=args.dynamic_env, env_scale=args.env_scale,
-              local_ground=not args.no_local_ground, sun_shadows=not getattr(args, "no_sun_shadows", False))
+              local_ground=not args.no_local_ground, sun_shadows=not getattr(args, "no_sun_shadows", False),
+              plane_bounce=not getattr(args, "no_plane_bounce", False))
     kw.update(overrides)
     return RenderSettings(**kw)
 

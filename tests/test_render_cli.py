@@ -139,3 +139,20 @@ def test_preview_font_encodes_the_frame_time():
     codes = encode_text("12.5 ms")
     assert codes[:7] == [GLYPHS[c] for c in "12.5 ms"] and len(codes) == 24
     assert GLYPHS["8"] == 0b111101111101111 and GLYPHS[" "] == 0
+
+
+def test_scene_switches_map_to_render_settings():
+    import argparse
+
+    from render._cli_common import add_scene_arguments, settings_from_args
+    from render.renderer import RenderSettings
+
+    parser = argparse.ArgumentParser()
+    add_scene_arguments(parser)
+    base = settings_from_args(parser.parse_args(["--probe", "p.hdr"]))
+    # the CLI's defaults are the renderer's (bent normals, sun shadows, plane bounce, local ground on)
+    assert base == RenderSettings()
+    off = settings_from_args(parser.parse_args(["--probe", "p.hdr", "--no-bent-normals", "--no-sun-shadows",
+                                                "--no-plane-bounce", "--no-local-ground", "--prt"]))
+    assert (off.bent_normals, off.sun_shadows, off.plane_bounce, off.local_ground, off.prt) == (
+        False, False, False, False, True)
