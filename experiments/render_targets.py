@@ -1,9 +1,11 @@
 """Render-target size against frame rate and per-stage time, for the full pipeline (the dissertation's table).
 
 For each size (320×240 … 1920×1080) the bunny on a ground plane under a probe is
-rendered with everything on: SH order 2 diffuse with baked AO, GGX-prefiltered
-specular, contact shadows, supersampling off (k = 1), the post chain with glare
-and the Reinhard tone map. After ``--warmup`` frames, ``--frames`` frames are
+rendered with the renderer's defaults and everything on: SH order 2 diffuse with
+baked AO along bent normals, the local ground, the probe's sun with its soft
+shadow map (quarry_01 has one), the object's bounce onto the plane,
+GGX-prefiltered specular, contact shadows, supersampling off (k = 1), the post
+chain with glare and the Reinhard tone map. After ``--warmup`` frames, ``--frames`` frames are
 timed: wall-clock frame time (with ``ctx.finish()``, so it includes all GPU
 work) gives fps; each stage is timed with GPU timer queries (GL_TIME_ELAPSED) and,
 separately, with wall clock around the stage (``ctx.finish()`` before and after;
@@ -13,7 +15,7 @@ reported, and Mesa answers a context's very first query with "unavailable", NaN 
 Writes ``experiments/results/render_targets.md`` (table + machine info, GL_RENDERER)
 and ``render_targets.png``. Usage::
 
-    python experiments/render_targets.py [--frames 3] [--warmup 1] [--sizes 320x240,640x480] [--tag llvmpipe]
+    python experiments/render_targets.py [--frames 5] [--warmup 8] [--sizes 320x240,640x480] [--tag llvmpipe]
 """
 
 from __future__ import annotations
@@ -45,7 +47,8 @@ def measure(sizes, frames: int, warmup: int, probe_name: str, mesh_name: str):
     with open_headless() as ctx:
         info = dict(ctx.info)
         env = Environment.from_probe(ctx, image, "equirect", cube_size=128)
-        bake = bake_ao(ctx, mesh, AOSettings(directions=64), cache=True)
+        # ground=False: the renderer's default model (the local ground lights the object from below)
+        bake = bake_ao(ctx, mesh, AOSettings(directions=64, ground=False), cache=True)
         renderer = Renderer(ctx, env, timer="gpu")
         renderer.add_object(mesh, Material((0.6, 0.6, 0.6), 0.04, 0.3), ao=bake)
         renderer.set_plane(3.0, 0.5, ao=bake)
@@ -100,7 +103,9 @@ def write_table(rows, info, args, path: Path) -> None:
         f"the run {args.load_before:.1f} / {os.getloadavg()[0]:.1f} (a shared machine: other jobs compete for "
         "the cores, so treat the numbers as upper bounds)",
         f"- Scene: {args.mesh} on a ground plane under {args.probe} (cube 128², 6 GGX mips), SH order 2, "
-        "baked AO (64 directions), specular F0 0.04 roughness 0.3, glare on (4 levels), Reinhard tone map; "
+        "baked AO (64 directions, without the ground) along bent normals, the local ground, the probe's sun "
+        "with its shadow map (where the probe has one), the plane bounce, specular F0 0.04 roughness 0.3, "
+        "glare on (4 levels), Reinhard tone map; "
         f"no supersampling. Median of {args.frames} frames after {args.warmup} warm-up.",
         "- `frame` is wall-clock per frame (scene, post chain and the 8-bit readback), "
         "with `ctx.finish()`; stage columns are wall clock per stage (serialised with `ctx.finish()`), "
@@ -151,10 +156,10 @@ def main(argv=None) -> int:
     import sys
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=3)
-    parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--frames", type=int, default=5)
+    parser.add_argument("--warmup", type=int, default=8)
     parser.add_argument("--sizes", help="comma-separated WxH list (default: the dissertation's six)")
-    parser.add_argument("--probe", default="pedestrian_overpass_1k.hdr")
+    parser.add_argument("--probe", default="quarry_01_1k.hdr")
     parser.add_argument("--mesh", default="bunny.obj")
     parser.add_argument("--tag", default="llvmpipe", help="suffix for the result files (e.g. the GPU)")
     parser.add_argument("--out", type=Path, default=RESULTS)
