@@ -12,7 +12,8 @@ Prints one table, on the same data in one run:
   ``g − g_true`` over codes seen ≥ 20 times (the two end codes on each side
   left out, best constant offset), max over channels, in ln units;
 - the merged Memorial radiance's median self-consistency residual
-  ``|g(Z) − ln Δt − ln E|`` (stops, median over the used equations / hat-weighted).
+  ``|g(Z) − ln Δt − ln E|`` (stops, median over the used equations / hat-weighted),
+  each curve merged by :func:`fitting.merge_bracket` as the calibrate CLI does.
 
 Run: ``python experiments/bench_response.py [--repeats 5]``; the table is also
 written to ``experiments/results/bench_response.md``.
@@ -34,7 +35,7 @@ from irradiance import Response, camera
 
 import fitting
 from fitting import _debevec
-from fitting._cli_response import merge_codes, self_consistency
+from fitting._cli_response import self_consistency
 
 
 def _opencv_response(stack) -> Response:
@@ -60,9 +61,14 @@ def _curve_error(response, truth, stack, *, min_count=20, trim=2):
     return worst
 
 
-def _consistency(stack, response):
-    lo, hi = merge_codes(response) if "code_range" in response.diagnostics else (24, 253)
-    radiance = irradiance.merge(stack, response, min_code=lo, max_code=hi)
+def _consistency(stack, response, code_range):
+    # every curve merged as the calibrate CLI merges: fitting.merge_bracket (the codes its residuals
+    # support), starting from the same usable codes (our solve's code_range: OpenCV reports none)
+    if "code_range" not in response.diagnostics:
+        response = Response(response.log_exposure, response.bit_depth, response.channels, response.model,
+                            diagnostics={"code_range": code_range})
+    radiance, info = fitting.merge_bracket(stack, response)
+    lo, hi = info["merge_code_range"]
     plain, weighted = self_consistency(stack, response, radiance, lo, hi)
     return "/".join(f"{plain[c]:.3f}" for c in "RGB"), "/".join(f"{weighted[c]:.3f}" for c in "RGB")
 
@@ -105,11 +111,12 @@ def main() -> None:
             warm[name].append(time.perf_counter() - t0)
             cpu[name].append(time.process_time() - c0)
     rows = []
+    code_range = next(iter(out.values())).diagnostics["code_range"]
     for name, fn in methods.items():
         response = out[name]
         pixels = response.diagnostics.get("pixels_used", 70)
         err = _curve_error(fn(simulated), truth, simulated)
-        plain, weighted = _consistency(memorial, response)
+        plain, weighted = _consistency(memorial, response, code_range)
         rows.append((name, pixels, first[name], statistics.median(warm[name]), statistics.median(cpu[name]),
                      err, plain, weighted))
 
