@@ -49,6 +49,13 @@ MAX_DEGREE = 10
 MAX_COMPONENTS = 25
 _EPS = 1e-6  # floor of f⁻¹ before the log: keeps g finite where a trial curve dips to 0
 
+#: Weight of the hinge residuals ``min(f⁻¹(b₀), 0)`` and ``min(f⁻¹(b_{i+1}) − f⁻¹(b_i), 0)`` over every
+#: sample b_i of the curve: zero for a physical (positive, non-decreasing) inverse response, so it
+#: does not bias one. Without it, where the usable codes stop short of the ends (Memorial: 21–254),
+#: combinations of EMoR curves that bend f⁻¹ below the usable range let LM run off to infinity
+#: (K = 5 on Memorial's R and G: θ ~ 10¹³, f⁻¹ < 0 at code 3, no convergence in 200 steps).
+MONOTONE_WEIGHT = 1.0
+
 
 # ----------------------------------------------------------------------------
 # Model curves
@@ -95,17 +102,20 @@ def model_tables(model: str, b: np.ndarray) -> np.ndarray:
     return np.concatenate([g0[None], h])
 
 
+def _inverse_response(model: str, theta, mask, tables, xp=jnp):
+    """``f⁻¹_θ`` (linear) over the samples of ``tables`` for the polynomial and EMoR."""
+    if model == "polynomial":
+        c_high = theta * mask                              # c_2 … c_N (padded to MAX_DEGREE − 1)
+        c = xp.concatenate([(1.0 - c_high.sum())[None], c_high])
+        return c @ tables
+    return tables[0] + (theta * mask) @ tables[1:]
+
+
 def model_curve(model: str, theta, mask, tables, xp=jnp):
     """``g_θ`` over the samples of ``tables``; ``mask`` switches parameters on (padding keeps one compile)."""
     if model == "gamma":
         return theta[0] * tables[0]
-    if model == "polynomial":
-        c_high = theta * mask                              # c_2 … c_N (padded to MAX_DEGREE − 1)
-        c = xp.concatenate([(1.0 - c_high.sum())[None], c_high])
-        f = c @ tables
-    else:
-        f = tables[0] + (theta * mask) @ tables[1:]
-    return xp.log(xp.maximum(f, _EPS))
+    return xp.log(xp.maximum(_inverse_response(model, theta, mask, tables, xp), _EPS))
 
 
 def initial_theta(model: str) -> np.ndarray:
@@ -179,12 +189,15 @@ def _lm_fit(theta0, mask, tables, basis_at, A, b, t_nom, t_basis, *, model: str)
         theta, delta = y[:k], y[k:]
         g = basis_at @ model_curve(model, theta, mask, tables)
         v = jnp.concatenate([g, t_nom + t_basis @ delta])
-        return A @ v - b
+        # f⁻¹ must be positive and non-decreasing at every sample, observed or not (MONOTONE_WEIGHT)
+        f = _inverse_response(model, theta, mask, tables)
+        hinge = jnp.minimum(jnp.concatenate([f[:1], jnp.diff(f)]), 0.0)
+        return jnp.concatenate([A @ v - b, math.sqrt(MONOTONE_WEIGHT) * hinge])
 
     y0 = jnp.concatenate([theta0, jnp.zeros(t_basis.shape[1], theta0.dtype)])
     solver = optx.LevenbergMarquardt(rtol=1e-8, atol=1e-10)
     sol = optx.least_squares(residual, solver, y0, max_steps=200, throw=False)
-    r = residual(sol.value, None)
+    r = residual(sol.value, None)[: b.shape[0]]
     return sol.value, sol.result == optx.RESULTS.successful, jnp.sum(r * r), sol.stats["num_steps"]
 
 

@@ -83,3 +83,21 @@ def test_auto_prefers_simple_models_with_few_code_values():
     assert not (r.model == "emor" and r.parameters["channels"]["G"]["components"] == 25)
 
 
+
+
+def test_emor_on_memorial_converges_to_a_physical_curve(data_dir):
+    # Memorial's usable codes stop at 21 (a pedestal below): without the monotonicity hinge, LM ran the
+    # 5 EMoR coefficients of R and G off to ~1e13 (f⁻¹ < 0 below the usable range) and never converged
+    stack = irradiance.load_stack(data_dir / "memorial")
+    r = fitting.recover_response(stack, model="emor", components=5, samples=20000)
+    assert r.model == "emor" and all(0 < n < 200 for n in r.diagnostics["solver_steps"].values())
+    tables = _parametric.model_tables("emor", _parametric.brightness(np.arange(256), 256))
+    for name in stack.channels:
+        theta = np.asarray(r.parameters["channels"][name]["coefficients"])
+        mask = _parametric.parameter_mask("emor", 5)
+        f = _parametric._inverse_response("emor", np.pad(theta, (0, mask.size - theta.size)), mask, tables, xp=np)
+        # the hinge is a soft penalty: what it leaves is tiny next to f⁻¹ ∈ [0, 1]
+        assert f.min() > -2e-3 and np.diff(f).min() > -2e-3
+        lo, hi = r.diagnostics["code_range"][name]
+        # g = ln f⁻¹ rises over the usable codes (to the hinge's softness: measured −5e-4 ln at worst)
+        assert np.diff(r.log_exposure[lo:hi + 1, stack.channels.index(name)]).min() > -2e-3
