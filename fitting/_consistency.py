@@ -215,7 +215,8 @@ def merge_bracket(stack, response, *, tolerance: float | None = DEFAULT_TOLERANC
             info["note"] = (
                 f"the response disagrees with this bracket by more than {tolerance:g} stops near mid-grey "
                 f"(only codes {lo2}..{hi2} pass), so the merge keeps the calibrated range {lo}..{hi}; a "
-                "solve over more pixels (samples='all') or the bracket's own response fixes this")
+                "curve solved from this bracket over every pixel (samples='all') with a flexible model "
+                "(model='debevec') fits it closely")
         else:
             if (lo2, hi2) != (lo, hi):
                 radiance = irradiance.merge(stack, response, min_code=lo2, max_code=hi2)
