@@ -586,8 +586,8 @@ def _report(out, cfg, quick, settings, rows, bake_rows, refs, examples, camera, 
          + "\n" + prt_note
          + "\n" + equal),
     ]
-    sections.insert(2, ("The sun's shadow map, per probe (4×4 MRE, object / plane)", _sun_table(rows, settings, probes,
-                                                                                             suns)))
+    sections.insert(2, ("The sun's shadow map, per probe (4×4 MRE, object / plane)",
+                        _pair_table(rows, probes, suns, _sun_pairs(settings), plane_bias=False)))
     sections.insert(3, ("The plane bounce, per probe (4×4 MRE, object / plane, and the plane's bias)",
                         _pair_table(rows, probes, suns, _bounce_pairs(settings))))
     md = write_report(out, NAME, title="Accuracy against a path tracer (Mitsuba 3)", setup=setup, sections=sections,
@@ -628,8 +628,8 @@ def _bounce_pairs(settings):
     return pairs
 
 
-def _pair_table(rows, probes, suns, pairs, key="block"):
-    """Per probe: each pair's 4×4 MRE object / plane (and the plane's bias)."""
+def _pair_table(rows, probes, suns, pairs, key="block", *, plane_bias: bool = True):
+    """Per probe: each pair's 4×4 MRE object / plane (and, with ``plane_bias``, the plane's bias)."""
     get = {(r["probe"], r["setting"], r["region"]): r for r in rows}
     headers = ["probe", "sun"]
     for a, b in pairs:
@@ -640,24 +640,8 @@ def _pair_table(rows, probes, suns, pairs, key="block"):
         for a, b in pairs:
             for x in (a, b):
                 o, pl = get[(p, x.label, "object")], get[(p, x.label, "plane")]
-                cells.append(f"{o[key]:.3f} / {pl[key]:.3f} (plane bias {pl['signed'] * 100:+.1f} %)")
-        out.append(cells)
-    return markdown_table(headers, out)
-
-
-def _sun_table(rows, settings, probes, suns):
-    """Per probe: the local-ground settings with and without the sun's shadow map (4×4 MRE object / plane)."""
-    get = {(r["probe"], r["setting"], r["region"]): r["block"] for r in rows}
-    pairs = _sun_pairs(settings)
-    headers = ["probe", "sun"]
-    for a, b in pairs:
-        headers += [a.label, b.label]
-    out = []
-    for p in probes:
-        cells = [p, "yes" if suns.get(p) is not None else "none"]
-        for a, b in pairs:
-            for x in (a, b):
-                cells.append(f"{get[(p, x.label, 'object')]:.3f} / {get[(p, x.label, 'plane')]:.3f}")
+                bias = f" (plane bias {pl['signed'] * 100:+.1f} %)" if plane_bias else ""
+                cells.append(f"{o[key]:.3f} / {pl[key]:.3f}{bias}")
         out.append(cells)
     return markdown_table(headers, out)
 
