@@ -368,6 +368,15 @@ class CompositeScene:
 # --------------------------------------------------------------------------- the formula
 
 
+def _plane_hits(camera: OrbitCamera, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(x, z, hit)`` (H, W) where each pixel's camera ray meets the plane y = 0 (``hit``: it looks down)."""
+    d = camera.ray_directions(size)
+    eye = camera.eye
+    down = d[..., 1] < -1e-9
+    t = np.where(down, -eye[1] / np.where(down, d[..., 1], -1.0), 0.0)
+    return eye[0] + t * d[..., 0], eye[2] + t * d[..., 2], down
+
+
 def differential_composite(plate, with_object, without_object) -> tuple[np.ndarray, np.ndarray]:
     """Debevec 1998 differential rendering of one frame (module docstring for the formula).
 
@@ -561,12 +570,7 @@ class Compositor(Releasable):
         if not (self.bounce and settings.ao and settings.ibl and self.mesh is not None and self.bake is not None):
             return np.zeros((h, w, 3), np.float32)
         if settings.plane_bounce:
-            cam = camera or self.scene.render_camera()
-            d = cam.ray_directions((w, h))
-            eye = cam.eye
-            down = d[..., 1] < -1e-9
-            t = np.where(down, -eye[1] / np.where(down, d[..., 1], -1.0), 0.0)
-            gx, gz = eye[0] + t * d[..., 0], eye[2] + t * d[..., 2]
+            gx, gz, down = _plane_hits(camera or self.scene.render_camera(), (w, h))
             half = self.scene.plane_half_size
             on = down & (np.abs(gx) <= half) & (np.abs(gz) <= half)
             out = np.zeros((h, w, 3))
@@ -584,12 +588,7 @@ class Compositor(Releasable):
 
     def _uniform_bounce_map(self, size, settings: RenderSettings, camera: OrbitCamera | None = None) -> np.ndarray:
         w, h = (int(v) for v in size)
-        cam = camera or self.scene.render_camera()
-        d = cam.ray_directions((w, h))
-        eye = cam.eye
-        down = d[..., 1] < -1e-9
-        t = np.where(down, -eye[1] / np.where(down, d[..., 1], -1.0), 0.0)
-        gx, gz = eye[0] + t * d[..., 0], eye[2] + t * d[..., 2]
+        gx, gz, down = _plane_hits(camera or self.scene.render_camera(), (w, h))
         ao = self.bake.plane_ao.astype(np.float64)
         r = ao.shape[0]
         extent = float(self.bake.plane_extent)
