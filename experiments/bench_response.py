@@ -35,7 +35,7 @@ from irradiance import Response, camera
 
 import fitting
 from fitting import _debevec
-from fitting._cli_response import self_consistency
+from fitting._consistency import self_consistency
 
 
 def _opencv_response(stack) -> Response:

@@ -4,7 +4,7 @@ Issue #3 asks that the merged Memorial radiance's median self-consistency
 residual ``|g(Z_ij) − ln Δt_j − ln E_i|`` be at most 0.06 stops in every
 channel. This experiment measures what bounds it: the curve is sonda's default
 all-pixel Debevec fit (``fitting.recover_response``), the metric is
-:func:`fitting._cli_response.self_consistency` (plain median over the
+:func:`fitting._consistency.self_consistency` (plain median over the
 equations the merge used, and weighted by the merge's weights), and the merge
 varies:
 
@@ -33,7 +33,6 @@ are scored by the same metric.
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 
@@ -41,8 +40,7 @@ import numpy as np
 
 import fitting
 import irradiance
-from fitting._cli_response import merge_codes, self_consistency, weighted_median
-from fitting._consistency import merge_bracket
+from fitting._consistency import calibrated_code_range, merge_bracket, residuals, weighted_median
 from irradiance import camera
 from irradiance.merge import merge_weights
 
@@ -51,14 +49,6 @@ from ._common import Result, fmt, have, log_progress, markdown_table, new_figure
 NAME = "self_consistency"
 RANGES = ((21, 254), (24, 240), (26, 235), (30, 230))
 MID = (60, 200)
-
-
-def _residuals(stack, response, radiance, ch):
-    n = stack.count
-    g = response.log_exposure[:, ch]
-    z = stack.images[..., ch].reshape(n, -1)
-    ln_e = np.log(radiance[..., ch].astype(np.float64).reshape(1, -1))
-    return z, (g[z] - stack.log_times[:, None] - ln_e) / math.log(2.0)
 
 
 def _empirical(stack, response, lo, hi, rounds=3):
@@ -90,7 +80,7 @@ def _scores(stack, response, radiance, weights, lo, hi):
     """Plain median and merge-weighted median |r| (stops) per channel over codes in [lo, hi]."""
     plain, weighted = [], []
     for ch in range(stack.shape[-1]):
-        z, r = _residuals(stack, response, radiance, ch)
+        z, r = residuals(stack, response, radiance, ch)
         use = (z >= lo) & (z <= hi)
         a = np.abs(r[use])
         plain.append(float(np.median(a)))
@@ -117,7 +107,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
     start = time.perf_counter()
     stack = irradiance.load_stack(irradiance.sample_data("memorial"))
     response = fitting.recover_response(stack)
-    calibrated = merge_codes(response)
+    calibrated = calibrated_code_range(response)
     def merge_row(lo, hi, weighting, label):
         if weighting == "empirical":
             radiance, weights = _empirical(stack, response, lo, hi, rounds=1 if quick else 3)
@@ -168,7 +158,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
     radiance = irradiance.merge(stack, response, min_code=calibrated[0], max_code=calibrated[1])
     floor_rows, code_rows = [], []
     for ch, name in enumerate(stack.channels):
-        z, r = _residuals(stack, response, radiance, ch)
+        z, r = residuals(stack, response, radiance, ch)
         long = slice(stack.count - 3, stack.count)
         mid = (z[long] >= MID[0]) & (z[long] <= MID[1])
         floor_rows.append((name, float(np.median(np.abs(r[long][mid]))), int(mid.sum()),

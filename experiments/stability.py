@@ -370,7 +370,7 @@ def _encoding(fmt, value):
             raise AssertionError(fmt)
         back = _finite(f"{fmt} decode", back).astype(np.float64)
         if np.all(back == 0):
-            return f"flushed to exact 0 (below the format's range, documented)", 0.0
+            return "flushed to exact 0 (below the format's range, documented)", 0.0
         # the documented bounds are relative to the pixel's largest channel (a channel far below it keeps
         # fewer bits: RGBE shares one exponent, LogLuv one luminance)
         rel = float(np.max(np.abs(back - rgb)) / np.max(rgb))

@@ -37,8 +37,7 @@ import numpy as np
 
 from irradiance import InputError
 
-from ._consistency import (SELF_CONSISTENCY_DEFINITION, calibrated_code_range, merge_bracket,  # noqa: F401
-                           self_consistency, weighted_median)
+from ._consistency import SELF_CONSISTENCY_DEFINITION, calibrated_code_range, merge_bracket, self_consistency
 
 _MODELS = ("debevec", "gamma", "polynomial", "emor", "auto")
 
@@ -119,10 +118,6 @@ def _load(args):
         raise InputError(f"{args.inputs[0]} does not exist; give a folder or image files")
     times = args.times if args.times is not None else args.times_file
     return load_stack(source, times=times, min_exposures=2)
-
-
-# the merge helpers live in fitting._consistency; these names stay importable from here
-merge_codes = calibrated_code_range
 
 
 def plot_response(path: Path, response, stack, radiance, seed: int = 0) -> None:

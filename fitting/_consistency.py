@@ -74,7 +74,7 @@ def calibrated_code_range(response) -> tuple[int, int] | tuple[None, None]:
     return (lo, hi) if lo <= hi else (None, None)
 
 
-def _residuals(stack, response, radiance, ch: int) -> tuple[np.ndarray, np.ndarray]:
+def residuals(stack, response, radiance, ch: int) -> tuple[np.ndarray, np.ndarray]:
     """``(Z, r)``: channel ``ch``'s (N, P) codes and residuals in stops."""
     n = stack.count
     g = response.log_exposure[:, ch if response.channel_count > 1 else 0]
@@ -97,7 +97,7 @@ def code_bias(stack, response, radiance, min_code: int, max_code: int, *,
     out = np.full((levels, channels), np.nan)
     scale = RESIDUAL_BINS / (2.0 * RESIDUAL_SPAN)
     for ch in range(channels):
-        z, r = _residuals(stack, response, radiance, ch)
+        z, r = residuals(stack, response, radiance, ch)
         use = (z >= min_code) & (z <= max_code)
         zs = z[use].astype(np.intp)
         bins = np.clip(((r[use] + RESIDUAL_SPAN) * scale).astype(np.intp), 0, RESIDUAL_BINS - 1)
@@ -174,7 +174,7 @@ def self_consistency(stack, response, radiance, min_code, max_code) -> tuple[dic
     weights = merge_weights(response, "hat", min_code=min_code, max_code=max_code)
     plain, weighted = {}, {}
     for ch, name in enumerate(response.channels):
-        z, r = _residuals(stack, response, radiance, ch)
+        z, r = residuals(stack, response, radiance, ch)
         w = weights[:, ch][z]
         use = w > 0
         r = np.abs(r[use])

@@ -81,7 +81,7 @@ def refine_debevec(prep, lam: float) -> tuple[np.ndarray, dict]:
     """Refined ``ln Δt`` for the Debevec model: one joint Cholesky solve over all channels."""
     t_nom = prep.log_times
     nb = ratio_basis(t_nom)
-    k, j, d = prep.basis.size, t_nom.size, nb.shape[1]
+    k, d = prep.basis.size, nb.shape[1]
     c = prep.channel_count
     rows = _subset_rows(prep)
     size = c * k + d

@@ -273,7 +273,6 @@ def fit_statistics(model: str, order: int, A: np.ndarray, b: np.ndarray, tables:
     """
     t_nom = np.zeros(0) if t_nom is None else np.asarray(t_nom, np.float64)
     t_basis = np.zeros((t_nom.size, 0)) if t_basis is None else np.asarray(t_basis, np.float64)
-    mask = parameter_mask(model, order)
     with jax.enable_x64(True):
         if model == "gamma":  # linear in (γ, δ): one solve
             phi = basis_at @ tables[0]

@@ -34,7 +34,6 @@ from typing import Any
 import numpy as np
 
 from irradiance import InputError, Response, Stack
-from irradiance._errors import check_finite
 
 from . import _debevec, _knots, _sampling
 from ._debevec import SolveError, hat_weight

@@ -668,7 +668,7 @@ def load_stack(source, times=None, *, bit_depth: int | None = None, min_exposure
         warnings.warn(f"dropping the alpha channel of {', '.join(with_alpha)} (brackets use colour only)",
                       UserWarning, stacklevel=2)
     results = [(array[..., :-1] if alpha else array, bits, meta) for array, bits, alpha, meta in decoded]
-    first_path, (first, first_bits, _) = files[0], results[0]
+    first_path, (first, _, _) = files[0], results[0]
     for path, (array, bits, _) in zip(files[1:], results[1:]):
         if array.dtype != first.dtype:
             raise InputError(

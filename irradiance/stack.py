@@ -11,8 +11,7 @@ from an argument, a times file or EXIF) is :func:`irradiance.load_stack`.
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 

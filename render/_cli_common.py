@@ -6,7 +6,6 @@ import argparse
 import math
 from pathlib import Path
 
-import numpy as np
 
 from irradiance import InputError
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from .mesh import OrbitCamera
 from .post import PostSettings
-from .renderer import RenderSettings, Renderer
+from .renderer import RenderSettings
 
 _STAGE_COLOURS = [(0.9, 0.3, 0.2), (0.2, 0.7, 0.3), (0.2, 0.4, 0.9), (0.9, 0.8, 0.2),
                   (0.7, 0.3, 0.8), (0.2, 0.8, 0.8), (0.9, 0.5, 0.1), (0.6, 0.6, 0.6), (1.0, 1.0, 1.0)]

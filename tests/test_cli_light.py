@@ -9,7 +9,6 @@ import cv2
 import numpy as np
 import pytest
 
-import fitting
 from fitting import cli
 from irradiance import probe
 

@@ -6,7 +6,6 @@ read our EXR files directly, tifffile reads our TIFFs.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import cv2

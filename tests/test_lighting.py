@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import fitting
-from fitting import lighting, sh
+from fitting import sh
 from irradiance import InputError, probe
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -130,6 +129,19 @@ def _ground_points(camera, size):
     return eye + t[..., None] * d
 
 
+def _sphere_shadow(camera, size, sun):
+    """``(ground points, miss, margin)``: each ground pixel's ray towards the sun passes the sphere's centre
+    at distance ``miss``. ``margin`` is the penumbra's half width there: (z_r − z_b) tan a ≤ 2R·tan a of
+    the sphere's depth, plus the filter's texel and one pixel of ground (5 units · tan 25° · 2 / 160 ≈
+    0.03). Umbra and lit classes stay clear of it."""
+    l = sun.direction
+    g = _ground_points(camera, size)
+    rel = SPHERE_C[None, None, :] - g
+    along = rel @ l
+    miss = np.linalg.norm(rel - along[..., None] * l, axis=-1)
+    return g, miss, along * math.tan(sun.angular_radius) + 0.05
+
+
 def test_shadow_of_a_floating_sphere_matches_the_projection(gl_context):
     img, _ = _sun_probe()
     size = (160, 160)
@@ -143,14 +155,7 @@ def test_shadow_of_a_floating_sphere_matches_the_projection(gl_context):
         hdr = r.render_hdr(cam, size, RenderSettings(ao=False), objects=True)
         cpu_check = r.sun_visibility(np.array([[0.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]), RenderSettings())
     l = sun.direction
-    # where the ray from each ground point towards the sun passes the sphere's centre
-    g = _ground_points(cam, size)
-    rel = SPHERE_C[None, None, :] - g
-    along = rel @ l
-    miss = np.linalg.norm(rel - along[..., None] * l, axis=-1)
-    # penumbra half width (z_r − z_b) tan a ≤ 2R·tan a of the sphere's depth plus the filter's texel, and one
-    # pixel of ground (5 units · tan 25° · 2 / 160 ≈ 0.03): the classes stay clear of it
-    margin = along * math.tan(sun.angular_radius) + 0.05
+    g, miss, margin = _sphere_shadow(cam, size, sun)
     umbra = (miss < SPHERE_R - margin) & (hdr[..., 3] == 0)
     lit = (miss > SPHERE_R + margin) & (hdr[..., 3] == 0) & (np.abs(g[..., 0]) < 3.5) & (np.abs(g[..., 2]) < 3.5)
     assert umbra.sum() > 100 and lit.sum() > 1000
@@ -232,17 +237,12 @@ def test_composite_carries_the_sun_shadow(gl_context):
         with_pass, without_pass = comp.passes(size, settings)
         e_up = comp.plane_irradiance(settings)
         sun = env.sun
-    l = sun.direction
-    g = _ground_points(cam, size)
-    rel = SPHERE_C[None, None, :] - g
-    along = rel @ l
-    miss = np.linalg.norm(rel - along[..., None] * l, axis=-1)
-    margin = along * math.tan(sun.angular_radius) + 0.05
+    g, miss, margin = _sphere_shadow(cam, size, sun)
     plane = with_pass[..., 3] == 0
     umbra = (miss < SPHERE_R - margin) & plane
     lit = (miss > SPHERE_R + margin) & plane & (np.abs(g[..., 0]) < 3.5) & (np.abs(g[..., 2]) < 3.5)
     diff = (with_pass[..., :3] - without_pass[..., :3]).mean(-1)
-    sun_part = RHO / np.pi * float(sun.irradiance.mean()) * l[1]
+    sun_part = RHO / np.pi * float(sun.irradiance.mean()) * sun.direction[1]
     # the difference the composite adds to the plate: minus the sun in the umbra, nothing where lit
     # (float16 of each pass: 2^-10 of the lit value)
     np.testing.assert_allclose(diff[umbra], -sun_part, atol=2 * F16_REL * (sun_part + RHO * SKY))
