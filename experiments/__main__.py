@@ -32,6 +32,8 @@ EXPERIMENTS: dict[str, str] = {
     "render_targets": "renderer: fps and per-stage time against render-target size",
     "stability": "the extremes: each case's outcome (result and error, or a clear error)",
     "ground_truth": "Mitsuba 3 path-traced references",
+    "response_prior": "learn the bundled DoRF response prior and its β, λ, κ from the even (training) curves",
+    "learned_response": "the learned response prior on held-out DoRF curves and Memorial subsets vs every method",
 }
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results"

@@ -11,6 +11,9 @@ from .response import recover_response as recover_response, SolveError as SolveE
 from .response import DEFAULT_SMOOTHNESS as DEFAULT_SMOOTHNESS
 from ._debevec import debevec_curve as debevec_curve
 from ._consistency import merge_bracket as merge_bracket, self_consistency as self_consistency
+# --- learned response priors (_prior.py) -------------------------------------
+from ._prior import ResponsePrior as ResponsePrior, learn_response_prior as learn_response_prior
+from ._uncertainty import radiance_uncertainty as radiance_uncertainty
 # --- spherical harmonics (sh.py) --------------------------------------------
 from .sh import (
     clamped_cosine_coefficients as clamped_cosine_coefficients,

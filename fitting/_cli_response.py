@@ -99,6 +99,11 @@ def add_parser(subparsers) -> None:
     p.add_argument("--monotone", action="store_true", help="constrain the curve to be non-decreasing")
     p.add_argument("--refine-exposures", action="store_true",
                    help="also estimate the true exposure ratios (nominal EXIF times)")
+    p.add_argument("--prior", default="none", metavar="dorf|none|PATH",
+                   help="learned response prior (model debevec/auto): 'dorf' (bundled, learned from DoRF), "
+                        "a prior .npz from `learn-prior`, or 'none' (default)")
+    p.add_argument("--uncertainty-out", metavar="FILE", default=None,
+                   help="also write the per-pixel σ(ln E) of the merged radiance (.exr, .pfm, .tif, .hdr)")
     p.add_argument("--force", action="store_true", help="replace existing files in DIR")
     p.set_defaults(func=run_calibrate)
 
@@ -140,6 +145,12 @@ def plot_response(path: Path, response, stack, radiance, seed: int = 0) -> None:
         ax.scatter(z.ravel(), (ln_e[None, :] + stack.log_times[:, None]).ravel(), s=1, alpha=0.15,
                    color=colour, linewidths=0)
         ax.plot(codes, response.log_exposure[:, ch], color=colour, lw=1.5, label=f"g ({name})")
+        sigma = response.diagnostics.get("posterior", {}).get("sigma_g", {}).get(name)
+        if sigma is not None:   # the posterior's 95 % band (often thinner than the line at 8 bits)
+            g = response.log_exposure[:, ch]
+            band = 1.96 * np.asarray(sigma)
+            ax.fill_between(codes, g - band, g + band, color=colour, alpha=0.3, linewidth=0,
+                            label=f"95 % band ({name}, median ±{np.median(band):.3f})")
     ax.set_xlabel("code value z")
     ax.set_ylabel("g(z) = ln(E·Δt)")
     ax.set_title(f"response ({response.model})" + _lambda_text(response))
@@ -163,6 +174,12 @@ def run_calibrate(args) -> int:
         for name in ("response.json", "response.png", "radiance.exr"):
             if (out / name).exists():
                 raise InputError(f"{out / name} already exists; pass --force to replace it")
+    from ._prior import resolve_prior
+    from irradiance._atomic import check_destination
+
+    prior = resolve_prior(args.prior)
+    if args.uncertainty_out is not None:
+        check_destination(args.uncertainty_out, overwrite=args.force)
     t0 = time.perf_counter()
     steps = tqdm(total=4, desc="calibrate", unit="step", file=sys.stderr, leave=False,
                  disable=not sys.stderr.isatty())
@@ -173,7 +190,8 @@ def run_calibrate(args) -> int:
         steps.set_postfix_str("recovering the response")
         response = recover_response(stack, model=args.model, smoothness=args.smoothness,
                                     samples=args.samples, seed=args.seed, monotone=args.monotone,
-                                    knots=args.knots, refine_exposures=args.refine_exposures)
+                                    knots=args.knots, refine_exposures=args.refine_exposures,
+                                    prior=prior)
         steps.update()
         steps.set_postfix_str("merging")
         if "exposure_times" in response.parameters:
@@ -210,6 +228,12 @@ def run_calibrate(args) -> int:
         response.save(staging / "response.json")
         plot_response(staging / "response.png", response, stack, radiance, seed=args.seed)
         irradiance.write_hdr(staging / "radiance.exr", radiance)
+        if args.uncertainty_out is not None:
+            from ._uncertainty import radiance_uncertainty
+
+            sigma_map = radiance_uncertainty(stack, response)
+            irradiance.write_hdr(args.uncertainty_out, np.where(np.isfinite(sigma_map), sigma_map, 65504.0)
+                                 .astype(np.float32), overwrite=args.force)
         steps.update()
     steps.close()
     residuals = response.diagnostics.get("residuals", {})
@@ -230,7 +254,16 @@ def run_calibrate(args) -> int:
               f"merged over codes {lo}..{hi}")
     if "note" in merge_info:
         print(f"warning: {merge_info['note']}", file=sys.stderr)
-    print(f"wrote {out / 'response.json'}, {out / 'response.png'}, {out / 'radiance.exr'} "
+    post = response.diagnostics.get("posterior", {})
+    if post.get("sigma_g"):
+        lo_c, hi_c = (merge_info.get("merge_code_range") or [1, response.levels - 2])
+        med = {name: float(np.median(np.asarray(v)[lo_c:hi_c + 1])) for name, v in post["sigma_g"].items()}
+        print("posterior σ_g median over the merged codes: "
+              + ", ".join(f"{k} {v:.4f}" for k, v in med.items()) + " ln"
+              + (f" (prior: {response.parameters['prior']['components']} factors)"
+                 if "prior" in response.parameters else ""))
+    extra = f", {args.uncertainty_out}" if args.uncertainty_out else ""
+    print(f"wrote {out / 'response.json'}, {out / 'response.png'}, {out / 'radiance.exr'}{extra} "
           f"in {time.perf_counter() - t0:.2f} s")
     return 0
 

@@ -135,8 +135,9 @@ def _train(total, held):
     return train.H, train.h, train.count
 
 
-def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refine_exposures: bool):
-    from .response import _check_smoothness, fit_debevec
+def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refine_exposures: bool,
+                 prior=None):
+    from .response import _check_smoothness
 
     if isinstance(folds, bool) or not isinstance(folds, (int, np.integer)) or folds < 2:
         raise InputError(f"folds={folds!r}; give at least 2 cross-validation folds")
@@ -167,6 +168,9 @@ def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refi
     knots_b = _parametric.brightness(np.clip(fine.knot_codes(), 0, prep.levels - 1), prep.levels)
     candidates = [("gamma", 1)] + [("emor", k) for k in EMOR_COMPONENTS] + \
                  [("polynomial", d) for d in POLY_DEGREES] + [("debevec", lam) for lam in lams]
+    if prior is not None:
+        prior_lam = prior.smoothness if smoothness is None or smoothness == "auto" else lams[0]
+        candidates.append(("prior", prior_lam))
     results = []
     with timer("cross_validation"):
         # least-squares forms of every channel's total and (channel, fold) training set
@@ -181,7 +185,31 @@ def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refi
             errors = np.zeros(len(split))
             counts = np.zeros(len(split))
             dof = []
-            if model == "debevec":
+            failure = None
+            if model == "prior":
+                from ._prior import bracket_residual, map_solve
+
+                mu_c, P_c = prior.coefficient_prior(prep.basis)
+                for ch in channels:
+                    total = totals[prep.basis, ch]
+                    n_t = max(total.count, 1.0)
+                    beta = prior.strength(prep.log_times,
+                                          bracket_residual(total, prep.R, prep.anchor, prep.log_times))
+                    _, inv = map_solve(total.H / n_t, total.h / n_t, prep.R, order, beta, mu_c, P_c,
+                                       prep.anchor)
+                    dof.append(float(np.trace(inv @ (total.H / n_t))))
+                    for f, held in enumerate(fold_stats[prep.basis, ch]):
+                        train = total - held
+                        n_f = max(train.count, 1.0)
+                        try:
+                            c, _ = map_solve(train.H / n_f, train.h / n_f, prep.R, order, beta, mu_c, P_c,
+                                             prep.anchor)
+                            errors[f] += max(held.energy(c), 0.0)
+                        except _debevec.SolveError as exc:
+                            errors[f] += math.inf
+                            failure = str(exc)
+                        counts[f] += held.count
+            elif model == "debevec":
                 for ch in channels:
                     total = totals[prep.basis, ch]
                     dof.append(_debevec.effective_parameters(total, prep.R, order, prep.anchor))
@@ -189,16 +217,20 @@ def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refi
                         try:
                             c = _debevec.solve_normal(total - held, prep.R, order, prep.anchor)
                             errors[f] += max(held.energy(c), 0.0)
-                        except _debevec.SolveError:
+                        except _debevec.SolveError as exc:
                             errors[f] += math.inf
+                            failure = str(exc)
                         counts[f] += held.count
             else:
                 tables = _parametric.model_tables(model, knots_b)
                 mask = _parametric.parameter_mask(model, order)
                 starts = []
                 for ch in channels:  # the channel's fit on all pixels: the folds start there
-                    theta, _ = _parametric.fit_one(model, order, *total_lsq[ch], tables,
-                                                   theta0=previous.get(model, [None] * prep.channel_count)[ch])
+                    theta, ok = _parametric.fit_one(model, order, *total_lsq[ch], tables,
+                                                    theta0=previous.get(model, [None] * prep.channel_count)[ch])
+                    if not ok or not np.all(np.isfinite(theta)):
+                        failure = f"the fit on all pixels of channel {prep.channels[ch]} did not converge"
+                        theta = np.zeros_like(theta) if not np.all(np.isfinite(theta)) else theta
                     starts.append(theta)
                 previous[model] = starts
                 for ch in channels:
@@ -210,6 +242,7 @@ def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refi
                             errors[f] += max(held.energy(g), 0.0)
                         else:
                             errors[f] += math.inf
+                            failure = failure or f"fold {f} of channel {prep.channels[ch]} did not converge"
                         counts[f] += held.count
             per_fold = errors / np.maximum(counts, 1.0)
             complexity = float(np.mean(dof)) if model == "debevec" else \
@@ -217,22 +250,53 @@ def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refi
             finite = np.all(np.isfinite(per_fold))
             mean = float(per_fold.mean()) if finite else math.inf
             se = float(per_fold.std(ddof=1) / math.sqrt(len(split))) if finite else math.inf
-            results.append({"model": model, "order" if model != "debevec" else "smoothness": order,
-                            "complexity": round(complexity, 3), "cv_error": mean, "cv_se": se})
+            complexity = float(np.mean(dof)) if model == "prior" else complexity
+            row = {"model": model, "order" if model not in ("debevec", "prior") else "smoothness": order,
+                   "complexity": round(complexity, 3), "cv_error": mean, "cv_se": se}
+            if failure is not None:   # recorded and skipped, never raised (a failed candidate)
+                row.update(cv_error=math.inf, cv_se=math.inf, failed=failure)
+            results.append(row)
     best, chosen, threshold = tolerant_choice(results)
     selection = {"rule": f"one-standard-error or within {SELECTION_TOLERANCE}x of the best",
                  "folds": int(folds), "seed": int(seed),
                  "candidates": results, "best": {k: best[k] for k in best},
                  "chosen": {k: chosen[k] for k in chosen}, "threshold": threshold}
-    if chosen["model"] == "debevec":
-        response = fit_debevec(prep, chosen["smoothness"], refine_exposures=refine_exposures, timer=timer)
-    else:
-        kw = {"degree": chosen["order"]} if chosen["model"] == "polynomial" else \
-            {"components": chosen["order"]} if chosen["model"] == "emor" else {}
-        response = _parametric.fit(prep, chosen["model"], timer=timer, finish=finish,
-                                   refine_exposures=refine_exposures, **kw)
+    # the chosen candidate, refitted on all pixels; one whose final fit fails is recorded and the
+    # next eligible one (least complex first, then the rest by validation error) is taken
+    eligible = sorted((r for r in results if r["cv_error"] <= threshold),
+                      key=lambda r: (r["complexity"], r["cv_error"]))
+    rest = sorted((r for r in results if r["cv_error"] > threshold and math.isfinite(r["cv_error"])),
+                  key=lambda r: r["cv_error"])
+    response = None
+    for candidate in eligible + rest:
+        try:
+            response = _refit(prep, candidate, timer=timer, finish=finish, prior=prior,
+                              refine_exposures=refine_exposures)
+        except _debevec.SolveError as exc:
+            candidate["failed"] = f"final fit: {exc}"
+            continue
+        chosen = candidate
+        break
+    if response is None:
+        raise _debevec.SolveError("no candidate model could be fitted to this bracket; give more "
+                                  "exposures that overlap or choose model='debevec'")
+    selection["chosen"] = {k: chosen[k] for k in chosen}
     diagnostics = dict(response.diagnostics)
+    selection["candidates"] = results
     diagnostics["model_selection"] = selection
     diagnostics["timings_s"] = {k: round(v, 6) for k, v in timer.times.items()}
     return type(response)(response.log_exposure, response.bit_depth, response.channels, response.model,
                           response.parameters, response.smoothness, diagnostics)
+
+
+def _refit(prep, candidate: dict, *, timer, finish, prior, refine_exposures: bool):
+    """Fit the chosen candidate on all pixels (raises SolveError when it does not converge)."""
+    from .response import fit_debevec
+
+    model = candidate["model"]
+    if model in ("debevec", "prior"):
+        return fit_debevec(prep, candidate["smoothness"], refine_exposures=refine_exposures, timer=timer,
+                           prior=prior if model == "prior" else None)
+    kw = {"degree": candidate["order"]} if model == "polynomial" else \
+        {"components": candidate["order"]} if model == "emor" else {}
+    return _parametric.fit(prep, model, timer=timer, finish=finish, refine_exposures=refine_exposures, **kw)

@@ -15,6 +15,7 @@ from irradiance import _cli
 _SUBCOMMAND_MODULES: list[str] = [
     "fitting._cli_response",
     "fitting._cli_light",
+    "fitting._cli_prior",
 ]
 
 

@@ -345,7 +345,7 @@ def recover_response(stack: Stack, *, model: str = "debevec", smoothness: float 
                      samples: int | str = "all", seed: int = 0, monotone: bool = False,
                      knots: int | None = None, interpolation: str | None = None,
                      refine_exposures: bool = False, degree: int | None = None,
-                     components: int | None = None, folds: int = 5) -> Response:
+                     components: int | None = None, folds: int = 5, prior=None) -> Response:
     """Recover the response ``g(z) = ln(E·Δt)`` of the camera that took ``stack``.
 
     Args:
@@ -373,6 +373,14 @@ def recover_response(stack: Stack, *, model: str = "debevec", smoothness: float 
         degree: polynomial degree N for ``"polynomial"`` (default 4).
         components: EMoR coefficients K for ``"emor"`` (default 5).
         folds: cross-validation folds for ``"auto"``.
+        prior: a learned response prior for ``"debevec"`` (and as a candidate
+            of ``"auto"``): ``"dorf"`` (the bundled one, learned from the
+            even-indexed DoRF curves), a :class:`fitting.ResponsePrior`, a
+            ``.npz`` path, or None/``"none"``. The solve becomes the MAP curve
+            of :mod:`fitting._prior` (still one linear solve); its strength β
+            and λ are the prior's learned hyperparameters unless ``smoothness``
+            is given. Every Debevec fit reports its posterior ``σ_g`` per code
+            in ``diagnostics["posterior"]``.
 
     Returns:
         :class:`irradiance.Response` with ``g(z_mid) = 0`` and diagnostics.
@@ -384,6 +392,15 @@ def recover_response(stack: Stack, *, model: str = "debevec", smoothness: float 
     stack = _check_stack(stack)
     if model not in MODELS:
         raise InputError(f"model={model!r}; choose one of {', '.join(MODELS)}")
+    from ._prior import resolve_prior
+
+    prior = resolve_prior(prior)
+    if prior is not None and model in ("gamma", "polynomial", "emor"):
+        raise InputError(f"prior= applies to model='debevec' or 'auto', not {model!r}; drop the prior "
+                         "or choose model='debevec'")
+    if prior is not None and monotone:
+        raise InputError("monotone=True is not available with a prior; the prior's curves are already "
+                         "monotone in the mean: drop one of the two")
     seed = int(seed)
     timer = _Timer()
     with timer("prepare"):
@@ -392,7 +409,7 @@ def recover_response(stack: Stack, *, model: str = "debevec", smoothness: float 
         from ._selection import select_model
 
         return select_model(prep, smoothness=smoothness, folds=folds, seed=seed, timer=timer,
-                            finish=_finish, refine_exposures=refine_exposures)
+                            finish=_finish, refine_exposures=refine_exposures, prior=prior)
     if model in ("gamma", "polynomial", "emor"):
         from . import _parametric
 
@@ -401,14 +418,79 @@ def recover_response(stack: Stack, *, model: str = "debevec", smoothness: float 
     if smoothness is None or (isinstance(smoothness, str) and smoothness == "auto"):
         from ._smoothness import auto_smoothness
 
-        lam = auto_smoothness(prep.log_times)
+        lam = prior.smoothness if prior is not None else auto_smoothness(prep.log_times)
     else:
         lam = _check_smoothness(smoothness)
-    return fit_debevec(prep, lam, monotone=monotone, refine_exposures=refine_exposures, timer=timer)
+    return fit_debevec(prep, lam, monotone=monotone, refine_exposures=refine_exposures, timer=timer,
+                       prior=prior)
+
+
+def _prior_fit(prep: Prepared, lam: float, prior, timer: _Timer, log_times=None):
+    """MAP coefficients, posterior covariances and condition numbers per channel (:mod:`fitting._prior`)."""
+    from ._prior import bracket_residual, map_solve
+
+    lt = prep.log_times if log_times is None else log_times
+    with timer("prior"):
+        mu, P = prior.coefficient_prior(prep.basis)
+    if prep.basis.kind == "code" and prep.basis.size == prep.levels:
+        with timer("assemble"):
+            prep.code_statistics(log_times)
+    coefs, covs, conds, betas = [], [], [], []
+    for ch in range(prep.channel_count):
+        with timer("assemble"):
+            eq = prep.normal_equations(ch, log_times=log_times)
+        n = max(eq.count, 1.0)
+        with timer("solve"):
+            beta = prior.strength(lt, bracket_residual(eq, prep.R, prep.anchor, lt))
+            c, inv = map_solve(eq.H / n, eq.h / n, prep.R, lam, beta, mu, P, prep.anchor)
+        scale = prior.hyperparameters["posterior_scale"] * beta
+        coefs.append(c)
+        betas.append(beta)
+        covs.append(scale * inv)
+        with timer("diagnose"):
+            d = np.linalg.eigvalsh(inv)
+            conds.append(float(d[-1] / d[d > 0][0]) if np.any(d > 0) else math.inf)
+    return np.stack(coefs, axis=1), covs, conds, dict(zip(prep.channels, betas))
+
+
+def _posterior(prep: Prepared, covs: list, kind: str, extra: dict) -> dict:
+    from ._prior import code_std
+
+    sigma = {name: np.round(code_std(prep.basis, cov), 7).tolist()
+             for name, cov in zip(prep.channels, covs)}
+    return {"kind": kind, "sigma_g": sigma, **extra}
+
+
+def _flat_posterior(prep: Prepared, coefs: np.ndarray, eqs: list, lam: float) -> list:
+    """Posterior covariances without a prior: ``ŝ²/N_eff · Q (Qᵀ(H/N + λR)Q)⁻¹ Qᵀ`` per channel.
+
+    ``ŝ²`` is the data term's weighted residual variance per equation and
+    ``N_eff = N − P`` (each pixel's ln E uses one degree of freedom); the
+    smoothness term acts as an (improper) Gaussian prior.
+    """
+    import scipy.linalg
+
+    from ._prior import null_space
+
+    Q = null_space(prep.anchor)
+    covs = []
+    for ch, eq in enumerate(eqs):
+        n = max(eq.count, 1.0)
+        c = coefs[:, ch]
+        s2 = max(eq.energy(c), 0.0) / n
+        A = Q.T @ (eq.H / n + lam * prep.R) @ Q
+        try:
+            cho = scipy.linalg.cho_factor(0.5 * (A + A.T), lower=True, check_finite=False)
+            inv = Q @ scipy.linalg.cho_solve(cho, Q.T, check_finite=False)
+        except np.linalg.LinAlgError:
+            inv = np.full((Q.shape[0], Q.shape[0]), np.inf)
+        n_eff = max(eq.count - prep.pixels.size, 1.0)
+        covs.append(s2 / n_eff * inv)
+    return covs
 
 
 def fit_debevec(prep: Prepared, lam: float, *, monotone: bool = False, refine_exposures: bool = False,
-                timer: _Timer | None = None) -> Response:
+                timer: _Timer | None = None, prior=None) -> Response:
     timer = timer or _Timer()
     parameters: dict[str, Any] = {"knots": prep.basis.size, "interpolation": prep.basis.kind}
     log_times = None
@@ -420,7 +502,18 @@ def fit_debevec(prep: Prepared, lam: float, *, monotone: bool = False, refine_ex
             log_times, info = refine_debevec(prep, lam)
         parameters["exposure_times"] = np.exp(log_times).tolist()
         diagnostics["exposure_refinement"] = info
-    coefs, conds, _ = _debevec_fit(prep, lam, monotone, timer, log_times=log_times)
+    if prior is not None:
+        coefs, covs, conds, beta = _prior_fit(prep, lam, prior, timer, log_times)
+        parameters["prior"] = {"components": prior.components, "strength": beta,
+                               "source": prior.info.get("source", "learned")}
+        diagnostics["posterior"] = _posterior(prep, covs, "MAP with the learned prior", {
+            "strength": beta, "posterior_scale": prior.hyperparameters["posterior_scale"]})
+    else:
+        coefs, conds, eqs = _debevec_fit(prep, lam, monotone, timer, log_times=log_times)
+        with timer("diagnose"):
+            diagnostics["posterior"] = _posterior(
+                prep, _flat_posterior(prep, coefs, eqs, lam),
+                "least squares with the smoothness term as a Gaussian prior", {})
     curves = prep.basis.matrix() @ coefs
     diagnostics["condition_number"] = dict(zip(prep.channels, conds))
     diagnostics["monotone"] = bool(monotone)
