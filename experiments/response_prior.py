@@ -179,8 +179,9 @@ def run(out: Path, *, quick: bool = False) -> Result:
                                          "bfgs_steps": log["steps"], "converged": log["converged"]})
     prior = fitting.ResponsePrior(base.mean, base.loadings, base.noise, hyper, info)
     out.mkdir(parents=True, exist_ok=True)
-    prior.save(out / "dorf_prior.npz", overwrite=True)
-    if not quick:
+    if quick:
+        prior.save(out / "dorf_prior.npz", overwrite=True)
+    else:
         BUNDLED.parent.mkdir(parents=True, exist_ok=True)
         prior.save(BUNDLED, overwrite=True)
 
