@@ -53,7 +53,7 @@ import json
 import math
 import os
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -72,9 +72,6 @@ MIN_NOISE = 1e-6
 COMPONENT_CANDIDATES = (2, 4, 6, 8, 10, 12, 16, 20)
 #: EM iterations of the factor analysis (it stops earlier when the log-likelihood settles).
 EM_ITERATIONS = 600
-#: Default hyperparameters of a prior learned without its own training brackets: the bundled
-#: DoRF prior's (``ResponsePrior.dorf().hyperparameters``), which describe the data term (how
-#: much a normalised equation is worth), not the curves, so they carry over to other curve sets.
 FORMAT = "sonda.response_prior"
 FORMAT_VERSION = 1
 BUNDLED = Path(__file__).resolve().parent / "data" / "dorf_prior.npz"
@@ -274,8 +271,9 @@ def bracket_residual(eq, R, anchor, log_times) -> float:
     c = solve_normal(eq, R, auto_smoothness(log_times), anchor)
     return math.sqrt(max(eq.energy(c), 0.0) / max(eq.count, 1.0))
 
-#: Hyperparameters used by a prior that was learned without training brackets (module doc of
-#: :data:`FORMAT`): the bundled prior's values are copied in when it exists.
+#: Hyperparameters of a prior learned without training brackets of its own, used only when the bundled
+#: prior is missing: :func:`learn_response_prior` copies the bundled prior's, which describe the data
+#: term (how much a normalised equation is worth), not the curves, so they carry over to other curve sets.
 FALLBACK_HYPERPARAMETERS = {"log_strength": [math.log(3e-7), 1.5, 0.0, 0.0], "smoothness": 1e-3,
                             "posterior_scale": 1.0}
 
@@ -568,7 +566,7 @@ def null_space(anchor: np.ndarray) -> np.ndarray:
     return hit
 
 
-def map_system(H_n, h_n, R, smoothness, strength, mu, P, xp=np):
+def map_system(H_n, h_n, R, smoothness, strength, mu, P):
     """``(M, r)`` of the MAP objective ``cᵀMc − 2rᵀc`` (module doc), NumPy or jax.numpy."""
     M = H_n + smoothness * R + strength * P
     r = h_n + strength * (P @ mu)
@@ -577,10 +575,9 @@ def map_system(H_n, h_n, R, smoothness, strength, mu, P, xp=np):
 
 def map_curve_jax(H_n, h_n, R, smoothness, strength, mu, P, Q):
     """The MAP coefficients as a differentiable JAX function (lineax Cholesky; implicit gradients)."""
-    import jax.numpy as jnp
     import lineax as lx
 
-    M, r = map_system(H_n, h_n, R, smoothness, strength, mu, P, xp=jnp)
+    M, r = map_system(H_n, h_n, R, smoothness, strength, mu, P)
     A = Q.T @ M @ Q
     sol = lx.linear_solve(lx.MatrixLinearOperator(A, lx.positive_semidefinite_tag), Q.T @ r,
                           solver=lx.Cholesky())
