@@ -144,7 +144,7 @@ def build_scene(ctx, args, *, progress=None):
     """Load the probe and mesh, bake AO, and return ``(renderer, environment)`` ready to render."""
     from irradiance import read_hdr
 
-    from .ao import AOSettings, bake_ao
+    from .ao import AOSettings, bake_ao, ground_occludes
     from .environment import Environment
     from .mesh import load_mesh, sphere_mesh
     from .renderer import Renderer
@@ -175,9 +175,8 @@ def build_scene(ctx, args, *, progress=None):
     if args.ao > 0:
         say(f"baking AO from {args.ao} directions")
         cache = args.cache_dir if args.cache_dir else True
-        # the ground in the lighting (local ground): the bake keeps the object's self-occlusion only
-        local_ground = not args.no_plane and not args.no_local_ground
-        bake = bake_ao(ctx, mesh, AOSettings(directions=args.ao, ground=not local_ground), cache=cache)
+        ground = ground_occludes(plane=not args.no_plane, local_ground=not args.no_local_ground)
+        bake = bake_ao(ctx, mesh, AOSettings(directions=args.ao, ground=ground), cache=cache)
     renderer.add_object(mesh, material, ao=bake)
     if not args.no_plane:
         renderer.set_plane(3.0, parse_albedo(args.plane_albedo), ao=bake)

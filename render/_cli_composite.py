@@ -181,7 +181,7 @@ def run(args) -> int:
     if args.preview:
         return _preview(setup, post, args, say)
 
-    from .ao import AOSettings, bake_ao
+    from .ao import AOSettings, bake_ao, ground_occludes
     from .composite import composite
     from .context import open_headless
     from .environment import Environment
@@ -193,7 +193,7 @@ def run(args) -> int:
             bake = None
             if setup.mesh is not None and setup.ao > 0:
                 say(f"baking AO from {setup.ao} directions")
-                bake = bake_ao(ctx, setup.mesh, AOSettings(directions=setup.ao, ground=not setup.settings.local_ground),
+                bake = bake_ao(ctx, setup.mesh, AOSettings(directions=setup.ao, ground=ground_occludes(True, setup.settings.local_ground)),
                                cache=setup.cache)
             say("compositing (plane albedo, two passes, post chain)")
             result = composite(ctx, env, setup.scene, plate=setup.plate, probe_image=setup.probe_image,

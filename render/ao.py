@@ -71,6 +71,17 @@ class AOSettings:
             raise RenderError(f"plane_extent {self.plane_extent!r} must be positive")
 
 
+def ground_occludes(plane: bool, local_ground: bool) -> bool:
+    """``AOSettings.ground`` for a scene: whether the plane y = 0 belongs in an object's bake.
+
+    Only the old model occludes with the ground (a plane drawn, the object lit by the probe's own
+    photographed ground, ``local_ground`` off). With the local ground the plane's radiance is in the
+    object's lighting (:mod:`render.ground`), and with no plane nothing but the object itself occludes:
+    baking the ground in then darkens the lower hemisphere of an object that has no ground under it.
+    """
+    return bool(plane) and not bool(local_ground)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class AOBake:
     """Per-vertex ``vertex_ao`` (V,), ``bent_normals`` (V, 3), ``vertex_transfer`` (V, 9); plane

@@ -856,14 +856,14 @@ def preview_factory(probe_image, mapping: str, scene: CompositeScene, *, mesh=No
     say = progress or (lambda msg: None)
 
     def factory(ctx):
-        from .ao import AOSettings, bake_ao
+        from .ao import AOSettings, bake_ao, ground_occludes
 
         say("loading the probe onto the GPU (cube map, prefiltered mips, SH)")
         env = Environment.from_probe(ctx, probe_image, mapping, cube_size=cube_size)
         bake = None
         if mesh is not None and ao_directions > 0:
             say(f"baking AO from {ao_directions} directions")
-            bake = bake_ao(ctx, mesh, AOSettings(directions=ao_directions, ground=not settings.local_ground),
+            bake = bake_ao(ctx, mesh, AOSettings(directions=ao_directions, ground=ground_occludes(True, settings.local_ground)),
                            cache=cache)
         comp = Compositor(ctx, env, scene, mesh=mesh, bake=bake)
         view = CompositePreview(comp, probe_image=probe_image, mapping=mapping, plate=plate)
