@@ -112,6 +112,18 @@ def _solve_trimmed(a, p, w, keep):
     return rho, ok, (rank < keep) & (w > 0)
 
 
+#: Levenberg–Marquardt's tolerances for the Huber fit, on the problem scaled so the plate's mean is 1.
+#: Its trust-region test compares the actual and the predicted decrease of Σψ², which for a step
+#: |Δρ|/ρ ≲ 1e-8 are both at float64 rounding: tighter tolerances (the old 1e-10 / 1e-12) left the
+#: end of every solve to rounding, from 13 to 36 steps under 1e-15 relative changes of the input, and
+#: now and then a run of rejected steps into the 200-step budget ("did not converge", #15). At 1e-7 it
+#: stops before that regime: the same step count and the same bytes under such changes, 4e-9 from
+#: the tight answer (tests/test_plane_albedo.py).
+HUBER_RTOL = 1e-7
+HUBER_ATOL = 1e-7
+HUBER_MAX_STEPS = 200
+
+
 @jax.jit
 def _solve_huber(a, p, w, rho0, delta):
     def residual(rho, args):
@@ -120,9 +132,9 @@ def _solve_huber(a, p, w, rho0, delta):
         outer = jnp.sign(r) * jnp.sqrt(jnp.maximum(2.0 * delta * mag - delta * delta, 0.0))
         return jnp.where(mag <= delta, r, outer)
 
-    solver = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12)
-    sol = optx.least_squares(residual, solver, rho0[None], max_steps=200, throw=False)
-    return sol.value[0], sol.result == optx.RESULTS.successful
+    solver = optx.LevenbergMarquardt(rtol=HUBER_RTOL, atol=HUBER_ATOL)
+    sol = optx.least_squares(residual, solver, rho0[None], max_steps=HUBER_MAX_STEPS, throw=False)
+    return sol.value[0], sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
 
 
 def fit_plane_albedo(plate, irradiance, mask, *, visibility=None, robust: str = "huber",
@@ -205,12 +217,16 @@ def fit_plane_albedo(plate, irradiance, mask, *, visibility=None, robust: str = 
             mad = np.median(np.abs(r - np.median(r, axis=0)), axis=0)
             scale = np.maximum(1.4826 * mad, 1e-9 * np.maximum(np.abs(p).mean(0), 1e-30))
             delta = 1.345 * scale
+            # scaled so the plate's mean is 1 (ρ is unchanged): the tolerances are relative (HUBER_RTOL)
+            unit = np.maximum(np.abs(p).mean(axis=0), 1e-300)
             rho_h = []
             for c in range(3):  # one δ per channel: the channels are independent problems
-                sol, ok_c = _solve_huber(A[:, c], P[:, c], W[:, c], rho[c], jnp.asarray(delta[c]))
+                sol, ok_c, steps_c = _solve_huber(A[:, c] / unit[c], P[:, c] / unit[c], W[:, c], rho[c],
+                                                  jnp.asarray(delta[c] / unit[c]))
                 if not bool(ok_c):
-                    raise PlaneFitError("the Huber plane-albedo fit did not converge (optimistix "
-                                        "Levenberg-Marquardt); try robust='trimmed' or give --plane-albedo")
+                    raise PlaneFitError(f"the Huber plane-albedo fit did not converge in {int(steps_c)} steps "
+                                        "(optimistix Levenberg-Marquardt); try robust='trimmed' or give "
+                                        "--plane-albedo")
                 rho_h.append(sol)
             rho = jnp.stack(rho_h)
         elif robust == "trimmed":

@@ -293,6 +293,60 @@ def test_plane_albedo_fit_robust_to_outliers(rng):
                                truth, rtol=0.01)
 
 
+def _huber_minimiser(a, p, delta):
+    """The exact 1-D Huber M-estimate: the root of Σ a·clip(p − ρa, −δ, δ), monotone in ρ (bisection)."""
+    lo, hi = 0.0, 2.0 * float(np.max(p / a))
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if np.sum(a * np.clip(p - mid * a, -delta, delta)) > 0:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def test_huber_plane_albedo_fit_ends_the_same_way_under_rounding_changes(rng):
+    # #15: a composite failed once in six runs with "the Huber plane-albedo fit did not converge". With
+    # tolerances below float64 rounding, where Levenberg–Marquardt ended (13 to 36 steps, at times the whole
+    # 200-step budget of rejected steps) depended on the last bits of the input. Now 1e-15 relative changes of
+    # the plate end the solve after the same number of steps, the albedo the renderer gets (float32) keeps
+    # its bytes, and the answer is the exact Huber estimate.
+    import jax
+    import jax.numpy as jnp
+
+    from fitting import _plane_albedo
+
+    e = np.array([5.0, 4.0, 3.0])
+    truth = np.array([0.8, 0.65, 0.5])
+    plate = np.broadcast_to(truth / np.pi * e, (96, 128, 3)) * (1 + 0.05 * rng.normal(size=(96, 128, 3)))
+    plate[10:40, 20:70] *= 1.8  # a bright patch (the photographer's sunlit jacket, say)
+    mask = np.ones((96, 128), bool)
+    base = fit_plane_albedo(plate, e, mask, robust="huber").albedo
+    jitter = np.random.default_rng(5)
+    nudged = [plate * (1 + jitter.normal(0, 1e-15, plate.shape)) for _ in range(8)]
+    for q in nudged:
+        albedo = fit_plane_albedo(q, e, mask, robust="huber").albedo
+        assert albedo.astype(np.float32).tobytes() == base.astype(np.float32).tobytes()
+        np.testing.assert_allclose(albedo, base, rtol=1e-13)
+    a = np.broadcast_to(e / np.pi, plate.shape).reshape(-1, 3)
+    for c in range(3):
+        steps = set()
+        for q in [plate, *nudged]:
+            p = q.reshape(-1, 3)[:, c]
+            rho0 = np.sum(a[:, c] * p) / np.sum(a[:, c] ** 2)
+            r = p - rho0 * a[:, c]
+            delta = 1.345 * 1.4826 * np.median(np.abs(r - np.median(r)))
+            unit = np.abs(p).mean()
+            with jax.enable_x64(True):
+                _, ok, k = _plane_albedo._solve_huber(jnp.asarray(a[:, c] / unit), jnp.asarray(p / unit),
+                                                      jnp.ones(p.size), jnp.asarray(rho0), jnp.asarray(delta / unit))
+            assert bool(ok)
+            steps.add(int(k))
+        assert len(steps) == 1, steps
+        exact = _huber_minimiser(a[:, c], plate.reshape(-1, 3)[:, c], delta)
+        assert abs(base[c] - exact) <= 10 * _plane_albedo.HUBER_RTOL * exact
+
+
 def test_plane_albedo_fit_errors():
     plate = np.ones((4, 5, 3))
     with pytest.raises(PlaneFitError, match="no plane pixel is visible"):
