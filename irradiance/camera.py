@@ -112,7 +112,8 @@ def simulate_bracket(radiance: np.ndarray, times: Sequence[float] | np.ndarray, 
             photon shot noise. None: noiseless photon counts.
         read_noise: read noise σ_r in electrons (needs ``full_well``).
         code_noise: σ_z of Gaussian noise added in code units before
-            quantisation (0.5 = half a code).
+            quantisation (0.5 = half a code); saturated pixels (at or past the
+            top code) read the top code exactly, as a camera clips after its noise.
         poisson: exact Poisson shot noise, else its Gaussian approximation.
         seed: seed of the NumPy generator.
 
@@ -149,7 +150,10 @@ def simulate_bracket(radiance: np.ndarray, times: Sequence[float] | np.ndarray, 
             log_x = np.where(x > 0, np.log(np.maximum(x, np.finfo(np.float64).tiny)), -np.inf)
         codes = response.forward(log_x)
         if code_noise > 0:
-            codes = codes + code_noise * rng.standard_normal(codes.shape)
+            # a saturated photosite reads the top code: the camera clips after its noise (RAW white
+            # level, then the tone curve), so there is no noise below white on a clipped highlight
+            saturated = codes >= levels - 1
+            codes = np.where(saturated, levels - 1, codes + code_noise * rng.standard_normal(codes.shape))
         images[i] = np.clip(np.floor(codes + 0.5), 0, levels - 1).astype(dtype)
     names = response.channels if response.channel_count == e.shape[-1] else None
     return Stack(images, t, response.bit_depth, channels=names)

@@ -96,6 +96,17 @@ def test_clipping_at_both_ends():
     assert raw.images[0, 0, 0, 1] == pytest.approx(0.5, abs=5 * 0.007)
 
 
+def test_saturated_pixels_read_the_top_code_exactly():
+    """A clipped highlight has no noise below white (the camera clips after its noise); just below
+    saturation the noise stays, so the top codes are not contaminated by the saturated pixels."""
+    response = Response.srgb()
+    radiance = np.concatenate([np.full((50, 50, 3), 50.0), np.full((50, 50, 3), 0.97)], axis=0)
+    stack = camera.simulate_bracket(radiance, [1.0], response, code_noise=1.0, seed=1)
+    assert np.all(stack.images[0, :50] == 255)                  # 50× over white: every pixel reads 255
+    near = stack.images[0, 50:].astype(np.float64)            # sRGB(0.97) = 251.1: noisy around it
+    assert 0.8 < near.std() < 1.3 and near.max() <= 255 and near.min() < 250
+
+
 def test_bad_inputs():
     good = np.ones((4, 4, 3))
     response = Response.srgb()
