@@ -8,8 +8,8 @@ middle code, Gaussian code noise of half an 8-bit code (scaled with the bit
 depth, so every bit depth sees the same analogue noise), seeded.
 
 Error of a recovered curve ``ĝ`` against the truth ``g``: the RMS of ``ĝ − g``
-after removing its mean (the gauge: a constant in g is a global scale of
-radiance), in ln units, pooled over the channels, over the codes observed at
+after removing each channel's mean (the gauge: a constant in g is a scale of
+that channel's radiance), in ln units, pooled over the channels, over the codes observed at
 least 20 times in the bracket without the two end codes at each end (the
 metric of ``tests/test_recover_response.py``; for b > 8 bits, codes seen
 ``max(1, 20 / 2^(b−8))`` times and ``2 · 2^(b−8)`` end codes trimmed); beside it the same over
@@ -79,25 +79,34 @@ def _bracket(scene: str, curve: int, bit_depth: int, factor: int, seed: int):
     return stack, truth
 
 
-def curve_error(recovered: np.ndarray, truth: np.ndarray, stack, *, min_count: int = 20, trim: int = 2) -> float:
+def curve_error(recovered: np.ndarray, truth: np.ndarray, stack, *, min_count: int = 20, trim: int = 2,
+                max_step: float | None = None) -> float:
     """Gauge-free RMS of ``ĝ − g`` (ln units) over the codes observed in ``stack`` (module doc).
 
     Codes seen at least ``min_count`` times, without the ``trim`` end codes at
     each end (the metric of tests/test_recover_response.py: rarer codes are set
     by the smoothness term, and clipped noise biases the end codes for any
     estimator); ``min_count=1, trim=1`` takes every observed code but 0 and the top.
-    Pooled over the channels.
+    Each channel's gauge (its best constant offset) is removed on its own, as
+    in tests/test_recover_response.py: a response is known only up to one
+    scale per channel (white balance is a separate step), so an offset between
+    channels is not a curve error. The squared deviations are then pooled over
+    the channels. ``max_step``: only codes where the true curve changes by less
+    than that (ln) per code (:data:`experiments._brackets.RESOLVABLE_STEP`).
     """
     levels = truth.shape[0]
     diffs = []
     for c in range(truth.shape[1]):
         seen = np.bincount(stack.images[..., c].reshape(-1), minlength=levels) >= min_count
+        if max_step is not None:
+            seen &= np.abs(np.gradient(truth[:, c])) < max_step
         seen[:trim] = False
         seen[levels - trim:] = False
         d = recovered[seen, c] - truth[seen, c]
-        diffs.append(d)
-    d = np.concatenate(diffs)
-    return float(np.sqrt(np.mean((d - d.mean()) ** 2))) if d.size else float("nan")
+        if d.size:
+            diffs.append(d - d.mean())
+    d = np.concatenate(diffs) if diffs else np.zeros(0)
+    return float(np.sqrt(np.mean(d ** 2))) if d.size else float("nan")
 
 
 def _label(model: str, options: dict, response=None) -> str:

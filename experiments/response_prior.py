@@ -3,11 +3,17 @@
 Rebuilds ``fitting/data/dorf_prior.npz`` from the even-indexed DoRF curves
 (:data:`experiments._brackets.TRAIN`); the odd ones are never read here.
 
-1. **The prior**: :func:`fitting.learn_response_prior` (factor analysis, the
-   number of factors by 5-fold held-out log-likelihood over the training curves).
-2. **β and λ**, learned rather than hand-set: training brackets are simulated
-   from training curves only (curves :data:`TRAIN_CURVES` × scenes × the
-   bracket shapes of :data:`experiments._brackets.CONFIGS` × noise of 0.5 and 2
+The even curves are split once more: :data:`VALIDATION_CURVES` (10 of them)
+are left out of the prior while its hyperparameters are learned, so that β,
+λ and κ are tuned on curves the prior has not seen, as a test curve will be.
+
+1. **Candidate priors**: :func:`fitting.learn_response_prior` (factor analysis)
+   on the even curves without the validation ones, with the number of factors
+   that 5-fold held-out log-likelihood picks and with each of
+   :data:`FACTOR_CANDIDATES`.
+2. **β and λ** of each candidate, learned rather than hand-set: validation
+   brackets are simulated from the validation curves (× 2 scenes × the bracket
+   shapes of :data:`experiments._brackets.CONFIGS` × noise of 0.5 and 2
    codes); the statistics ``(H/N, h/N)`` of each bracket's green channel are
    assembled once; then ``θ = (b₀, b₁, b₂, b₃, ln λ)`` of
    ``ln β = b₀ + b₁ ln s + b₂ ln J + b₃ ln σ̂`` (σ̂ the bracket's own residual
@@ -15,13 +21,16 @@ Rebuilds ``fitting/data/dorf_prior.npz`` from the even-indexed DoRF curves
    log curve error (gauge-free ln RMS over well-observed codes) of the MAP
    curve. The gradient flows through the solve by implicit differentiation
    (:func:`fitting._prior.map_curve_jax`, lineax), the minimiser is Optimistix
-   BFGS. The mean of the *log* error weighs every bracket shape alike.
-3. **κ**, the posterior scale: the 95 % band ``±1.96 √κ σ_g`` should cover the
-   true curve at 95 % of the training brackets' well-observed codes; κ is the
+   BFGS (at most 30 steps). The mean of the *log* error weighs every bracket shape alike.
+3. **The number of factors**: the candidate with the lowest validation loss.
+4. **κ**, the posterior scale: the 95 % band ``±1.96 √κ σ_g`` should cover the
+   true curve at 95 % of the validation brackets' well-observed codes; κ is the
    squared 95th percentile of ``|ĝ − g| / (1.96 σ_g)``.
+5. **The bundled prior**: factor analysis with the chosen number of factors on
+   every even curve, with the θ and κ learned above.
 
-``--quick`` writes the prior only to the output folder; the full run also
-installs it as the package's bundled prior. BFGS is capped at 20 steps.
+``--quick`` tries one candidate and writes the prior only to the output folder;
+the full run also installs it as the package's bundled prior.
 """
 
 from __future__ import annotations
@@ -38,11 +47,12 @@ from . import _brackets
 from ._common import Result, log_progress, markdown_table, new_figure, save_figure, write_report
 
 NAME = "response_prior"
-#: Training curves of the hyperparameters: 4 even rows spread over DoRF (× 2 scenes × 6 bracket
-#: shapes × 2 noise levels = 96 brackets). A 17-curve, 3-scene set (612 brackets) did not finish its
-#: BFGS run within 20 minutes on 2 cores; more training brackets are the first thing to try.
-TRAIN_CURVES = _brackets.TRAIN[3::25]
-TRAIN_CURVES_QUICK = TRAIN_CURVES
+#: Curves that tune the hyperparameters, left out of the candidate priors: 10 even rows spread over
+#: DoRF (× 2 scenes × 6 bracket shapes × 2 noise levels = 240 brackets).
+VALIDATION_CURVES = _brackets.TRAIN[1::10]
+VALIDATION_CURVES_QUICK = VALIDATION_CURVES[::3]
+#: Numbers of factors tried beside the log-likelihood choice.
+FACTOR_CANDIDATES = (12, 20)
 NOISES = (0.5, 2.0)
 INITIAL = (math.log(3e-7), 1.5, 0.0, 0.0, math.log(1e-3))
 
@@ -63,7 +73,7 @@ def _training_set(curves, scenes, noises, configs):
                     eq = prep.code_statistics()[1]
                     n = max(eq.count, 1.0)
                     residual = bracket_residual(eq, prep.R, prep.anchor, prep.log_times)
-                    rows.append({"H": eq.H / n, "h": eq.h / n, "mask": _brackets.observed_codes(stack, 1),
+                    rows.append({"H": eq.H / n, "h": eq.h / n, "mask": _brackets.observed_codes(stack, 1, truth),
                                  "truth": truth.log_exposure[:, 1], "log_times": prep.log_times, "residual": residual,
                                  "count": count, "stops": stops, "noise": noise, "curve": curve,
                                  "scene": scene, "R": prep.R, "anchor": prep.anchor})
@@ -155,29 +165,46 @@ def run(out: Path, *, quick: bool = False) -> Result:
     t0 = time.perf_counter()
     out = Path(out)
     mat = irradiance.sample_data("crf", "dorf", "201_CRF_data.mat")
-    log_progress(NAME, "learning the factor-analysis prior from the even DoRF curves")
-    base = fitting.learn_response_prior(mat, exclude=_brackets.TEST,
-                                        hyperparameters=fitting._prior.FALLBACK_HYPERPARAMETERS)
-    assert all(int(n.split("[")[1].rstrip("]")) % 2 == 0 for n in base.info["names"])
-    curves = TRAIN_CURVES_QUICK if quick else TRAIN_CURVES
+    curves = VALIDATION_CURVES_QUICK if quick else VALIDATION_CURVES
+    held = sorted(set(_brackets.TEST) | set(curves))
+    fallback = fitting._prior.FALLBACK_HYPERPARAMETERS
+    log_progress(NAME, "learning the candidate priors from the even DoRF curves without the validation ones")
+    auto = fitting.learn_response_prior(mat, exclude=held, hyperparameters=fallback)
+    assert all(int(n.split("[")[1].rstrip("]")) % 2 == 0 for n in auto.info["names"])
+    candidates = {auto.components: auto}
+    for k in () if quick else FACTOR_CANDIDATES:
+        if k not in candidates:
+            candidates[k] = fitting.learn_response_prior(mat, components=k, exclude=held, hyperparameters=fallback)
     scenes = _brackets.SCENES[:2]
     log_progress(NAME, f"simulating {len(curves) * len(scenes) * len(NOISES) * len(_brackets.CONFIGS)} "
-                       "training brackets")
+                       "validation brackets")
     rows = _training_set(curves, scenes, NOISES, _brackets.CONFIGS)
-    log_progress(NAME, "learning β and λ by BFGS through the solve")
-    theta, log = learn_hyperparameters(base, rows, max_steps=20)
+    fits = {}
+    for k, candidate in sorted(candidates.items()):
+        log_progress(NAME, f"{k} factors: learning β and λ by BFGS through the solve")
+        fits[k] = learn_hyperparameters(candidate, rows, max_steps=30)
+    best = min(fits, key=lambda k: fits[k][1]["final_loss"])
+    theta, log = fits[best]
+    base = candidates[best]
     kappa, ratios = calibrate_scale(base, rows, theta)
     hyper = {"log_strength": [float(v) for v in theta[:4]], "smoothness": float(math.exp(theta[4])),
              "posterior_scale": kappa}
-    info = dict(base.info)
+    log_progress(NAME, f"the bundled prior: {best} factors on every even curve")
+    final = fitting.learn_response_prior(mat, components=best, exclude=_brackets.TEST, hyperparameters=hyper)
+    assert all(int(n.split("[")[1].rstrip("]")) % 2 == 0 for n in final.info["names"])
+    info = dict(final.info)
     info.update(source="DoRF 201_CRF_data.mat, even rows (0-based); odd rows held out",
-                hyperparameter_training={"curves": list(curves), "scenes": list(scenes),
+                component_selection=auto.info["component_selection"],
+                hyperparameter_training={"validation_curves": list(curves), "scenes": list(scenes),
                                          "noise_codes": list(NOISES),
                                          "configs": [list(c) for c in _brackets.CONFIGS],
                                          "brackets": len(rows), "loss": "mean ln(curve error + 1e-4)",
+                                         "factor_candidates": {str(k): {"start_loss": f[1]["start_loss"],
+                                                                        "final_loss": f[1]["final_loss"]}
+                                                               for k, f in fits.items()},
                                          "start_loss": log["start_loss"], "final_loss": log["final_loss"],
                                          "bfgs_steps": log["steps"], "converged": log["converged"]})
-    prior = fitting.ResponsePrior(base.mean, base.loadings, base.noise, hyper, info)
+    prior = fitting.ResponsePrior(final.mean, final.loadings, final.noise, hyper, info)
     out.mkdir(parents=True, exist_ok=True)
     if quick:
         prior.save(out / "dorf_prior.npz", overwrite=True)
@@ -199,7 +226,11 @@ def run(out: Path, *, quick: bool = False) -> Result:
                             "worst (initial θ)", "median (learned)", "worst (learned)"], shape_rows)
     sel_table = markdown_table(["factors k", "held-out log-likelihood", "SE"],
                                [[r["components"], r["heldout_loglik"], r["heldout_se"]]
-                                for r in base.info["component_selection"]])
+                                for r in auto.info["component_selection"]])
+    k_table = markdown_table(["factors k", "validation loss (initial θ)", "validation loss (learned θ)",
+                              "median error (learned)", "worst (learned)"],
+                             [[k, f[1]["start_loss"], f[1]["final_loss"], float(np.median(f[1]["errors"])),
+                               float(np.max(f[1]["errors"]))] for k, f in sorted(fits.items())])
     fig, axes = new_figure(1, 2, size=(11, 4))
     b = prior.brightness
     ax = axes[0][0]
@@ -213,18 +244,19 @@ def run(out: Path, *, quick: bool = False) -> Result:
     ax = axes[0][1]
     ax.hist(np.minimum(ratios, 4), bins=60, color="tab:blue")
     ax.axvline(1.0, color="k", linestyle="--")
-    ax.set_xlabel("|ĝ − g| / (1.96 σ_g), training brackets (after κ)")
+    ax.set_xlabel("|ĝ − g| / (1.96 σ_g), validation brackets (after κ)")
     ax.set_title(f"κ = {kappa:.3g}")
     plot = save_figure(fig, out, NAME)
-    findings = (f"{prior.components} factors (5-fold held-out log-likelihood, one-SE rule) explain "
+    findings = (f"{prior.components} factors (lowest validation loss of {sorted(fits)}) explain "
                 f"{100 * info['variance_explained']:.2f} % of the training curves' variance; BFGS through the "
-                f"solve took the mean log training error from {log['start_loss']:.3f} to {log['final_loss']:.3f} "
+                f"solve took the mean log validation error from {log['start_loss']:.3f} to {log['final_loss']:.3f} "
                 f"in {log['steps']} steps: ln β = {theta[0]:.2f} + {theta[1]:.2f} ln s + {theta[2]:.2f} ln J "
                 f"+ {theta[3]:.2f} ln σ̂, "
                 f"λ = {math.exp(theta[4]):.3g}; posterior scale κ = {kappa:.3g}.")
     setup = (__doc__.split("\n\n", 1)[1]).strip()
-    sections = [("Training error by bracket shape (green channel, ln RMS)", table),
-                ("Number of factors", sel_table)]
+    sections = [("Validation error by bracket shape (green channel, ln RMS)", table),
+                ("Number of factors: validation loss of each candidate", k_table),
+                ("Held-out log-likelihood of the factor analysis (the first candidate)", sel_table)]
     md = write_report(out, NAME, title="Learning the DoRF response prior (training curves only)",
                       setup=setup, sections=sections, findings=findings, quick=quick,
                       elapsed_s=time.perf_counter() - t0)

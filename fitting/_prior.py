@@ -17,8 +17,11 @@ coordinate: in the darkest codes ``ln f⁻¹`` varies by several units between
 cameras (pedestals, toes), and PCA of raw ``ln f⁻¹`` spends its components on
 them (the prior then hurts); factor analysis puts that spread into ``ψ(b)``, so
 the prior is weak exactly where the cameras disagree and the data decide there.
-``k`` is chosen by K-fold cross-validation of the held-out log-likelihood over
-the training curves (:func:`learn_response_prior`).
+:func:`learn_response_prior` chooses ``k`` by K-fold cross-validation of the
+held-out log-likelihood over the training curves. That criterion is dominated
+by the darkest codes, where the curves spread most, so the bundled prior's
+``k`` is chosen instead by what it is for: the curve error of MAP fits on
+validation curves left out of the prior (``python -m experiments response_prior``).
 
 **As a term of the Debevec–Malik problem.** At a solve's basis (``g = Φc``,
 :mod:`fitting._knots`) the prior is evaluated at the coefficients' code
@@ -30,14 +33,16 @@ the precision ``P_c = (W_c W_cᵀ + Ψ_c)⁻¹``. The MAP curve minimises::
 
 — still quadratic, so still one linear solve (:func:`map_solve`). ``β`` is the
 prior's strength relative to the normalised data term, learned offline with
-``λ`` on simulated training brackets (``python -m experiments response_prior``)
-as ``ln β = b₀ + b₁ ln s + b₂ ln J`` (``s`` the exposure spacing in stops, ``J``
-the number of exposures). Read as a posterior, the objective is
+``λ`` on simulated brackets of validation curves that the prior was learned
+without (``python -m experiments response_prior``), as
+``ln β = b₀ + b₁ ln s + b₂ ln J + b₃ ln σ̂`` (``s`` the exposure spacing in
+stops, ``J`` the number of exposures, ``σ̂`` the bracket's own residual level:
+:func:`strength_features`). Read as a posterior, the objective is
 ``−(β/2)·ln p(c | data)`` with the learned prior exact and ``β`` the data's
 effective variance per normalised equation, so the posterior covariance is
 ``Σ_c = κ β Q (Qᵀ M Q)⁻¹ Qᵀ`` (``M`` the system matrix, ``Q`` a basis of the
 gauge-fixed subspace) with ``κ`` (``posterior_scale``) calibrated on the
-training brackets so that 95 % bands cover the truth at 95 % of codes.
+validation brackets so that 95 % bands cover the truth at 95 % of codes.
 
 A prior is data, not code: :meth:`ResponsePrior.save` writes a ``.npz``
 (``allow_pickle=False``) with the arrays, the hyperparameters and what it was
@@ -474,6 +479,64 @@ def _coefficient_prior(prior: ResponsePrior, basis) -> tuple[np.ndarray, np.ndar
         _COEF_CACHE.clear()
     _COEF_CACHE[key] = (prior, mu, P)
     return mu, P
+
+
+_GAUSSIAN_CACHE: dict = {}
+#: Curves drawn from a prior to find the Gaussian it induces on a parametric model's coefficients.
+COEFFICIENT_SAMPLES = 4000
+
+
+def coefficient_gaussian(prior: ResponsePrior, model: str, order: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(S^{-½}, m)``: the Gaussian ``N(m, S)`` that ``prior`` induces on a parametric model's coefficients.
+
+    :data:`COEFFICIENT_SAMPLES` curves drawn from the prior (seeded: the same
+    answer every time) are turned into normalised inverse responses
+    ``f⁻¹(b) = exp(g(b) − g(1))`` and projected by least squares on the model of
+    :mod:`fitting._parametric` over ``b ∈ [1/255, 1]``: γ of ``ln f⁻¹ = γ ln b``;
+    ``c₂…c_N`` of the polynomial ``f⁻¹ = b + Σ c_n (bⁿ − b)`` (Mitsunaga & Nayar
+    1999, ``Σ c = 1`` eliminated); the first K inverse-EMoR coefficients
+    (Grossberg & Nayar 2004). ``m`` and ``S`` are their mean and covariance
+    (``S`` with a 10⁻⁸-relative ridge so ``S^{-½}``, the inverse Cholesky factor, exists).
+    """
+    from . import _parametric
+
+    key = (id(prior), model, int(order))
+    hit = _GAUSSIAN_CACHE.get(key)
+    if hit is not None and hit[0] is prior:
+        return hit[1], hit[2]
+    n = _parametric.parameter_count(model, order)
+    if n == 0:
+        out = (np.zeros((0, 0)), np.zeros(0))
+    else:
+        b = _grid()
+        keep = b >= 1.0 / 255.0
+        g = prior.sample(COEFFICIENT_SAMPLES, seed=0)
+        g = g - g[:, -1:]
+        b = b[keep]
+        g = g[:, keep]
+        if model == "gamma":
+            lb = np.log(b)
+            coefs = (g @ lb / (lb @ lb))[:, None]
+        elif model == "polynomial":
+            rows = np.stack([b ** k - b for k in range(2, order + 1)], axis=1)
+            coefs = np.linalg.lstsq(rows, (np.exp(g) - b).T, rcond=None)[0].T
+        elif model == "emor":
+            grid, g0, h = _parametric.inverse_emor()
+            basis = np.stack([np.interp(b, grid, hk) for hk in h[:n]], axis=1)
+            coefs = np.linalg.lstsq(basis, (np.exp(g) - np.interp(b, grid, g0)).T, rcond=None)[0].T
+        else:
+            raise InputError(f"no coefficient prior for model {model!r}")
+        m = coefs.mean(axis=0)
+        S = np.atleast_2d(np.cov(coefs, rowvar=False))
+        S = S + 1e-8 * np.trace(S) / n * np.eye(n)
+        L = np.linalg.cholesky(S)
+        out = (np.linalg.inv(L), m)
+    for arr in out:
+        arr.setflags(write=False)
+    if len(_GAUSSIAN_CACHE) > 32:
+        _GAUSSIAN_CACHE.clear()
+    _GAUSSIAN_CACHE[key] = (prior, *out)
+    return out
 
 
 def resolve_prior(prior) -> ResponsePrior | None:
