@@ -100,7 +100,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--refine-exposures", action="store_true",
                    help="also estimate the true exposure ratios (nominal EXIF times)")
     p.add_argument("--prior", default="none", metavar="dorf|none|PATH",
-                   help="learned response prior (model debevec/auto): 'dorf' (bundled, learned from DoRF), "
+                   help="learned response prior (debevec: MAP curve; emor/polynomial/gamma: a Gaussian on their coefficients): 'dorf' (bundled, learned from DoRF), "
                         "a prior .npz from `learn-prior`, or 'none' (default)")
     p.add_argument("--uncertainty-out", metavar="FILE", default=None,
                    help="also write the per-pixel σ(ln E) of the merged radiance (.exr, .pfm, .tif, .hdr)")
@@ -261,7 +261,7 @@ def run_calibrate(args) -> int:
         print("posterior σ_g median over the merged codes: "
               + ", ".join(f"{k} {v:.4f}" for k, v in med.items()) + " ln"
               + (f" (prior: {response.parameters['prior']['components']} factors)"
-                 if "prior" in response.parameters else ""))
+                 if "components" in response.parameters.get("prior", {}) else ""))
     extra = f", {args.uncertainty_out}" if args.uncertainty_out else ""
     print(f"wrote {out / 'response.json'}, {out / 'response.png'}, {out / 'radiance.exr'}{extra} "
           f"in {time.perf_counter() - t0:.2f} s")

@@ -181,8 +181,12 @@ def least_squares_form(H: np.ndarray, h: np.ndarray, count: float) -> tuple[np.n
 
 
 @functools.partial(jax.jit, static_argnames=("model",))
-def _lm_fit(theta0, mask, tables, basis_at, A, b, t_nom, t_basis, *, model: str):
-    """Levenberg–Marquardt on ``r = A·[Φ g_θ ; t_nom + N δ] − b`` (Optimistix, implicit adjoint)."""
+def _lm_fit(theta0, mask, tables, basis_at, A, b, t_nom, t_basis, prior_root, prior_mean, *, model: str):
+    """Levenberg–Marquardt on ``r = A·[Φ g_θ ; t_nom + N δ] − b`` (Optimistix, implicit adjoint).
+
+    ``prior_root`` ``(k, k)`` and ``prior_mean`` ``(k,)`` add the rows ``√β S^{-½}(θ − m)`` of a
+    Gaussian coefficient prior (:func:`fitting._prior.coefficient_gaussian`); zeros for none.
+    """
     k = theta0.shape[0]
 
     def residual(y, args):
@@ -192,7 +196,7 @@ def _lm_fit(theta0, mask, tables, basis_at, A, b, t_nom, t_basis, *, model: str)
         # f⁻¹ must be positive and non-decreasing at every sample, observed or not (MONOTONE_WEIGHT)
         f = _inverse_response(model, theta, mask, tables)
         hinge = jnp.minimum(jnp.concatenate([f[:1], jnp.diff(f)]), 0.0)
-        return jnp.concatenate([A @ v - b, math.sqrt(MONOTONE_WEIGHT) * hinge])
+        return jnp.concatenate([A @ v - b, math.sqrt(MONOTONE_WEIGHT) * hinge, prior_root @ (theta - prior_mean)])
 
     y0 = jnp.concatenate([theta0, jnp.zeros(t_basis.shape[1], theta0.dtype)])
     solver = optx.LevenbergMarquardt(rtol=1e-8, atol=1e-10)
@@ -257,19 +261,23 @@ def fit_one(model: str, order: int, A: np.ndarray, b: np.ndarray, tables: np.nda
         empty_t, empty_n = np.zeros(0), np.zeros((0, 0))
         y, ok, _, _ = _lm_fit(jnp.asarray(th0), jnp.asarray(mask), jnp.asarray(lm_tables),
                               jnp.asarray(np.eye(A.shape[-1])), jnp.asarray(A), jnp.asarray(b),
-                              jnp.asarray(empty_t), jnp.asarray(empty_n), model="emor")
+                              jnp.asarray(empty_t), jnp.asarray(empty_n),
+                              jnp.zeros((th0.size, th0.size)), jnp.zeros(th0.size), model="emor")
         y = _lm_theta(model, np.asarray(y))
     return y, bool(ok) and bool(np.all(np.isfinite(y)))
 
 
 def fit_statistics(model: str, order: int, A: np.ndarray, b: np.ndarray, tables: np.ndarray,
                    basis_at: np.ndarray, t_nom: np.ndarray | None = None,
-                   t_basis: np.ndarray | None = None, theta0: np.ndarray | None = None):
+                   t_basis: np.ndarray | None = None, theta0: np.ndarray | None = None,
+                   coefficient_prior: tuple[np.ndarray, np.ndarray] | None = None):
     """Fit one channel's model to least-squares statistics ``(A, b)``; returns ``(θ, δ, loss, steps)``.
 
     ``basis_at`` maps the model's samples to the statistics' coefficients
     (identity for per-code statistics). ``t_nom``/``t_basis`` are given when
     the exposure times are refined (``A`` then spans ``[g; t]``).
+    ``coefficient_prior`` ``(√β S^{-½}, m)`` over the model's ``parameter_count`` coefficients adds
+    ``β (θ − m)ᵀ S⁻¹ (θ − m)`` to the objective (MAP; :func:`fitting._prior.coefficient_gaussian`).
     """
     t_nom = np.zeros(0) if t_nom is None else np.asarray(t_nom, np.float64)
     t_basis = np.zeros((t_nom.size, 0)) if t_basis is None else np.asarray(t_basis, np.float64)
@@ -281,15 +289,28 @@ def fit_statistics(model: str, order: int, A: np.ndarray, b: np.ndarray, tables:
             M[:kg, 0] = phi
             M[kg:, 1:] = t_basis
             v0 = np.concatenate([np.zeros(kg), t_nom])
+            if coefficient_prior is not None:  # one more "equation" on γ: √β (γ − m)/σ_γ
+                root, mean = (np.asarray(x, np.float64).reshape(-1) for x in coefficient_prior)
+                M = np.vstack([M, np.eye(1, M.shape[1])])
+                v0 = np.concatenate([v0, [0.0]])
+                A = np.block([[A, np.zeros((A.shape[0], 1))], [np.zeros((1, A.shape[1])), root[:1, None]]])
+                b = np.concatenate([b, root[:1] * mean[:1]])
             p, ok, loss = _linear_fit(jnp.asarray(M), jnp.asarray(v0), jnp.asarray(A), jnp.asarray(b))
             p, ok, loss, steps = np.asarray(p), bool(ok), float(loss), 1
             theta, delta = p[:1], p[1:]
         else:  # one compiled LM program for the polynomial and EMoR (_lm_form)
             lm_tables, lm_mask, th0 = _lm_form(model, order, tables, theta0)
+            root = np.zeros((th0.size, th0.size))
+            mean = np.zeros(th0.size)
+            if coefficient_prior is not None:
+                r, m = (np.asarray(x, np.float64) for x in coefficient_prior)
+                n = m.size
+                root[:n, :n] = r
+                mean[:n] = m
             y, ok, loss, steps = _lm_fit(jnp.asarray(th0, jnp.float64), jnp.asarray(lm_mask),
                                          jnp.asarray(lm_tables), jnp.asarray(basis_at), jnp.asarray(A),
                                          jnp.asarray(b), jnp.asarray(t_nom), jnp.asarray(t_basis),
-                                         model="emor")
+                                         jnp.asarray(root), jnp.asarray(mean), model="emor")
             y, ok, loss, steps = np.asarray(y), bool(ok), float(loss), int(steps)
             theta, delta = _lm_theta(model, y[: th0.size]), y[th0.size:]
     if not ok or not np.all(np.isfinite(theta)):
@@ -307,8 +328,14 @@ def fine_basis(levels: int):
     return Basis("code", levels, levels) if levels <= 1024 else Basis("linear", levels, 1024)
 
 
-def fit(prep, model: str, *, timer, finish, degree=None, components=None, refine_exposures=False):
-    """Fit ``model`` to every channel of a :class:`fitting.response.Prepared` bracket."""
+def fit(prep, model: str, *, timer, finish, degree=None, components=None, refine_exposures=False,
+        prior=None):
+    """Fit ``model`` to every channel of a :class:`fitting.response.Prepared` bracket.
+
+    With ``prior`` (a :class:`fitting.ResponsePrior`) the coefficients get the Gaussian that the
+    prior's curves induce on them (:func:`fitting._prior.coefficient_gaussian`), weighted by the
+    prior's learned strength β for the bracket (MAP).
+    """
     from . import _exposures
 
     order = check_order(model, degree, components)
@@ -327,13 +354,25 @@ def fit(prep, model: str, *, timer, finish, degree=None, components=None, refine
             stats = [prep.statistics(ch, basis) for ch in range(prep.channel_count)]
     t_basis = _exposures.ratio_basis(t_nom) if refine_exposures else None
     deltas = []
+    gaussian, betas = None, {}
+    if prior is not None:
+        from ._prior import bracket_residual, coefficient_gaussian
+
+        with timer("prior"):
+            gaussian = coefficient_gaussian(prior, model, order)
     with timer("solve"):
         for ch, eq in enumerate(stats):
             with single_blas_thread():
                 A, b = least_squares_form(eq.H, eq.h, eq.count)
+            coef_prior = None
+            if gaussian is not None:
+                deq = prep.normal_equations(ch)
+                beta = prior.strength(t_nom, bracket_residual(deq, prep.R, prep.anchor, t_nom))
+                betas[prep.channels[ch]] = beta
+                coef_prior = (math.sqrt(beta) * gaussian[0], gaussian[1])
             theta, delta, loss, steps = fit_statistics(
                 model, order, A, b, tables, basis_at,
-                t_nom if refine_exposures else None, t_basis)
+                t_nom if refine_exposures else None, t_basis, coefficient_prior=coef_prior)
             thetas.append(theta)
             deltas.append(delta)
             losses.append(loss)
@@ -350,6 +389,9 @@ def fit(prep, model: str, *, timer, finish, degree=None, components=None, refine
     parameters = {"channels": dict(zip(prep.channels, per))}
     if refine_exposures:
         parameters["exposure_times"] = np.exp(log_times).tolist()
+    if prior is not None:
+        parameters["prior"] = {"strength": betas, "source": prior.info.get("source", "learned"),
+                               "kind": "Gaussian on the coefficients, from the prior's curves"}
     diagnostics["solver_steps"] = dict(zip(prep.channels, steps_all))
     diagnostics["objective"] = dict(zip(prep.channels, losses))
     return finish(prep, curves, model, parameters, None, diagnostics, timer, log_times)

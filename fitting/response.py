@@ -380,7 +380,9 @@ def recover_response(stack: Stack, *, model: str = "debevec", smoothness: float 
             of :mod:`fitting._prior` (still one linear solve); its strength β
             and λ are the prior's learned hyperparameters unless ``smoothness``
             is given. Every Debevec fit reports its posterior ``σ_g`` per code
-            in ``diagnostics["posterior"]``.
+            in ``diagnostics["posterior"]``. With ``"gamma"``, ``"polynomial"``
+            or ``"emor"`` the model's coefficients get the Gaussian that the
+            prior's curves induce on them (MAP, same β).
 
     Returns:
         :class:`irradiance.Response` with ``g(z_mid) = 0`` and diagnostics.
@@ -395,9 +397,6 @@ def recover_response(stack: Stack, *, model: str = "debevec", smoothness: float 
     from ._prior import resolve_prior
 
     prior = resolve_prior(prior)
-    if prior is not None and model in ("gamma", "polynomial", "emor"):
-        raise InputError(f"prior= applies to model='debevec' or 'auto', not {model!r}; drop the prior "
-                         "or choose model='debevec'")
     if prior is not None and monotone:
         raise InputError("monotone=True is not available with a prior; the prior's curves are already "
                          "monotone in the mean: drop one of the two")
@@ -414,7 +413,7 @@ def recover_response(stack: Stack, *, model: str = "debevec", smoothness: float 
         from . import _parametric
 
         return _parametric.fit(prep, model, timer=timer, finish=_finish, degree=degree,
-                               components=components, refine_exposures=refine_exposures)
+                               components=components, refine_exposures=refine_exposures, prior=prior)
     if smoothness is None or (isinstance(smoothness, str) and smoothness == "auto"):
         from ._smoothness import auto_smoothness
 

@@ -41,8 +41,9 @@ def test_bundled_prior_is_learned_from_the_even_curves_only(dorf_arrays, bundled
         np.testing.assert_allclose(relearned.noise, bundled.noise, rtol=1e-9, atol=1e-15)
     names = bundled.info["names"]
     assert len(names) == 101 and all(int(n.split("[")[1].rstrip("]")) % 2 == 0 for n in names)
-    training = bundled.info["hyperparameter_training"]["curves"]
-    assert training and all(c % 2 == 0 for c in training)
+    # the hyperparameters were tuned on even curves that the candidate priors had not seen
+    validation = bundled.info["hyperparameter_training"]["validation_curves"]
+    assert validation and all(c % 2 == 0 for c in validation)
 
 
 def test_prior_describes_held_out_curves(dorf_arrays, bundled):
@@ -118,9 +119,10 @@ def sparse_bracket():
 
 
 def _error(g, truth, stack):
+    from experiments._brackets import RESOLVABLE_STEP
     from experiments.response import curve_error
 
-    return curve_error(g, truth.log_exposure, stack)
+    return curve_error(g, truth.log_exposure, stack, max_step=RESOLVABLE_STEP)
 
 
 def test_prior_map_solve_beats_the_plain_solve_on_sparse_brackets(bundled):
@@ -155,7 +157,7 @@ def test_posterior_band_covers_the_truth(sparse_bracket):
     r = fitting.recover_response(stack, prior="dorf")
     covered = []
     for ch, name in enumerate(r.channels):
-        m = observed_codes(stack, ch)
+        m = observed_codes(stack, ch, truth)
         d = r.log_exposure[:, ch] - truth.log_exposure[:, ch]
         d = d - d[m].mean()
         covered.append(np.abs(d[m]) <= 1.96 * np.asarray(r.diagnostics["posterior"]["sigma_g"][name])[m])
@@ -216,10 +218,49 @@ def test_prior_serves_higher_bit_depths():
 
 def test_options_that_do_not_combine_with_a_prior(sparse_bracket):
     stack, _ = sparse_bracket
-    with pytest.raises(InputError, match="model='debevec'"):
-        fitting.recover_response(stack, model="emor", prior="dorf")
     with pytest.raises(InputError, match="monotone"):
         fitting.recover_response(stack, monotone=True, prior="dorf")
+
+
+def test_parametric_models_take_the_prior_on_their_coefficients(sparse_bracket, bundled):
+    """EMoR, polynomial and gamma fits get the Gaussian the prior induces on their coefficients."""
+    stack, truth = sparse_bracket
+    twin = fitting.ResponsePrior(bundled.mean, bundled.loadings, bundled.noise, bundled.hyperparameters,
+                                 bundled.info)
+    for model, order in (("emor", 5), ("polynomial", 4), ("gamma", 1)):
+        root, m = _prior.coefficient_gaussian(bundled, model, order)
+        n = 1 if model == "gamma" else (order - 1 if model == "polynomial" else order)
+        assert root.shape == (n, n) and m.shape == (n,) and np.all(np.isfinite(root))
+        root2, m2 = _prior.coefficient_gaussian(twin, model, order)       # seeded: the same Gaussian
+        np.testing.assert_array_equal(m, m2)
+        np.testing.assert_array_equal(root, root2)
+    # the EMoR mean is the projection of the prior's mean inverse response (linear domain, f⁻¹(1) = 1;
+    # not exp of the mean log curve, which Jensen puts lower): five components hold it to 0.01
+    _, m = _prior.coefficient_gaussian(bundled, "emor", 5)
+    from fitting import _parametric
+
+    grid, g0, h = _parametric.inverse_emor()
+    g = bundled.sample(4000, seed=1)
+    linear_mean = np.exp(g - g[:, -1:]).mean(axis=0)
+    b = bundled.brightness
+    emor_mean = np.interp(b, grid, g0 + m @ h[:5])
+    assert np.abs(emor_mean - linear_mean)[b >= 1 / 255].max() < 0.01
+    # an overwhelming strength pins the coefficients to the prior's mean; the learned one lies between
+    strong = fitting.ResponsePrior(bundled.mean, bundled.loadings, bundled.noise,
+                                   {**bundled.hyperparameters, "log_strength": [12.0, 0.0, 0.0, 0.0]},
+                                   bundled.info)
+    for model, kw, key in (("emor", {"components": 5}, "coefficients"), ("gamma", {}, "gamma")):
+        root, m = _prior.coefficient_gaussian(strong, model, kw.get("components", 1))
+        pinned = fitting.recover_response(stack, model=model, prior=strong, **kw)
+        got = np.atleast_1d(pinned.parameters["channels"]["G"][key])
+        np.testing.assert_allclose(got, m, atol=1e-3 * max(1.0, float(np.abs(m).max())))
+        plain = fitting.recover_response(stack, model=model, **kw)
+        learned = fitting.recover_response(stack, model=model, prior="dorf", **kw)
+        assert learned.parameters["prior"]["strength"]["G"] > 0
+        a = np.atleast_1d(plain.parameters["channels"]["G"][key])
+        c = np.atleast_1d(learned.parameters["channels"]["G"][key])
+        # the penalised optimum cannot have a larger penalty than the unpenalised one (Mahalanobis distance)
+        assert np.linalg.norm(root @ (c - m)) <= np.linalg.norm(root @ (a - m)) + 1e-9
 
 
 def test_radiance_uncertainty_formula():
