@@ -119,6 +119,11 @@ def decode_pixels(buf: np.ndarray, start: int, n_scanlines: int, length: int) ->
     return _decode_flat_or_old(buf, start, n_scanlines, length)
 
 
+def is_new_rle(buf: np.ndarray, start: int) -> bool:
+    """Whether the pixel block at ``start`` begins with a new-style RLE scanline header (2, 2, hi, lo)."""
+    return _is_rle_header(buf, start, 0, strict=False)
+
+
 def _is_rle_header(buf: np.ndarray, pos: int, length: int, *, strict: bool) -> bool:
     if pos + 4 > buf.size:
         return False

@@ -29,13 +29,16 @@ bindings; P. Debevec's PFM notes (HDRShop).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
+import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from . import _rgbe
+from . import _limits, _rgbe
 from ._atomic import atomic_output, check_destination
 from ._errors import InputError
 
@@ -312,8 +315,18 @@ def _read_rgbe(path: Path, head: bytes) -> np.ndarray:
     n_scanlines, length = int(n1), int(n2)
     if n_scanlines == 0 or length == 0:
         raise InputError(f"{path}: image size is {n_scanlines} x {length}; the file is empty")
+    _limits.check_pixels(path, length, n_scanlines)
+    start = res_end + 1
+    if 8 <= length <= 0x7FFF and _rgbe.is_new_rle(buf, start):
+        # a new-style RLE scanline takes at least its 4-byte header and 2 bytes per run of ≤ 127
+        # bytes in each of its 4 planes: a file shorter than that is truncated (checked before decoding)
+        least = n_scanlines * (4 + 8 * -(-length // 127))
+        if buf.size - start < least:
+            raise InputError(
+                f"{path}: {buf.size - start} bytes of pixel data cannot hold {n_scanlines} RLE scanlines of "
+                f"{length} pixels (at least {least} bytes); the file is truncated")
     try:
-        image = _rgbe.decode_image(buf, res_end + 1, n_scanlines, length)
+        image = _rgbe.decode_image(buf, start, n_scanlines, length)
     except _rgbe.ScanlineError as err:
         raise InputError(
             f"{path}: corrupt or truncated RGBE pixel data ({err}); re-export or re-download the file"
@@ -416,15 +429,24 @@ def _open_exr_part(path: Path, head: bytes, part):
     if not head.startswith(b"\x76\x2f\x31\x01"):
         raise _wrong_magic(path, head, "OpenEXR")
     try:
-        header_file = OpenEXR.File(str(path), header_only=True)
+        with _captured_stderr() as said:
+            header_file = OpenEXR.File(str(path), header_only=True)
         expected = [p.header.get("channels") for p in header_file.parts]
-        exr = OpenEXR.File(str(path), separate_channels=True)
+        for p in header_file.parts:
+            (x0, y0), (x1, y1) = (np.asarray(v).reshape(-1)[:2] for v in p.header["dataWindow"])
+            _limits.check_pixels(path, int(x1) - int(x0) + 1, int(y1) - int(y0) + 1)
+        with _captured_stderr() as said:
+            exr = OpenEXR.File(str(path), separate_channels=True)
+    except InputError:
+        raise
     except Exception as err:  # the bindings raise RuntimeError/IndexError on damaged files
-        raise InputError(f"{path}: OpenEXR cannot read it ({err}); the file is damaged or truncated") from None
+        raise InputError(f"{path}: OpenEXR cannot read it ({_library_says(err, said)}); the file is damaged "
+                         "or truncated") from None
     parts = exr.parts
     if len(parts) != len(expected) or not parts:
+        told = f" (OpenEXR: {_library_says(None, said)})" if said.text else ""
         raise InputError(
-            f"{path}: the header lists {len(expected)} part(s) but only {len(parts)} could be read; "
+            f"{path}: the header lists {len(expected)} part(s) but only {len(parts)} could be read{told}; "
             "the file is truncated or corrupt — re-export or re-download it"
         )
     names = [p.name() for p in parts]
@@ -447,11 +469,71 @@ def _open_exr_part(path: Path, head: bytes, part):
     want = expected[index]
     want_names = {c.name for c in want} if want is not None else set()
     if not got or (want_names and got != want_names):
+        told = f" (OpenEXR: {_library_says(None, said)})" if said.text else ""
         raise InputError(
-            f"{path}: pixel data of part {index} could not be read (truncated or corrupt file); "
+            f"{path}: pixel data of part {index} could not be read{told}; the file is truncated or corrupt: "
             "re-export or re-download it"
         )
     return chosen
+
+
+class _Said:
+    text = ""
+
+
+@contextlib.contextmanager
+def _captured_stderr():
+    """Catch what a C++ library prints on file descriptors 1 and 2 into ``.text``.
+
+    OpenEXR reports a damaged file on stderr (and its binding a warning on stdout) before the binding
+    raises or returns partial data; the lines belong in sonda's one error message, not on the
+    terminal before it.
+    """
+    said = _Said()
+    streams = ((1, sys.stdout), (2, sys.stderr))
+    try:
+        for _, stream in streams:
+            stream.flush()
+        saved = [os.dup(fd) for fd, _ in streams]
+    except (OSError, ValueError, AttributeError):  # no real descriptors (embedded interpreter)
+        yield said
+        return
+    import io
+
+    python_level = io.StringIO()  # what the binding prints through Python's sys.stdout/stderr objects
+    with tempfile.TemporaryFile() as sink, contextlib.redirect_stdout(python_level), \
+            contextlib.redirect_stderr(python_level):
+        for fd, _ in streams:
+            os.dup2(sink.fileno(), fd)
+        try:
+            yield said
+        finally:
+            _flush_c_streams()  # C++ iostreams write through C stdio, whose buffers Python does not flush
+            for (fd, stream), keep in zip(streams, saved):
+                try:
+                    stream.flush()  # what the binding wrote through Python's own streams
+                except (OSError, ValueError):
+                    pass
+                os.dup2(keep, fd)
+                os.close(keep)
+            sink.seek(0)
+            said.text = (sink.read(4096).decode("utf-8", "replace") + "\n"
+                         + python_level.getvalue()[:4096]).strip()
+
+
+def _flush_c_streams() -> None:
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # no C library to call: nothing buffered there to lose
+        pass
+
+
+def _library_says(err, said: _Said) -> str:
+    lines = [ln.strip() for ln in said.text.splitlines() if ln.strip()]
+    parts = ([str(err)] if err is not None and str(err) else []) + lines[:3]
+    return "; ".join(dict.fromkeys(parts)) or "no detail given"
 
 
 def _read_exr_image(path: Path, head: bytes, channels) -> np.ndarray:
@@ -551,6 +633,7 @@ def _read_pfm(path: Path, head: bytes) -> np.ndarray:
     width, height, scale = int(width), int(height), float(scale)
     if width == 0 or height == 0:
         raise InputError(f"{path}: PFM size is {width} x {height}; the image is empty")
+    _limits.check_pixels(path, width, height)
     if scale == 0 or not np.isfinite(scale):
         raise InputError(f"{path}: PFM scale {scale} must be non-zero (its sign gives the byte order)")
     n_channels = 3 if kind == b"PF" else 1
@@ -587,12 +670,16 @@ def _read_tiff(path: Path, head: bytes) -> np.ndarray:
     if _sniff(head) not in ("TIFF", "BigTIFF"):
         raise _wrong_magic(path, head, "TIFF")
     try:
-        with tifffile.TiffFile(path) as tif:
+        with _tifffile_says() as said, tifffile.TiffFile(path) as tif:
             page = tif.pages[0]
             axes = page.axes
+            _limits.check_pixels(path, page.imagewidth, page.imagelength)
             image = page.asarray()
+    except InputError:
+        raise
     except Exception as err:  # tifffile raises many types on damaged files
-        raise InputError(f"{path}: cannot read the TIFF ({err}); the file is damaged") from None
+        told = "; ".join([str(err)] + said[:3])
+        raise InputError(f"{path}: cannot read the TIFF ({told}); the file is damaged") from None
     if image.dtype.kind != "f":
         raise InputError(
             f"{path} is a {image.dtype} TIFF: integer codes, not linear radiance; load LDR "
@@ -604,11 +691,38 @@ def _read_tiff(path: Path, head: bytes) -> np.ndarray:
         image = np.moveaxis(image, 0, -1)
     elif axes != "YXS":
         raise InputError(f"{path}: TIFF layout {axes!r} not supported; save a single RGB/grey image")
+    if image.ndim != 3:
+        raise InputError(f"{path}: the TIFF's {axes!r} layout decodes to shape {image.shape}; the file is "
+                         "damaged")
     if image.shape[2] in (2, 4):  # grey + alpha, RGB + alpha: drop alpha
         image = image[..., : image.shape[2] - 1]
     if image.shape[2] not in (1, 3):
         raise InputError(f"{path}: TIFF has {image.shape[2]} samples a pixel; expected 1, 3 or 4")
     return np.ascontiguousarray(image, dtype=np.float32)
+
+
+@contextlib.contextmanager
+def _tifffile_says():
+    """tifffile logs what it finds wrong in a file (``incorrect StripByteCounts``…): collect it for the
+    error message instead of letting it reach the terminal."""
+    import logging
+
+    said: list[str] = []
+
+    class _Keep(logging.Handler):
+        def emit(self, record):
+            said.append(record.getMessage())
+
+    logger = logging.getLogger("tifffile")
+    handler = _Keep(logging.WARNING)
+    saved = logger.propagate
+    logger.addHandler(handler)
+    logger.propagate = False
+    try:
+        yield said
+    finally:
+        logger.removeHandler(handler)
+        logger.propagate = saved
 
 
 def _tiff_writer(path: Path, image: np.ndarray, *, pixel_type: str = "float", compression: str = "none"):

@@ -55,6 +55,7 @@ from typing import Sequence
 
 import numpy as np
 
+from . import _limits
 from ._errors import InputError
 from .stack import ShotMetadata, Stack
 
@@ -288,7 +289,16 @@ def _read_pillow(path: Path) -> tuple[np.ndarray, int, bool]:
     from PIL import Image, UnidentifiedImageError
 
     try:
-        with Image.open(path) as im:
+        with warnings.catch_warnings():
+            # sonda's own bound (SONDA_MAX_PIXELS, below) replaces Pillow's decompression-bomb warning,
+            # and Pillow's notes on damaged EXIF tags ("Corrupt EXIF data", "Tag data larger than
+            # file") do not concern the pixels: the times come from exifread (read_exif_metadata)
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            warnings.simplefilter("ignore", UserWarning)
+            im_ctx = Image.open(path)
+        with im_ctx as im, warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            _limits.check_pixels(path, *im.size)
             im.load()
             mode = im.mode
             if mode in ("P", "PA"):
@@ -305,7 +315,10 @@ def _read_pillow(path: Path) -> tuple[np.ndarray, int, bool]:
             array = np.asarray(im)
     except InputError:
         raise
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+    except Image.DecompressionBombError as exc:  # beyond twice Pillow's own MAX_IMAGE_PIXELS
+        raise InputError(f"{path}: {exc}; if the file is genuine, raise PIL.Image.MAX_IMAGE_PIXELS "
+                         "and SONDA_MAX_PIXELS") from None
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, EOFError) as exc:
         raise _cannot_read(path, exc) from None
     if mode == "I":  # 32-bit integer container of 16-bit grayscale data
         if array.min(initial=0) < 0 or array.max(initial=0) > 65535:
@@ -325,10 +338,14 @@ def _read_tiff(path: Path) -> tuple[np.ndarray, int, bool]:
         with tifffile.TiffFile(path) as tif:
             series = tif.series[0]
             axes = series.axes
+            page = tif.pages[0]
+            _limits.check_pixels(path, page.imagewidth, page.imagelength)
             array = series.asarray()
             page = tif.pages[0]
             extrasamples = getattr(page, "extrasamples", ())
             bits = int(page.bitspersample)
+    except InputError:
+        raise
     except Exception as exc:  # tifffile raises TiffFileError, ValueError, struct.error, ...
         if "imagecodecs" in str(exc):
             raise InputError(f"{path}: {exc} to decode this TIFF's compression; pip install imagecodecs "
@@ -397,18 +414,33 @@ def _read_png16(path: Path) -> tuple[np.ndarray, int, bool]:
             raise ValueError("no IEND chunk: the file is truncated")
         if ihdr is None or not idat:
             raise ValueError("missing IHDR or IDAT chunk")
+        if len(ihdr) != 13:
+            raise ValueError(f"the IHDR chunk is {len(ihdr)} bytes, not 13")
         width, height = int.from_bytes(ihdr[0:4], "big"), int.from_bytes(ihdr[4:8], "big")
-        colour_type, interlace = ihdr[9], ihdr[12]
+        depth, colour_type, interlace = ihdr[8], ihdr[9], ihdr[12]
+        if depth != 16:
+            raise ValueError(f"bit depth {depth} where the signature said 16")
+        if width == 0 or height == 0:
+            raise ValueError(f"the image is {width} x {height} pixels")
         if colour_type not in _PNG_CHANNELS:
             raise ValueError(f"colour type {colour_type} is not valid for 16-bit samples")
-        raw = zlib.decompress(b"".join(idat))
+        if interlace not in (0, 1):
+            raise ValueError(f"unknown interlace method {interlace}")
+        _limits.check_pixels(path, width, height)
+        channels = _PNG_CHANNELS[colour_type]
+        bpp = 2 * channels  # bytes per pixel
+        passes = _ADAM7 if interlace else ((0, 0, 1, 1),)
+        expected = sum(((height - y0 + dy - 1) // dy) * (1 + ((width - x0 + dx - 1) // dx) * bpp)
+                       for x0, y0, dx, dy in passes
+                       if (width - x0 + dx - 1) // dx > 0 and (height - y0 + dy - 1) // dy > 0)
+        stream = b"".join(idat)
+        # inflate no more than the declared image needs: a decompression bomb stops here
+        inflater = zlib.decompressobj()
+        raw = inflater.decompress(stream, _limits.inflate_bound(path, len(stream), expected))
     except (ValueError, zlib.error) as exc:
         raise _cannot_read(path, exc) from None
 
-    channels = _PNG_CHANNELS[colour_type]
-    bpp = 2 * channels  # bytes per pixel
     image = np.zeros((height, width, channels), dtype=np.uint16)
-    passes = _ADAM7 if interlace else ((0, 0, 1, 1),)
     offset = 0
     for x0, y0, dx, dy in passes:
         pw, ph = (width - x0 + dx - 1) // dx, (height - y0 + dy - 1) // dy
@@ -660,9 +692,13 @@ def load_stack(source, times=None, *, bit_depth: int | None = None, min_exposure
         array, bits, alpha = _read_raw(path, raw_demosaic) if linear else _read_ldr(path)
         return array, bits, alpha, read_exif_metadata(path)
 
+    # the first image alone, then the bound on the whole bracket before decoding the rest
+    decoded = [read(files[0])]
+    shape, itemsize = decoded[0][0].shape, decoded[0][0].dtype.itemsize
+    _limits.check_stack_bytes(f"bracket {files[0].parent}", n, shape[1], shape[0], shape[2], itemsize)
     workers = workers if workers is not None else min(4, os.cpu_count() or 1)
-    with ThreadPoolExecutor(max_workers=max(1, min(int(workers), n))) as pool:
-        decoded = list(pool.map(read, files))
+    with ThreadPoolExecutor(max_workers=max(1, min(int(workers), n - 1))) as pool:
+        decoded += list(pool.map(read, files[1:]))
     with_alpha = [p.name for p, (_, _, alpha, _) in zip(files, decoded) if alpha]
     if with_alpha:
         warnings.warn(f"dropping the alpha channel of {', '.join(with_alpha)} (brackets use colour only)",

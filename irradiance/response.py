@@ -578,9 +578,12 @@ class Response:
         """Read a response saved by :meth:`save`. Bad JSON or keys → :class:`InputError` naming the file."""
         path = Path(path)
         try:
-            text = path.read_text()
+            text = path.read_text(encoding="utf-8")
         except OSError as exc:
             raise InputError(f"cannot read response {path}: {exc.strerror or exc}") from None
+        except UnicodeDecodeError as exc:
+            raise InputError(f"{path} is not a UTF-8 text file (byte {exc.start}); give a response.json "
+                             "written by sonda") from None
         try:
             doc = json.loads(text)
         except json.JSONDecodeError as exc:

@@ -18,6 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from irradiance import InputError
+from irradiance._limits import check_triangles
+
 from .context import RenderError
 
 
@@ -88,6 +91,12 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
     path = Path(path)
     if not path.is_file():
         raise RenderError(f"--mesh {path}: no such file; give an OBJ, PLY or glTF mesh")
+    declared = declared_faces(path)
+    if declared is not None:
+        try:
+            check_triangles(f"--mesh {path}", declared)
+        except InputError as err:
+            raise RenderError(str(err)) from None
     try:
         loaded = trimesh.load(path, process=False)
         if isinstance(loaded, trimesh.Scene):  # glTF and friends: bake node transforms, concatenate
@@ -110,6 +119,32 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
         raise RenderError(f"--mesh {path}: vertex positions hold NaN/Inf; repair the mesh")
     return _finish(vertices, normals, faces, path.name, bool(from_file),
                    normalise=normalise, on_ground=on_ground)
+
+
+def declared_faces(path: Path) -> int | None:
+    """The faces a PLY header declares or an OBJ's ``f`` lines count, read before trimesh parses (bounded
+    memory: the header, or the OBJ streamed in 16 MiB blocks); None for other formats."""
+    suffix = path.suffix.lower()
+    if suffix == ".ply":
+        with open(path, "rb") as fh:
+            head = fh.read(1 << 16)
+        end = head.find(b"end_header")
+        if end < 0:
+            return None  # trimesh reports the damaged header
+        for line in head[:end].splitlines():
+            words = line.split()
+            if len(words) == 3 and words[0] == b"element" and words[1] == b"face" and words[2].isdigit():
+                return int(words[2])
+        return None
+    if suffix == ".obj":
+        count, tail = 0, b"\n"
+        with open(path, "rb") as fh:
+            while block := fh.read(1 << 24):
+                text = tail + block
+                count += text.count(b"\nf ") + text.count(b"\nf\t")
+                tail = text[-2:]  # a 3-byte marker split across blocks is found once, never twice
+        return count
+    return None
 
 
 def sphere_mesh(radius: float = 0.5, *, subdivisions: int = 4, centre=(0.0, 0.5, 0.0)) -> Mesh:

@@ -1,0 +1,157 @@
+"""Resource bounds (irradiance._limits, #15): huge declared sizes are refused before allocating, with
+the size, the limit and the variable that raises it; library chatter goes into the message."""
+
+from __future__ import annotations
+
+import struct
+import time
+import tracemalloc
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import irradiance
+from irradiance import InputError
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+
+
+def _refused_small(fn, path, match):
+    """fn(path) raises InputError matching ``match`` quickly and without allocating much."""
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    try:
+        with pytest.raises(InputError, match=match) as info:
+            fn(path)
+    finally:
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    assert time.perf_counter() - t0 < 2.0
+    assert peak < 64 << 20, f"{peak / 2**20:.0f} MiB allocated before refusing"
+    assert str(path) in str(info.value)
+    return str(info.value)
+
+
+def test_rgbe_header_of_ten_gigapixels_is_refused_before_decoding(tmp_path):
+    path = tmp_path / "huge.hdr"
+    path.write_bytes(b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 100000 +X 100000\n" + b"\x02\x02\x00\x08" * 4)
+    msg = _refused_small(irradiance.read_hdr, path, "100000 x 100000")
+    assert "SONDA_MAX_PIXELS" in msg and "limit" in msg
+
+
+def test_rgbe_too_short_for_its_scanlines_is_truncated(tmp_path):
+    path = tmp_path / "short.hdr"
+    path.write_bytes(b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 4000 +X 4000\n" + b"\x02\x02\x0f\xa0" + b"\x00" * 40)
+    _refused_small(irradiance.read_hdr, path, "truncated")
+
+
+def test_pfm_header_of_ten_gigapixels_is_refused(tmp_path):
+    path = tmp_path / "huge.pfm"
+    path.write_bytes(b"PF\n100000 100000\n-1.0\n" + b"\x00" * 64)
+    _refused_small(irradiance.read_hdr, path, "SONDA_MAX_PIXELS")
+
+
+def _png_chunk(kind: bytes, body: bytes) -> bytes:
+    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+
+def _png16(width, height, idat: bytes) -> bytes:
+    ihdr = struct.pack(">IIBBBBB", width, height, 16, 0, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr) + _png_chunk(b"IDAT", idat)
+            + _png_chunk(b"IEND", b""))
+
+
+def _load_one(path):
+    return irradiance.load_stack([path], times=[1.0])
+
+
+def test_png16_declaring_more_than_its_stream_can_hold_is_refused(tmp_path):
+    path = tmp_path / "huge16.png"
+    path.write_bytes(_png16(15000, 15000, zlib.compress(b"\x00" * 1000)))
+    _refused_small(_load_one, path, "decompression bomb|damaged")
+    path.write_bytes(_png16(100000, 100000, zlib.compress(b"\x00" * 1000)))
+    _refused_small(_load_one, path, "SONDA_MAX_PIXELS")
+
+
+def test_png16_bomb_inflates_only_what_the_header_declares(tmp_path):
+    # a 4 x 4 grey image whose IDAT inflates to 64 MiB: only the 36 bytes the image needs are inflated
+    rows = b"".join(b"\x00" + struct.pack(">4H", *(1000 * (r + 1) for _ in range(4))) for r in range(4))
+    path = tmp_path / "bomb16.png"
+    path.write_bytes(_png16(4, 4, zlib.compress(rows + b"\x00" * (64 << 20), 9)))
+    tracemalloc.start()
+    stack = _load_one(path)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 16 << 20
+    np.testing.assert_array_equal(stack.images[0, :, 0, 0], [1000, 2000, 3000, 4000])
+
+
+@pytest.mark.parametrize("name,reader", [
+    ("probes/pisa.hdr", irradiance.read_hdr),
+    ("exr/Single_Channel.exr", irradiance.read_hdr),
+    ("memorial/memorial0061.png", _load_one),
+    ("ldr_brackets/stlouis_arch/StLouisArchMultExpEV-4.72.jpeg", _load_one),
+])
+def test_every_reader_applies_the_pixel_limit_and_it_can_be_raised(monkeypatch, name, reader):
+    path = DATA / name
+    monkeypatch.setenv("SONDA_MAX_PIXELS", "1000")
+    msg = _refused_small(reader, path, "over the limit of 1 kpx")
+    assert "SONDA_MAX_PIXELS=" in msg
+    monkeypatch.setenv("SONDA_MAX_PIXELS", "100000000")
+    reader(path)
+
+
+def test_float_tiff_and_png16_apply_the_pixel_limit(tmp_path, monkeypatch):
+    tif = tmp_path / "r.tif"
+    irradiance.write_hdr(tif, np.ones((40, 50, 3), np.float32))
+    png = tmp_path / "c16.png"
+    assert cv2.imwrite(str(png), np.full((40, 50, 3), 40000, np.uint16))
+    monkeypatch.setenv("SONDA_MAX_PIXELS", "1999")
+    _refused_small(irradiance.read_hdr, tif, "50 x 40")
+    _refused_small(_load_one, png, "50 x 40")
+    monkeypatch.setenv("SONDA_MAX_PIXELS", "2000")
+    assert irradiance.read_hdr(tif).shape == (40, 50, 3)
+    assert _load_one(png).images.shape == (1, 40, 50, 3)
+
+
+def test_bracket_over_the_byte_limit_is_refused_after_one_image(monkeypatch):
+    files = sorted((DATA / "memorial").glob("*.png"))
+    monkeypatch.setenv("SONDA_MAX_STACK_BYTES", str(10 << 20))
+    with pytest.raises(InputError, match=r"16 exposures of 512 x 768 x 3 .* SONDA_MAX_STACK_BYTES"):
+        irradiance.load_stack(DATA / "memorial")
+    monkeypatch.setenv("SONDA_MAX_STACK_BYTES", str(1 << 30))
+    assert irradiance.load_stack(DATA / "memorial").images.shape[0] == len(files)
+
+
+def test_limits_themselves_must_be_numbers(monkeypatch):
+    monkeypatch.setenv("SONDA_MAX_PIXELS", "lots")
+    with pytest.raises(InputError, match="SONDA_MAX_PIXELS='lots'"):
+        irradiance.read_hdr(DATA / "probes" / "pisa.hdr")
+
+
+@pytest.mark.parametrize("name,count", [("teapot.obj", 6320), ("bun_zipper_res2.ply", 16301)])
+def test_mesh_triangle_limit_is_checked_before_parsing(monkeypatch, name, count):
+    from render.mesh import declared_faces, load_mesh
+
+    path = DATA / "meshes" / name
+    assert declared_faces(path) == count
+    monkeypatch.setenv("SONDA_MAX_TRIANGLES", "5000")
+    with pytest.raises(InputError, match=f"{count} triangles, over the limit .*SONDA_MAX_TRIANGLES"):
+        load_mesh(path)
+    monkeypatch.setenv("SONDA_MAX_TRIANGLES", "20000")
+    assert len(load_mesh(path).faces) == count
+
+
+def test_damaged_exr_says_what_openexr_said_and_prints_nothing(tmp_path, capfd):
+    path = tmp_path / "cut.exr"
+    path.write_bytes((DATA / "exr" / "piz_compressed.exr").read_bytes()[:900_000])
+    capfd.readouterr()
+    with pytest.raises(InputError) as info:
+        irradiance.read_hdr(path)
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
+    msg = str(info.value)
+    assert str(path) in msg and "OpenEXR: " in msg and "EXR_ERR" in msg
