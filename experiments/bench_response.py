@@ -1,4 +1,4 @@
-"""Response recovery: our full-image calibration vs. ours at 70 samples vs. OpenCV CalibrateDebevec.
+"""Response recovery: our full-image calibration (without and with the learned prior) vs. ours at 70 samples vs. OpenCV CalibrateDebevec.
 
 Prints one table, on the same data in one run:
 
@@ -94,6 +94,8 @@ def main() -> None:
     methods = {
         f"sonda, all usable pixels ({_debevec.THREADS} threads)": lambda s: fitting.recover_response(s),
         "sonda, all usable pixels (1 thread)": one_thread,
+        f"sonda, all usable pixels, prior='dorf' ({_debevec.THREADS} threads)":
+            lambda s: fitting.recover_response(s, prior="dorf"),
         "sonda, 70 samples": lambda s: fitting.recover_response(s, samples=70),
         f"OpenCV CalibrateDebevec (70 samples, {cv2.getNumThreads()} threads)": _opencv_response,
     }

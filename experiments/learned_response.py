@@ -1,13 +1,19 @@
 """``learned_response``: the learned DoRF prior on held-out curves and on Memorial subsets.
 
 Held-out DoRF (the odd rows, :data:`experiments._brackets.TEST`; never used to
-learn the prior or its hyperparameters): brackets of 2 × 3, 3 × 2, 5 × 2 and
-11 × 1 stops over three scenes, half a code of noise; curve error as in
-:mod:`experiments._brackets` (gauge-free ln RMS over well-observed codes, all
-channels pooled). Methods: ``debevec`` (λ from the spacing), ``debevec`` with
-``prior="dorf"`` (MAP), ``emor`` K = 5 (whose basis was learned from all of
-DoRF, so it has seen the test curves). Coverage: the share of well-observed
-codes whose error (gauge removed) lies within the prior fit's 95 % band.
+learn the prior or its hyperparameters): every bracket shape of
+:data:`experiments._brackets.CONFIGS` (2 to 11 exposures, 1 to 3 stops apart)
+over three scenes, at half a code and at two codes of noise; curve error as in
+:mod:`experiments._brackets` (ln RMS over well-observed, resolvable codes,
+each channel's gauge removed, the channels pooled). Methods: ``debevec`` (λ from the
+spacing), ``debevec`` with ``prior="dorf"`` (MAP), ``emor`` K = 5 (whose basis
+was learned from all of DoRF, so it has seen the test curves) without and with
+the prior (the Gaussian the prior induces on its coefficients), OpenCV's
+``CalibrateDebevec`` (70 random samples, its defaults) and
+``CalibrateRobertson`` on the same 8-bit images, and ``auto`` (every candidate
+cross-validated; slow, so on :data:`AUTO_CURVES` × the first scene × half a
+code only). Coverage: the share of well-observed codes whose error (gauge
+removed) lies within the prior fit's 95 % band.
 
 Memorial (Debevec & Malik's bracket): subsets against the full 16-exposure
 Debevec result, median |Δ ln E| per channel over the pixels that exposure #8
@@ -29,19 +35,43 @@ from ._common import Result, log_progress, markdown_table, new_figure, save_figu
 from .response import curve_error
 
 NAME = "learned_response"
-CONFIGS = ((2, 3.0), (3, 2.0), (5, 2.0), (11, 1.0))
+CONFIGS = _brackets.CONFIGS
+NOISES = (0.5, 2.0)
+AUTO_CURVES = _brackets.TEST[::50]
 MEMORIAL_SUBSETS = ((6, 8, 10), (7, 9), (5, 7, 9, 11, 13), tuple(range(16)))
 
 
 def _methods():
-    return (("debevec", {}), ("prior (MAP)", {"prior": "dorf"}), ("emor 5", {"model": "emor", "components": 5}))
+    return (("debevec", {}), ("prior (MAP)", {"prior": "dorf"}), ("emor 5", {"model": "emor", "components": 5}),
+            ("emor 5 + prior", {"model": "emor", "components": 5, "prior": "dorf"}),
+            ("OpenCV Debevec", {"opencv": "debevec"}), ("OpenCV Robertson", {"opencv": "robertson"}),
+            ("auto", {"model": "auto"}))
+
+
+def _opencv_curve(stack, which: str) -> np.ndarray:
+    """ln f⁻¹ per code and channel from OpenCV's calibration of the same 8-bit images (RGB order)."""
+    import cv2
+
+    make = cv2.createCalibrateDebevec if which == "debevec" else cv2.createCalibrateRobertson
+    images = [np.ascontiguousarray(im[..., ::-1]) for im in stack.images]
+    crf = make().process(images, np.asarray(stack.times, np.float32))
+    return np.log(np.maximum(crf[:, 0, ::-1].astype(np.float64), 1e-12))
+
+
+def _fit_curve(stack, kw):
+    import fitting
+
+    if "opencv" in kw:
+        return None, _opencv_curve(stack, kw["opencv"])
+    r = fitting.recover_response(stack, **kw)
+    return r, r.log_exposure
 
 
 def _coverage(response, truth, stack) -> tuple[int, int]:
     post = response.diagnostics["posterior"]["sigma_g"]
     hits = total = 0
     for ch, name in enumerate(response.channels):
-        m = _brackets.observed_codes(stack, ch)
+        m = _brackets.observed_codes(stack, ch, truth)
         d = response.log_exposure[:, ch] - truth.log_exposure[:, ch]
         d = d - d[m].mean()
         hits += int(np.sum(np.abs(d[m]) <= 1.96 * np.asarray(post[name])[m]))
@@ -58,34 +88,41 @@ def run(out: Path, *, quick: bool = False) -> Result:
     errors: dict = {}
     times: dict = {}
     cover: dict = {}
-    for count, stops in CONFIGS:
-        log_progress(NAME, f"{count} exposures {stops:g} stops apart")
-        for curve in curves:
-            for si, scene in enumerate(scenes):
-                stack, truth = _brackets.bracket(scene, curve, count, stops, 0.5, 7000 + curve * 3 + si)
-                for label, kw in _methods():
-                    t = time.perf_counter()
-                    try:
-                        r = fitting.recover_response(stack, **kw)
-                        e = curve_error(r.log_exposure, truth.log_exposure, stack)
-                    except irradiance.InputError:
-                        r, e = None, float("nan")
-                    times.setdefault((count, stops, label), []).append(time.perf_counter() - t)
-                    errors.setdefault((count, stops, label), []).append(e)
-                    if r is not None and "prior" in kw:
-                        h, n = _coverage(r, truth, stack)
-                        c = cover.setdefault((count, stops), [0, 0])
-                        c[0] += h
-                        c[1] += n
+    configs = CONFIGS[::2] if quick else CONFIGS
+    auto_curves = AUTO_CURVES[:1] if quick else AUTO_CURVES
+    for noise in NOISES[:1] if quick else NOISES:
+        for count, stops in configs:
+            log_progress(NAME, f"{count} exposures {stops:g} stops apart, {noise:g} codes of noise")
+            for curve in curves:
+                for si, scene in enumerate(scenes):
+                    seed = 7000 + curve * 3 + si + (0 if noise == 0.5 else 100000)
+                    stack, truth = _brackets.bracket(scene, curve, count, stops, noise, seed)
+                    for label, kw in _methods():
+                        if label == "auto" and (noise != NOISES[0] or si or curve not in auto_curves):
+                            continue
+                        key = (count, stops, noise, label)
+                        t = time.perf_counter()
+                        try:
+                            r, g = _fit_curve(stack, kw)
+                            e = curve_error(g, truth.log_exposure, stack, max_step=_brackets.RESOLVABLE_STEP)
+                        except irradiance.InputError:
+                            r, e = None, float("nan")
+                        times.setdefault(key, []).append(time.perf_counter() - t)
+                        errors.setdefault(key, []).append(e)
+                        if r is not None and label == "prior (MAP)":
+                            h, n = _coverage(r, truth, stack)
+                            c = cover.setdefault((count, stops, noise), [0, 0])
+                            c[0] += h
+                            c[1] += n
     rows = []
-    for (count, stops, label), e in errors.items():
+    for (count, stops, noise, label), e in errors.items():
         e = np.asarray(e)
-        cov = cover.get((count, stops)) if label.startswith("prior") else None
-        rows.append([f"{count} × {stops:g} stops", label, float(np.nanmedian(e)), float(np.nanmax(e)),
-                     int(np.sum(~np.isfinite(e))), float(np.median(times[count, stops, label])),
+        cov = cover.get((count, stops, noise)) if label == "prior (MAP)" else None
+        rows.append([f"{count} × {stops:g} stops", noise, label, float(np.nanmedian(e)), float(np.nanmax(e)),
+                     int(np.sum(~np.isfinite(e))), len(e), float(np.median(times[count, stops, noise, label])),
                      (cov[0] / max(cov[1], 1)) if cov else None])
-    table = markdown_table(["bracket", "method", "median error (ln)", "worst", "failed", "median time (s)",
-                            "95 % band coverage"], rows)
+    table = markdown_table(["bracket", "noise (codes)", "method", "median error (ln)", "worst", "failed",
+                            "brackets", "median time (s)", "95 % band coverage"], rows)
 
     log_progress(NAME, "Memorial subsets")
     stack = irradiance.load_stack(irradiance.sample_data("memorial"))
@@ -108,18 +145,20 @@ def run(out: Path, *, quick: bool = False) -> Result:
 
     fig, axes = new_figure(1, 1, size=(8, 4))
     ax = axes[0][0]
-    labels = [m for m, _ in _methods()]
+    labels = [m for m, _ in _methods() if m != "auto"]
     for k, label in enumerate(labels):
-        med = [np.nanmedian(errors[c, s, label]) for c, s in CONFIGS]
-        ax.plot(range(len(CONFIGS)), med, marker="o", label=label)
-    ax.set_xticks(range(len(CONFIGS)), [f"{c}×{s:g}" for c, s in CONFIGS])
+        med = [np.nanmedian(errors[c, s, NOISES[0], label]) for c, s in configs]
+        ax.plot(range(len(configs)), med, marker="o", label=label)
+    ax.set_xticks(range(len(configs)), [f"{c}×{s:g}" for c, s in configs])
     ax.set_yscale("log")
-    ax.set_ylabel("median curve error (ln RMS), held-out DoRF")
+    ax.set_ylabel(f"median curve error (ln RMS), held-out DoRF, {NOISES[0]:g} codes of noise")
     ax.legend()
     plot = save_figure(fig, out, NAME)
-    med = {(c, s, l): float(np.nanmedian(errors[c, s, l])) for c, s in CONFIGS for l in labels}
-    findings = ("held-out DoRF medians, debevec → prior: " + "; ".join(
-        f"{c}×{s:g} {med[c, s, 'debevec']:.4f} → {med[c, s, 'prior (MAP)']:.4f}" for c, s in CONFIGS) + ".")
+    med = {(c, s, l): float(np.nanmedian(errors[c, s, NOISES[0], l])) for c, s in configs for l in labels}
+    worst = {(c, s): float(np.nanmax(errors[c, s, NOISES[0], "prior (MAP)"])) for c, s in configs}
+    findings = (f"held-out DoRF at {NOISES[0]:g} codes of noise, median debevec → prior (worst with the prior): "
+                + "; ".join(f"{c}×{s:g} {med[c, s, 'debevec']:.4f} → {med[c, s, 'prior (MAP)']:.4f} "
+                            f"({worst[c, s]:.4f})" for c, s in configs) + ".")
     md = write_report(out, NAME, title="The learned response prior: held-out DoRF curves and Memorial subsets",
                       setup=__doc__.split("\n\n", 1)[1].strip(),
                       sections=[("Held-out DoRF curves (odd rows)", table), ("Memorial subsets", mem_table)],
