@@ -1,5 +1,15 @@
+"""``python -m fitting``: see :mod:`fitting.cli`."""
+
 import sys
 
-from .cli import main
+try:
+    from irradiance._cli import install_interrupt_handler
 
-sys.exit(main())
+    install_interrupt_handler()
+    from .cli import main
+
+    code = main()
+except KeyboardInterrupt:  # Ctrl-C while the modules load, before the command's own handler
+    print("error: interrupted", file=sys.stderr)
+    code = 130
+sys.exit(code)

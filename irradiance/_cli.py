@@ -62,9 +62,76 @@ def enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
 
+#: Seconds an interrupted command has to unwind (its ``finally`` blocks remove temporary outputs)
+#: before the watchdog removes them itself and exits with status 130.
+INTERRUPT_GRACE_S = 3.0
+
+
+def _interrupt_handler(signum, frame):
+    """SIGINT: raise KeyboardInterrupt as Python does, and arm a watchdog.
+
+    Python delivers the exception at whatever bytecode runs next; when that is a garbage-collector
+    callback (JAX registers one) the exception is printed as "Exception ignored" and dropped, and
+    the command would run on. The watchdog makes Ctrl-C final either way: after
+    :data:`INTERRUPT_GRACE_S` it removes the temporary outputs still in flight and exits.
+    """
+    import signal
+    import threading
+
+    if _in_gc_callback(frame):  # an exception here would be dropped: deliver the signal again shortly
+        threading.Timer(0.02, signal.pthread_kill, (threading.main_thread().ident, signal.SIGINT)).start()
+        return
+    if not _INTERRUPT["armed"]:
+        _INTERRUPT["armed"] = True
+        threading.Thread(target=_interrupt_watchdog, name="sonda-interrupt", daemon=True).start()
+    raise KeyboardInterrupt
+
+
+def _in_gc_callback(frame) -> bool:
+    import gc
+
+    codes = {getattr(cb, "__code__", None) for cb in gc.callbacks} - {None}
+    depth = 0
+    while frame is not None and depth < 64 and codes:
+        if frame.f_code in codes:
+            return True
+        frame, depth = frame.f_back, depth + 1
+    return False
+
+
+def install_interrupt_handler() -> None:
+    """Ctrl-C handling from the first line of ``python -m fitting`` / ``python -m render`` (module
+    loading included): see :func:`_interrupt_handler`."""
+    import signal
+
+    signal.signal(signal.SIGINT, _interrupt_handler)
+
+
+def _interrupt_watchdog():
+    import os
+    import time
+
+    from ._atomic import discard_in_flight
+
+    time.sleep(INTERRUPT_GRACE_S)
+    discard_in_flight()
+    if not _INTERRUPT["reported"]:
+        print("error: interrupted", file=sys.stderr, flush=True)
+    os._exit(130)
+
+
+_INTERRUPT = {"armed": False, "reported": False}
+
+
 def run(args: argparse.Namespace) -> int:
     """Call the chosen subcommand; turn user mistakes into one line and status 2."""
+    import signal
+    import threading
+
     enable_compilation_cache()
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGINT, _interrupt_handler)
     try:
         return int(args.func(args) or 0)
     except InputError as exc:
@@ -75,5 +142,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {exc}{where}", file=sys.stderr)
         return USER_ERROR_STATUS
     except KeyboardInterrupt:
+        _INTERRUPT["reported"] = True
         print("error: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if previous is not None and not _INTERRUPT["armed"]:
+            signal.signal(signal.SIGINT, previous)

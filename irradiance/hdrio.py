@@ -212,7 +212,7 @@ def write_hdr(path: str | os.PathLike, image, *, overwrite: bool = False, **opti
         writer = lambda tmp: tmp.write_bytes(payload)  # noqa: E731
     elif fmt == "exr":
         exr_file = _build_exr(path, image, **options)
-        writer = lambda tmp: exr_file.write(str(tmp))  # noqa: E731
+        writer = lambda tmp: _write_exr(exr_file, tmp)  # noqa: E731
     elif fmt == "pfm":
         payload = _encode_pfm(path, image, **options)
         writer = lambda tmp: tmp.write_bytes(payload)  # noqa: E731
@@ -569,6 +569,20 @@ def _read_exr_image(path: Path, head: bytes, channels) -> np.ndarray:
                 f"{path}: channel {c} is subsampled ({a.shape} vs {arrays[0].shape}); {how}"
             )
     return np.stack([a.astype(np.float32) for a in arrays], axis=-1)
+
+
+def _write_exr(exr_file, tmp: Path) -> None:
+    """``exr_file.write``; OpenEXR reports a failed write as RuntimeError with the system's message:
+    give it back its errno so a full disk reads as one (irradiance._atomic)."""
+    import errno
+
+    try:
+        exr_file.write(str(tmp))
+    except RuntimeError as err:
+        for code in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS):
+            if os.strerror(code) in str(err):
+                raise OSError(code, os.strerror(code), str(tmp)) from None
+        raise
 
 
 def _build_exr(path: Path, image: np.ndarray, *, pixel_type: str = "half", compression: str = "zip",

@@ -2,7 +2,15 @@
 
 import sys
 
-from .cli import main
-
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        from irradiance._cli import install_interrupt_handler
+
+        install_interrupt_handler()
+        from .cli import main
+
+        code = main()
+    except KeyboardInterrupt:  # Ctrl-C while the modules load, before the command's own handler
+        print("error: interrupted", file=sys.stderr)
+        code = 130
+    sys.exit(code)

@@ -1,0 +1,163 @@
+"""Interruption and concurrency with real processes (#15): SIGKILL or SIGINT at any moment of a
+``calibrate`` leaves the complete old outputs or the complete new ones; a second writer of the same
+folder is refused; a write that runs out of room says so and leaves nothing behind."""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import irradiance
+from irradiance import InputError, atomic_directory
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+OUTPUTS = ("radiance.exr", "response.json", "response.png")
+OLD_OPTIONS = ("--smoothness", "0.5")
+
+
+@pytest.fixture(scope="module")
+def bracket(tmp_path_factory):
+    """Three Memorial exposures two stops apart (#6, 8, 10), with their times."""
+    folder = tmp_path_factory.mktemp("bracket")
+    names = [f"memorial00{61 + i}.png" for i in (6, 8, 10)]
+    times = dict(zip((f"memorial00{61 + i}.png" for i in range(16)), 2.0 ** (5 - np.arange(16.0))))
+    for n in names:
+        shutil.copy(DATA / "memorial" / n, folder / n)
+    (folder / "times.csv").write_text("file,time\n" + "".join(f"{n},{times[n]}\n" for n in names))
+    return folder
+
+
+def _start(bracket, out, *extra, preexec=None):
+    cmd = [sys.executable, "-m", "fitting", "calibrate", str(bracket), "--out", str(out), "--force", *extra]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=preexec, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+
+
+def _signature(folder: Path) -> dict:
+    """What each output holds (timings aside): the JSON's curve, the EXR's pixels, the PNG's pixels."""
+    sig = {}
+    for name in sorted(p.name for p in folder.iterdir() if not p.name.startswith(".")):
+        path = folder / name
+        if name.endswith(".json"):
+            doc = json.loads(path.read_text())
+            sig[name] = np.asarray(doc["g"], np.float64).tobytes()
+        elif name.endswith(".exr"):
+            sig[name] = irradiance.read_hdr(path).tobytes()
+        else:
+            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            assert image is not None, f"{path} is not a readable PNG"
+            sig[name] = image.tobytes()
+    return sig
+
+
+@pytest.fixture(scope="module")
+def references(bracket, tmp_path_factory):
+    """Complete old (λ = 0.5) and new (default) output folders, and the new run's wall time."""
+    root = tmp_path_factory.mktemp("refs")
+    proc = _start(bracket, root / "old", *OLD_OPTIONS)
+    assert proc.wait(timeout=300) == 0, proc.stderr.read()
+    t0 = time.perf_counter()
+    proc = _start(bracket, root / "new")
+    assert proc.wait(timeout=300) == 0, proc.stderr.read()
+    elapsed = time.perf_counter() - t0
+    old, new = _signature(root / "old"), _signature(root / "new")
+    assert sorted(old) == sorted(new) == sorted(OUTPUTS)
+    assert all(old[k] != new[k] for k in OUTPUTS)  # every file tells the two runs apart
+    return root / "old", old, new, elapsed
+
+
+def _which(sig, old, new) -> str:
+    if sig == old:
+        return "old"
+    if sig == new:
+        return "new"
+    mixed = {k: ("old" if v == old.get(k) else "new" if v == new.get(k) else "corrupt") for k, v in sig.items()}
+    return f"mixed {mixed}"
+
+
+@pytest.mark.parametrize("fraction", [0.2, 0.6, 0.9, 1.05])
+def test_sigkill_at_any_moment_leaves_old_or_new_outputs(bracket, references, tmp_path, fraction):
+    old_dir, old, new, elapsed = references
+    out = tmp_path / "out"
+    shutil.copytree(old_dir, out)
+    proc = _start(bracket, out)
+    time.sleep(fraction * elapsed)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    state = _which(_signature(out), old, new)
+    assert state in ("old", "new"), state
+    # the next run clears what the killed one left (staging folder, lock file) and completes
+    proc = _start(bracket, out)
+    assert proc.wait(timeout=300) == 0, proc.stderr.read()
+    assert _signature(out) == new
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_sigint_reports_the_interruption_and_keeps_the_old_outputs(bracket, references, tmp_path):
+    old_dir, old, new, elapsed = references
+    out = tmp_path / "out"
+    shutil.copytree(old_dir, out)
+    proc = _start(bracket, out)
+    # once the work has begun (its staging folder exists): a Ctrl-C during Python's own start-up,
+    # while jax loads, ends in Python's KeyboardInterrupt message before any output is touched
+    deadline = time.perf_counter() + 120
+    while not list(tmp_path.glob(".out.staging.*")) and time.perf_counter() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "error: interrupted" in err, err[-2000:]
+    assert "Traceback" not in err and "Exception ignored" not in err
+    assert _which(_signature(out), old, new) in ("old", "new")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_two_writers_of_one_folder_one_wins_the_other_is_told(bracket, references, tmp_path):
+    _, _, new, _ = references
+    out = tmp_path / "out"
+    first = _start(bracket, out)
+    time.sleep(0.2)
+    second = _start(bracket, out)
+    codes = (first.wait(timeout=300), second.wait(timeout=300))
+    errors = first.stderr.read() + second.stderr.read()
+    assert sorted(codes) == [0, 2], errors
+    assert "is being written by sonda process" in errors
+    assert _signature(out) == new
+
+
+def test_a_write_that_runs_out_of_room_says_so_and_leaves_nothing(bracket, references, tmp_path):
+    old_dir, old, _, _ = references
+    out = tmp_path / "out"
+    shutil.copytree(old_dir, out)
+
+    def small_files():  # a file-size limit: what a full disk does to the EXR (EFBIG rather than ENOSPC)
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))
+
+    proc = _start(bracket, out, preexec=small_files)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 2, err
+    assert "cannot write" in err and "nothing was written" in err and "Traceback" not in err
+    assert _signature(out) == old
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_unwritable_output_folder_is_refused_before_work(tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    out.mkdir()
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == out else real_access(p, mode))
+    with pytest.raises(InputError, match="not writable"):
+        with atomic_directory(out):
+            raise AssertionError("the block must not run")
