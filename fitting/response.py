@@ -426,7 +426,8 @@ def recover_response(stack: Stack, *, model: str = "debevec", smoothness: float 
 
 def _prior_fit(prep: Prepared, lam: float, prior, timer: _Timer, log_times=None):
     """MAP coefficients, posterior covariances and condition numbers per channel (:mod:`fitting._prior`)."""
-    from ._prior import bracket_residual, map_solve
+    from ._debevec import single_blas_thread
+    from ._prior import bracket_residual, map_solve, null_space
 
     lt = prep.log_times if log_times is None else log_times
     with timer("prior"):
@@ -446,9 +447,12 @@ def _prior_fit(prep: Prepared, lam: float, prior, timer: _Timer, log_times=None)
         coefs.append(c)
         betas.append(beta)
         covs.append(scale * inv)
-        with timer("diagnose"):
-            d = np.linalg.eigvalsh(inv)
-            conds.append(float(d[-1] / d[d > 0][0]) if np.any(d > 0) else math.inf)
+        with timer("diagnose"), single_blas_thread():  # one thread: the same bytes whatever the machine
+            # on the gauge-fixed subspace: inv has an exact zero along the anchor, whose rounding
+            # (±1e-22, thread-dependent) must not decide which eigenvalue counts as the smallest
+            Q = null_space(prep.anchor)
+            d = np.linalg.eigvalsh(Q.T @ inv @ Q)
+            conds.append(float(d[-1] / d[0]) if d[0] > 0 else math.inf)
     return np.stack(coefs, axis=1), covs, conds, dict(zip(prep.channels, betas))
 
 
