@@ -9,7 +9,9 @@ the linear inverse response), so only the merge differs.
 
 Noise levels: ``quantisation`` (rounding only), ``code 0.5`` (Gaussian code
 noise σ = 0.5 code before rounding), ``shot+read`` (Poisson photon noise with a
-5000-electron full well, 3 e⁻ read noise, plus σ = 0.5 code).
+5000-electron full well, 3 e⁻ read noise, plus σ = 0.5 code). The camera's
+clipped highlights read noisy too (``noisy_clipping=True``: its white level
+above its clip), the case the noise-aware merge censors.
 
 Error: over the pixels that sonda's mask calls usable in every channel (at
 least one exposure between the black and saturated codes: the same pixels for
@@ -136,7 +138,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
     for n in exposures:
         times = camera.bracket_times(center=centre, stops=2.0, count=n)
         for noise_name, noise in noises.items():
-            stack = camera.simulate_bracket(radiance, times, response, seed=SEED + n, **noise)
+            stack = camera.simulate_bracket(radiance, times, response, seed=SEED + n, noisy_clipping=True, **noise)
             _, mask = irradiance.merge(stack, response, return_mask=True)
             usable = np.all(mask == 0, axis=-1)
             for method, fn in _methods(stack, response, noise).items():
@@ -150,7 +152,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
     timing_rows = []
     times5 = camera.bracket_times(center=1.0 / float(np.median(full)), stops=2.0, count=5)
     big = full if not quick else downsample(full, 2)
-    stack = camera.simulate_bracket(big, times5, response, code_noise=0.5, seed=SEED)
+    stack = camera.simulate_bracket(big, times5, response, code_noise=0.5, noisy_clipping=True, seed=SEED)
     for method, fn in _methods(stack, response, NOISES["code 0.5"]).items():
         if method in ("sonda gaussian", "sonda noise") or "told" in method:
             continue

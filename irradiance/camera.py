@@ -99,7 +99,7 @@ def _electrons(rng: np.random.Generator, mean: np.ndarray, read_noise: float, po
 def simulate_bracket(radiance: np.ndarray, times: Sequence[float] | np.ndarray, response: Response, *,
                      bit_depth: int | None = None, full_well: float | None = None,
                      read_noise: float = 0.0, code_noise: float = 0.0, poisson: bool = True,
-                     seed: int = 0) -> Stack:
+                     noisy_clipping: bool = False, seed: int = 0) -> Stack:
     """Photograph ``radiance`` with exposure times ``times`` through ``response`` (module doc).
 
     Args:
@@ -114,6 +114,9 @@ def simulate_bracket(radiance: np.ndarray, times: Sequence[float] | np.ndarray, 
         code_noise: σ_z of Gaussian noise added in code units before
             quantisation (0.5 = half a code); saturated pixels (at or past the
             top code) read the top code exactly, as a camera clips after its noise.
+        noisy_clipping: give saturated pixels the code noise too (a camera whose
+            white level lies above its clip: clipped highlights read noisy codes
+            just below white, which bias the top codes of every estimator).
         poisson: exact Poisson shot noise, else its Gaussian approximation.
         seed: seed of the NumPy generator.
 
@@ -152,7 +155,7 @@ def simulate_bracket(radiance: np.ndarray, times: Sequence[float] | np.ndarray, 
         if code_noise > 0:
             # a saturated photosite reads the top code: the camera clips after its noise (RAW white
             # level, then the tone curve), so there is no noise below white on a clipped highlight
-            saturated = codes >= levels - 1
+            saturated = (codes >= levels - 1) & (not noisy_clipping)
             codes = np.where(saturated, levels - 1, codes + code_noise * rng.standard_normal(codes.shape))
         images[i] = np.clip(np.floor(codes + 0.5), 0, levels - 1).astype(dtype)
     names = response.channels if response.channel_count == e.shape[-1] else None

@@ -105,6 +105,10 @@ def test_saturated_pixels_read_the_top_code_exactly():
     assert np.all(stack.images[0, :50] == 255)                  # 50× over white: every pixel reads 255
     near = stack.images[0, 50:].astype(np.float64)            # sRGB(0.97) = 251.1: noisy around it
     assert 0.8 < near.std() < 1.3 and near.max() <= 255 and near.min() < 250
+    # a camera whose white level is above its clip: noise below white on the clipped highlight
+    noisy = camera.simulate_bracket(radiance, [1.0], response, code_noise=1.0, noisy_clipping=True, seed=1)
+    top = noisy.images[0, :50].astype(np.float64)
+    assert 0.2 < np.mean(top < 255) < 0.5 and top.min() >= 250   # half the noise is clipped off above
 
 
 def test_bad_inputs():

@@ -22,14 +22,9 @@ def noisy(data_dir):
     radiance = irradiance.read_hdr(data_dir / "equirect" / "quarry_01_1k.hdr")[::8, ::8]
     truth = irradiance.load_dorf(bit_depth=8)[80]
     times = camera.bracket_times(center=1.0 / float(np.median(radiance)), stops=1.0, count=7)
-    clean = camera.simulate_bracket(radiance, times, truth, code_noise=2.0, seed=1)
     # a camera whose clipped highlights read noisy (its white level above the sensor's clip): saturated
     # readings spread 2 codes below 255 and bias the top codes, the case the merge's range trims
-    images = clean.images.copy()
-    clipped = images == 255
-    spread = 255 + 2.0 * np.random.default_rng(2).standard_normal(int(clipped.sum()))
-    images[clipped] = np.clip(np.floor(spread + 0.5), 0, 255).astype(np.uint8)
-    stack = irradiance.Stack(images, clean.times, clean.bit_depth, channels=clean.channels)
+    stack = camera.simulate_bracket(radiance, times, truth, code_noise=2.0, noisy_clipping=True, seed=1)
     response = fitting.recover_response(stack)
     return radiance, truth, stack, response
 
