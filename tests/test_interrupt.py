@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import shutil
 import signal
 import subprocess
@@ -38,10 +37,18 @@ def bracket(tmp_path_factory):
     return folder
 
 
-def _start(bracket, out, *extra, preexec=None):
-    cmd = [sys.executable, "-m", "fitting", "calibrate", str(bracket), "--out", str(out), "--force", *extra]
+#: ``python -m fitting`` under a file-size limit, set by the child itself (no fork from this process):
+#: what a full disk does to the EXR (EFBIG rather than ENOSPC); SIGXFSZ ignored so the write fails
+SMALL_FILES = ("import resource, runpy, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+               "resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000)); sys.argv[0] = 'fitting'; "
+               "runpy.run_module('fitting', run_name='__main__', alter_sys=True)")
+
+
+def _start(bracket, out, *extra, small_files=False):
+    launch = ["-c", SMALL_FILES] if small_files else ["-m", "fitting"]
+    cmd = [sys.executable, *launch, "calibrate", str(bracket), "--out", str(out), "--force", *extra]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=preexec, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+                            env=dict(os.environ, JAX_PLATFORMS="cpu"))
 
 
 def _signature(folder: Path) -> dict:
@@ -141,11 +148,7 @@ def test_a_write_that_runs_out_of_room_says_so_and_leaves_nothing(bracket, refer
     out = tmp_path / "out"
     shutil.copytree(old_dir, out)
 
-    def small_files():  # a file-size limit: what a full disk does to the EXR (EFBIG rather than ENOSPC)
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-        resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))
-
-    proc = _start(bracket, out, preexec=small_files)
+    proc = _start(bracket, out, small_files=True)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 2, err
     assert "cannot write" in err and "nothing was written" in err and "Traceback" not in err
@@ -161,3 +164,61 @@ def test_unwritable_output_folder_is_refused_before_work(tmp_path, monkeypatch):
     with pytest.raises(InputError, match="not writable"):
         with atomic_directory(out):
             raise AssertionError("the block must not run")
+
+
+# --------------------------------------------------------------------------- single-file outputs
+def _readable(path: Path):
+    """The file's content as a comparable value, or an AssertionError for a truncated or damaged file."""
+    if path.suffix == ".json":
+        doc = json.loads(path.read_text())
+        return json.dumps({k: v for k, v in doc.items() if "tim" not in k}, sort_keys=True)
+    if path.suffix in (".exr", ".hdr"):
+        return irradiance.read_hdr(path).tobytes()
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    assert image is not None, f"{path} is damaged"
+    return image.tobytes()
+
+
+SINGLE_FILE_COMMANDS = {
+    "light": (["fitting", "light", str(DATA / "probes" / "grace.hdr"), "--mapping", "equirect", "--order", "3"],
+              ["--order", "2"], lambda out: ["--out", str(out / "light.json")], ("light.json", "light.png")),
+    "still": (["render", "still", "--probe", str(DATA / "probes" / "grace.hdr"), "--mapping", "equirect",
+               "--size", "96x72", "--ao", "16", "--cube-size", "32"], ["--albedo", "0.3"],
+              lambda out: ["--out", str(out / "still.png"), "--hdr-out", str(out / "still.exr")],
+              ("still.png", "still.exr")),
+}
+
+
+@pytest.mark.parametrize("command", sorted(SINGLE_FILE_COMMANDS))
+def test_sigkill_never_leaves_a_truncated_file(command, tmp_path):
+    """light and still write files that may sit in different folders: each is renamed into place
+    whole, so a kill leaves every output the complete old or the complete new file."""
+    base, variant, outs, names = SINGLE_FILE_COMMANDS[command]
+    env = dict(os.environ, SONDA_CACHE=str(tmp_path / "cache"))
+
+    def run(out, extra, wait=True):
+        proc = subprocess.Popen([sys.executable, "-m", *base, *extra, *outs(out), "--force"], env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        if wait:
+            assert proc.wait(timeout=300) == 0, proc.stderr.read()
+        return proc
+
+    refs = {}
+    for label, extra in (("old", variant), ("new", [])):
+        (tmp_path / label).mkdir()
+        t0 = time.perf_counter()
+        run(tmp_path / label, extra)
+        refs[label] = ({n: _readable(tmp_path / label / n) for n in names}, time.perf_counter() - t0)
+    assert all(refs["old"][0][n] != refs["new"][0][n] for n in names)
+    for fraction in (0.6, 1.0):
+        out = tmp_path / f"out{fraction}"
+        shutil.copytree(tmp_path / "old", out)
+        proc = run(out, [], wait=False)
+        time.sleep(fraction * refs["new"][1])
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=60)
+        for n in names:
+            got = _readable(out / n)
+            assert got in (refs["old"][0][n], refs["new"][0][n]), f"{n} is neither the old nor the new file"
+        visible = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+        assert visible == sorted(names)
