@@ -179,21 +179,43 @@ def _readable(path: Path):
     return image.tobytes()
 
 
-SINGLE_FILE_COMMANDS = {
-    "light": (["fitting", "light", str(DATA / "probes" / "grace.hdr"), "--mapping", "equirect", "--order", "3"],
-              ["--order", "2"], lambda out: ["--out", str(out / "light.json")], ("light.json", "light.png")),
-    "still": (["render", "still", "--probe", str(DATA / "probes" / "grace.hdr"), "--mapping", "equirect",
-               "--size", "96x72", "--ao", "16", "--cube-size", "32"], ["--albedo", "0.3"],
-              lambda out: ["--out", str(out / "still.png"), "--hdr-out", str(out / "still.exr")],
-              ("still.png", "still.exr")),
-}
+def _light(tmp):
+    return (["fitting", "light", str(DATA / "probes" / "grace.hdr"), "--mapping", "equirect", "--order", "3"],
+            ["--order", "2"], [], lambda out: ["--out", str(out / "light.json")], ("light.json", "light.png"))
+
+
+def _still(tmp):
+    return (["render", "still", "--probe", str(DATA / "probes" / "grace.hdr"), "--mapping", "equirect",
+             "--size", "96x72", "--ao", "16", "--cube-size", "32"], ["--albedo", "0.3"], [],
+            lambda out: ["--out", str(out / "still.png"), "--hdr-out", str(out / "still.exr")],
+            ("still.png", "still.exr"))
+
+
+def _merge(tmp):
+    old, new = tmp / "gamma.json", tmp / "dorf.json"
+    irradiance.Response.gamma(2.2).save(old)
+    irradiance.load_dorf()[80].save(new)
+    return (["fitting", "merge", str(DATA / "memorial")], ["--response", str(old)], ["--response", str(new)],
+            lambda out: ["--out", str(out / "merged.exr")], ("merged.exr",))
+
+
+def _composite(tmp):
+    return (["render", "composite", "--probe", str(DATA / "equirect" / "pedestrian_overpass_1k.hdr"),
+             "--mapping", "equirect", "--view", "0,-15,60", "--size", "120x90", "--ao", "16", "--cube-size", "32"],
+            ["--albedo", "0.3"], [],
+            lambda out: ["--out", str(out / "comp.png"), "--hdr-out", str(out / "comp.exr")],
+            ("comp.png", "comp.exr"))
+
+
+SINGLE_FILE_COMMANDS = {"light": _light, "still": _still, "merge": _merge, "composite": _composite}
 
 
 @pytest.mark.parametrize("command", sorted(SINGLE_FILE_COMMANDS))
 def test_sigkill_never_leaves_a_truncated_file(command, tmp_path):
-    """light and still write files that may sit in different folders: each is renamed into place
-    whole, so a kill leaves every output the complete old or the complete new file."""
-    base, variant, outs, names = SINGLE_FILE_COMMANDS[command]
+    """light, still, merge and composite write files that may sit in different folders: each is renamed
+    into place whole, so a kill leaves every output the complete old or the complete new file."""
+    (tmp_path / "inputs").mkdir()
+    base, old_extra, new_extra, outs, names = SINGLE_FILE_COMMANDS[command](tmp_path / "inputs")
     env = dict(os.environ, SONDA_CACHE=str(tmp_path / "cache"))
 
     def run(out, extra, wait=True):
@@ -204,7 +226,7 @@ def test_sigkill_never_leaves_a_truncated_file(command, tmp_path):
         return proc
 
     refs = {}
-    for label, extra in (("old", variant), ("new", [])):
+    for label, extra in (("old", old_extra), ("new", new_extra)):
         (tmp_path / label).mkdir()
         t0 = time.perf_counter()
         run(tmp_path / label, extra)
@@ -213,7 +235,7 @@ def test_sigkill_never_leaves_a_truncated_file(command, tmp_path):
     for fraction in (0.6, 1.0):
         out = tmp_path / f"out{fraction}"
         shutil.copytree(tmp_path / "old", out)
-        proc = run(out, [], wait=False)
+        proc = run(out, new_extra, wait=False)
         time.sleep(fraction * refs["new"][1])
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=60)
@@ -222,3 +244,4 @@ def test_sigkill_never_leaves_a_truncated_file(command, tmp_path):
             assert got in (refs["old"][0][n], refs["new"][0][n]), f"{n} is neither the old nor the new file"
         visible = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
         assert visible == sorted(names)
+    # (a killed writer may leave its hidden temporary, ".NAME.*.partial.EXT", beside the output)
