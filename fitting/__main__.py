@@ -1,15 +1,5 @@
 """``python -m fitting``: see :mod:`fitting.cli`."""
 
-import sys
+from irradiance._cli import module_main
 
-try:
-    from irradiance._cli import install_interrupt_handler
-
-    install_interrupt_handler()
-    from .cli import main
-
-    code = main()
-except KeyboardInterrupt:  # Ctrl-C while the modules load, before the command's own handler
-    print("error: interrupted", file=sys.stderr)
-    code = 130
-sys.exit(code)
+module_main("fitting")

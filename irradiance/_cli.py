@@ -99,6 +99,17 @@ def _in_gc_callback(frame) -> bool:
     return False
 
 
+def module_main(package: str) -> None:
+    """``python -m <package>``: Ctrl-C handled from the first line, then ``<package>.cli.main()``."""
+    try:
+        install_interrupt_handler()
+        code = importlib.import_module(f"{package}.cli").main()
+    except KeyboardInterrupt:  # while the modules load, before the command's own handler
+        print("error: interrupted", file=sys.stderr)
+        code = 130
+    sys.exit(code)
+
+
 def install_interrupt_handler() -> None:
     """Ctrl-C handling from the first line of ``python -m fitting`` / ``python -m render`` (module
     loading included): see :func:`_interrupt_handler`."""

@@ -1,16 +1,6 @@
 """``python -m render``: see :mod:`render.cli`."""
 
-import sys
-
 if __name__ == "__main__":
-    try:
-        from irradiance._cli import install_interrupt_handler
+    from irradiance._cli import module_main
 
-        install_interrupt_handler()
-        from .cli import main
-
-        code = main()
-    except KeyboardInterrupt:  # Ctrl-C while the modules load, before the command's own handler
-        print("error: interrupted", file=sys.stderr)
-        code = 130
-    sys.exit(code)
+    module_main("render")

@@ -17,11 +17,10 @@ import sys
 
 import cv2
 import numpy as np
-import OpenEXR
 import pytest
 
 from _gl import gl_context, gl_module_context  # noqa: F401  (fixtures)
-from irradiance import write_hdr
+from test_render_cli import _exr, uniform_probe  # noqa: F401  (a white probe of radiance 1, EXR reader)
 from render import Environment, Material, OrbitCamera, Renderer, RenderSettings, sphere_mesh
 from render.ao import AOSettings, bake_ao, ground_occludes
 
@@ -100,27 +99,12 @@ def test_white_furnace_for_every_switch(gl_context, sphere_bakes, plane, sh_orde
 
 # --------------------------------------------------------------------------- through the CLIs
 
-@pytest.fixture
-def white_probe(tmp_path):
-    path = tmp_path / "white.hdr"
-    write_hdr(path, np.ones((32, 64, 3), np.float32))  # RGBE holds 1.0 exactly
-    return path
-
-
-def _exr(path):
-    with OpenEXR.File(str(path)) as f:
-        channels = f.channels()
-        if "RGB" in channels:
-            return np.asarray(channels["RGB"].pixels, np.float32)
-        return np.stack([np.asarray(channels[c].pixels, np.float32) for c in "RGB"], -1)
-
-
 @pytest.mark.parametrize("extra", [[], ["--prt"], ["--no-bent-normals"], ["--no-local-ground"]])
-def test_still_no_plane_with_ao_reads_the_albedo(tmp_path, white_probe, capsys, extra):
+def test_still_no_plane_with_ao_reads_the_albedo(tmp_path, uniform_probe, capsys, extra):
     from render.cli import main
 
     hdr = tmp_path / "f.exr"
-    code = main(["still", "--probe", str(white_probe), "--albedo", "0.5", "--specular", "0", "--no-plane",
+    code = main(["still", "--probe", str(uniform_probe), "--albedo", "0.5", "--specular", "0", "--no-plane",
                  "--ao", "64", "--size", "64x64", "--supersample", "1", "--cube-size", "16",
                  "--cache-dir", str(tmp_path / "cache"), "--out", str(tmp_path / "f.png"), "--hdr-out", str(hdr),
                  *extra])
@@ -136,11 +120,11 @@ def test_still_no_plane_with_ao_reads_the_albedo(tmp_path, white_probe, capsys, 
     np.testing.assert_allclose(bottom, 0.5, rtol=PRT_REL if "--prt" in extra else 2e-3)
 
 
-def test_still_white_plane_never_exceeds_one(tmp_path, white_probe, capsys):
+def test_still_white_plane_never_exceeds_one(tmp_path, uniform_probe, capsys):
     from render.cli import main
 
     hdr = tmp_path / "f.exr"
-    code = main(["still", "--probe", str(white_probe), "--albedo", "0.5", "--specular", "0", "--plane-albedo", "1",
+    code = main(["still", "--probe", str(uniform_probe), "--albedo", "0.5", "--specular", "0", "--plane-albedo", "1",
                  "--ao", "64", "--size", "64x48", "--supersample", "1", "--cube-size", "16",
                  "--cache-dir", str(tmp_path / "cache"), "--out", str(tmp_path / "f.png"), "--hdr-out", str(hdr)])
     assert code == 0, capsys.readouterr().err
@@ -149,11 +133,11 @@ def test_still_white_plane_never_exceeds_one(tmp_path, white_probe, capsys):
     assert linear.min() < 0.9  # the contact shadow is in view (the check above is not vacuous)
 
 
-def test_composite_white_furnace_never_exceeds_the_plate(tmp_path, white_probe, capsys):
+def test_composite_white_furnace_never_exceeds_the_plate(tmp_path, uniform_probe, capsys):
     from render.cli import main
 
     hdr = tmp_path / "c.exr"
-    code = main(["composite", "--probe", str(white_probe), "--view", "0,-20,60", "--size", "64x48",
+    code = main(["composite", "--probe", str(uniform_probe), "--view", "0,-20,60", "--size", "64x48",
                  "--albedo", "0.5", "--plane-albedo", "1", "--ao", "32", "--cube-size", "16", "--supersample", "1",
                  "--cache-dir", str(tmp_path / "cache"), "--out", str(tmp_path / "c.png"), "--hdr-out", str(hdr)])
     assert code == 0, capsys.readouterr().err
@@ -164,12 +148,12 @@ def test_composite_white_furnace_never_exceeds_the_plate(tmp_path, white_probe, 
     assert np.isclose(linear[0], 1.0, rtol=F16_REL).all()  # the sky above is the plate's
 
 
-def test_preview_white_furnace_under_xvfb(tmp_path, white_probe):
+def test_preview_white_furnace_under_xvfb(tmp_path, uniform_probe):
     xvfb_run = shutil.which("xvfb-run")
     assert xvfb_run, "the preview test needs Xvfb: apt-get install xvfb (Debian package 'xvfb')"
     shot = tmp_path / "shot.png"
     cmd = [xvfb_run, "-a", "-s", "-screen 0 640x480x24", sys.executable, "-m", "render", "preview",
-           "--probe", str(white_probe), "--size", "96x96", "--ao", "32", "--no-plane", "--albedo", "0.5",
+           "--probe", str(uniform_probe), "--size", "96x96", "--ao", "32", "--no-plane", "--albedo", "0.5",
            "--specular", "0", "--no-glare", "--no-tonemap", "--exposure", "0", "--cube-size", "16",
            "--frames", "2", "--screenshot", str(shot)]
     env = dict(os.environ, SONDA_CACHE=str(tmp_path / "cache"))
