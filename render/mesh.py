@@ -122,8 +122,9 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
 
 
 def declared_faces(path: Path) -> int | None:
-    """The faces a PLY header declares or an OBJ's ``f`` lines count, read before trimesh parses (bounded
-    memory: the header, or the OBJ streamed in 16 MiB blocks); None for other formats."""
+    """The faces a file declares, read before trimesh parses it (bounded memory): a PLY header's
+    ``element face``, an OBJ's ``f`` lines (streamed in 16 MiB blocks), a binary STL's count or an ASCII
+    STL's facets, a glTF/GLB's primitives per node; None for other formats."""
     suffix = path.suffix.lower()
     if suffix == ".ply":
         with open(path, "rb") as fh:
@@ -136,6 +137,10 @@ def declared_faces(path: Path) -> int | None:
             if len(words) == 3 and words[0] == b"element" and words[1] == b"face" and words[2].isdigit():
                 return int(words[2])
         return None
+    if suffix == ".stl":
+        return _stl_faces(path)
+    if suffix in (".glb", ".gltf"):
+        return _gltf_faces(path)
     if suffix == ".obj":
         count, tail = 0, b"\n"
         with open(path, "rb") as fh:
@@ -145,6 +150,58 @@ def declared_faces(path: Path) -> int | None:
                 tail = text[-2:]  # a 3-byte marker split across blocks is found once, never twice
         return count
     return None
+
+
+def _stl_faces(path: Path) -> int | None:
+    """Binary STL: the uint32 after the 80-byte header, when the file's size agrees; ASCII: ``facet`` lines."""
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        head = fh.read(84)
+        if len(head) == 84:
+            count = int.from_bytes(head[80:84], "little")
+            if size == 84 + 50 * count:
+                return count
+        fh.seek(0)
+        count, tail = 0, b""
+        while block := fh.read(1 << 24):
+            text = tail + block
+            count += text.count(b"facet normal")
+            tail = text[-11:]
+        return count or None
+
+
+def _gltf_faces(path: Path) -> int | None:
+    """Triangles a glTF 2.0 file declares: each node's mesh primitives (mode 4), indices count / 3
+    (or positions / 3 without indices), read from the JSON alone (the GLB's first chunk)."""
+    import json
+    import struct
+
+    try:
+        with open(path, "rb") as fh:
+            if path.suffix.lower() == ".glb":
+                magic, _, _ = struct.unpack("<4sII", fh.read(12))
+                length, kind = struct.unpack("<I4s", fh.read(8))
+                if magic != b"glTF" or kind != b"JSON" or length > 64 << 20:
+                    return None
+                doc = json.loads(fh.read(length))
+            else:
+                if path.stat().st_size > 64 << 20:
+                    return None
+                doc = json.loads(fh.read())
+        accessors, meshes = doc.get("accessors", []), doc.get("meshes", [])
+        per_mesh = []
+        for mesh in meshes:
+            n = 0
+            for prim in mesh.get("primitives", []):
+                if prim.get("mode", 4) != 4:
+                    continue
+                index = prim.get("indices", prim.get("attributes", {}).get("POSITION"))
+                n += int(accessors[index]["count"]) // 3 if index is not None else 0
+            per_mesh.append(n)
+        uses = [node["mesh"] for node in doc.get("nodes", []) if "mesh" in node]
+        return sum(per_mesh[m] for m in uses) if uses else sum(per_mesh)
+    except (OSError, ValueError, KeyError, IndexError, TypeError, struct.error):
+        return None  # trimesh reports the damaged file
 
 
 def sphere_mesh(radius: float = 0.5, *, subdivisions: int = 4, centre=(0.0, 0.5, 0.0)) -> Mesh:

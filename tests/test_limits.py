@@ -155,3 +155,23 @@ def test_damaged_exr_says_what_openexr_said_and_prints_nothing(tmp_path, capfd):
     assert out == "" and err == ""
     msg = str(info.value)
     assert str(path) in msg and "OpenEXR: " in msg and "EXR_ERR" in msg
+
+
+def test_gltf_and_stl_triangle_counts_are_read_before_parsing(tmp_path, monkeypatch):
+    import trimesh
+
+    from render.mesh import declared_faces, load_mesh
+
+    ball = trimesh.creation.icosphere(subdivisions=3)                 # 1280 triangles
+    glb = tmp_path / "two.glb"
+    glb.write_bytes(trimesh.exchange.gltf.export_glb(trimesh.Scene([ball, ball.copy()])))
+    stl, ascii_stl = tmp_path / "ball.stl", tmp_path / "ball_ascii.stl"
+    ball.export(stl)
+    ball.export(ascii_stl, file_type="stl_ascii")
+    assert (declared_faces(glb), declared_faces(stl), declared_faces(ascii_stl)) == (2560, 1280, 1280)
+    monkeypatch.setenv("SONDA_MAX_TRIANGLES", "2000")
+    with pytest.raises(InputError, match="2560 triangles, over the limit"):
+        load_mesh(glb)
+    assert len(load_mesh(stl).faces) == 1280
+    monkeypatch.setenv("SONDA_MAX_TRIANGLES", "3000")
+    assert len(load_mesh(glb).faces) == 2560
