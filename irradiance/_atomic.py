@@ -62,34 +62,51 @@ def _default_file_mode() -> int:
 
 
 @contextlib.contextmanager
-def atomic_output(path: str | os.PathLike, *, overwrite: bool = False) -> Iterator[Path]:
+def atomic_output(path: str | os.PathLike, *, overwrite: bool = False, lock: bool = True) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
 
     The temporary name keeps the destination's suffix, so writers that choose a
-    format by extension (OpenCV, tifffile, OpenEXR) behave the same.
+    format by extension (OpenCV, tifffile, OpenEXR) behave the same. With ``lock``
+    (the default) the destination is locked while it is written (:func:`folder_lock`):
+    a second process writing the same file at the same time is refused, and the
+    temporaries that a killed writer left beside it are removed. Caches whose
+    concurrent writers write the same bytes pass ``lock=False``.
     """
     path = check_destination(path, overwrite=overwrite)
-    fd, tmp_name = tempfile.mkstemp(
-        prefix=f".{path.stem}.", suffix=path.suffix + ".partial" + path.suffix, dir=path.parent
-    )
-    os.close(fd)
-    tmp = Path(tmp_name)
-    _IN_FLIGHT.add(tmp)
-    try:
+    with folder_lock(path) if lock else contextlib.nullcontext():
+        if lock:  # we hold the lock: a temporary of ours still here belongs to a dead writer
+            # mkstemp's names: ".STEM." + 8 random characters + ".EXT.partial.EXT"
+            pattern = glob_escape(f".{path.stem}.") + "????????" + glob_escape(f"{path.suffix}.partial{path.suffix}")
+            for stale in path.parent.glob(pattern):
+                with contextlib.suppress(OSError):
+                    stale.unlink()
+        fd, tmp_name = tempfile.mkstemp(
+            prefix=f".{path.stem}.", suffix=path.suffix + ".partial" + path.suffix, dir=path.parent
+        )
+        os.close(fd)
+        tmp = Path(tmp_name)
+        _IN_FLIGHT.add(tmp)
         try:
-            yield tmp
-        except OSError as exc:
-            raise _write_failed(path, exc) from None
-        if not tmp.exists() or tmp.stat().st_size == 0:
-            raise RuntimeError(f"internal error: writer produced no data for {path}")
-        if path.exists() and not overwrite:  # appeared while we were writing
-            raise InputError(f"{path} appeared while writing; pass overwrite=True to replace it")
-        os.chmod(tmp, _default_file_mode())  # mkstemp made it 0600; give it a normal file's mode
-        os.replace(tmp, path)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-        _IN_FLIGHT.discard(tmp)
+            try:
+                yield tmp
+            except OSError as exc:
+                raise _write_failed(path, exc) from None
+            if not tmp.exists() or tmp.stat().st_size == 0:
+                raise RuntimeError(f"internal error: writer produced no data for {path}")
+            if path.exists() and not overwrite:  # appeared while we were writing
+                raise InputError(f"{path} appeared while writing; pass overwrite=True to replace it")
+            os.chmod(tmp, _default_file_mode())  # mkstemp made it 0600; give it a normal file's mode
+            os.replace(tmp, path)
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+            _IN_FLIGHT.discard(tmp)
+
+
+def glob_escape(name: str) -> str:
+    import glob
+
+    return glob.escape(name)
 
 
 def _write_failed(path: Path, exc: OSError) -> Exception:

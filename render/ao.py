@@ -159,7 +159,7 @@ def bake_ao(ctx: moderngl.Context, mesh: Mesh, settings: AOSettings = AOSettings
     bake = _bake(ctx, mesh, settings)
     if folder is not None:
         folder.mkdir(parents=True, exist_ok=True)
-        with atomic_output(folder / f"{key}.npz", overwrite=True) as tmp:
+        with atomic_output(folder / f"{key}.npz", overwrite=True, lock=False) as tmp:  # same key, same bytes
             with open(tmp, "wb") as f:
                 np.savez_compressed(f, vertex_ao=bake.vertex_ao, bent_normals=bake.bent_normals,
                                     vertex_transfer=bake.vertex_transfer, plane_ao=bake.plane_ao,

@@ -66,3 +66,24 @@ def test_atomic_directory_moves_everything_or_nothing(tmp_path):
             (staging / "a.txt").write_text("new")
     assert (out / "a.txt").read_text() == "a"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_atomic_output_removes_a_dead_writers_temporary_and_refuses_a_concurrent_one(tmp_path):
+    from irradiance._atomic import folder_lock
+
+    out = tmp_path / "radiance.exr"
+    with atomic_output(out) as tmp:
+        stale_name = tmp.name
+        tmp.write_bytes(b"killed before its rename")
+    (tmp_path / stale_name).write_bytes(b"left by a SIGKILL")            # a dead writer's temporary
+    other = tmp_path / ".radiance.v2.abcdefgh.exr.partial.exr"            # another output's: kept
+    other.write_bytes(b"someone else")
+    with atomic_output(out, overwrite=True) as tmp:
+        tmp.write_bytes(b"new")
+    assert out.read_bytes() == b"new" and not (tmp_path / stale_name).exists() and other.exists()
+    with folder_lock(out):                                                # another writer holds it
+        with pytest.raises(InputError, match="is being written by sonda process"):
+            with atomic_output(out, overwrite=True) as tmp:
+                tmp.write_bytes(b"second")
+    assert out.read_bytes() == b"new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([out.name, other.name])
