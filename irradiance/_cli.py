@@ -135,14 +135,12 @@ _INTERRUPT = {"armed": False, "reported": False}
 
 
 def run(args: argparse.Namespace) -> int:
-    """Call the chosen subcommand; turn user mistakes into one line and status 2."""
-    import signal
-    import threading
+    """Call the chosen subcommand; turn user mistakes into one line and status 2.
 
+    (Ctrl-C's watchdog is installed by :func:`module_main` only, in a ``python -m`` process: a
+    Python session that calls ``main()`` keeps its own SIGINT handling.)
+    """
     enable_compilation_cache()
-    previous = None
-    if threading.current_thread() is threading.main_thread():
-        previous = signal.signal(signal.SIGINT, _interrupt_handler)
     try:
         return int(args.func(args) or 0)
     except InputError as exc:
@@ -156,6 +154,3 @@ def run(args: argparse.Namespace) -> int:
         _INTERRUPT["reported"] = True
         print("error: interrupted", file=sys.stderr)
         return 130
-    finally:
-        if previous is not None and not _INTERRUPT["armed"]:
-            signal.signal(signal.SIGINT, previous)
