@@ -9,6 +9,7 @@ destination is never replaced unless ``overwrite=True``.
 from __future__ import annotations
 
 import contextlib
+import glob
 import os
 import tempfile
 from pathlib import Path
@@ -76,7 +77,7 @@ def atomic_output(path: str | os.PathLike, *, overwrite: bool = False, lock: boo
     with folder_lock(path) if lock else contextlib.nullcontext():
         if lock:  # we hold the lock: a temporary of ours still here belongs to a dead writer
             # mkstemp's names: ".STEM." + 8 random characters + ".EXT.partial.EXT"
-            pattern = glob_escape(f".{path.stem}.") + "????????" + glob_escape(f"{path.suffix}.partial{path.suffix}")
+            pattern = glob.escape(f".{path.stem}.") + "????????" + glob.escape(f"{path.suffix}.partial{path.suffix}")
             for stale in path.parent.glob(pattern):
                 with contextlib.suppress(OSError):
                     stale.unlink()
@@ -101,12 +102,6 @@ def atomic_output(path: str | os.PathLike, *, overwrite: bool = False, lock: boo
             with contextlib.suppress(FileNotFoundError):
                 tmp.unlink()
             _IN_FLIGHT.discard(tmp)
-
-
-def glob_escape(name: str) -> str:
-    import glob
-
-    return glob.escape(name)
 
 
 def _write_failed(path: Path, exc: OSError) -> Exception:

@@ -429,13 +429,13 @@ def _open_exr_part(path: Path, head: bytes, part):
     if not head.startswith(b"\x76\x2f\x31\x01"):
         raise _wrong_magic(path, head, "OpenEXR")
     try:
-        with _captured_stderr() as said:
+        with _captured_output() as said:
             header_file = OpenEXR.File(str(path), header_only=True)
         expected = [p.header.get("channels") for p in header_file.parts]
         for p in header_file.parts:
             (x0, y0), (x1, y1) = (np.asarray(v).reshape(-1)[:2] for v in p.header["dataWindow"])
             _limits.check_pixels(path, int(x1) - int(x0) + 1, int(y1) - int(y0) + 1)
-        with _captured_stderr() as said:
+        with _captured_output() as said:
             exr = OpenEXR.File(str(path), separate_channels=True)
     except InputError:
         raise
@@ -482,7 +482,7 @@ class _Said:
 
 
 @contextlib.contextmanager
-def _captured_stderr():
+def _captured_output():
     """Catch what a C++ library prints on file descriptors 1 and 2 into ``.text``.
 
     OpenEXR reports a damaged file on stderr (and its binding a warning on stdout) before the binding

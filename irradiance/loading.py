@@ -295,8 +295,8 @@ def _read_pillow(path: Path) -> tuple[np.ndarray, int, bool]:
             # file") do not concern the pixels: the times come from exifread (read_exif_metadata)
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             warnings.simplefilter("ignore", UserWarning)
-            im_ctx = Image.open(path)
-        with im_ctx as im, warnings.catch_warnings():
+            im = Image.open(path)
+        with im, warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
             _limits.check_pixels(path, *im.size)
             im.load()
@@ -334,14 +334,15 @@ def _read_pillow(path: Path) -> tuple[np.ndarray, int, bool]:
 def _read_tiff(path: Path) -> tuple[np.ndarray, int, bool]:
     import tifffile
 
+    from .hdrio import _tifffile_says  # tifffile's log lines go into the message, not the terminal
+
     try:
-        with tifffile.TiffFile(path) as tif:
+        with _tifffile_says() as said, tifffile.TiffFile(path) as tif:
             series = tif.series[0]
             axes = series.axes
             page = tif.pages[0]
             _limits.check_pixels(path, page.imagewidth, page.imagelength)
             array = series.asarray()
-            page = tif.pages[0]
             extrasamples = getattr(page, "extrasamples", ())
             bits = int(page.bitspersample)
     except InputError:
@@ -350,7 +351,7 @@ def _read_tiff(path: Path) -> tuple[np.ndarray, int, bool]:
         if "imagecodecs" in str(exc):
             raise InputError(f"{path}: {exc} to decode this TIFF's compression; pip install imagecodecs "
                              "(a sonda dependency) or re-save the TIFF uncompressed") from None
-        raise _cannot_read(path, exc) from None
+        raise _cannot_read(path, "; ".join([str(exc)] + said[:3])) from None
     if array.dtype.kind == "f":
         raise InputError(f"{path} holds floating-point data (an HDR image); read it with "
                          "irradiance.read_hdr, not as a bracket exposure")
