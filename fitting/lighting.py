@@ -104,6 +104,70 @@ def _brute_force_samples(dirs, weighted, normals):
     return np.asarray(out, np.float64)
 
 
+#: Largest cached kernel table of :func:`_latlong_grid_irradiance` (bytes); larger probes recompute it.
+_KERNEL_CACHE_BYTES = 160 * 2**20
+
+
+def _kernel_rows(height: int, width: int, grid_height: int, rows) -> np.ndarray:
+    """Spectra ``K̂[m, a, i]`` (rfft over columns) of the clamped-cosine kernels of normal rows ``a``.
+
+    ``k_ai[s] = max(0, cos α_a cos θ_i + sin α_a sin θ_i cos(2π (s + (r−1)/2) / W))`` with
+    ``r = W / W_n``: the cosine between the normal at column ``j`` and the probe pixel at column
+    ``j r − s`` (mod W); the half-pixel offset of the two grids' centres is in the sampling.
+    """
+    r = width // (2 * grid_height)
+    theta = np.pi * (np.arange(height) + 0.5) / height
+    alpha = np.pi * (np.asarray(rows) + 0.5) / grid_height
+    x = np.cos(2 * np.pi * (np.arange(width) + (r - 1) / 2) / width)
+    out = np.empty((width // 2 + 1, len(alpha), height), np.complex64)
+    for k, a in enumerate(alpha):
+        kernel = np.maximum(np.cos(a) * np.cos(theta)[:, None] + np.sin(a) * np.sin(theta)[:, None] * x, 0.0)
+        out[:, k, :] = np.fft.rfft(kernel, axis=1).T
+    return out
+
+
+@functools.lru_cache(maxsize=4)
+def _kernel_table(height: int, width: int, grid_height: int) -> np.ndarray:
+    table = _kernel_rows(height, width, grid_height, range((grid_height + 1) // 2))
+    table.setflags(write=False)
+    return table
+
+
+def _latlong_grid_irradiance(envmap: np.ndarray, grid_height: int) -> np.ndarray:
+    """Exactly :func:`brute_force_irradiance` of a full lat-long at :func:`normal_grid` ``(2h, h)``, by FFT.
+
+    With the normal ``n(α, β)`` and the pixel ``ω(θ_i, φ)``, ``n·ω = cos α cos θ_i +
+    sin α sin θ_i cos(β − φ)``: on the pixels of one probe row the brute-force sum
+    ``Σ_φ L(θ_i, φ) Ω_i max(0, n·ω)`` is a circular convolution over the columns,
+    so ``E(α_a, β_j) = Σ_i Ω_i (k_ai ⊛ L_i)[j r]`` (:func:`_kernel_rows`) and, in
+    the Fourier domain, one ``(normal rows × probe rows)`` matrix product per frequency.
+    The kernels do not depend on the image (cached per shape, complex64; the rows
+    ``α`` and ``π − α`` share them with the probe rows reversed). Needs ``W = 2H``
+    and ``W`` a multiple of ``2h``. Float32 spectra, float64 sums: ~1e-6 of the
+    mean irradiance from the float32 brute force. Returns ``(2h·h, C)`` float64.
+    """
+    height, width, channels = envmap.shape
+    half = (grid_height + 1) // 2
+    if (width // 2 + 1) * half * height * 8 <= _KERNEL_CACHE_BYTES:
+        table = _kernel_table(height, width, grid_height)
+    else:
+        table = _kernel_rows(height, width, grid_height, range(half))
+    omega_row = probe.solid_angle(height, width, "equirect")[:, 0]
+    spectrum = np.fft.rfft(np.asarray(envmap, np.float32) * omega_row[:, None, None].astype(np.float32), axis=1)
+    spectrum = spectrum.astype(np.complex64).transpose(1, 0, 2)          # (M, H, C)
+    upper = np.matmul(table, spectrum)                                    # rows a < h/2
+    lower = np.matmul(table, spectrum[:, ::-1, :])[:, ::-1, :]            # rows h−1−a
+    rows = np.concatenate([upper, lower[:, grid_height % 2:, :]], axis=1)  # (M, h, C); odd h: one middle row
+    conv = np.fft.irfft(rows.astype(np.complex128), n=width, axis=0)      # (W, h, C)
+    r = width // (2 * grid_height)
+    return conv[::r].transpose(1, 0, 2).reshape(-1, channels)
+
+
+def _latlong_grid_ok(shape, grid_height: int) -> bool:
+    height, width = shape[:2]
+    return width == 2 * height and width % (2 * grid_height) == 0
+
+
 def brute_force_irradiance(envmap, normals=None, mapping: str = "equirect", *, distance=None, mask=None) -> np.ndarray:
     """Reference irradiance ``E(n) = Σ_i L(ω_i) max(0, n·ω_i) Ω_i`` at unit normals ``(M, 3)``.
 
@@ -240,30 +304,55 @@ def _light_design(angles, normals, order):
     return jnp.concatenate([cosines, basis], axis=1)
 
 
-@functools.partial(jax.jit, static_argnums=(5,))
-def _light_model_solve(angles, normals, target, n_lights, n_even, top):
-    """Linear part for fixed light directions: one lineax Cholesky solve per channel.
+@functools.lru_cache(maxsize=8)
+def _even_basis_cached(normals_bytes: bytes, top: int) -> np.ndarray:
+    normals = np.frombuffer(normals_bytes, np.float64).reshape(-1, 3)
+    with jax.enable_x64(True):
+        basis = np.asarray(_basis(jnp.asarray(normals), top))[:, np.nonzero(_even_bands_mask(top))[0]]
+    basis.setflags(write=False)
+    return basis
 
-    Columns: the K lights of ``angles (K, 2)``, of which the first ``n_lights``
-    (traced) are used, then the SH bands of order ``top`` (static), of which the
-    first ``n_even`` (traced) are used. The unused columns are zeroed and get a
-    unit diagonal, so they decouple exactly (solution 0): one compilation serves
-    every light count ≤ K and remainder order ≤ ``top`` of a model search.
-    Returns (light irradiances (K, C), SH irradiance coefficients of order ``top``;
-    the first ``n_lights`` and ``n_even`` rows are the fit, solve ok).
+
+def _even_basis(normals: np.ndarray, top: int) -> np.ndarray:
+    """The SH columns with ``Â_l ≠ 0`` up to ``top`` at ``normals`` (float64), cached: a model
+    search solves many light models on the same normals."""
+    return _even_basis_cached(np.ascontiguousarray(normals, np.float64).tobytes(), int(top))
+
+
+@jax.jit
+def _light_model_solve(angles, normals, even_basis, target, n_lights, n_even):
+    """Linear part for fixed light directions: lineax Cholesky solves, for many models at once.
+
+    Columns: the K lights of ``angles (K, 2)``, then the SH bands with ``Â_l ≠ 0`` of
+    ``even_basis`` (:func:`_even_basis`, order ``top``). Model ``p`` uses the first
+    ``n_lights[p]`` lights and the first ``n_even[p]`` SH columns (traced, shape (P,)):
+    its Gram matrix is the full one with the unused rows and columns zeroed and a
+    unit diagonal, so they decouple exactly (solution 0). The Gram matrix of the full
+    design is formed once for every model of a search; one compilation serves every
+    light count ≤ K and remainder order ≤ ``top``. Returns (light irradiances
+    (P, K, C), SH irradiance coefficients (P, E, C), solve ok (P,)).
     """
-    design = _light_design(angles, normals, top)
+    theta, phi = angles[:, 0], angles[:, 1]
+    dirs = jnp.stack([jnp.sin(theta) * jnp.sin(phi), jnp.cos(theta), -jnp.sin(theta) * jnp.cos(phi)], -1)
+    design = jnp.concatenate([jnp.maximum(normals @ dirs.T, 0.0), even_basis], axis=1)
     k = angles.shape[0]
+    full_gram = design.T @ design
+    full_rhs = design.T @ target
     col = jnp.arange(design.shape[1])
-    used = (col < n_lights) | ((col >= k) & (col < k + n_even))
-    design = jnp.where(used[None, :], design, 0.0)
-    gram = design.T @ design
-    gram = gram + 1e-12 * jnp.trace(gram) * jnp.eye(gram.shape[0])  # keeps a light ≈ SH column PD
-    gram = gram + jnp.diag(jnp.where(used, 0.0, 1.0).astype(gram.dtype))
-    operator = lx.MatrixLinearOperator(gram, lx.positive_semidefinite_tag)
-    sol = jax.vmap(lambda b: lx.linear_solve(operator, b, lx.Cholesky(), throw=False), in_axes=1)(design.T @ target)
-    value = sol.value.T
-    return value[:k], value[k:], jnp.all(sol.result == lx.RESULTS.successful)
+
+    def solve_one(lights_used, even_used):
+        used = (col < lights_used) | ((col >= k) & (col < k + even_used))
+        both = used[:, None] & used[None, :]
+        gram = jnp.where(both, full_gram, 0.0)
+        gram = gram + 1e-12 * jnp.trace(gram) * jnp.eye(gram.shape[0])  # keeps a light ≈ SH column PD
+        gram = gram + jnp.diag(jnp.where(used, 0.0, 1.0).astype(gram.dtype))
+        operator = lx.MatrixLinearOperator(gram, lx.positive_semidefinite_tag)
+        rhs = jnp.where(used[:, None], full_rhs, 0.0)
+        sol = jax.vmap(lambda b: lx.linear_solve(operator, b, lx.Cholesky(), throw=False), in_axes=1)(rhs)
+        value = sol.value.T
+        return value[:k], value[k:], jnp.all(sol.result == lx.RESULTS.successful)
+
+    return jax.vmap(solve_one)(n_lights, n_even)
 
 
 def _light_model_residual_static(params, data, *, order):
@@ -273,40 +362,70 @@ def _light_model_residual_static(params, data, *, order):
     return _light_design(angles, normals, order) @ linear - target
 
 
+@functools.partial(jax.jit, static_argnums=(3,))
+def _refine_directions(params0, normals, target, order):
+    """Levenberg–Marquardt on every parameter of the light model, jitted once per (order, shapes).
+
+    Calling ``optx.least_squares`` with a fresh ``functools.partial`` each time recompiled the
+    solve on every call (3.3 s of a 5.3 s ``fit_lighting`` on a 1k probe).
+    """
+    residual = functools.partial(_light_model_residual_static, order=order)
+    sol = optx.least_squares(residual, optx.LevenbergMarquardt(rtol=1e-8, atol=1e-10), params0,
+                             args=(normals, target), max_steps=100, throw=False)
+    return sol.value, sol.result
+
+
 def _angles_of(direction):
     theta = math.acos(max(-1.0, min(1.0, float(direction[1]))))
     phi = math.atan2(float(direction[0]), -float(direction[2]))
     return theta, phi
 
 
-def _remainder_model(lights, rest_coeffs_full, angles_target, order, refine, top=None, max_lights=None):
+def _linear_light_models(lights, angles_target, models, top):
+    """The linear solve of :func:`_remainder_model` for every ``(light count, order)`` in
+    ``models`` at once (the lights are prefixes of ``lights``): ``{(k, o): (colours (k, C),
+    irradiance bands (n_even(o), C))}`` in the target's units."""
+    normals, target = angles_target
+    scale = float(np.mean(target))
+    angles = np.array([_angles_of(l.direction) for l in lights])
+    n_lights = np.array([k for k, _ in models])
+    n_even = np.array([int(np.count_nonzero(_even_bands_mask(o))) for _, o in models])
+    with jax.enable_x64(True):
+        colours, even, ok = _light_model_solve(jnp.asarray(angles), jnp.asarray(normals),
+                                               jnp.asarray(_even_basis(normals, top)), jnp.asarray(target / scale),
+                                               jnp.asarray(n_lights), jnp.asarray(n_even))
+        colours, even, ok = np.asarray(colours), np.asarray(even), np.asarray(ok)
+    if not np.all(ok):
+        raise RuntimeError("extract_lights: the linear light/remainder solve failed")
+    return {(k, o): (colours[p, :k] * scale, even[p, : n_even[p]] * scale) for p, (k, o) in enumerate(models)}
+
+
+def _remainder_model(lights, rest_coeffs_full, angles_target, order, refine, top=None, max_lights=None,
+                     linear=None):
     """Lights (extracted) + remainder SH of ``order``: colours and irradiance bands by
     one linear solve on the brute-force irradiance, optionally directions by LM too.
     ``top`` (≥ order) and ``max_lights`` (≥ the light count), default the model's own:
-    the SH order and light count the linear solve is compiled for (padding)."""
+    the SH order and light count the linear solve is compiled for (padding).
+    ``linear``: that solve's result, when :func:`_linear_light_models` has it already."""
     normals, target = angles_target
     scale = float(np.mean(target))
     angles0 = np.array([_angles_of(l.direction) for l in lights])
     top = order if top is None else max(int(top), order)
     slots = len(lights) if max_lights is None else max(int(max_lights), len(lights))
-    padded = np.concatenate([angles0, np.repeat(angles0[:1], slots - len(lights), 0)])  # unused slots
-    n_even = int(np.count_nonzero(_even_bands_mask(order)))
+    padded = [DirectionalLight(np.array([0.0, 1.0, 0.0]), np.zeros(1))] * (slots - len(lights))  # unused slots
+    if linear is None:
+        linear = _linear_light_models(list(lights) + padded, angles_target, [(len(lights), order)], top)[
+            (len(lights), order)]
+    colours, even = linear[0] / scale, linear[1] / scale
     with jax.enable_x64(True):
         t = jnp.asarray(target / scale)
         n = jnp.asarray(normals)
-        colours, even, ok = _light_model_solve(jnp.asarray(padded), n, t, len(lights), n_even, top)
-        colours, even = colours[: len(lights)], even[:n_even]
-        if not bool(ok):
-            raise RuntimeError("extract_lights: the linear light/remainder solve failed")
         angles = jnp.asarray(angles0)
         if refine:
             params0 = (angles, jnp.concatenate([colours, even], 0))
-            residual = functools.partial(_light_model_residual_static, order=order)
-            sol = optx.least_squares(residual, optx.LevenbergMarquardt(rtol=1e-8, atol=1e-10), params0,
-                                     args=(n, t), max_steps=100, throw=False)
-            if sol.result not in (optx.RESULTS.successful, optx.RESULTS.nonlinear_max_steps_reached):
-                raise RuntimeError(f"extract_lights: direction refinement failed ({sol.result})")
-            angles, linear = sol.value
+            (angles, linear), result = _refine_directions(params0, n, t, order)
+            if result not in (optx.RESULTS.successful, optx.RESULTS.nonlinear_max_steps_reached):
+                raise RuntimeError(f"extract_lights: direction refinement failed ({result})")
             colours, even = linear[: len(lights)], linear[len(lights):]
         angles = np.asarray(angles)
         colours, even = np.asarray(colours) * scale, np.asarray(even) * scale
@@ -401,17 +520,23 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
             raise InputError(f"lights={lights!r} must be a count >= 0 or 'auto'")
         lights = int(lights)
     max_order = _check_order(max_order)
+    default_normals = normals is None
     normals = normal_grid() if normals is None else np.asarray(normals, np.float64)
     dirs, omega, radiance = _probe_samples(envmap, mapping, distance, mask)
     channels = radiance.shape[1]
     counts = list(range(0, max_lights + 1)) if auto_lights else [lights]
     fit_normals = normal_grid(64, 32)
-    # One brute-force pass over the pixels for both normal sets (error grid, light-fit grid).
-    both = _brute_force_samples(dirs, radiance * omega[:, None],
-                                np.concatenate([normals, fit_normals]) if max(counts) > 0 else normals)
+    separable = mapping == "equirect" and mask is None
+    grids = [16, 32] if max(counts) > 0 else [16]
+    if separable and default_normals and all(_latlong_grid_ok(np.shape(envmap), g) for g in grids):
+        # The same sums on the lat-long normal grids by FFT (~20× faster than the brute force).
+        image = np.asarray(envmap)
+        both = np.concatenate([_latlong_grid_irradiance(image, g) for g in grids])
+    else:  # one brute-force pass over the pixels for both normal sets (error grid, light-fit grid)
+        both = _brute_force_samples(dirs, radiance * omega[:, None],
+                                    np.concatenate([normals, fit_normals]) if max(counts) > 0 else normals)
     reference = both[: len(normals)]
     top = max_order if auto_order else order
-    separable = mapping == "equirect" and mask is None
     image_shape = np.shape(envmap)[:2] + (channels,)
 
     def project(values, o):
@@ -445,6 +570,8 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     if max(counts) > 0:
         extracted, rests = _extract_sequence(dirs, omega, radiance, max(counts), 4.0)
         fit_target = (fit_normals, both[len(normals):])
+        # Every (light count, remainder order) of the search in one batched solve (one Gram matrix).
+        linear = _linear_light_models(extracted, fit_target, [(k, o) for k in counts if k > 0 for o in orders], top)
     for k in counts:
         rest_full = full if k == 0 else project(rests[k - 1], top)
         for o in orders:
@@ -453,7 +580,7 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
                 ls = ()
             else:
                 ls, c = _remainder_model(extracted[:k], rest_full, fit_target, o, refine=False, top=top,
-                                         max_lights=max(counts))
+                                         max_lights=max(counts), linear=linear[(k, o)])
             if window != "none":
                 c = window_sh(c, window, target="irradiance")
             if record(o, k, c, ls) and auto_order:

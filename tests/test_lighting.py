@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import fitting
+import irradiance
 from fitting import sh
 from irradiance import InputError, probe
 
@@ -36,6 +37,30 @@ def test_brute_force_of_a_uniform_sky_is_pi():
     # Σ max(0, n·ω) Ω over 8192 pixels: midpoint error of the cosine's kink ~1e-3.
     np.testing.assert_allclose(e, math.pi, rtol=2e-3)
     assert e.shape == (512, 3)
+
+
+@pytest.mark.parametrize("grid_height", [1, 8, 16, 32])
+def test_fft_irradiance_on_lat_long_grids_equals_the_brute_force(data_dir, grid_height):
+    from fitting.lighting import _brute_force_samples, _latlong_grid_irradiance, _latlong_grid_ok, normal_grid
+
+    image = irradiance.read_hdr(data_dir / "equirect" / "quarry_01_1k.hdr")[::4, ::4].copy()  # 128 x 256
+    assert _latlong_grid_ok(image.shape, grid_height)
+    dirs, omega, radiance = sh._probe_samples(image, "equirect")
+    reference = _brute_force_samples(dirs, radiance * omega[:, None], normal_grid(2 * grid_height, grid_height))
+    fast = _latlong_grid_irradiance(image, grid_height)
+    assert fast.shape == reference.shape
+    assert np.max(np.abs(fast - reference)) < 2e-5 * np.mean(reference)
+    assert not _latlong_grid_ok((128, 250), 16) and not _latlong_grid_ok((128, 257), 1)
+
+
+def test_fit_lighting_is_the_same_with_the_fft_reference_and_the_brute_force(data_dir):
+    image = irradiance.read_hdr(data_dir / "equirect" / "venice_sunset_1k.hdr")[::2, ::2].copy()
+    fast = fitting.fit_lighting(image, order="auto", lights="auto")  # default grid: FFT reference
+    slow = fitting.fit_lighting(image, order="auto", lights="auto", normals=fitting.normal_grid())
+    assert [(c.order, c.lights) for c in fast.candidates] == [(c.order, c.lights) for c in slow.candidates]
+    for a, b in zip(fast.candidates, slow.candidates):
+        assert a.error["mean"] == pytest.approx(b.error["mean"], abs=2e-5)
+    assert (fast.order, len(fast.lights)) == (slow.order, len(slow.lights))
 
 
 def test_brute_force_matches_the_sh_irradiance_of_a_smooth_sky():
