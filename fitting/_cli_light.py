@@ -32,6 +32,14 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser("light", help="fit SH lighting (and directional lights) to a light probe",
                               description=__doc__.splitlines()[0])
     p.add_argument("probe", help="HDR light probe (.hdr, .exr, .pfm, .tif)")
+    add_fit_options(p)
+    p.add_argument("--out", required=True, help="output JSON; the PNG preview goes beside it")
+    p.add_argument("--force", action="store_true", help="replace existing outputs")
+    p.set_defaults(func=run)
+
+
+def add_fit_options(p) -> None:
+    """The fit's options, shared by ``light`` and ``batch light``."""
     p.add_argument("--mapping", required=True, choices=["equirect", "angular", "mirrorball", "cross"],
                    help="probe mapping (cross: vertical 3:4 or horizontal 4:3, told by the aspect ratio)")
     p.add_argument("--distance", type=float, default=None,
@@ -45,9 +53,6 @@ def add_parser(subparsers) -> None:
     p.add_argument("--window", default="none", choices=["hann", "lanczos", "dering", "none"],
                    help="SH window against ringing (dering keeps the irradiance non-negative)")
     p.add_argument("--lights", default="0", help="directional lights: a count K or 'auto' (default 0)")
-    p.add_argument("--out", required=True, help="output JSON; the PNG preview goes beside it")
-    p.add_argument("--force", action="store_true", help="replace existing outputs")
-    p.set_defaults(func=run)
 
 
 def _parse_count(name: str, text: str, allow_auto: bool = True):
@@ -111,39 +116,45 @@ def _preview(image, mapping, fit, distance, mask, width=256) -> np.ndarray:
     return np.concatenate([panels[0], gap, panels[1], gap, panels[2]], axis=1)
 
 
-def run(args: argparse.Namespace) -> int:
-    from .lighting import fit_lighting
-
+def fit_options(args: argparse.Namespace) -> dict:
+    """The validated fit options of ``args`` (:func:`add_fit_options`), as plain JSON values."""
     order = _parse_count("order", args.order)
     lights = _parse_count("lights", args.lights)
     if not (args.tolerance > 0 and math.isfinite(args.tolerance)):
         raise InputError(f"--tolerance {args.tolerance} must be a positive number (0.01 = 1 %)")
     if args.distance is not None and args.mapping != "mirrorball":
         raise InputError("--distance applies to --mapping mirrorball only")
-    out = Path(args.out)
-    if out.suffix.lower() != ".json":
-        raise InputError(f"--out {out} must end in .json (the PNG preview goes beside it)")
-    png = out.with_suffix(".png")
-    check_destination(out, overwrite=args.force)
-    check_destination(png, overwrite=args.force)
-    path = Path(args.probe)
+    return {"mapping": args.mapping, "distance": args.distance,
+            "mask_rect": None if args.mask_rect is None else list(args.mask_rect), "order": order,
+            "max_order": args.max_order, "tolerance": args.tolerance, "window": args.window, "lights": lights}
+
+
+def read_probe(path: Path, options: dict):
+    """The probe image and its resolved mapping, checked for the fit."""
     if not path.is_file():
         raise InputError(f"probe {path} does not exist (or is not a file); check the path")
     image = irradiance.read_hdr(path)
-    mapping = _resolve_mapping(args.mapping, image.shape)
+    mapping = _resolve_mapping(options["mapping"], image.shape)
     try:
         probe.check_image(image, mapping)
     except InputError as exc:
         raise InputError(f"{path}: {exc}") from None
     if image.shape[-1] != 3:
         raise InputError(f"{path} has {image.shape[-1]} channel(s); the lighting fit needs RGB")
-    mask = None
-    if args.mask_rect is not None:
-        h, w = image.shape[:2]
-        mask = probe.valid_mask(h, w, mapping, distance=args.distance, mask_rect=args.mask_rect)
+    return image, mapping
 
-    fit = fit_lighting(image, mapping, order=order, tolerance=args.tolerance, window=args.window,
-                       lights=lights, max_order=args.max_order, distance=args.distance, mask=mask)
+
+def fit_probe(path: Path, image, mapping: str, options: dict, timings: dict | None = None):
+    """Fit the probe: ``(document, preview, fit)``; ``document`` is what ``sh.json`` holds."""
+    from .lighting import fit_lighting
+
+    mask = None
+    if options["mask_rect"] is not None:
+        h, w = image.shape[:2]
+        mask = probe.valid_mask(h, w, mapping, distance=options["distance"], mask_rect=options["mask_rect"])
+    fit = fit_lighting(image, mapping, order=options["order"], tolerance=options["tolerance"],
+                       window=options["window"], lights=options["lights"], max_order=options["max_order"],
+                       distance=options["distance"], mask=mask, timings=timings)
     document = {
         "format": "sonda SH lighting v1",
         "source": str(path),
@@ -170,7 +181,7 @@ def run(args: argparse.Namespace) -> int:
         "parameters": fit.parameters,
         "error": {
             "mean": fit.error["mean"], "max": fit.error["max"],
-            "meets_tolerance": fit.error["meets_tolerance"], "tolerance": args.tolerance,
+            "meets_tolerance": fit.error["meets_tolerance"], "tolerance": options["tolerance"],
             "definition": "Rec.709 luminance of the model irradiance vs brute-force sum over the probe's "
                           "pixels, |dE|/mean(E) on a 32x16 lat-long grid of normals: mean and max",
         },
@@ -180,17 +191,36 @@ def run(args: argparse.Namespace) -> int:
             for c in fit.candidates
         ],
     }
-    preview = _preview(image, mapping, fit, args.distance, mask)
+    preview = _preview(image, mapping, fit, options["distance"], mask)
+    return document, preview, fit
+
+
+def write_outputs(json_path: Path, png_path: Path, document: dict, preview: np.ndarray, *, overwrite: bool) -> None:
+    """``sh.json`` and its PNG preview, each written whole (:func:`irradiance.atomic_output`)."""
+    from matplotlib import image as mpimg
+
+    with irradiance.atomic_output(json_path, overwrite=overwrite) as tmp_json, \
+            irradiance.atomic_output(png_path, overwrite=overwrite) as tmp_png:
+        tmp_json.write_text(json.dumps(document, indent=2) + "\n")
+        mpimg.imsave(tmp_png, (preview * 255 + 0.5).astype(np.uint8), format="png")
+
+
+def run(args: argparse.Namespace) -> int:
+    options = fit_options(args)
+    out = Path(args.out)
+    if out.suffix.lower() != ".json":
+        raise InputError(f"--out {out} must end in .json (the PNG preview goes beside it)")
+    png = out.with_suffix(".png")
+    check_destination(out, overwrite=args.force)
+    check_destination(png, overwrite=args.force)
+    path = Path(args.probe)
+    image, mapping = read_probe(path, options)
+    document, preview, fit = fit_probe(path, image, mapping, options)
 
     import matplotlib
 
     matplotlib.use("Agg")
-    from matplotlib import image as mpimg
-
-    with irradiance.atomic_output(out, overwrite=args.force) as tmp_json, \
-            irradiance.atomic_output(png, overwrite=args.force) as tmp_png:
-        tmp_json.write_text(json.dumps(document, indent=2) + "\n")
-        mpimg.imsave(tmp_png, (preview * 255 + 0.5).astype(np.uint8))
+    write_outputs(out, png, document, preview, overwrite=args.force)
     lights_text = f" + {len(fit.lights)} light(s)" if fit.lights else ""
     print(f"order {fit.order}{lights_text}: irradiance error mean {fit.error['mean']:.4f}, max {fit.error['max']:.4f} "
           f"({fit.parameters} parameters); wrote {out} and {png}")

@@ -87,6 +87,22 @@ def add_parser(subparsers) -> None:
                               description=__doc__.split("\n\n")[1])
     _add_inputs(p)
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if needed)")
+    add_calibrate_options(p)
+    p.add_argument("--uncertainty-out", metavar="FILE", default=None,
+                   help="also write the per-pixel σ(ln E) of the merged radiance (.exr, .pfm, .tif, .hdr)")
+    p.add_argument("--force", action="store_true", help="replace existing files in DIR")
+    p.set_defaults(func=run_calibrate)
+
+    m = subparsers.add_parser("merge", help="merge a bracket with a saved response into radiance.exr")
+    _add_inputs(m)
+    m.add_argument("--response", required=True, metavar="JSON", help="response.json written by calibrate")
+    m.add_argument("--out", required=True, metavar="EXR", help="output radiance file (.exr, .hdr, .pfm, .tif)")
+    m.add_argument("--force", action="store_true", help="replace an existing output")
+    m.set_defaults(func=run_merge)
+
+
+def add_calibrate_options(p) -> None:
+    """The calibration's options, shared by ``calibrate`` and ``batch calibrate``."""
     p.add_argument("--model", default="debevec", choices=_MODELS, help="response model (default debevec)")
     p.add_argument("--smoothness", type=_smoothness, default=None, metavar="λ|auto",
                    help="smoothness λ of the normalised Debevec–Malik objective (default auto: "
@@ -102,17 +118,13 @@ def add_parser(subparsers) -> None:
     p.add_argument("--prior", default="none", metavar="dorf|none|PATH",
                    help="learned response prior (debevec: MAP curve; emor/polynomial/gamma: a Gaussian on their coefficients): 'dorf' (bundled, learned from DoRF), "
                         "a prior .npz from `learn-prior`, or 'none' (default)")
-    p.add_argument("--uncertainty-out", metavar="FILE", default=None,
-                   help="also write the per-pixel σ(ln E) of the merged radiance (.exr, .pfm, .tif, .hdr)")
-    p.add_argument("--force", action="store_true", help="replace existing files in DIR")
-    p.set_defaults(func=run_calibrate)
 
-    m = subparsers.add_parser("merge", help="merge a bracket with a saved response into radiance.exr")
-    _add_inputs(m)
-    m.add_argument("--response", required=True, metavar="JSON", help="response.json written by calibrate")
-    m.add_argument("--out", required=True, metavar="EXR", help="output radiance file (.exr, .hdr, .pfm, .tif)")
-    m.add_argument("--force", action="store_true", help="replace an existing output")
-    m.set_defaults(func=run_merge)
+
+def calibrate_options(args) -> dict:
+    """The calibration options of ``args`` (:func:`add_calibrate_options`) as plain JSON values."""
+    return {"model": args.model, "smoothness": args.smoothness, "samples": args.samples, "seed": args.seed,
+            "knots": args.knots, "monotone": bool(args.monotone), "refine_exposures": bool(args.refine_exposures),
+            "prior": args.prior}
 
 
 def _load(args):
@@ -159,13 +171,67 @@ def plot_response(path: Path, response, stack, radiance, seed: int = 0) -> None:
     fig.savefig(path)
 
 
+def calibrate_stack(stack, options: dict, staging: Path, *, started: float, progress=None):
+    """Recover the response of ``stack`` with ``options`` (:func:`calibrate_options`), merge it, and
+    write ``response.json``, ``response.png`` and ``radiance.exr`` into ``staging``.
+
+    Returns ``(response, stack, radiance, consistency, weighted, merge_info)`` (``stack`` with the
+    refined exposure times when ``refine_exposures``).
+    """
+    import irradiance
+
+    from ._prior import resolve_prior
+    from .response import recover_response
+
+    step = progress or (lambda text: None)
+    prior = resolve_prior(options["prior"])
+    step("recovering the response")
+    response = recover_response(stack, model=options["model"], smoothness=options["smoothness"],
+                                samples=options["samples"], seed=options["seed"], monotone=options["monotone"],
+                                knots=options["knots"], refine_exposures=options["refine_exposures"],
+                                prior=prior)
+    step("merging")
+    if "exposure_times" in response.parameters:
+        stack = stack.with_times(response.parameters["exposure_times"])
+    radiance, merge_info = merge_bracket(stack, response)
+    if stack.linear:
+        consistency, weighted = {}, {}
+    else:
+        lo, hi = merge_info["merge_code_range"]
+        consistency, weighted = self_consistency(stack, response, radiance, lo, hi)
+    step("writing")
+    diagnostics = dict(response.diagnostics)
+    if merge_info:
+        diagnostics["merge_code_range"] = merge_info["merge_code_range"]
+        if "note" in merge_info:
+            diagnostics["merge_note"] = merge_info["note"]
+    diagnostics["self_consistency_median_stops"] = consistency
+    diagnostics["self_consistency_weighted_median_stops"] = weighted
+    if consistency:
+        diagnostics["self_consistency"] = {
+            "definition": SELF_CONSISTENCY_DEFINITION,
+            "merge_code_range": [lo, hi],
+            "calibrated_code_range": merge_info["calibrated_code_range"],
+            "merge_code_range_rule": (
+                f"the widest run of codes around mid-grey whose median residual is within "
+                f"{merge_info['tolerance_stops']} stops in every channel (fitting._consistency)"),
+            "median_stops": consistency,
+            "hat_weighted_median_stops": weighted,
+        }
+    diagnostics["wall_time_s"] = round(time.perf_counter() - started, 3)
+    response = type(response)(response.log_exposure, response.bit_depth, response.channels,
+                              response.model, response.parameters, response.smoothness, diagnostics)
+    response.save(staging / "response.json")
+    plot_response(staging / "response.png", response, stack, radiance, seed=options["seed"])
+    irradiance.write_hdr(staging / "radiance.exr", radiance)
+    return response, stack, radiance, consistency, weighted, merge_info
+
+
 def run_calibrate(args) -> int:
     from tqdm import tqdm
 
     import irradiance
     from irradiance import atomic_directory
-
-    from .response import recover_response
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -177,57 +243,23 @@ def run_calibrate(args) -> int:
     from ._prior import resolve_prior
     from irradiance._atomic import check_destination
 
-    prior = resolve_prior(args.prior)
+    options = calibrate_options(args)
+    resolve_prior(options["prior"])  # a bad --prior fails before any file is read
     if args.uncertainty_out is not None:
         check_destination(args.uncertainty_out, overwrite=args.force)
     t0 = time.perf_counter()
     steps = tqdm(total=4, desc="calibrate", unit="step", file=sys.stderr, leave=False,
                  disable=not sys.stderr.isatty())
+
+    def progress(text):
+        steps.update()
+        steps.set_postfix_str(text)
+
     with atomic_directory(out, overwrite=args.force) as staging:
         steps.set_postfix_str("loading")
         stack = _load(args)
-        steps.update()
-        steps.set_postfix_str("recovering the response")
-        response = recover_response(stack, model=args.model, smoothness=args.smoothness,
-                                    samples=args.samples, seed=args.seed, monotone=args.monotone,
-                                    knots=args.knots, refine_exposures=args.refine_exposures,
-                                    prior=prior)
-        steps.update()
-        steps.set_postfix_str("merging")
-        if "exposure_times" in response.parameters:
-            stack = stack.with_times(response.parameters["exposure_times"])
-        radiance, merge_info = merge_bracket(stack, response)
-        if stack.linear:
-            consistency, weighted = {}, {}
-        else:
-            lo, hi = merge_info["merge_code_range"]
-            consistency, weighted = self_consistency(stack, response, radiance, lo, hi)
-        steps.update()
-        steps.set_postfix_str("writing")
-        diagnostics = dict(response.diagnostics)
-        if merge_info:
-            diagnostics["merge_code_range"] = merge_info["merge_code_range"]
-            if "note" in merge_info:
-                diagnostics["merge_note"] = merge_info["note"]
-        diagnostics["self_consistency_median_stops"] = consistency
-        diagnostics["self_consistency_weighted_median_stops"] = weighted
-        if consistency:
-            diagnostics["self_consistency"] = {
-                "definition": SELF_CONSISTENCY_DEFINITION,
-                "merge_code_range": [lo, hi],
-                "calibrated_code_range": merge_info["calibrated_code_range"],
-                "merge_code_range_rule": (
-                    f"the widest run of codes around mid-grey whose median residual is within "
-                    f"{merge_info['tolerance_stops']} stops in every channel (fitting._consistency)"),
-                "median_stops": consistency,
-                "hat_weighted_median_stops": weighted,
-            }
-        diagnostics["wall_time_s"] = round(time.perf_counter() - t0, 3)
-        response = type(response)(response.log_exposure, response.bit_depth, response.channels,
-                                  response.model, response.parameters, response.smoothness, diagnostics)
-        response.save(staging / "response.json")
-        plot_response(staging / "response.png", response, stack, radiance, seed=args.seed)
-        irradiance.write_hdr(staging / "radiance.exr", radiance)
+        response, stack, radiance, consistency, weighted, merge_info = calibrate_stack(
+            stack, options, staging, started=t0, progress=progress)
         if args.uncertainty_out is not None:
             from ._uncertainty import radiance_uncertainty
 

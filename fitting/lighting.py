@@ -489,7 +489,7 @@ def extract_lights(envmap, count: int, mapping: str = "equirect", *, remainder_o
 # --------------------------------------------------------------------------- model selection
 def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: float = 0.01, window: str = "none",
                  lights=0, max_order: int = 16, max_lights: int = 3, distance=None, mask=None,
-                 normals=None) -> LightingFit:
+                 normals=None, timings: dict | None = None) -> LightingFit:
     """Choose and fit the lighting model of a probe; every choice reports its error.
 
     ``order``: an int, or ``"auto"``: the smallest order (0, 1, 2, 4, 6, …,
@@ -505,8 +505,13 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     SH irradiance has no negative lobe).
 
     Errors are measured against :func:`brute_force_irradiance` on ``normals``
-    (default :func:`normal_grid`, 32 × 16).
+    (default :func:`normal_grid`, 32 × 16). ``timings``: a dict that receives the
+    seconds spent on the reference irradiance (``reference_s``: the error
+    evaluation's brute-force sums) and on the model search (``models_s``).
     """
+    import time
+
+    started = time.perf_counter()
     if window not in WINDOWS:
         raise InputError(f"unknown window {window!r}; use one of {', '.join(WINDOWS)}")
     if not (isinstance(tolerance, (int, float)) and tolerance > 0):
@@ -536,6 +541,7 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
         both = _brute_force_samples(dirs, radiance * omega[:, None],
                                     np.concatenate([normals, fit_normals]) if max(counts) > 0 else normals)
     reference = both[: len(normals)]
+    reference_done = time.perf_counter()
     top = max_order if auto_order else order
     image_shape = np.shape(envmap)[:2] + (channels,)
 
@@ -606,6 +612,9 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
             candidates.pop()
     error = dict(cand.error, meets_tolerance=cand.meets_tolerance, tolerance=tolerance,
                  normals=f"{len(normals)} lat-long grid normals")
+    if timings is not None:
+        timings["reference_s"] = reference_done - started
+        timings["models_s"] = time.perf_counter() - reference_done
     return LightingFit(order=cand.order, coefficients=np.asarray(c), irradiance=np.asarray(e), lights=ls,
                        window=window, error=error, candidates=tuple(candidates), tolerance=tolerance,
                        parameters=cand.parameters)

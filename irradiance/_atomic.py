@@ -187,7 +187,7 @@ def folder_lock(path: str | os.PathLike) -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def atomic_directory(path: str | os.PathLike, *, overwrite: bool = False) -> Iterator[Path]:
+def atomic_directory(path: str | os.PathLike, *, overwrite: bool = False, keep_others: bool = True) -> Iterator[Path]:
     """Yield a fresh staging folder; on success the outputs appear in ``path`` all at once.
 
     Used by the CLIs that write several outputs to one folder. While the block runs, ``path`` is
@@ -198,7 +198,8 @@ def atomic_directory(path: str | os.PathLike, *, overwrite: bool = False) -> Ite
     without it, or ``path`` holding subfolders) each file is renamed into place in turn (each file
     whole, the set not). A failure, or an interruption, leaves ``path`` as it was; staging folders
     of killed runs are removed by the next run. A file inside ``path`` is only replaced when
-    ``overwrite`` is true.
+    ``overwrite`` is true. ``keep_others=False`` makes the new folder hold only the files
+    written into the staging folder (a batch item redone from scratch).
     """
     import shutil
 
@@ -229,7 +230,7 @@ def atomic_directory(path: str | os.PathLike, *, overwrite: bool = False) -> Ite
                 os.chmod(staging, 0o777 & ~_umask())  # mkdtemp made it 0700: a new folder's usual mode
                 os.rename(staging, path)
                 return
-            kept = [p for p in path.iterdir() if p.name not in names]
+            kept = [p for p in path.iterdir() if p.name not in names] if keep_others else []
             swapped = False
             if all(p.is_file() and not p.is_symlink() for p in kept):
                 for p in kept:
@@ -240,6 +241,10 @@ def atomic_directory(path: str | os.PathLike, *, overwrite: bool = False) -> Ite
                 os.chmod(staging, path.stat().st_mode & 0o7777)
                 swapped = _exchange(staging, path)  # staging now holds the old folder
             if not swapped:
+                if not keep_others:
+                    for p in path.iterdir():
+                        if p.name not in names:
+                            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
                 for name in names:
                     os.replace(staging / name, path / name)
         finally:

@@ -1,0 +1,32 @@
+"""Set-up of a batch worker process, importable before JAX starts (this package imports no JAX).
+
+XLA reads its thread settings when its CPU client starts, at the first computation: a worker
+process must set them before anything of ``fitting`` runs. One thread per worker makes N workers
+use N cores without oversubscribing them, and keeps the results those of a one-thread run.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+
+#: The environment of a one-core worker (also what ``tests/test_determinism.py`` runs under).
+ONE_THREAD_ENV = {
+    "SONDA_THREADS": "1",
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
+}
+
+
+def init_worker(ignore_interrupt: bool = True) -> None:
+    """``ProcessPoolExecutor`` initializer: one thread, and Ctrl-C left to the parent.
+
+    The terminal sends SIGINT to the whole process group; the parent stops handing out items
+    and lets the workers finish the ones in flight, so a worker ignores it.
+    """
+    for key, value in ONE_THREAD_ENV.items():
+        os.environ[key] = value
+    if ignore_interrupt:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
