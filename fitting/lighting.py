@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -133,7 +134,7 @@ def _kernel_table(height: int, width: int, grid_height: int) -> np.ndarray:
     return table
 
 
-def _latlong_grid_irradiance(envmap: np.ndarray, grid_height: int) -> np.ndarray:
+def _latlong_grid_irradiance(envmap: np.ndarray, grid_height: int | Sequence[int]):
     """Exactly :func:`brute_force_irradiance` of a full lat-long at :func:`normal_grid` ``(2h, h)``, by FFT.
 
     With the normal ``n(α, β)`` and the pixel ``ω(θ_i, φ)``, ``n·ω = cos α cos θ_i +
@@ -144,17 +145,25 @@ def _latlong_grid_irradiance(envmap: np.ndarray, grid_height: int) -> np.ndarray
     The kernels do not depend on the image (cached per shape, complex64; the rows
     ``α`` and ``π − α`` share them with the probe rows reversed). Needs ``W = 2H``
     and ``W`` a multiple of ``2h``. Float32 spectra, float64 sums: ~1e-6 of the
-    mean irradiance from the float32 brute force. Returns ``(2h·h, C)`` float64.
+    mean irradiance from the float32 brute force. Returns ``(2h·h, C)`` float64 (a list of them
+    for a sequence of grid heights, which share the image's row spectra).
     """
     height, width, channels = envmap.shape
+    omega_row = probe.solid_angle(height, width, "equirect")[:, 0].astype(np.float32)
+    spectrum = np.fft.rfft(np.asarray(envmap, np.float32) * omega_row[:, None, None], axis=1)
+    spectrum = spectrum.astype(np.complex64).transpose(1, 0, 2)          # (M, H, C)
+    if isinstance(grid_height, (int, np.integer)):
+        return _grid_from_spectra(spectrum, width, int(grid_height))
+    return [_grid_from_spectra(spectrum, width, int(g)) for g in grid_height]
+
+
+def _grid_from_spectra(spectrum: np.ndarray, width: int, grid_height: int) -> np.ndarray:
+    height, channels = spectrum.shape[1], spectrum.shape[2]
     half = (grid_height + 1) // 2
     if (width // 2 + 1) * half * height * 8 <= _KERNEL_CACHE_BYTES:
         table = _kernel_table(height, width, grid_height)
     else:
         table = _kernel_rows(height, width, grid_height, range(half))
-    omega_row = probe.solid_angle(height, width, "equirect")[:, 0]
-    spectrum = np.fft.rfft(np.asarray(envmap, np.float32) * omega_row[:, None, None].astype(np.float32), axis=1)
-    spectrum = spectrum.astype(np.complex64).transpose(1, 0, 2)          # (M, H, C)
     upper = np.matmul(table, spectrum)                                    # rows a < h/2
     lower = np.matmul(table, spectrum[:, ::-1, :])[:, ::-1, :]            # rows h−1−a
     rows = np.concatenate([upper, lower[:, grid_height % 2:, :]], axis=1)  # (M, h, C); odd h: one middle row
@@ -271,10 +280,11 @@ def _luminance(x: np.ndarray) -> np.ndarray:
 def _extract_one(dirs, omega, radiance, radius_deg):
     """Find the brightest compact source, return (light, radiance with it removed)."""
     lum = _luminance(radiance)
-    c1 = project_weighted(dirs, (lum * omega)[:, None], 1)[:, 0]
-    seed = np.array([c1[3], c1[1], c1[2]])  # band 1 is (y, z, x)·0.4886: the mean direction
-    seed = seed / max(np.linalg.norm(seed), 1e-30)
-    candidates = dirs @ seed > 0.0 if np.linalg.norm(c1[1:]) > 0 else np.ones(len(dirs), bool)
+    # The l = 1 band, (L_11, L_1-1, L_10) = 0.4886 Σ (x, y, z) L Ω: the power-weighted mean direction.
+    seed = dirs.T @ (lum * omega)
+    norm = np.linalg.norm(seed)
+    seed = seed / max(norm, 1e-30)
+    candidates = dirs @ seed > 0.0 if norm > 0 else np.ones(len(dirs), bool)
     peak = int(np.argmax(np.where(candidates, lum, -np.inf)))
     cos_peak = dirs @ dirs[peak]
     core = cos_peak > math.cos(math.radians(radius_deg))
@@ -536,7 +546,7 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     if separable and default_normals and all(_latlong_grid_ok(np.shape(envmap), g) for g in grids):
         # The same sums on the lat-long normal grids by FFT (~20× faster than the brute force).
         image = np.asarray(envmap)
-        both = np.concatenate([_latlong_grid_irradiance(image, g) for g in grids])
+        both = np.concatenate(_latlong_grid_irradiance(image, grids))
     else:  # one brute-force pass over the pixels for both normal sets (error grid, light-fit grid)
         both = _brute_force_samples(dirs, radiance * omega[:, None],
                                     np.concatenate([normals, fit_normals]) if max(counts) > 0 else normals)

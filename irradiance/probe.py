@@ -433,9 +433,17 @@ def directions(height: int, width: int, mapping: str = "equirect", *, distance=N
     _check_mapping(mapping)
     _check_shape(height, width, mapping)
     distance = _check_distance(distance) if mapping == "mirrorball" else None
+    return _directions_table(int(height), int(width), mapping, distance).copy()
+
+
+@functools.lru_cache(maxsize=8)
+def _directions_table(height: int, width: int, mapping: str, distance) -> np.ndarray:
+    """:func:`directions`, cached per shape (a batch fits many probes of one size); read-only."""
     ph, pw = _plane_shape(height, width, mapping)
     rows, cols = np.meshgrid(np.arange(ph) + 0.5, np.arange(pw) + 0.5, indexing="ij")
-    return _to_public(_dirs_at(rows, cols, ph, pw, mapping, distance), height, mapping)
+    table = _to_public(_dirs_at(rows, cols, ph, pw, mapping, distance), height, mapping)
+    table.setflags(write=False)
+    return table
 
 
 def pixels(dirs, height: int, width: int, mapping: str = "equirect", *, distance=None) -> np.ndarray:

@@ -1,0 +1,164 @@
+"""Throughput of ``fitting.batch``: items/s and CPU s per item, by engine and workers, and where the time goes.
+
+Run: ``python -m experiments.bench_batch [--probes 200] [--brackets 50] [--cli 4]`` (writes
+``experiments/results/bench_batch.md``).
+
+Data, made in a temporary folder: ``--probes`` 1024 × 512 lat-longs from the four sample probes,
+each rotated about +Y by a whole number of pixels and scaled by a power of two (a new file, new
+content, the same statistics), and ``--brackets`` simulated 3-exposure brackets (±2 EV, 128 × 64,
+sRGB curve, half a code of noise) of the same probes. ``batch light`` runs with ``--order auto
+--lights auto``; ``batch calibrate`` with the defaults.
+
+Rows: one-at-a-time CLI calls (``python -m fitting light`` per item, ``--cli`` items, a fresh
+process each: its start-up, imports and compilation are paid every time; the compilation cache
+on disk is warm), the local engine with 1 and 2 workers, and Dask with a 2-worker
+``LocalCluster``. Throughput is items / wall time of the whole command (start-up included); CPU
+per item is the CPU time of the process tree over the items. Each engine run starts from an
+empty output folder; every row's result columns are checked equal to the first run's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+import irradiance
+from irradiance import Response, camera
+
+PROBES = ["quarry_01_1k", "venice_sunset_1k", "royal_esplanade_1k", "pedestrian_overpass_1k"]
+
+
+def make_probes(folder: Path, count: int) -> None:
+    rng = np.random.default_rng(0)
+    images = [irradiance.read_hdr(irradiance.sample_data("equirect", f"{n}.hdr")) for n in PROBES]
+    for i in range(count):
+        image = images[i % len(images)]
+        shift, stops = int(rng.integers(0, image.shape[1])), int(rng.integers(-2, 3))
+        irradiance.write_hdr(folder / f"probe{i:04d}.hdr", np.roll(image, shift, axis=1) * 2.0 ** stops)
+
+
+def make_brackets(folder: Path, count: int) -> None:
+    import cv2
+
+    rng = np.random.default_rng(1)
+    images = [irradiance.read_hdr(irradiance.sample_data("equirect", f"{n}.hdr"))[::8, ::8] for n in PROBES]
+    for i in range(count):
+        radiance = np.roll(images[i % len(images)], int(rng.integers(0, 128)), axis=1)
+        times = 2.0 ** np.arange(-2, 3, 2) / float(np.median(radiance)) / 8
+        stack = camera.simulate_bracket(radiance, times, Response.srgb(), code_noise=0.5, seed=i)
+        sub = folder / f"bracket{i:03d}"
+        sub.mkdir()
+        for k, image in enumerate(stack.images):
+            cv2.imwrite(str(sub / f"shot{k}.png"), image[..., ::-1])
+        (sub / "times.txt").write_text("".join(f"{float(t)!r}\n" for t in times))
+
+
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def timed(command: list[str]) -> tuple[float, float]:
+    """Wall and CPU seconds (the whole process tree) of a command that must exit 0."""
+    cpu0, t0 = _children_cpu(), time.perf_counter()
+    proc = subprocess.run(command, capture_output=True, text=True)
+    wall, cpu = time.perf_counter() - t0, _children_cpu() - cpu0
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(command[:6])}… failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
+    return wall, cpu
+
+
+def main() -> None:
+    import pyarrow.parquet as pq
+
+    from fitting import batch
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--probes", type=int, default=200)
+    ap.add_argument("--brackets", type=int, default=50)
+    ap.add_argument("--cli", type=int, default=4, help="items timed as one-at-a-time CLI calls")
+    args = ap.parse_args()
+
+    root = Path(tempfile.mkdtemp(prefix="sonda-bench-batch-"))
+    try:
+        (root / "probes").mkdir()
+        (root / "brackets").mkdir()
+        make_probes(root / "probes", args.probes)
+        make_brackets(root / "brackets", args.brackets)
+        py = [sys.executable, "-m", "fitting"]
+        tasks = {
+            "light": (root / "probes", args.probes, ["--mapping", "equirect", "--order", "auto", "--lights", "auto"]),
+            "calibrate": (root / "brackets", args.brackets, []),
+        }
+        rows, breakdown = [], []
+        for task, (inputs, count, options) in tasks.items():
+            singles = sorted(inputs.iterdir())[: args.cli]
+            wall = cpu = 0.0
+            for k, item in enumerate(singles):
+                if task == "light":
+                    command = py + ["light", str(item), *options, "--out", str(root / f"single{k}.json")]
+                else:
+                    command = py + ["calibrate", str(item), "--out", str(root / f"single{k}")]
+                w, c = timed(command)
+                wall, cpu = wall + w, cpu + c
+            rows.append((task, "one CLI call per item", 1, len(singles), len(singles) / wall, cpu / len(singles), "–"))
+            reference = None
+            for label, extra, workers in [("local engine", ["--workers", "1"], 1),
+                                          ("local engine", ["--workers", "2"], 2),
+                                          ("Dask LocalCluster", ["--engine", "dask", "--workers", "2"], 2)]:
+                out = root / f"out-{task}-{label.split()[0]}-{workers}"
+                command = py + ["batch", task, str(inputs), "--out", str(out), *options, *extra, "--no-progress"]
+                w, c = timed(command)
+                table = pq.read_table(out / "results.parquet")
+                same = "–"
+                results = table.select(batch.RESULT_COLUMNS[task])
+                if reference is None:
+                    reference = results
+                    frame = table.to_pylist()
+                    for name in ("read_s", "fit_s", "reference_s", "write_s", "total_s"):
+                        values = [r[name] for r in frame if r.get(name) is not None]
+                        if values:
+                            breakdown.append((task, name, float(np.median(values)), float(np.sum(values)) / len(frame)))
+                else:
+                    same = "yes" if results.equals(reference) else "NO"
+                rows.append((task, label, workers, count, count / w, c / count, same))
+                shutil.rmtree(out)
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+
+    lines = ["| task | how | workers | items | items/s | CPU s per item | result columns = 1-worker run |",
+             "|---|---|---|---|---|---|---|"]
+    lines += [f"| {t} | {how} | {w} | {n} | {rate:.2f} | {cpu:.2f} | {same} |" for t, how, w, n, rate, cpu, same in rows]
+    scaling = []
+    for task in tasks:
+        by = {(how, w): rate for t, how, w, _, rate, _, _ in rows if t == task}
+        one, two = by.get(("local engine", 1)), by.get(("local engine", 2))
+        dask = by.get(("Dask LocalCluster", 2))
+        if one and two:
+            scaling.append(f"- {task}: 2 local workers {two / one:.2f}× the throughput of 1"
+                           + (f"; Dask with 2 workers {dask / one:.2f}×" if dask else ""))
+    lines += ["", "Scaling from 1 to 2 workers:", *scaling, "",
+              "Where the time goes (1-worker run, per item: median s, mean s; `reference_s` is the error "
+              "evaluation's irradiance sums, part of `fit_s`):", "",
+              "| task | stage | median s | mean s |", "|---|---|---|---|"]
+    lines += [f"| {t} | {name} | {med:.3f} | {mean:.3f} |" for t, name, med, mean in breakdown]
+    table = "\n".join(lines)
+    print(table)
+    out = Path(__file__).resolve().parent / "results" / "bench_batch.md"
+    load = os.getloadavg()[0]
+    out.write_text(f"# bench_batch ({time.strftime('%Y-%m-%d %H:%M')}, {args.probes} probes of 1024×512, "
+                   f"{args.brackets} brackets of 3 × 128×64; load average {load:.1f} on {os.cpu_count()} cores)\n\n"
+                   + __doc__.split("\n\n", 2)[2] + "\n\n" + table + "\n")
+
+
+if __name__ == "__main__":
+    main()
