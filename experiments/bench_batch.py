@@ -77,6 +77,41 @@ def timed(command: list[str]) -> tuple[float, float]:
     return wall, cpu
 
 
+def vmap_projection_check(count: int = 8, order: int = 16, repeats: int = 3) -> str:
+    """Does fitting probes of one shape together pay? ``jax.vmap`` of the lat-long SH projection over
+    ``count`` 1k probes against ``count`` calls, one XLA thread (a worker's setting), in a child process."""
+    code = f"""
+import time, numpy as np, jax, jax.numpy as jnp, irradiance
+from fitting import sh
+from irradiance import probe
+img = irradiance.read_hdr(irradiance.sample_data("equirect", "quarry_01_1k.hdr")).astype(np.float32)
+stack = np.stack([np.roll(img, 13 * k, 1) for k in range({count})])
+h, w = img.shape[:2]
+phi = 2 * np.pi * (np.arange(w) + 0.5) / w
+m = np.arange({order} + 1)
+consts = [jnp.asarray(np.asarray(a, np.float32)) for a in (probe.solid_angle(h, w)[:, 0], np.cos(np.outer(np.pi - phi, m)),
+          np.sin(np.outer(np.pi - phi, m)), *sh._latlong_tables(h, {order}))]
+batched = jax.jit(jax.vmap(lambda im, *c: sh._project_latlong_jit(im, *c, {order}), in_axes=(0,) + (None,) * 5))
+seq_t, vm_t = [], []
+for _ in range({repeats} + 1):
+    t = time.perf_counter(); seq = np.stack([sh._project_latlong(s, {order}) for s in stack]); seq_t.append(time.perf_counter() - t)
+    t = time.perf_counter(); vm = np.asarray(batched(jnp.asarray(stack), *consts)); vm_t.append(time.perf_counter() - t)
+print(min(seq_t[1:]), min(vm_t[1:]), float(np.abs(vm - seq).max() / np.abs(seq).max()))
+"""
+    from irradiance._worker import ONE_THREAD_ENV
+
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env=dict(os.environ, **ONE_THREAD_ENV))
+    if proc.returncode != 0:
+        return f"vmap check failed: {proc.stderr[-500:]}"
+    seq, vm, diff = (float(v) for v in proc.stdout.split())
+    return (f"Batched numerics: the order-{order} lat-long SH projection of {count} 1k probes takes {seq * 1000:.0f} ms "
+            f"as {count} calls and {vm * 1000:.0f} ms as one `jax.vmap` over the stack (one XLA thread), and the "
+            f"vmapped sums differ from the single ones by {diff:.1e} of the largest coefficient: batching does not "
+            "pay here (each probe's sums are already large matrix products), and it would make an item's result "
+            "depend on which items it was batched with.")
+
+
 def main() -> None:
     import pyarrow.parquet as pq
 
@@ -135,9 +170,10 @@ def main() -> None:
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
-    lines = ["| task | how | workers | items | items/s | CPU s per item | result columns = 1-worker run |",
-             "|---|---|---|---|---|---|---|"]
-    lines += [f"| {t} | {how} | {w} | {n} | {rate:.2f} | {cpu:.2f} | {same} |" for t, how, w, n, rate, cpu, same in rows]
+    lines = ["| task | how | workers | items | items/s | CPU s per item | cores busy | result columns = 1-worker run |",
+             "|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {t} | {how} | {w} | {n} | {rate:.2f} | {cpu:.2f} | {rate * cpu:.2f} | {same} |"
+              for t, how, w, n, rate, cpu, same in rows]
     scaling = []
     for task in tasks:
         by = {(how, w): rate for t, how, w, _, rate, _, _ in rows if t == task}
@@ -151,6 +187,7 @@ def main() -> None:
               "evaluation's irradiance sums, part of `fit_s`):", "",
               "| task | stage | median s | mean s |", "|---|---|---|---|"]
     lines += [f"| {t} | {name} | {med:.3f} | {mean:.3f} |" for t, name, med, mean in breakdown]
+    lines += ["", vmap_projection_check()]
     table = "\n".join(lines)
     print(table)
     out = Path(__file__).resolve().parent / "results" / "bench_batch.md"

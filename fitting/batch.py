@@ -303,6 +303,11 @@ def process_item(task: str, item: Item, options: dict, folder: str, hashes: tupl
 
 
 # --------------------------------------------------------------------------------------------- engines
+#: Dask settings of the workers the dask engine starts itself (``dask worker`` on a cluster:
+#: ``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False``).
+DASK_WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
+
+
 class _LocalEngine:
     """Worker processes on this machine (spawned: a fork of a process running JAX threads is unsafe)."""
 
@@ -358,8 +363,13 @@ class _DaskEngine:
         if scheduler is None:
             from irradiance._worker import ONE_THREAD_ENV
 
-            cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
-                                   processes=True, env=dict(ONE_THREAD_ENV), dashboard_address=":0")
+            import dask
+
+            # Dask's statistical profiler samples every worker thread's stack every 10 ms: on short
+            # items it took a third of the CPU (measured: 0.45× the local engine's throughput).
+            with dask.config.set(DASK_WORKER_CONFIG):
+                cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
+                                       processes=True, env=dict(ONE_THREAD_ENV), dashboard_address=":0")
             self._own.append(cluster)
             scheduler = cluster
         if isinstance(scheduler, Client):

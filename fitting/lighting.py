@@ -37,12 +37,14 @@ import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 import optimistix as optx
+import scipy.fft
 
 from irradiance import InputError, probe
 from irradiance._errors import check_finite
 
 from .sh import (
     _basis,
+    _basis_jit,
     _check_order,
     _probe_samples,
     band_of_index,
@@ -123,13 +125,14 @@ def _kernel_rows(height: int, width: int, grid_height: int, rows) -> np.ndarray:
     out = np.empty((width // 2 + 1, len(alpha), height), np.complex64)
     for k, a in enumerate(alpha):
         kernel = np.maximum(np.cos(a) * np.cos(theta)[:, None] + np.sin(a) * np.sin(theta)[:, None] * x, 0.0)
-        out[:, k, :] = np.fft.rfft(kernel, axis=1).T
+        out[:, k, :] = scipy.fft.rfft(kernel, axis=1).T
     return out
 
 
 @functools.lru_cache(maxsize=4)
-def _kernel_table(height: int, width: int, grid_height: int) -> np.ndarray:
-    table = _kernel_rows(height, width, grid_height, range((grid_height + 1) // 2))
+def _kernel_table(height: int, width: int, grid_heights: tuple) -> np.ndarray:
+    """:func:`_kernel_rows` of the upper half of every grid in ``grid_heights``, stacked along the rows."""
+    table = np.concatenate([_kernel_rows(height, width, g, range((g + 1) // 2)) for g in grid_heights], axis=1)
     table.setflags(write=False)
     return table
 
@@ -143,33 +146,35 @@ def _latlong_grid_irradiance(envmap: np.ndarray, grid_height: int | Sequence[int
     so ``E(α_a, β_j) = Σ_i Ω_i (k_ai ⊛ L_i)[j r]`` (:func:`_kernel_rows`) and, in
     the Fourier domain, one ``(normal rows × probe rows)`` matrix product per frequency.
     The kernels do not depend on the image (cached per shape, complex64; the rows
-    ``α`` and ``π − α`` share them with the probe rows reversed). Needs ``W = 2H``
-    and ``W`` a multiple of ``2h``. Float32 spectra, float64 sums: ~1e-6 of the
-    mean irradiance from the float32 brute force. Returns ``(2h·h, C)`` float64 (a list of them
-    for a sequence of grid heights, which share the image's row spectra).
+    ``α`` and ``π − α`` share them with the probe rows reversed, and every grid asked
+    for shares one product). Needs ``W = 2H`` and ``W`` a multiple of ``2h``. Float32
+    spectra, float64 sums: ~1e-6 of the mean irradiance from the float32 brute force.
+    Returns ``(2h·h, C)`` float64 (a list of them for a sequence of grid heights).
     """
+    single = isinstance(grid_height, (int, np.integer))
+    grids = (int(grid_height),) if single else tuple(int(g) for g in grid_height)
     height, width, channels = envmap.shape
     omega_row = probe.solid_angle(height, width, "equirect")[:, 0].astype(np.float32)
-    spectrum = np.fft.rfft(np.asarray(envmap, np.float32) * omega_row[:, None, None], axis=1)
-    spectrum = spectrum.astype(np.complex64).transpose(1, 0, 2)          # (M, H, C)
-    if isinstance(grid_height, (int, np.integer)):
-        return _grid_from_spectra(spectrum, width, int(grid_height))
-    return [_grid_from_spectra(spectrum, width, int(g)) for g in grid_height]
-
-
-def _grid_from_spectra(spectrum: np.ndarray, width: int, grid_height: int) -> np.ndarray:
-    height, channels = spectrum.shape[1], spectrum.shape[2]
-    half = (grid_height + 1) // 2
-    if (width // 2 + 1) * half * height * 8 <= _KERNEL_CACHE_BYTES:
-        table = _kernel_table(height, width, grid_height)
+    weighted = np.ascontiguousarray((np.asarray(envmap, np.float32) * omega_row[:, None, None]).transpose(0, 2, 1))
+    spectrum = scipy.fft.rfft(weighted, axis=-1)                          # (H, C, M) complex64
+    # The probe rows as they are (upper normal rows) and reversed (their mirror rows): 2C columns.
+    both = np.concatenate([spectrum, spectrum[::-1]], axis=1).transpose(2, 0, 1)  # (M, H, 2C)
+    halves = [(g + 1) // 2 for g in grids]
+    if (width // 2 + 1) * sum(halves) * height * 8 <= _KERNEL_CACHE_BYTES:
+        table = _kernel_table(height, width, grids)
+        products = np.matmul(table, both)                                 # (M, Σ halves, 2C)
     else:
-        table = _kernel_rows(height, width, grid_height, range(half))
-    upper = np.matmul(table, spectrum)                                    # rows a < h/2
-    lower = np.matmul(table, spectrum[:, ::-1, :])[:, ::-1, :]            # rows h−1−a
-    rows = np.concatenate([upper, lower[:, grid_height % 2:, :]], axis=1)  # (M, h, C); odd h: one middle row
-    conv = np.fft.irfft(rows.astype(np.complex128), n=width, axis=0)      # (W, h, C)
-    r = width // (2 * grid_height)
-    return conv[::r].transpose(1, 0, 2).reshape(-1, channels)
+        products = np.concatenate([np.matmul(_kernel_rows(height, width, g, range(h)), both)
+                                   for g, h in zip(grids, halves)], axis=1)
+    out, start = [], 0
+    for g, half in zip(grids, halves):
+        block = products[:, start:start + half]
+        start += half
+        upper, lower = block[..., :channels], block[:, ::-1, channels:]   # rows a < h/2, rows h−1−a
+        rows = np.concatenate([upper, lower[:, g % 2:]], axis=1)          # (M, h, C); odd h: one middle row
+        conv = scipy.fft.irfft(rows.astype(np.complex128), n=width, axis=0)  # (W, h, C)
+        out.append(conv[:: width // (2 * g)].transpose(1, 0, 2).reshape(-1, channels))
+    return out[0] if single else out
 
 
 def _latlong_grid_ok(shape, grid_height: int) -> bool:
@@ -277,9 +282,20 @@ def _luminance(x: np.ndarray) -> np.ndarray:
     return x @ LUMINANCE_WEIGHTS if x.shape[-1] == 3 else x.mean(-1)
 
 
-def _extract_one(dirs, omega, radiance, radius_deg):
-    """Find the brightest compact source, return (light, radiance with it removed)."""
-    lum = _luminance(radiance)
+@dataclasses.dataclass(frozen=True)
+class _Removal:
+    """What extracting one light changed: the probe samples ``index`` went from ``before`` to ``after``."""
+
+    index: np.ndarray
+    before: np.ndarray
+    after: np.ndarray
+
+
+def _extract_one(dirs, omega, radiance, lum, radius_deg):
+    """Find the brightest compact source in ``radiance`` (and its luminance ``lum``), remove it in place.
+
+    Returns (light, :class:`_Removal`).
+    """
     # The l = 1 band, (L_11, L_1-1, L_10) = 0.4886 Σ (x, y, z) L Ω: the power-weighted mean direction.
     seed = dirs.T @ (lum * omega)
     norm = np.linalg.norm(seed)
@@ -287,18 +303,20 @@ def _extract_one(dirs, omega, radiance, radius_deg):
     candidates = dirs @ seed > 0.0 if norm > 0 else np.ones(len(dirs), bool)
     peak = int(np.argmax(np.where(candidates, lum, -np.inf)))
     cos_peak = dirs @ dirs[peak]
-    core = cos_peak > math.cos(math.radians(radius_deg))
+    core_index = np.flatnonzero(cos_peak > math.cos(math.radians(radius_deg)))
     ring = (cos_peak <= math.cos(math.radians(radius_deg))) & (cos_peak > math.cos(math.radians(2 * radius_deg)))
     background = np.median(radiance[ring], axis=0) if np.any(ring) else np.zeros(radiance.shape[1])
-    excess = np.maximum(radiance[core] - background, 0.0)
-    power = (excess * omega[core, None]).sum(0)  # W m⁻² at normal incidence
-    weight = _luminance(excess) * omega[core]
-    direction = (dirs[core] * weight[:, None]).sum(0)
+    before = radiance[core_index]
+    excess = np.maximum(before - background, 0.0)
+    power = (excess * omega[core_index, None]).sum(0)  # W m⁻² at normal incidence
+    weight = _luminance(excess) * omega[core_index]
+    direction = (dirs[core_index] * weight[:, None]).sum(0)
     direction = direction / max(np.linalg.norm(direction), 1e-30)
-    remainder = radiance.copy()
-    remainder[core] = np.minimum(radiance[core], background)
-    light = DirectionalLight(direction=direction, irradiance=power, solid_angle=float(omega[core].sum()))
-    return light, remainder
+    after = np.minimum(before, background)
+    radiance[core_index] = after
+    lum[core_index] = _luminance(after)
+    light = DirectionalLight(direction=direction, irradiance=power, solid_angle=float(omega[core_index].sum()))
+    return light, _Removal(core_index, before, after)
 
 
 def _even_bands_mask(order: int) -> np.ndarray:
@@ -453,14 +471,36 @@ def _remainder_model(lights, rest_coeffs_full, angles_target, order, refine, top
 
 
 def _extract_sequence(dirs, omega, radiance, count, radius_deg):
-    """Lights 1..count and the remaining radiance after each (a prefix is the smaller fit)."""
-    lights, rests = [], []
-    rest = radiance
+    """Lights 1..count and what removing each changed (a prefix is the smaller fit).
+
+    Returns ``(lights, removals)``; the radiance left after the first k lights is ``radiance``
+    with ``removals[:k]`` applied (:func:`_rest_coefficients` projects it without forming it).
+    """
+    rest = np.array(radiance, np.float64)  # one working copy, changed in place light by light
+    lum = _luminance(rest)
+    lights, removals = [], []
     for _ in range(int(count)):
-        light, rest = _extract_one(dirs, omega, rest, radius_deg)
+        light, removal = _extract_one(dirs, omega, rest, lum, radius_deg)
         lights.append(light)
-        rests.append(rest)
-    return lights, rests
+        removals.append(removal)
+    return lights, removals
+
+
+def _rest_coefficients(full, dirs, omega, removals, order):
+    """SH coefficients (to ``order``) of the radiance left after ``removals``: the projection is
+    linear, so those of the whole probe (``full``, to ``order`` or more) plus each removal's change
+    (a few hundred pixels) instead of a new pass over the probe."""
+    coeffs = np.array(full[: (order + 1) ** 2], np.float64)
+    if removals:
+        index = np.concatenate([r.index for r in removals])
+        change = np.concatenate([(r.after - r.before) for r in removals]) * omega[index, None]
+        size = max(256, 1 << (len(index) - 1).bit_length())  # bucketed: few shapes, few compilations
+        points = np.zeros((size, 3), np.float32)
+        points[:, 2] = 1.0
+        points[: len(index)] = dirs[index]
+        basis = np.asarray(_basis_jit(jnp.asarray(points), order), np.float64)[: len(index)]
+        coeffs = coeffs + basis.T @ change
+    return coeffs
 
 
 def extract_lights(envmap, count: int, mapping: str = "equirect", *, remainder_order: int = 2, distance=None,
@@ -489,8 +529,9 @@ def extract_lights(envmap, count: int, mapping: str = "equirect", *, remainder_o
     if isinstance(count, bool) or int(count) != count or count < 1:
         raise InputError(f"light count={count!r} must be a positive integer")
     dirs, omega, radiance = _probe_samples(envmap, mapping, distance, mask)
-    lights, rests = _extract_sequence(dirs, omega, radiance, count, radius_deg)
-    rest_coeffs = project_weighted(dirs, rests[-1] * omega[:, None], remainder_order)
+    lights, removals = _extract_sequence(dirs, omega, radiance, count, radius_deg)
+    rest_coeffs = _rest_coefficients(project_weighted(dirs, radiance * omega[:, None], remainder_order), dirs,
+                                     omega, removals, remainder_order)
     normals = normal_grid(64, 32) if fit_normals is None else np.asarray(fit_normals, np.float64)
     target = _brute_force_samples(dirs, radiance * omega[:, None], normals)
     return _remainder_model(lights, rest_coeffs, (normals, target), remainder_order, refine)
@@ -584,12 +625,12 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
         return ok
 
     if max(counts) > 0:
-        extracted, rests = _extract_sequence(dirs, omega, radiance, max(counts), 4.0)
+        extracted, removals = _extract_sequence(dirs, omega, radiance, max(counts), 4.0)
         fit_target = (fit_normals, both[len(normals):])
         # Every (light count, remainder order) of the search in one batched solve (one Gram matrix).
         linear = _linear_light_models(extracted, fit_target, [(k, o) for k in counts if k > 0 for o in orders], top)
     for k in counts:
-        rest_full = full if k == 0 else project(rests[k - 1], top)
+        rest_full = full if k == 0 else _rest_coefficients(full, dirs, omega, removals[:k], top)
         for o in orders:
             if k == 0:
                 c = full[: (o + 1) ** 2]
@@ -608,7 +649,7 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
         best = min(models, key=lambda m: m[0].error["mean"])
     cand, c, e, ls = best
     if cand.lights > 0:  # refine the chosen model's directions (LM) and re-measure it
-        rest_full = project(rests[cand.lights - 1], cand.order)
+        rest_full = _rest_coefficients(full, dirs, omega, removals[: cand.lights], cand.order)
         ls, c = _remainder_model(extracted[: cand.lights], rest_full, fit_target, cand.order, refine=True, top=top,
                                  max_lights=max(counts))
         if window != "none":
