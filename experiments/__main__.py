@@ -28,6 +28,7 @@ EXPERIMENTS: dict[str, str] = {
     "merge": "merging: weighting × exposures × noise → radiance error, time; OpenCV, colour-hdri",
     "self_consistency": "Memorial self-consistency: weighting × code range → residual; its noise floor",
     "lighting": "SH lighting: order 1–16 × probe → irradiance error vs brute force, ringing, windows, lights",
+    "lighting_models": "diffuse lighting families (SH 1/2, ZH3, ambient cube, lights + SH) × probe → error, cost",
     "ao": "ambient occlusion: samples and bake method → error vs high-sample reference, bake time",
     "render_targets": "renderer: fps and per-stage time against render-target size",
     "stability": "the extremes: each case's outcome (result and error, or a clear error)",

@@ -164,7 +164,8 @@ def main() -> None:
                         if values:
                             breakdown.append((task, name, float(np.median(values)), float(np.sum(values)) / len(frame)))
                 else:
-                    same = "yes" if results.equals(reference) else "NO"
+                    same = "yes" if results.equals(reference) else "NO: " + ", ".join(
+                        name for name in results.column_names if not results[name].equals(reference[name]))
                 rows.append((task, label, workers, count, count / w, c / count, same))
                 shutil.rmtree(out)
     finally:

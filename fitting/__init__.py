@@ -40,3 +40,5 @@ from .lighting import (
 # --- compositing fits (_plane_albedo.py) ------------------------------------
 from ._plane_albedo import fit_plane_albedo as fit_plane_albedo, PlaneAlbedoFit as PlaneAlbedoFit
 from ._plane_albedo import PlaneFitError as PlaneFitError
+# --- dataset-scale fits (batch.py: imported as a module) --------------------
+from . import batch as batch

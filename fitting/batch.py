@@ -320,10 +320,12 @@ class _LocalEngine:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
-        from irradiance._worker import init_worker
+        from irradiance._worker import init_worker, one_thread_environment
 
-        self.pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                        initializer=init_worker)
+        with one_thread_environment():
+            self.pool = ProcessPoolExecutor(max_workers=self.workers,
+                                            mp_context=multiprocessing.get_context("spawn"), initializer=init_worker)
+            self.pool.submit(int).result()  # a spawn pool starts every worker at its first task: now
 
     def submit(self, *args):
         return self.pool.submit(process_item, *args)
@@ -361,13 +363,13 @@ class _DaskEngine:
             raise InputError("--engine dask needs dask.distributed: pip install 'dask[distributed]'") from None
         self._own = []
         if scheduler is None:
-            from irradiance._worker import ONE_THREAD_ENV
+            from irradiance._worker import ONE_THREAD_ENV, one_thread_environment
 
             import dask
 
             # Dask's statistical profiler samples every worker thread's stack every 10 ms: on short
             # items it took a third of the CPU (measured: 0.45× the local engine's throughput).
-            with dask.config.set(DASK_WORKER_CONFIG):
+            with dask.config.set(DASK_WORKER_CONFIG), one_thread_environment():
                 cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
                                        processes=True, env=dict(ONE_THREAD_ENV), dashboard_address=":0")
             self._own.append(cluster)

@@ -7,6 +7,7 @@ use N cores without oversubscribing them, and keeps the results those of a one-t
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 
@@ -18,6 +19,23 @@ ONE_THREAD_ENV = {
     "MKL_NUM_THREADS": "1",
     "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
 }
+
+
+@contextlib.contextmanager
+def one_thread_environment():
+    """While the block runs, :data:`ONE_THREAD_ENV` is this process's environment, so that the
+    processes it starts inherit it from their first instruction: OpenBLAS sizes its thread pool
+    when NumPy is imported, before any initializer could change it."""
+    saved = {key: os.environ.get(key) for key in ONE_THREAD_ENV}
+    os.environ.update(ONE_THREAD_ENV)
+    try:
+        yield
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
 
 
 def init_worker(ignore_interrupt: bool = True) -> None:

@@ -1,0 +1,166 @@
+"""Diffuse lighting model families beside SH, fitted to the same irradiance and compared on the same error.
+
+Every family is linear in its colours, so each fit is one least-squares solve (lineax
+Cholesky on the normal equations, float64) of the model's irradiance against the brute-force
+irradiance ``E(n) = Σ_i L(ω_i) max(0, n·ω_i) Ω_i`` at the 64 × 32 lat-long grid of normals
+(:func:`fitting.lighting.normal_grid`, the light-fit grid of :func:`fitting.fit_lighting`), and
+is scored by :func:`fitting.irradiance_error` on the 32 × 16 error grid. Families (irradiance
+models, not divided by π):
+
+- ``sh1``, ``sh2``: SH of order 1 or 2, ``E(n) = Σ_k e_k Y_k(n)`` (the basis of :mod:`fitting.sh`);
+  4 and 9 coefficients per channel.
+- ``zh3``: quadratic zonal harmonics (Roughton et al., "ZH3: Quadratic Zonal Harmonics",
+  i3D 2024): SH order 1 plus one zonal band-2 term along the axis ``a`` of the luminance's
+  order-1 band, ``E(n) = Σ_{k<4} e_k Y_k(n) + z · (3 (a·n)² − 1) / 2``; 5 numbers per channel
+  (the axis comes from the order-1 coefficients, so it costs none).
+- ``ambient_cube``: Valve's ambient cube (McTaggart, "Half-Life 2 / Source Shading", GDC 2004),
+  ``E(n) = n_x² C_{±x} + n_y² C_{±y} + n_z² C_{±z}`` with the sign of each component of ``n``
+  choosing the colour; 6 colours.
+
+Shader cost (:data:`SHADER_COST`): the vector instructions of a direct GLSL evaluation
+(one vec3 multiply-add counts 1, a scalar operation 1) and the texture reads per pixel.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+
+from irradiance import InputError
+
+from .lighting import _latlong_grid_irradiance, _latlong_grid_ok, irradiance_error, normal_grid
+from .sh import _basis_jit, _probe_samples
+
+__all__ = ["FAMILIES", "SHADER_COST", "FamilyFit", "fit_family", "compare_families"]
+
+FAMILIES = ("sh1", "sh2", "zh3", "ambient_cube")
+
+#: GLSL cost per pixel of evaluating each family: vector ALU instructions and texture reads.
+#: sh1: 3 MADs on the constant term. sh2: the 5 quadratic monomials (5), 8 MADs. zh3: sh1's 3,
+#: the axis dot product, t² and 1.5 t² − 0.5 (2), 1 MAD. ambient_cube: n² (1), 3 selects, 3 MADs.
+SHADER_COST = {
+    "sh1": {"alu": 3, "texture_reads": 0},
+    "sh2": {"alu": 13, "texture_reads": 0},
+    "zh3": {"alu": 7, "texture_reads": 0},
+    "ambient_cube": {"alu": 7, "texture_reads": 0},
+}
+_NUMBERS_PER_CHANNEL = {"sh1": 4, "sh2": 9, "zh3": 5, "ambient_cube": 6}
+_Y00 = 0.5 / math.sqrt(math.pi)
+_Y1 = math.sqrt(3.0 / (4.0 * math.pi))
+
+
+@dataclasses.dataclass(frozen=True)
+class FamilyFit:
+    """One family fitted to one probe.
+
+    ``coefficients``: ``(P, C)`` — the irradiance coefficients in the family's own basis
+    (:func:`design`); ``axis``: the zonal axis (``zh3``) or None; ``parameters``: numbers a
+    shader stores; ``error``: ``{"mean", "max"}`` against the brute-force irradiance;
+    ``fit_s``: seconds for the solve (the reference irradiance excluded).
+    """
+
+    family: str
+    coefficients: np.ndarray
+    axis: np.ndarray | None
+    parameters: int
+    error: dict
+    fit_s: float
+    shader: dict
+
+    def irradiance_at(self, normals) -> np.ndarray:
+        """The model's irradiance ``E(n)`` at unit normals ``(M, 3)``: ``(M, C)`` float64."""
+        return design(self.family, np.asarray(normals, np.float64), self.axis) @ self.coefficients
+
+
+def design(family: str, normals: np.ndarray, axis=None) -> np.ndarray:
+    """The family's irradiance basis at unit ``normals (M, 3)``: ``(M, P)`` float64 columns."""
+    normals = np.asarray(normals, np.float64)
+    x, y, z = normals[:, 0], normals[:, 1], normals[:, 2]
+    if family in ("sh1", "sh2"):
+        order = 1 if family == "sh1" else 2
+        with jax.enable_x64(True):
+            return np.asarray(_basis_jit(jnp.asarray(normals), order), np.float64)
+    if family == "zh3":
+        if axis is None:
+            raise InputError("zh3 needs its zonal axis (a unit 3-vector)")
+        t = normals @ np.asarray(axis, np.float64)
+        return np.stack([np.full_like(x, _Y00), _Y1 * y, _Y1 * z, _Y1 * x, 0.5 * (3 * t * t - 1)], -1)
+    if family == "ambient_cube":
+        columns = []
+        for c in (x, y, z):
+            columns += [np.where(c > 0, c * c, 0.0), np.where(c < 0, c * c, 0.0)]
+        return np.stack(columns, -1)  # +x, −x, +y, −y, +z, −z
+    raise InputError(f"unknown lighting family {family!r}; use one of {', '.join(FAMILIES)}")
+
+
+@jax.jit
+def _normal_equations_solve(a, b):
+    gram = a.T @ a
+    gram = gram + 1e-12 * jnp.trace(gram) / gram.shape[0] * jnp.eye(gram.shape[0], dtype=gram.dtype)
+    operator = lx.MatrixLinearOperator(gram, lx.positive_semidefinite_tag)
+    sol = jax.vmap(lambda rhs: lx.linear_solve(operator, rhs, lx.Cholesky(), throw=False), in_axes=1)(a.T @ b)
+    return sol.value.T, jnp.all(sol.result == lx.RESULTS.successful)
+
+
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Least squares ``min ‖A x − b‖`` per column of ``b``: one lineax Cholesky solve, float64."""
+    scale = float(np.mean(np.abs(b))) or 1.0
+    with jax.enable_x64(True):
+        value, ok = _normal_equations_solve(jnp.asarray(a), jnp.asarray(b / scale))
+        value, ok = np.asarray(value), bool(ok)
+    if not ok or not np.all(np.isfinite(value)):
+        raise RuntimeError("lighting family fit: the least-squares solve failed")
+    return value * scale
+
+
+def _zonal_axis(fit_normals, target) -> np.ndarray:
+    """The luminance's order-1 direction (ZH3's axis): from an order-1 fit of the luminance irradiance."""
+    luminance = target @ np.array([0.2126, 0.7152, 0.0722]) if target.shape[1] == 3 else target.mean(1)
+    e1 = _solve(design("sh1", fit_normals), luminance[:, None])[:, 0]
+    axis = np.array([e1[3], e1[1], e1[2]])  # band 1 is (y, z, x)
+    norm = np.linalg.norm(axis)
+    return axis / norm if norm > 0 else np.array([0.0, 1.0, 0.0])
+
+
+def fit_family(family: str, references) -> FamilyFit:
+    """Fit ``family`` to precomputed ``references = (fit_normals, fit_target, error_normals, error_target)``."""
+    fit_normals, fit_target, error_normals, error_target = references
+    t0 = time.perf_counter()
+    axis = _zonal_axis(fit_normals, fit_target) if family == "zh3" else None
+    coefficients = _solve(design(family, fit_normals, axis), fit_target)
+    fit_s = time.perf_counter() - t0
+    model = design(family, error_normals, axis) @ coefficients
+    channels = fit_target.shape[1]
+    return FamilyFit(family=family, coefficients=coefficients, axis=axis,
+                     parameters=_NUMBERS_PER_CHANNEL[family] * channels,
+                     error=irradiance_error(model, error_target), fit_s=fit_s, shader=dict(SHADER_COST[family]))
+
+
+def references(envmap, mapping: str = "equirect", *, distance=None, mask=None):
+    """The brute-force irradiance on the fit grid (64 × 32) and the error grid (32 × 16)."""
+    from .lighting import _brute_force_samples
+
+    fit_normals, error_normals = normal_grid(64, 32), normal_grid()
+    envmap = np.asarray(envmap)
+    if mapping == "equirect" and mask is None and all(_latlong_grid_ok(envmap.shape, g) for g in (16, 32)):
+        error_target, fit_target = _latlong_grid_irradiance(envmap, [16, 32])
+    else:
+        dirs, omega, radiance = _probe_samples(envmap, mapping, distance, mask)
+        both = _brute_force_samples(dirs, radiance * omega[:, None], np.concatenate([error_normals, fit_normals]))
+        error_target, fit_target = both[: len(error_normals)], both[len(error_normals):]
+    return fit_normals, fit_target, error_normals, error_target
+
+
+def compare_families(envmap, mapping: str = "equirect", *, families=FAMILIES, distance=None, mask=None) -> list:
+    """Every family in ``families`` fitted to one probe, in order: a list of :class:`FamilyFit`."""
+    unknown = [f for f in families if f not in FAMILIES]
+    if unknown:
+        raise InputError(f"unknown lighting family {unknown[0]!r}; use one of {', '.join(FAMILIES)}")
+    refs = references(envmap, mapping, distance=distance, mask=mask)
+    return [fit_family(f, refs) for f in families]
