@@ -21,9 +21,10 @@ gathers, the sums and the division into one loop over the elements, split
 over the CPU cores, that reads each code once and writes ``log2 E`` once; a
 second, vectorised kernel turns it into ``E = 2^r`` in place (:func:`_exp2`;
 fused into the gather loop, XLA's scalar ``exp`` cost as much as the lookups). The stack is handed to XLA without
-a copy (viewed from its first 64-byte aligned element that starts a pixel, so
-XLA can alias it; the few elements before it are merged by NumPy) and the
-result is handed back without a copy (:class:`_HostBuffer`). The loop is
+a copy when it is 64-byte aligned, so that XLA can alias it (an unaligned stack is
+copied once: :func:`_aligned`; every pixel goes through the same kernel, so the
+result does not depend on where the image lies in memory), and the result is
+handed back without a copy (:class:`_HostBuffer`). The loop is
 scalar (XLA does not vectorise gathers), about 1 ns per lookup per core, so it
 runs at a few times the memory-bandwidth floor rather than at it.
 
@@ -229,20 +230,9 @@ def _tables(stack: Stack, response: Response, weights: np.ndarray, lo: int, hi: 
 # ----------------------------------------------------------------------------
 # The fused kernel
 # ----------------------------------------------------------------------------
-def _exposure_codes(codes, n: int, m: int, start: int):
-    """Exposure ``i``'s codes for output elements ``0 … m − 1`` from the aligned view ``codes``.
-
-    Element ``p ≥ start`` of exposure ``i`` is ``codes[i·m + p − start]``. For
-    ``p < start`` exposures ``i ≥ 1`` read the previous exposure's tail and
-    exposure 0 reads zeros (padding): valid codes, so the lookups stay in
-    bounds; those few outputs are recomputed by NumPy afterwards.
-    """
-    import jax.numpy as jnp
-
-    first = codes[0:m - start]
-    out = [jnp.pad(first, (start, 0)) if start else first]
-    out += [codes[i * m - start:(i + 1) * m - start] for i in range(1, n)]
-    return out
+def _exposure_codes(codes, n: int, m: int):
+    """Exposure ``i``'s codes for output elements ``0 … m − 1``: ``codes[i·m : (i+1)·m]``."""
+    return [codes[i * m:(i + 1) * m] for i in range(n)]
 
 
 # 2^f = exp(f ln 2) on f ∈ [−1/2, 1/2]: Taylor coefficients (ln 2)^k / k!, k ≤ 7. The truncation
@@ -278,7 +268,7 @@ def _exp2_kernel():
 
 
 @functools.lru_cache(maxsize=None)
-def _kernel(n: int, m: int, channels: int, levels: int, start: int):
+def _kernel(n: int, m: int, channels: int, levels: int):
     """Jitted ``log2 E`` of ``n`` exposures of ``m`` elements each (one fused XLA loop).
 
     The ``2^r`` is a second kernel (:func:`_exp2_kernel`, in place): fused into
@@ -291,7 +281,7 @@ def _kernel(n: int, m: int, channels: int, levels: int, start: int):
     def kernel(codes, tables):
         offsets = jnp.arange(channels, dtype=jnp.int32) * levels
         acc = None
-        for i, z in enumerate(_exposure_codes(codes, n, m, start)):
+        for i, z in enumerate(_exposure_codes(codes, n, m)):
             index = z.reshape(-1, channels).astype(jnp.int32) + offsets
             pair = tables[i].at[index].get(mode="promise_in_bounds")  # codes < levels: Stack checks
             acc = pair if acc is None else acc + pair
@@ -301,7 +291,7 @@ def _kernel(n: int, m: int, channels: int, levels: int, start: int):
 
 
 @functools.lru_cache(maxsize=None)
-def _mask_kernel(n: int, m: int, start: int):
+def _mask_kernel(n: int, m: int):
     """Jitted mask (module doc) from the codes alone: usable ⇔ some code in [lo, hi].
 
     A separate kernel: returned from the merge kernel as a second output it
@@ -311,7 +301,7 @@ def _mask_kernel(n: int, m: int, start: int):
     import jax.numpy as jnp
 
     def kernel(codes, lo, hi):
-        exposures = _exposure_codes(codes, n, m, start)
+        exposures = _exposure_codes(codes, n, m)
         usable = functools.reduce(jnp.logical_or, [(z >= lo) & (z <= hi) for z in exposures])
         mask = jnp.where(usable, MASK_VALID,
                          jnp.where(exposures[0] > hi, MASK_SATURATED,
@@ -339,17 +329,21 @@ class _HostBuffer:
         }
 
 
-def _reference_merge_numpy(codes: np.ndarray, tables: np.ndarray, lo: int, hi: int):
-    """The same merge in NumPy for a few pixels ``codes`` (N, P, C)."""
-    n, _, channels = codes.shape
-    levels = tables.shape[1] // channels
-    idx = codes.astype(np.intp) + np.arange(channels) * levels
-    acc = sum(tables[i][idx[i]] for i in range(n))
-    radiance = np.exp2(acc[..., 1].astype(np.float64) / acc[..., 0]).astype(np.float32)
-    usable = np.any((codes >= lo) & (codes <= hi), axis=0)
-    mask = np.where(usable, MASK_VALID, np.where(codes[0] > hi, MASK_SATURATED,
-                                                 np.where(codes[-1] < lo, MASK_BLACK, MASK_CLIPPED_BOTH)))
-    return radiance, mask.astype(np.uint8)
+def _aligned(flat: np.ndarray) -> np.ndarray:
+    """``flat`` itself when it starts on an :data:`_ALIGN`-byte boundary, else an aligned copy.
+
+    XLA aliases an aligned host buffer without a copy. An unaligned one used to have its first
+    elements merged by a NumPy formula (float64 ``exp2``) and the rest by the kernel (float32
+    polynomial): which pixels got which, and so the result's last bits, depended on where the
+    allocator put the image. Every pixel now goes through the kernel.
+    """
+    if flat.ctypes.data % _ALIGN == 0:
+        return flat
+    raw = np.empty(flat.nbytes + _ALIGN, np.uint8)
+    offset = (-raw.ctypes.data) % _ALIGN
+    out = raw[offset: offset + flat.nbytes].view(flat.dtype)
+    out[:] = flat
+    return out
 
 
 def _merge_codes(images: np.ndarray, tables: np.ndarray, lo: int, hi: int, with_mask: bool):
@@ -357,33 +351,20 @@ def _merge_codes(images: np.ndarray, tables: np.ndarray, lo: int, hi: int, with_
 
     n, h, w, channels = images.shape
     m = h * w * channels
-    flat = np.ascontiguousarray(images).reshape(-1)
+    flat = _aligned(np.ascontiguousarray(images).reshape(-1))
     levels = tables.shape[1] // channels
-    start = 0  # first element that is 64-byte aligned and starts a pixel
-    while start < m and ((flat.ctypes.data + start * flat.itemsize) % _ALIGN or start % channels):
-        start += 1
-    if start >= m:  # a tiny image: NumPy alone
-        radiance, mask = _reference_merge_numpy(flat.reshape(n, -1, channels), tables, lo, hi)
-    else:
-        try:
-            device = jax.devices("cpu")[0]  # the stack is in host memory: merge it there
-        except RuntimeError:  # JAX_PLATFORMS without cpu: use the default device (copies)
-            device = jax.devices()[0]
-        codes = jax.device_put(flat[start:], device)  # aliases the NumPy buffer (aligned, CPU)
-        log2_radiance = _kernel(n, m, channels, levels, start)(codes, jax.device_put(tables, device))
-        to_numpy = (lambda a: np.asarray(_HostBuffer(a))) if device.platform == "cpu" else np.array
-        radiance = to_numpy(_exp2_kernel()(log2_radiance)).reshape(-1)
-        mask = None
-        if with_mask:
-            mask = to_numpy(_mask_kernel(n, m, start)(codes, np.int32(lo), np.int32(hi))).reshape(-1)
-        if start:
-            head = flat.reshape(n, m)[:, :start].reshape(n, -1, channels)
-            r, mk = _reference_merge_numpy(head, tables, lo, hi)
-            radiance[:start] = r.reshape(-1)
-            if with_mask:
-                mask[:start] = mk.reshape(-1)
-    radiance = radiance.reshape(h, w, channels)
-    return (radiance, mask.reshape(h, w, channels)) if with_mask else radiance
+    try:
+        device = jax.devices("cpu")[0]  # the stack is in host memory: merge it there
+    except RuntimeError:  # JAX_PLATFORMS without cpu: use the default device (copies)
+        device = jax.devices()[0]
+    codes = jax.device_put(flat, device)  # aliases the NumPy buffer (aligned, CPU)
+    log2_radiance = _kernel(n, m, channels, levels)(codes, jax.device_put(tables, device))
+    to_numpy = (lambda a: np.asarray(_HostBuffer(a))) if device.platform == "cpu" else np.array
+    radiance = to_numpy(_exp2_kernel()(log2_radiance)).reshape(h, w, channels)
+    if not with_mask:
+        return radiance
+    mask = to_numpy(_mask_kernel(n, m)(codes, np.int32(lo), np.int32(hi))).reshape(h, w, channels)
+    return radiance, mask
 
 
 # ----------------------------------------------------------------------------

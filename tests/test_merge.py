@@ -45,10 +45,8 @@ def test_merge_agrees_with_a_reference_loop(scene, weighting):
     np.testing.assert_allclose(np.log(radiance[usable]), expected[usable], atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("offset", [0, 1, 5, 17, 48, 63])
-def test_any_buffer_alignment_gives_the_same_result(offset):
-    """The kernel aliases the stack from its first 64-byte aligned pixel; NumPy merges the rest."""
-    rng = np.random.default_rng(offset)
+def _merge_at_offset(offset):
+    rng = np.random.default_rng(7)
     n, h, w, c = 3, 7, 11, 3
     buffer = np.empty(n * h * w * c + 128, dtype=np.uint8)
     shift = (-buffer.ctypes.data) % 64 + offset
@@ -59,10 +57,20 @@ def test_any_buffer_alignment_gives_the_same_result(offset):
     weights = merge_weights(response, "hat")
     tables = _tables(stack, response, weights, 1, 254)
     radiance, mask = _merge_codes(images, tables, 1, 254, True)
+    return stack, response, weights, radiance, mask
+
+
+@pytest.mark.parametrize("offset", [0, 1, 5, 17, 48, 63])
+def test_any_buffer_alignment_gives_the_same_bytes(offset):
+    """Where the stack lies in memory changes nothing: every pixel goes through the same kernel (an
+    unaligned stack is copied to an aligned buffer), so the result is the aligned one, bit for bit."""
+    stack, response, weights, radiance, mask = _merge_at_offset(offset)
     expected = reference_merge(stack, response, weights)
     usable = np.isfinite(expected)
     np.testing.assert_allclose(np.log(radiance[usable]), expected[usable], atol=1e-5, rtol=0)
     assert np.array_equal(mask == MASK_VALID, usable)
+    _, _, _, aligned, aligned_mask = _merge_at_offset(0)
+    assert radiance.tobytes() == aligned.tobytes() and np.array_equal(mask, aligned_mask)
 
 
 def test_merge_recovers_the_radiance_within_its_noise(scene):
