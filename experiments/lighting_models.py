@@ -1,7 +1,7 @@
 """Diffuse lighting families on every probe: irradiance error, parameters, fit time, shader cost.
 
-Probes: the four Poly Haven lat-longs of ``data/equirect`` (512 × 256, 2 × 2 solid-angle means
-of the 1k files; 128 × 64 with ``--quick``) and the Debevec probes of ``data/probes`` (Funston
+Probes: the four Poly Haven lat-longs of ``data/equirect`` (512 × 256, 2 × 2 box means of
+the 1k files; 128 × 64 with ``--quick``) and the Debevec probes of ``data/probes`` (Funston
 Beach as an angular map). Families (:mod:`fitting.lighting_models`): SH order 1 and 2, ZH3 and
 the ambient cube, each fitted by linear least squares to the brute-force irradiance on the
 64 × 32 normal grid; and :func:`fitting.fit_lighting` with ``order="auto"`` (SH only) and with
@@ -10,8 +10,9 @@ luminance irradiance error relative to the mean (:func:`fitting.irradiance_error
 32 × 16 grid. Fit time: the solve alone for the families (the reference irradiance, which every
 family shares, is timed on its own), the whole call for ``fit_lighting``; warm, median of 3.
 Shader cost: vector ALU instructions and texture reads per pixel
-(:data:`fitting.lighting_models.SHADER_COST`; SH of order L: ``(L+1)² − 1`` MADs and about
-``(L+1)²`` for its basis; a directional light: a dot product, a max and a MAD).
+(:data:`fitting.lighting_models.SHADER_COST`; SH of order L > 2: ``(L+1)² − 1`` MADs and about
+``(L+1)²`` for its basis, :func:`~fitting.lighting_models.sh_shader_alu`; a directional light: a dot
+product, a max and a MAD).
 """
 
 from __future__ import annotations
@@ -39,10 +40,6 @@ def _probes(quick: bool):
     return out
 
 
-def _sh_cost(order: int) -> int:
-    return 2 * (order + 1) ** 2 - 1
-
-
 def run(out: Path, *, quick: bool = False) -> Result:
     from fitting import fit_lighting
     from fitting import lighting_models as lm
@@ -61,7 +58,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
                                    repeats=3)
             model = f"{label} (order {fit.order}" + (f", {len(fit.lights)} light(s))" if fit.lights else ")")
             rows.append((name, model, fit.parameters, fit.error["mean"], fit.error["max"], 1000 * fit_s,
-                         _sh_cost(fit.order) + 3 * len(fit.lights), 0))
+                         lm.sh_shader_alu(fit.order) + lm.LIGHT_SHADER_ALU * len(fit.lights), 0))
         meeting = [r for r in rows if r[0] == name and r[3] <= 0.01]
         winners[name] = min(meeting, key=lambda r: (r[6], r[2])) if meeting else None
         rows.append((name, "(reference irradiance, shared)", None, None, None, 1000 * ref_s, None, None))

@@ -37,7 +37,7 @@ from irradiance import InputError
 from .lighting import _latlong_grid_irradiance, _latlong_grid_ok, irradiance_error, normal_grid
 from .sh import _basis_jit, _probe_samples
 
-__all__ = ["FAMILIES", "SHADER_COST", "FamilyFit", "fit_family", "compare_families"]
+__all__ = ["FAMILIES", "SHADER_COST", "LIGHT_SHADER_ALU", "FamilyFit", "fit_family", "compare_families", "sh_shader_alu"]
 
 FAMILIES = ("sh1", "sh2", "zh3", "ambient_cube")
 
@@ -51,6 +51,20 @@ SHADER_COST = {
     "ambient_cube": {"alu": 7, "texture_reads": 0},
 }
 _NUMBERS_PER_CHANNEL = {"sh1": 4, "sh2": 9, "zh3": 5, "ambient_cube": 6}
+
+
+def sh_shader_alu(order: int) -> int:
+    """Vector ALU instructions of evaluating SH irradiance of ``order`` in GLSL: :data:`SHADER_COST`'s
+    counts for orders 1 and 2; above, ``(L+1)² − 1`` MADs plus about ``(L+1)²`` for the basis."""
+    if order <= 0:
+        return 0
+    if order <= 2:
+        return SHADER_COST[f"sh{order}"]["alu"]
+    return 2 * (order + 1) ** 2 - 1
+
+
+#: A directional light in a shader: a dot product, a max and a MAD.
+LIGHT_SHADER_ALU = 3
 _Y00 = 0.5 / math.sqrt(math.pi)
 _Y1 = math.sqrt(3.0 / (4.0 * math.pi))
 
