@@ -42,7 +42,7 @@ import sys
 import time
 import traceback
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -623,7 +623,7 @@ def run(task: str, inputs: Sequence[str] | str, out, options: dict | None = None
             runner = _LocalEngine(n_workers) if engine == "local" else _DaskEngine(scheduler, workers)
             if runner.address:
                 log(f"Dask dashboard: {runner.address}")
-            interrupted = _drive(runner, task, options, todo, rows, counts, out, progress, skipped, len(items))
+            interrupted = _drive(runner, task, options, todo, rows, counts, out, progress, skipped)
         else:
             log(f"all {len(items)} items are done already (same inputs, same options); nothing to fit")
         final = [rows[i.input] for i in items if i.input in rows]
@@ -636,7 +636,7 @@ def run(task: str, inputs: Sequence[str] | str, out, options: dict | None = None
                        seconds=elapsed)
 
 
-def _drive(runner, task, options, todo, rows, counts, out, progress, skipped, total) -> bool:
+def _drive(runner, task, options, todo, rows, counts, out, progress, skipped) -> bool:
     """Submit ``todo``, collect rows as they finish, checkpoint the table; True if interrupted.
 
     The first Ctrl-C (SIGINT) only asks to stop: no more items are handed out, the ones in flight

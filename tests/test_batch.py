@@ -145,15 +145,23 @@ def test_results_do_not_depend_on_the_engine_or_the_workers(reference, probes, t
     assert len(workers) == 2   # both Dask workers took items
 
 
+def _start_batch(probes, out, workers):
+    """``batch light`` over ``probes`` in its own process group, as a terminal would start it."""
+    return subprocess.Popen([sys.executable, "-m", "fitting", "batch", "light", str(probes), "--out", str(out),
+                             "--mapping", "equirect", "--lights", "auto", "--max-order", "8", "--workers", str(workers)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def _wait_for_rows(out, count, timeout=300):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and len(list(out.glob("items/*/row.json"))) < count:
+        time.sleep(0.05)
+
+
 def test_a_run_killed_halfway_is_finished_by_the_next(reference, probes, tmp_path):
     out = tmp_path / "out"
-    args = ["light", str(probes), "--out", str(out), "--mapping", "equirect", "--lights", "auto",
-            "--max-order", "8", "--workers", "1"]
-    proc = subprocess.Popen([sys.executable, "-m", "fitting", "batch", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, start_new_session=True)
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline and len(list(out.glob("items/*/row.json"))) < 4:
-        time.sleep(0.05)
+    proc = _start_batch(probes, out, workers=1)
+    _wait_for_rows(out, 4)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait(timeout=60)
     done = len(list(out.glob("items/*/row.json")))
@@ -163,7 +171,8 @@ def test_a_run_killed_halfway_is_finished_by_the_next(reference, probes, tmp_pat
         row = json.loads(row_file.read_text())
         if row["status"] == "ok":
             assert json.loads((row_file.parent / "sh.json").read_text())["order"] == row["order"]
-    finished = _cli(args[:-2] + ["--workers", "2"])
+    finished = _cli(["light", str(probes), "--out", str(out), "--mapping", "equirect", "--lights", "auto",
+                     "--max-order", "8", "--workers", "2"])
     assert finished.returncode == batch.FAILED_STATUS_BASE + 1, finished.stderr
     assert "13 items: 12 ok" in finished.stdout
     assert f"{done} done before" in finished.stdout
@@ -172,12 +181,8 @@ def test_a_run_killed_halfway_is_finished_by_the_next(reference, probes, tmp_pat
 
 def test_ctrl_c_finishes_the_items_in_flight_and_writes_the_table(probes, tmp_path):
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "fitting", "batch", "light", str(probes), "--out", str(out),
-                             "--mapping", "equirect", "--lights", "auto", "--max-order", "8", "--workers", "1"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline and len(list(out.glob("items/*/row.json"))) < 2:
-        time.sleep(0.05)
+    proc = _start_batch(probes, out, workers=1)
+    _wait_for_rows(out, 2)
     os.killpg(proc.pid, signal.SIGINT)   # what a terminal's Ctrl-C does: the whole process group
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stderr
@@ -190,12 +195,8 @@ def test_ctrl_c_finishes_the_items_in_flight_and_writes_the_table(probes, tmp_pa
 
 def test_a_killed_worker_loses_nothing(probes, tmp_path):
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "fitting", "batch", "light", str(probes), "--out", str(out),
-                             "--mapping", "equirect", "--lights", "auto", "--max-order", "8", "--workers", "2"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline and len(list(out.glob("items/*/row.json"))) < 2:
-        time.sleep(0.05)
+    proc = _start_batch(probes, out, workers=2)
+    _wait_for_rows(out, 2)
     children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
     workers = [int(c) for c in children if b"from multiprocessing.spawn import spawn_main"
                in Path(f"/proc/{c}/cmdline").read_bytes().replace(b"\0", b" ")]
