@@ -245,3 +245,29 @@ def test_sigkill_never_leaves_a_truncated_file(command, tmp_path):
         visible = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
         assert visible == sorted(names)
     # (a killed writer may leave its hidden temporary, ".NAME.*.partial.EXT", beside the output)
+
+
+def test_sigkill_during_demo_leaves_the_old_folder(tmp_path):
+    """``render demo`` writes its 14 files through one staging folder: killed halfway (a few files
+    staged), the output folder is byte for byte the old one, and nothing unhidden is left beside it."""
+    env = dict(os.environ, SONDA_CACHE=str(tmp_path / "cache"))
+    out = tmp_path / "demo"
+    first = subprocess.run([sys.executable, "-m", "render", "demo", "--quick", "--out", str(out)], env=env,
+                           capture_output=True, text=True, timeout=600)
+    assert first.returncode == 0, first.stderr
+    old = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert len(old) == 14
+    proc = subprocess.Popen([sys.executable, "-m", "render", "demo", "--quick", "--size", "128x96", "--force",
+                             "--out", str(out)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 300
+    staged = []
+    while time.monotonic() < deadline and proc.poll() is None:
+        staged = [f for d in tmp_path.glob(".demo.staging.*") for f in d.iterdir()]
+        if len(staged) >= 3:
+            break
+        time.sleep(0.02)
+    proc.kill()
+    proc.wait(timeout=60)
+    assert len(staged) >= 3, "the demo finished before it could be killed halfway"
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == old
+    assert {p.name for p in tmp_path.iterdir() if not p.name.startswith(".")} <= {"cache", "demo"}
