@@ -77,9 +77,11 @@ def run(out: Path, *, quick: bool = False) -> Result:
     findings = (f"ZH3 (15 numbers) beats SH order 1 (12) on {len(zh3_better)}/{len(winners)} probes, at 7 ALU "
                 f"against 3; median mean error sh1 {np.median(by_family['sh1']):.3f}, zh3 "
                 f"{np.median(by_family['zh3']):.3f}, ambient cube {np.median(by_family['ambient_cube']):.3f}, "
-                f"sh2 {np.median(by_family['sh2']):.3f}. The cheapest model within 1 % (fewest shader "
-                "instructions, then fewest parameters) is in the second table; none of the new families "
-                "reaches 1 % on a sunny probe, where a light + SH 2 does.")
+                f"sh2 {np.median(by_family['sh2']):.3f}. Probes within 1 %: "
+                + ", ".join(f"{f} {sum(e <= 0.01 for e in v)}/{len(v)}" for f, v in by_family.items())
+                + f"; lights + SH within 1 % on {sum(bool(r[3] is not None and r[3] <= 0.01) for r in rows if r[1].startswith('lights'))}"
+                f"/{len(winners)}. The cheapest model within 1 % (fewest shader instructions, then fewest "
+                "parameters) is in the first table.")
     sections = [
         ("Cheapest model within 1 % per probe", markdown_table(
             ["probe", "model", "parameters", "shader ALU", "mean error"], win_rows)),

@@ -182,6 +182,25 @@ def _latlong_grid_ok(shape, grid_height: int) -> bool:
     return width == 2 * height and width % (2 * grid_height) == 0
 
 
+def _reference_irradiance(envmap, mapping, mask, samples, normals=None, fit_grid=True):
+    """The brute-force irradiance at ``normals`` (None: :func:`normal_grid`) and, with ``fit_grid``,
+    at the 64 × 32 light-fit grid (else None): ``(reference, fit_reference)``.
+
+    On a full lat-long with the default grids, the same sums by FFT (:func:`_latlong_grid_irradiance`,
+    ~20× faster); otherwise one brute-force pass over ``samples = (dirs, omega, radiance)``.
+    """
+    grids = [16, 32] if fit_grid else [16]
+    if (mapping == "equirect" and mask is None and normals is None
+            and all(_latlong_grid_ok(np.shape(envmap), g) for g in grids)):
+        sums = _latlong_grid_irradiance(np.asarray(envmap), grids)
+        return sums[0], (sums[1] if fit_grid else None)
+    dirs, omega, radiance = samples
+    normals = normal_grid() if normals is None else normals
+    both = _brute_force_samples(dirs, radiance * omega[:, None],
+                                np.concatenate([normals, normal_grid(64, 32)]) if fit_grid else normals)
+    return both[: len(normals)], (both[len(normals):] if fit_grid else None)
+
+
 def brute_force_irradiance(envmap, normals=None, mapping: str = "equirect", *, distance=None, mask=None) -> np.ndarray:
     """Reference irradiance ``E(n) = Σ_i L(ω_i) max(0, n·ω_i) Ω_i`` at unit normals ``(M, 3)``.
 
@@ -583,15 +602,8 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     counts = list(range(0, max_lights + 1)) if auto_lights else [lights]
     fit_normals = normal_grid(64, 32)
     separable = mapping == "equirect" and mask is None
-    grids = [16, 32] if max(counts) > 0 else [16]
-    if separable and default_normals and all(_latlong_grid_ok(np.shape(envmap), g) for g in grids):
-        # The same sums on the lat-long normal grids by FFT (~20× faster than the brute force).
-        image = np.asarray(envmap)
-        both = np.concatenate(_latlong_grid_irradiance(image, grids))
-    else:  # one brute-force pass over the pixels for both normal sets (error grid, light-fit grid)
-        both = _brute_force_samples(dirs, radiance * omega[:, None],
-                                    np.concatenate([normals, fit_normals]) if max(counts) > 0 else normals)
-    reference = both[: len(normals)]
+    reference, fit_reference = _reference_irradiance(envmap, mapping, mask, (dirs, omega, radiance),
+                                                     None if default_normals else normals, max(counts) > 0)
     reference_done = time.perf_counter()
     top = max_order if auto_order else order
     image_shape = np.shape(envmap)[:2] + (channels,)
@@ -626,7 +638,7 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
 
     if max(counts) > 0:
         extracted, removals = _extract_sequence(dirs, omega, radiance, max(counts), 4.0)
-        fit_target = (fit_normals, both[len(normals):])
+        fit_target = (fit_normals, fit_reference)
         # Every (light count, remainder order) of the search in one batched solve (one Gram matrix).
         linear = _linear_light_models(extracted, fit_target, [(k, o) for k in counts if k > 0 for o in orders], top)
     for k in counts:

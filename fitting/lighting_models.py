@@ -34,7 +34,7 @@ import numpy as np
 
 from irradiance import InputError
 
-from .lighting import _latlong_grid_irradiance, _latlong_grid_ok, irradiance_error, normal_grid
+from .lighting import _reference_irradiance, irradiance_error, normal_grid
 from .sh import _basis_jit, _probe_samples
 
 __all__ = ["FAMILIES", "SHADER_COST", "LIGHT_SHADER_ALU", "FamilyFit", "fit_family", "compare_families", "sh_shader_alu"]
@@ -157,18 +157,11 @@ def fit_family(family: str, references) -> FamilyFit:
 
 
 def references(envmap, mapping: str = "equirect", *, distance=None, mask=None):
-    """The brute-force irradiance on the fit grid (64 × 32) and the error grid (32 × 16)."""
-    from .lighting import _brute_force_samples
-
-    fit_normals, error_normals = normal_grid(64, 32), normal_grid()
-    envmap = np.asarray(envmap)
-    if mapping == "equirect" and mask is None and all(_latlong_grid_ok(envmap.shape, g) for g in (16, 32)):
-        error_target, fit_target = _latlong_grid_irradiance(envmap, [16, 32])
-    else:
-        dirs, omega, radiance = _probe_samples(envmap, mapping, distance, mask)
-        both = _brute_force_samples(dirs, radiance * omega[:, None], np.concatenate([error_normals, fit_normals]))
-        error_target, fit_target = both[: len(error_normals)], both[len(error_normals):]
-    return fit_normals, fit_target, error_normals, error_target
+    """The brute-force irradiance on the fit grid (64 × 32) and the error grid (32 × 16):
+    ``(fit_normals, fit_target, error_normals, error_target)``."""
+    samples = _probe_samples(envmap, mapping, distance, mask)
+    error_target, fit_target = _reference_irradiance(envmap, mapping, mask, samples)
+    return normal_grid(64, 32), fit_target, normal_grid(), error_target
 
 
 def compare_families(envmap, mapping: str = "equirect", *, families=FAMILIES, distance=None, mask=None) -> list:
