@@ -35,6 +35,7 @@ EXPERIMENTS: dict[str, str] = {
     "ground_truth": "Mitsuba 3 path-traced references",
     "response_prior": "learn the bundled DoRF response prior and its β, λ, κ from the even (training) curves",
     "learned_response": "the learned response prior on held-out DoRF curves and Memorial subsets vs every method",
+    "reliability": "every reader fuzzed (100k inputs each), resource bounds, interruption and concurrency tests",
 }
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results"

@@ -32,14 +32,13 @@ from __future__ import annotations
 import contextlib
 import os
 import re
-import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from . import _limits, _rgbe
 from ._atomic import atomic_output, check_destination
+from ._capture import library_output, library_says
 from ._errors import InputError
 
 __all__ = ["read_hdr", "write_hdr", "read_exr_channels", "EXR_COMPRESSIONS"]
@@ -429,22 +428,22 @@ def _open_exr_part(path: Path, head: bytes, part):
     if not head.startswith(b"\x76\x2f\x31\x01"):
         raise _wrong_magic(path, head, "OpenEXR")
     try:
-        with _captured_output() as said:
+        with library_output() as said:
             header_file = OpenEXR.File(str(path), header_only=True)
         expected = [p.header.get("channels") for p in header_file.parts]
         for p in header_file.parts:
             (x0, y0), (x1, y1) = (np.asarray(v).reshape(-1)[:2] for v in p.header["dataWindow"])
             _limits.check_pixels(path, int(x1) - int(x0) + 1, int(y1) - int(y0) + 1)
-        with _captured_output() as said:
+        with library_output() as said:
             exr = OpenEXR.File(str(path), separate_channels=True)
     except InputError:
         raise
     except Exception as err:  # the bindings raise RuntimeError/IndexError on damaged files
-        raise InputError(f"{path}: OpenEXR cannot read it ({_library_says(err, said)}); the file is damaged "
+        raise InputError(f"{path}: OpenEXR cannot read it ({library_says(err, said)}); the file is damaged "
                          "or truncated") from None
     parts = exr.parts
     if len(parts) != len(expected) or not parts:
-        told = f" (OpenEXR: {_library_says(None, said)})" if said.text else ""
+        told = f" (OpenEXR: {library_says(None, said)})" if said.text else ""
         raise InputError(
             f"{path}: the header lists {len(expected)} part(s) but only {len(parts)} could be read{told}; "
             "the file is truncated or corrupt — re-export or re-download it"
@@ -469,71 +468,12 @@ def _open_exr_part(path: Path, head: bytes, part):
     want = expected[index]
     want_names = {c.name for c in want} if want is not None else set()
     if not got or (want_names and got != want_names):
-        told = f" (OpenEXR: {_library_says(None, said)})" if said.text else ""
+        told = f" (OpenEXR: {library_says(None, said)})" if said.text else ""
         raise InputError(
             f"{path}: pixel data of part {index} could not be read{told}; the file is truncated or corrupt: "
             "re-export or re-download it"
         )
     return chosen
-
-
-class _Said:
-    text = ""
-
-
-@contextlib.contextmanager
-def _captured_output():
-    """Catch what a C++ library prints on file descriptors 1 and 2 into ``.text``.
-
-    OpenEXR reports a damaged file on stderr (and its binding a warning on stdout) before the binding
-    raises or returns partial data; the lines belong in sonda's one error message, not on the
-    terminal before it.
-    """
-    said = _Said()
-    streams = ((1, sys.stdout), (2, sys.stderr))
-    try:
-        for _, stream in streams:
-            stream.flush()
-        saved = [os.dup(fd) for fd, _ in streams]
-    except (OSError, ValueError, AttributeError):  # no real descriptors (embedded interpreter)
-        yield said
-        return
-    import io
-
-    python_level = io.StringIO()  # what the binding prints through Python's sys.stdout/stderr objects
-    with tempfile.TemporaryFile() as sink, contextlib.redirect_stdout(python_level), \
-            contextlib.redirect_stderr(python_level):
-        for fd, _ in streams:
-            os.dup2(sink.fileno(), fd)
-        try:
-            yield said
-        finally:
-            _flush_c_streams()  # C++ iostreams write through C stdio, whose buffers Python does not flush
-            for (fd, stream), keep in zip(streams, saved):
-                try:
-                    stream.flush()  # what the binding wrote through Python's own streams
-                except (OSError, ValueError):
-                    pass
-                os.dup2(keep, fd)
-                os.close(keep)
-            sink.seek(0)
-            said.text = (sink.read(4096).decode("utf-8", "replace") + "\n"
-                         + python_level.getvalue()[:4096]).strip()
-
-
-def _flush_c_streams() -> None:
-    try:
-        import ctypes
-
-        ctypes.CDLL(None).fflush(None)
-    except (OSError, AttributeError):  # no C library to call: nothing buffered there to lose
-        pass
-
-
-def _library_says(err, said: _Said) -> str:
-    lines = [ln.strip() for ln in said.text.splitlines() if ln.strip()]
-    parts = ([str(err)] if err is not None and str(err) else []) + lines[:3]
-    return "; ".join(dict.fromkeys(parts)) or "no detail given"
 
 
 def _read_exr_image(path: Path, head: bytes, channels) -> np.ndarray:

@@ -56,6 +56,7 @@ from typing import Sequence
 import numpy as np
 
 from . import _limits
+from ._capture import library_output, library_says
 from ._errors import InputError
 from .stack import ShotMetadata, Stack
 
@@ -511,8 +512,9 @@ def _read_raw(path: Path, demosaic: bool) -> tuple[np.ndarray, int, bool]:
     """Linear float32 in [0, 1] from a RAW file: (counts − black) / (white − black) per CFA colour."""
     import rawpy
 
+    ready = None  # the demosaiced or already three-plane image, returned once LibRaw's output is checked
     try:
-        with rawpy.imread(str(path)) as raw:
+        with library_output() as said, rawpy.imread(str(path)) as raw:
             white_levels = np.asarray(raw.camera_white_level_per_channel or [raw.white_level] * 4,
                                       np.float64)
             if np.any(white_levels <= 0):
@@ -522,22 +524,29 @@ def _read_raw(path: Path, demosaic: bool) -> tuple[np.ndarray, int, bool]:
             if demosaic:
                 rgb = raw.postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16, use_camera_wb=True,
                                       user_flip=0, output_color=rawpy.ColorSpace.sRGB)
-                return (rgb.astype(np.float32) / np.float32(65535.0)), bit_depth, False
-            counts = raw.raw_image_visible.astype(np.float32)  # a copy: raw's buffers die with it
-            if counts.ndim == 3:  # already three planes (linear DNG)
-                lo = np.float32(black_levels[:counts.shape[-1]])
-                hi = np.float32(white_levels[:counts.shape[-1]])
-                return np.clip((counts - lo) / (hi - lo), 0, 1).astype(np.float32), bit_depth, False
-            colours = raw.raw_colors_visible.copy()
-            desc = raw.color_desc.decode("ascii", "replace")
-            pattern = raw.raw_pattern
+                ready = (rgb.astype(np.float32) / np.float32(65535.0)), bit_depth, False
+            else:
+                counts = raw.raw_image_visible.astype(np.float32)  # a copy: raw's buffers die with it
+                if counts.ndim == 3:  # already three planes (linear DNG)
+                    lo = np.float32(black_levels[:counts.shape[-1]])
+                    hi = np.float32(white_levels[:counts.shape[-1]])
+                    ready = np.clip((counts - lo) / (hi - lo), 0, 1).astype(np.float32), bit_depth, False
+                else:
+                    colours = raw.raw_colors_visible.copy()
+                    desc = raw.color_desc.decode("ascii", "replace")
+                    pattern = raw.raw_pattern
     except InputError:
         raise
     except Exception as exc:  # rawpy.LibRawFileUnsupportedError, LibRawIOError (truncated data), ...
         raise InputError(
-            f"rawpy cannot read RAW file {path} ({type(exc).__name__}: {exc}); check that the file is "
-            "complete and from a camera LibRaw supports, or convert it to DNG or 16-bit TIFF"
+            f"rawpy cannot read RAW file {path} ({type(exc).__name__}: {library_says(exc, said)}); check that "
+            "the file is complete and from a camera LibRaw supports, or convert it to DNG or 16-bit TIFF"
         ) from None
+    if said.text:  # LibRaw's data-error callback ("Unexpected end of file", "data corrupted"): a partial mosaic
+        raise InputError(f"{path}: LibRaw could not decode all of it ({library_says(None, said)}); the RAW file "
+                         "is truncated or corrupt: copy it from the card again")
+    if ready is not None:
+        return ready
     if pattern is None or np.asarray(pattern).shape != (2, 2):
         raise InputError(f"{path}: CFA pattern is not 2 × 2 Bayer (e.g. X-Trans); load it with "
                          "raw_demosaic=True")

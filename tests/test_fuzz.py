@@ -11,117 +11,20 @@ import tempfile
 import uuid
 from pathlib import Path
 
-import cv2
-import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 
-import fitting
-import irradiance
+from experiments import _fuzz
 from fuzzing import mutations
 from irradiance import InputError
 
-DATA = Path(__file__).resolve().parents[1] / "data"
 CORPUS = Path(__file__).resolve().parent / "data" / "fuzz_corpus"
 EXAMPLES = int(os.environ.get("SONDA_FUZZ_EXAMPLES", "25"))
 WORK = Path(tempfile.mkdtemp(prefix="sonda-fuzz-"))
 
 
-def _real_crop(size=24):
-    return irradiance.read_hdr(DATA / "probes" / "pisa.hdr")[:size, :size * 2]
-
-
-def _derived(name: str, make) -> Path:
-    """A seed in another format made from a real file (the crop of a real probe or exposure)."""
-    path = WORK / name
-    if not path.exists():
-        make(path)
-    return path
-
-
-def _seed_pfm():
-    return _derived("seed.pfm", lambda p: irradiance.write_hdr(p, _real_crop()))
-
-
-def _seed_tif():
-    return _derived("seed.tif", lambda p: irradiance.write_hdr(p, _real_crop()))
-
-
-def _seed_exr_float():
-    return _derived("seed_float.exr", lambda p: irradiance.write_hdr(p, _real_crop(), pixel_type="float"))
-
-
-def _seed_png16():
-    def make(p):
-        codes = cv2.imread(str(DATA / "memorial" / "memorial0068.png"), cv2.IMREAD_UNCHANGED)[:48, :64]
-        assert cv2.imwrite(str(p), codes.astype(np.uint16) * 257)
-    return _derived("seed16.png", make)
-
-
-def _seed_response():
-    return _derived("response.json", lambda p: irradiance.load_dorf()[7].save(p))
-
-
-def _check_image(a):
-    a = np.asarray(a)
-    assert a.ndim == 3 and np.all(np.isfinite(a))
-
-
-def _read_hdr(p):
-    _check_image(irradiance.read_hdr(p))
-
-
-def _load_one(p):
-    stack = irradiance.load_stack([p], times=[1.0])
-    assert stack.images.shape[0] == 1
-
-
-def _load_raw(p):
-    stack = irradiance.load_stack([p], times=[1.0])
-    assert np.all(np.isfinite(stack.images))
-
-
-def _response(p):
-    r = irradiance.Response.load(p)
-    assert np.all(np.isfinite(r.log_exposure))
-
-
-def _times(p):
-    values = irradiance.loading.read_times_file(p)
-    assert all(np.isfinite(v) and v > 0 for v in values)
-
-
-def _mesh(p):
-    from render.mesh import load_mesh
-
-    m = load_mesh(p)
-    assert np.all(np.isfinite(m.positions)) and np.all(np.isfinite(m.normals)) and len(m.faces) > 0
-
-
-def _prior(p):
-    prior = fitting.ResponsePrior.load(p)
-    assert np.all(np.isfinite(prior.mean))
-
-
-# name: (seed path factory, suffix, reader)
-READERS = {
-    "rgbe": (lambda: DATA / "probes" / "pisa.hdr", ".hdr", _read_hdr),
-    "exr_half": (lambda: DATA / "exr" / "Single_Channel.exr", ".exr", _read_hdr),
-    "exr_float": (_seed_exr_float, ".exr", _read_hdr),
-    "pfm": (_seed_pfm, ".pfm", _read_hdr),
-    "tiff_float": (_seed_tif, ".tif", _read_hdr),
-    "png8": (lambda: DATA / "memorial" / "memorial0068.png", ".png", _load_one),
-    "png16": (_seed_png16, ".png", _load_one),
-    "jpeg_exif": (lambda: DATA / "ldr_brackets" / "stlouis_arch" / "StLouisArchMultExpEV-4.72.jpeg", ".jpeg",
-                  _load_one),
-    "dng": (lambda: DATA / "raw" / "colorchart.dng", ".dng", _load_raw),
-    "response_json": (_seed_response, ".json", _response),
-    "times_csv": (lambda: DATA / "memorial" / "exposures.csv", ".csv", _times),
-    "times_txt": (lambda: DATA / "memorial" / "shutter_times.txt", ".txt", _times),
-    "obj": (lambda: DATA / "meshes" / "teapot.obj", ".obj", _mesh),
-    "ply": (lambda: DATA / "meshes" / "bun_zipper_res2.ply", ".ply", _mesh),
-    "prior_npz": (lambda: Path(fitting._prior.BUNDLED), ".npz", _prior),
-}
+#: name → (the reader's first seed: its real sample file, or sonda's output for a crop of one; suffix; reader)
+READERS = {name: (lambda r=r: r.seeds(WORK)[0], r.suffix, r.call) for name, r in _fuzz.READERS.items()}
 # slow decoders get fewer examples in the suite (RAW: rawpy's demosaic of a 4 MB DNG, ~0.3 s each)
 SHARE = {"dng": 0.2, "jpeg_exif": 0.5, "ply": 0.5, "prior_npz": 0.5}
 
@@ -211,3 +114,75 @@ def test_command_line_under_random_arguments(package, command, capsys):
             assert "error" in err, (argv, err[-500:])
 
     run()
+
+
+# --------------------------------------------------------------------------- what libraries print
+def test_libraw_lines_go_into_the_message_not_the_terminal(capfd):
+    """A truncated DNG: LibRaw prints ``FILE: Unexpected end of file``; sonda's InputError says it instead."""
+    seed = _fuzz.READERS["dng"].seeds(WORK)[1].read_bytes()   # the 48 × 64 cut of the real mosaic
+    path = WORK / "truncated.dng"
+    path.write_bytes(seed[:len(seed) - 1000])
+    capfd.readouterr()
+    with pytest.raises(InputError, match="Unexpected end of file") as info:
+        _fuzz.load_one(path)
+    assert "truncated.dng" in str(info.value)
+    out, err = capfd.readouterr()
+    assert (out, err) == ("", "")
+
+
+def test_library_output_is_shared_by_threads_and_restores_the_terminal(capfd):
+    """Descriptors are process-wide: blocks on several threads at once each get their own lines back,
+    and once all have left, what is printed reaches the terminal again."""
+    import threading
+
+    from irradiance._capture import library_output
+
+    said = {}
+    barrier = threading.Barrier(4)
+
+    def block(i):
+        with library_output() as s:
+            barrier.wait()
+            os.write(2, f"line from block {i}\n".encode())
+            barrier.wait()
+        said[i] = s.text
+
+    threads = [threading.Thread(target=block, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for i in range(4):
+        assert f"line from block {i}" in said[i]
+    os.write(2, b"after\n")
+    assert capfd.readouterr().err == "after\n"
+
+
+# --------------------------------------------------------------------------- the long run's harness
+def test_reliability_harness_records_a_crash_and_a_hang_and_goes_on(tmp_path, monkeypatch):
+    """``python -m experiments reliability`` runs cases in workers: one that dies mid-case is that case's
+    crash, one that stops answering is its hang; either way a new worker takes the next case."""
+    from experiments import reliability
+
+    monkeypatch.setattr(reliability, "HANG_S", 3.0)
+    env = {"SONDA_FUZZ_SELFTEST": "1"}
+    for name, outcome in (("_selftest_crash", "crash"), ("_selftest_hang", "hang")):
+        tally = reliability.Tally(name)
+        reliability.run_chunk(name, 0, 10, tally, tmp_path, tmp_path / "failures", env=env)
+        assert dict(tally.counts) == {"ok": 9, outcome: 1}, (name, tally.counts)
+        assert [(i, o) for i, o, _ in tally.violations] == [(5, outcome)]
+
+
+def test_reliability_harness_runs_a_real_reader_reproducibly(tmp_path):
+    """Case i of a reader is the same bytes whatever the chunking: two runs of 40 cases, one chunk of 40
+    and two of 20, give the same outcomes; the PNG mutations reach past the CRC check (some decode)."""
+    from experiments import reliability
+
+    work = tmp_path / "seeds"
+    work.mkdir()
+    whole, halves = reliability.Tally("png8"), reliability.Tally("png8")
+    reliability.run_chunk("png8", 0, 40, whole, work, tmp_path / "failures")
+    reliability.run_chunk("png8", 0, 20, halves, work, tmp_path / "failures")
+    reliability.run_chunk("png8", 20, 20, halves, work, tmp_path / "failures")
+    assert sum(whole.counts.values()) == 40 and whole.counts == halves.counts
+    assert not whole.violations
