@@ -271,3 +271,72 @@ def test_sigkill_during_demo_leaves_the_old_folder(tmp_path):
     assert len(staged) >= 3, "the demo finished before it could be killed halfway"
     assert {p.name: p.read_bytes() for p in out.iterdir()} == old
     assert {p.name for p in tmp_path.iterdir() if not p.name.startswith(".")} <= {"cache", "demo"}
+
+
+# --------------------------------------------------------------------------- real full and read-only disks
+LISTING = ("import hashlib, json, os, sys; root = sys.argv[1]; print(json.dumps({os.path.relpath(os.path.join(d, f), "
+           "root): hashlib.sha256(open(os.path.join(d, f), 'rb').read()).hexdigest() for d, _, fs in os.walk(root) "
+           "for f in fs}))")
+
+
+def _private_mounts() -> bool:
+    """Whether this process may mount a tmpfs in a mount namespace of its own (root, or a container
+    with CAP_SYS_ADMIN): the way to give a test a really full and a really read-only disk."""
+    probe = subprocess.run(["unshare", "-m", "sh", "-c", "mount -t tmpfs -o size=64k none /mnt"],
+                           capture_output=True) if shutil.which("unshare") else None
+    return probe is not None and probe.returncode == 0
+
+
+def _hashes(folder: Path, prefix: str) -> dict:
+    import hashlib
+
+    return {f"{prefix}/{p.relative_to(folder)}": hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_a_really_full_and_a_really_read_only_disk_say_so_and_leave_the_old_outputs(bracket, references,
+                                                                                     tmp_path):
+    """``calibrate`` onto a tmpfs with room for the old outputs and 64 KiB more (ENOSPC mid-write), then the
+    same tmpfs remounted read-only (EROFS): exit status 2 with a clear message, no traceback, and the disk
+    holds exactly the old outputs: no staging folder, no lock, no partial file. Without the right to mount
+    (not root), the read-only disk is a folder without write permission and the full disk the file-size
+    limit of ``test_a_write_that_runs_out_of_room_says_so_and_leaves_nothing``."""
+    old_dir, _, _, _ = references
+    old = _hashes(old_dir, "out")
+    mnt, logs = tmp_path / "disk", tmp_path / "logs"
+    mnt.mkdir()
+    logs.mkdir()
+    calibrate = (f"{sys.executable} -m fitting calibrate {bracket} --out {mnt}/out --force")
+    if _private_mounts():
+        room = sum(p.stat().st_size for p in old_dir.iterdir()) + (64 << 10)
+        script = (f"mount -t tmpfs -o size={room} sonda-test {mnt} && cp -r {old_dir} {mnt}/out || exit 99\n"
+                  f"{calibrate} 2> {logs}/full.err; echo $? > {logs}/full.rc\n"
+                  f"{sys.executable} -c \"{LISTING}\" {mnt} > {logs}/full.json\n"
+                  f"mount -o remount,ro {mnt} || exit 98\n"
+                  f"{calibrate} 2> {logs}/ro.err; echo $? > {logs}/ro.rc\n"
+                  f"{sys.executable} -c \"{LISTING}\" {mnt} > {logs}/ro.json\n")
+        done = subprocess.run(["unshare", "-m", "sh", "-c", script], env=dict(os.environ, JAX_PLATFORMS="cpu"),
+                              capture_output=True, text=True, timeout=600)
+        assert done.returncode == 0, done.stderr
+        cases = ("full", "ro")
+    else:
+        if os.geteuid() == 0:
+            pytest.skip("root without the right to mount: no way to make a read-only disk here")
+        shutil.copytree(old_dir, mnt / "out")
+        mnt.chmod(0o555), (mnt / "out").chmod(0o555)
+        try:
+            proc = subprocess.run(calibrate.split(), env=dict(os.environ, JAX_PLATFORMS="cpu"),
+                                  capture_output=True, text=True, timeout=600)
+        finally:
+            mnt.chmod(0o755), (mnt / "out").chmod(0o755)
+        (logs / "ro.err").write_text(proc.stderr)
+        (logs / "ro.rc").write_text(str(proc.returncode))
+        (logs / "ro.json").write_text(json.dumps(_hashes(mnt / "out", "out")))
+        cases = ("ro",)
+    for case in cases:
+        err = (logs / f"{case}.err").read_text()
+        assert (logs / f"{case}.rc").read_text().strip() == "2", (case, err[-2000:])
+        assert "Traceback" not in err and err.strip().startswith("error:"), (case, err[-2000:])
+        expected = ("cannot write", "no space left") if case == "full" else ("not writable", "read-only")
+        assert any(word in err.lower() for word in expected), (case, err)
+        assert json.loads((logs / f"{case}.json").read_text()) == old, case
