@@ -15,7 +15,7 @@ is refused before anything is allocated).
 small file cut from it (a 48 × 64 crop of the same RAW mosaic with the same DNG tags, the first
 faces of the same mesh, a crop of the same JPEG with its EXIF block) so that a hundred thousand
 inputs take minutes, not hours. Formats sonda only writes (PFM, float TIFF, float EXR, 16-bit PNG,
-``response.json``) are seeded with sonda's own output for a crop of a real probe or exposure.
+``response.json``, ``light.json``) are seeded with sonda's own output for a real probe, curve or exposure.
 
 **Mutations** (:func:`mutate`; the first six are also a Hypothesis strategy in ``tests/fuzzing.py``):
 truncation at any byte; 1–8 bit flips anywhere; 1–8 bit flips in the first 512 bytes (the header);
@@ -221,6 +221,20 @@ def _response_json(path: Path) -> None:
     irradiance.load_dorf()[7].save(path)
 
 
+def _light_json(path: Path) -> None:
+    """What ``python -m fitting light`` writes for a real probe (order and lights chosen by the fit)."""
+    import json
+
+    import irradiance
+    from fitting._cli_light import fit_probe
+
+    probe = DATA / "probes" / "grace.hdr"
+    options = {"mask_rect": None, "order": "auto", "tolerance": 0.01, "window": "none", "lights": "auto",
+               "max_order": 16, "distance": None}
+    document, _, _ = fit_probe(probe, irradiance.read_hdr(probe), "equirect", options)
+    path.write_text(json.dumps(document, indent=2) + "\n")
+
+
 def _bundled_prior() -> Path:
     import fitting
 
@@ -265,6 +279,13 @@ def mesh(p: Path) -> None:
 
     m = load_mesh(p)
     assert np.all(np.isfinite(m.positions)) and np.all(np.isfinite(m.normals)) and len(m.faces) > 0
+
+
+def lighting(p: Path) -> None:
+    import fitting
+
+    fit = fitting.load_lighting(p)
+    assert np.all(np.isfinite(fit.irradiance_at(fitting.normal_grid(8, 4))))
 
 
 def prior(p: Path) -> None:
@@ -312,6 +333,7 @@ READERS: dict[str, Reader] = {
     "dng": Reader(".dng", load_one, DATA / "raw" / "colorchart.dng", [("crop.dng", _dng_crop)],
                   (IRR + "loading.py",)),
     "response_json": Reader(".json", response, None, [("response.json", _response_json)], (IRR + "response.py",)),
+    "lighting_json": Reader(".json", lighting, None, [("light.json", _light_json)], ("fitting/lighting.py",)),
     "times_csv": Reader(".csv", times, DATA / "memorial" / "exposures.csv", (), (IRR + "loading.py",)),
     "times_txt": Reader(".txt", times, DATA / "memorial" / "shutter_times.txt", (), (IRR + "loading.py",)),
     "obj": Reader(".obj", mesh, DATA / "meshes" / "teapot.obj", [("part.obj", _obj_part)], ("render/mesh.py",)),

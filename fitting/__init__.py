@@ -35,6 +35,7 @@ from .lighting import (
     inverse_lighting as inverse_lighting,
     inverse_lighting_jax as inverse_lighting_jax,
     irradiance_error as irradiance_error,
+    load_lighting as load_lighting,
     normal_grid as normal_grid,
 )
 # --- compositing fits (_plane_albedo.py) ------------------------------------

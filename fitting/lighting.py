@@ -291,6 +291,113 @@ class LightingFit:
         """SH radiance (the lights are deltas and do not show), ``(M, C)``."""
         return eval_sh(self.coefficients, np.asarray(directions, np.float32)).astype(np.float64)
 
+    @classmethod
+    def load(cls, path) -> "LightingFit":
+        """Read the lighting that ``python -m fitting light`` (or a batch item) wrote: :func:`load_lighting`."""
+        return load_lighting(path)
+
+
+#: what ``python -m fitting light`` writes (``fitting._cli_light.fit_probe``) and :func:`load_lighting` reads
+LIGHTING_FORMAT = "sonda SH lighting v1"
+#: the largest order a lighting file may declare (the fit's own ``max_order`` is at most 16)
+MAX_FILE_ORDER = 32
+#: a lighting file holds a few kilobytes; anything past this is not one
+MAX_FILE_BYTES = 16 << 20
+
+
+def _file_array(path, doc, key, shape, *, nonnegative=False) -> np.ndarray:
+    try:
+        a = np.asarray(doc, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise InputError(f"{path}: {key} must be an array of numbers of shape {shape}") from None
+    if a.shape != shape:
+        raise InputError(f"{path}: {key} has shape {a.shape}, expected {shape}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{path}: {key} holds NaN or Inf; the file is damaged: fit the probe again")
+    if nonnegative and np.any(a < 0):
+        raise InputError(f"{path}: {key} is negative; a light delivers non-negative irradiance")
+    return a
+
+
+def load_lighting(path) -> LightingFit:
+    """A :class:`LightingFit` from a ``light.json`` written by ``python -m fitting light``.
+
+    The SH coefficients (radiance and irradiance, ``((order+1)², C)``), the
+    lights (unit direction, RGB irradiance, solid angle), the error and the
+    candidates tried are read back and checked: a damaged or foreign file is
+    an :class:`~irradiance.InputError` naming it and what is wrong.
+    """
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        if path.stat().st_size > MAX_FILE_BYTES:
+            raise InputError(f"{path}: {path.stat().st_size} bytes is not a lighting file (limit "
+                             f"{MAX_FILE_BYTES} bytes)")
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise InputError(f"cannot read lighting file {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path} is not a UTF-8 text file (byte {exc.start}); give a light.json written by "
+                         "python -m fitting light") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path} is not valid JSON ({exc.msg} at line {exc.lineno}); give a light.json "
+                         "written by python -m fitting light") from None
+    except RecursionError:
+        raise InputError(f"{path}: JSON nested too deeply; not a lighting file") from None
+    if not isinstance(doc, dict) or doc.get("format") != LIGHTING_FORMAT:
+        raise InputError(f"{path}: not a sonda lighting file (its \"format\" must be {LIGHTING_FORMAT!r})")
+    try:
+        order = doc["order"]
+        coeffs = doc["coefficients"]
+        radiance, irr = coeffs["radiance"], coeffs["irradiance"]
+        lights_doc = doc.get("lights", [])
+        error = doc.get("error", {})
+    except (KeyError, TypeError) as exc:
+        raise InputError(f"{path}: the lighting file lacks {exc}; fit the probe again") from None
+    if isinstance(order, bool) or not isinstance(order, int) or not 0 <= order <= MAX_FILE_ORDER:
+        raise InputError(f"{path}: order {order!r} must be an integer in 0..{MAX_FILE_ORDER}")
+    n = (order + 1) ** 2
+    rows_ok = isinstance(radiance, list) and radiance and isinstance(radiance[0], list)
+    channels = len(radiance[0]) if rows_ok else 0
+    if channels not in (1, 3):
+        raise InputError(f"{path}: coefficients.radiance must be a list of {n} rows of 1 or 3 numbers")
+    coefficients = _file_array(path, radiance, "coefficients.radiance", (n, channels))
+    irradiance = _file_array(path, irr, "coefficients.irradiance", (n, channels))
+    if not isinstance(lights_doc, list):
+        raise InputError(f"{path}: lights must be a list")
+    lights = []
+    for i, light in enumerate(lights_doc):
+        if not isinstance(light, dict):
+            raise InputError(f"{path}: lights[{i}] must be an object with direction and irradiance")
+        direction = _file_array(path, light.get("direction"), f"lights[{i}].direction", (3,))
+        norm = float(np.linalg.norm(direction))
+        if not abs(norm - 1.0) < 1e-3:
+            raise InputError(f"{path}: lights[{i}].direction has length {norm:.6g}; it must be a unit vector")
+        e = _file_array(path, light.get("irradiance"), f"lights[{i}].irradiance", (channels,), nonnegative=True)
+        solid = _file_array(path, light.get("solid_angle", 0.0), f"lights[{i}].solid_angle", (), nonnegative=True)
+        lights.append(DirectionalLight(direction / norm, e, float(solid)))
+    if not isinstance(error, dict):
+        raise InputError(f"{path}: error must be an object")
+    err = {k: float(_file_array(path, error[k], f"error.{k}", ())) for k in ("mean", "max") if k in error}
+    candidates = []
+    for i, c in enumerate(doc.get("candidates", []) if isinstance(doc.get("candidates", []), list) else []):
+        try:
+            candidates.append(LightingCandidate(int(c["order"]), int(c["lights"]), int(c["parameters"]),
+                                                {"mean": float(c["mean"]), "max": float(c["max"])},
+                                                bool(c["meets_tolerance"]), bool(c.get("refined", False))))
+        except (KeyError, TypeError, ValueError, OverflowError):
+            raise InputError(f"{path}: candidates[{i}] is damaged; fit the probe again") from None
+    tolerance = error.get("tolerance")
+    if tolerance is not None:
+        tolerance = float(_file_array(path, tolerance, "error.tolerance", ()))
+    window = doc.get("window", "none")
+    return LightingFit(order, coefficients, irradiance, tuple(lights), str(window), err, tuple(candidates),
+                       tolerance, _sh_parameters(order, channels) + len(lights) * (2 + channels))
+
 
 def _sh_parameters(order: int, channels: int) -> int:
     return channels * (order + 1) ** 2

@@ -6,7 +6,9 @@ The suite runs ``SONDA_FUZZ_EXAMPLES`` examples per reader (default 25); the reg
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import tempfile
 import uuid
 from pathlib import Path
@@ -21,6 +23,7 @@ from irradiance import InputError
 CORPUS = Path(__file__).resolve().parent / "data" / "fuzz_corpus"
 EXAMPLES = int(os.environ.get("SONDA_FUZZ_EXAMPLES", "25"))
 WORK = Path(tempfile.mkdtemp(prefix="sonda-fuzz-"))
+atexit.register(shutil.rmtree, WORK, ignore_errors=True)
 
 
 #: name → (the reader's first seed: its real sample file, or sonda's output for a crop of one; suffix; reader)

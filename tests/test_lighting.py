@@ -251,3 +251,48 @@ def test_fit_lighting_errors():
         fitting.fit_lighting(image, order=2, lights=-2)
     with pytest.raises(InputError, match="mapping"):
         fitting.fit_lighting(image, "fisheye", order=2)
+
+
+# --------------------------------------------------------------------------- the lighting file read back
+def test_light_json_reads_back_as_the_same_model(tmp_path, data_dir):
+    """``python -m fitting light`` writes light.json; fitting.load_lighting reads the same model back: the
+    same irradiance at every normal, the same lights, error and candidates."""
+    import json
+
+    from fitting._cli_light import fit_probe
+
+    image = irradiance.read_hdr(data_dir / "probes" / "grace.hdr")
+    options = {"mask_rect": None, "order": "auto", "tolerance": 0.01, "window": "none", "lights": "auto",
+               "max_order": 16, "distance": None}
+    document, _, fit = fit_probe(data_dir / "probes" / "grace.hdr", image, "equirect", options)
+    path = tmp_path / "light.json"
+    path.write_text(json.dumps(document))
+    back = fitting.load_lighting(path)
+    normals = fitting.normal_grid()
+    np.testing.assert_allclose(back.irradiance_at(normals), fit.irradiance_at(normals), rtol=1e-6, atol=1e-7)
+    assert back.order == fit.order and len(back.lights) == len(fit.lights) >= 1
+    assert back.parameters == fit.parameters and back.error["mean"] == pytest.approx(fit.error["mean"])
+    assert [c.order for c in back.candidates] == [c.order for c in fit.candidates]
+
+
+@pytest.mark.parametrize("damage,message", [
+    (lambda d: d.update(format="something else"), "not a sonda lighting file"),
+    (lambda d: d.update(order=-1), "order -1"),
+    (lambda d: d["coefficients"].update(radiance=d["coefficients"]["radiance"][:-1]), "shape"),
+    (lambda d: d["coefficients"]["irradiance"][0].__setitem__(0, float("nan")), "NaN or Inf"),
+    (lambda d: d["lights"].append({"direction": [0, 0, 2], "irradiance": [1, 1, 1]}), "unit vector"),
+    (lambda d: d["lights"].append({"direction": [0, 0, 1], "irradiance": [1, -1, 1]}), "negative"),
+    (lambda d: d.pop("coefficients"), "lacks"),
+])
+def test_a_damaged_light_json_is_refused_with_what_is_wrong(tmp_path, damage, message):
+    import json
+
+    doc = {"format": "sonda SH lighting v1", "order": 1, "window": "none",
+           "coefficients": {"radiance": [[1.0, 1.0, 1.0]] * 4, "irradiance": [[3.0, 3.0, 3.0]] * 4},
+           "lights": [], "error": {"mean": 0.01, "max": 0.02}}
+    damage(doc)
+    path = tmp_path / "light.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(irradiance.InputError, match=message) as info:
+        fitting.load_lighting(path)
+    assert "light.json" in str(info.value)
