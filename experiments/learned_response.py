@@ -18,7 +18,10 @@ removed) lies within the prior fit's 95 % band.
 Memorial (Debevec & Malik's bracket): subsets against the full 16-exposure
 Debevec result, median |Δ ln E| per channel over the pixels that exposure #8
 (0-based, shortest first) sees within codes 30–220 in every channel, after
-removing each channel's median offset (a global scale is the gauge).
+removing each channel's median offset (a global scale is the gauge). The
+*floor* row merges the subset with the full bracket's own curve: what is left
+is the noise of merging fewer exposures, which no curve fitted to the subset
+can remove.
 """
 
 from __future__ import annotations
@@ -132,9 +135,11 @@ def run(out: Path, *, quick: bool = False) -> Result:
     mem_rows = []
     for idx in MEMORIAL_SUBSETS[:2] if quick else MEMORIAL_SUBSETS:
         sub = stack.subset(list(idx))
-        for label, kw in _methods()[:2]:
+        for label, kw in (("the full bracket's curve (floor)", None), *_methods()[:2]):
+            if kw is None and len(idx) == 16:
+                continue
             t = time.perf_counter()
-            r = fitting.recover_response(sub, **kw)
+            r = full if kw is None else fitting.recover_response(sub, **kw)
             rad, _ = fitting.merge_bracket(sub, r)
             d = np.log(rad[ok]) - np.log(ref[ok])
             d = d - np.median(d, axis=0)
@@ -159,6 +164,11 @@ def run(out: Path, *, quick: bool = False) -> Result:
     findings = (f"held-out DoRF at {NOISES[0]:g} codes of noise, median debevec → prior (worst with the prior): "
                 + "; ".join(f"{c}×{s:g} {med[c, s, 'debevec']:.4f} → {med[c, s, 'prior (MAP)']:.4f} "
                             f"({worst[c, s]:.4f})" for c, s in configs) + ".")
+    floors = {r[0]: r[2:5] for r in mem_rows if r[1].endswith("(floor)")}
+    if floors:
+        findings += (" Memorial, median |Δ ln E| R/G/B against the full bracket, with the full bracket's own curve "
+                     "(the floor of merging fewer exposures): " + "; ".join(
+                         f"{k} {'/'.join(f'{v:.3f}' for v in floor)}" for k, floor in floors.items()) + ".")
     md = write_report(out, NAME, title="The learned response prior: held-out DoRF curves and Memorial subsets",
                       setup=__doc__.split("\n\n", 1)[1].strip(),
                       sections=[("Held-out DoRF curves (odd rows)", table), ("Memorial subsets", mem_table)],

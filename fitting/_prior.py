@@ -268,13 +268,30 @@ def strength_features(log_times, residual: float) -> np.ndarray:
                      math.log(max(float(residual), 1e-4))])
 
 
+#: ``σ̂`` where the bracket cannot measure it (no pixel well exposed in two exposures of the channel, or
+#: too few to tie the prior-free curve down): its floor. With no data equations the MAP curve is the
+#: prior's mean whatever β, so the value only has to be finite.
+UNMEASURED_RESIDUAL = 1e-4
+
+
 def bracket_residual(eq, R, anchor, log_times) -> float:
-    """``σ̂`` of :func:`strength_features`: RMS residual of the prior-free solve of one channel."""
-    from ._debevec import solve_normal
+    """``σ̂`` of :func:`strength_features`: RMS residual of the prior-free solve of one channel.
+
+    A channel whose exposures do not overlap (no equations, or a prior-free system that is singular even
+    with 1000 × the usual λ) gets :data:`UNMEASURED_RESIDUAL`: the prior then carries the curve.
+    """
+    from ._debevec import SolveError, solve_normal
     from ._smoothness import auto_smoothness
 
-    c = solve_normal(eq, R, auto_smoothness(log_times), anchor)
-    return math.sqrt(max(eq.energy(c), 0.0) / max(eq.count, 1.0))
+    if eq.count <= 0:
+        return UNMEASURED_RESIDUAL
+    for scale in (1.0, 1e3):
+        try:
+            c = solve_normal(eq, R, scale * auto_smoothness(log_times), anchor)
+        except SolveError:
+            continue
+        return math.sqrt(max(eq.energy(c), 0.0) / max(eq.count, 1.0))
+    return UNMEASURED_RESIDUAL
 
 #: Hyperparameters of a prior learned without training brackets of its own, used only when the bundled
 #: prior is missing: :func:`learn_response_prior` copies the bundled prior's, which describe the data

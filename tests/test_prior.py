@@ -327,3 +327,19 @@ def test_cli_learn_prior_and_calibrate_with_it(tmp_path):
                tmp_path / "missing.npz")
     assert bad.returncode == 2 and bad.stderr.count("error:") == 1 and "missing.npz" in bad.stderr
     assert not (tmp_path / "cal2" / "response.json").exists()
+
+
+def test_a_channel_without_overlapping_exposures_takes_the_prior_mean():
+    """Two exposures 3 stops apart through a steep DoRF curve (#170, even: a training curve) leave no
+    green pixel well exposed in both: without the prior that is a clear SolveError; with it the green curve
+    is the prior's mean (the posterior is the prior), finite, and the other channels are fitted as usual."""
+    from experiments import _brackets
+
+    stack, _ = _brackets.bracket("pedestrian_overpass_1k.hdr", 170, 2, 3.0, 0.5, 170011)
+    with pytest.raises(fitting.SolveError, match="do not tie"):
+        fitting.recover_response(stack)
+    fit = fitting.recover_response(stack, prior="dorf")
+    assert np.all(np.isfinite(fit.log_exposure))
+    mean = fitting.ResponsePrior.dorf().response(bit_depth=8).log_exposure[:, 1]
+    d = fit.log_exposure[:, 1] - mean
+    assert np.std(d[5:-5]) < 1e-3
