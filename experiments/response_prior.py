@@ -3,31 +3,38 @@
 Rebuilds ``fitting/data/dorf_prior.npz`` from the even-indexed DoRF curves
 (:data:`experiments._brackets.TRAIN`); the odd ones are never read here.
 
-The even curves are split once more: :data:`VALIDATION_CURVES` (10 of them)
-are left out of the prior while its hyperparameters are learned, so that β,
-λ and κ are tuned on curves the prior has not seen, as a test curve will be.
+The even curves are split once more, into :data:`FOLDS` folds (every fifth
+even curve): the brackets of a fold's curves are fitted with a prior learned
+from the other folds only, so that β, λ and κ are tuned on curves the prior
+has not seen, as a test curve will be, and every even curve serves once.
 
-1. **Candidate priors**: :func:`fitting.learn_response_prior` (factor analysis)
-   on the even curves without the validation ones, with the number of factors
-   that 5-fold held-out log-likelihood picks and with each of
+1. **Candidate priors**: per fold, :func:`fitting.learn_response_prior`
+   (factor analysis) on the even curves outside the fold, with the number of
+   factors that 5-fold held-out log-likelihood picks and with each of
    :data:`FACTOR_CANDIDATES`.
-2. **β and λ** of each candidate, learned rather than hand-set: validation
-   brackets are simulated from the validation curves (× 2 scenes × the bracket
-   shapes of :data:`experiments._brackets.CONFIGS` × noise of 0.5 and 2
-   codes); the statistics ``(H/N, h/N)`` of each bracket's green channel are
+2. **β and λ** of each candidate, learned rather than hand-set: one bracket
+   per curve and bracket shape is simulated (the shapes of
+   :data:`experiments._brackets.CONFIGS`; the scene alternating between the
+   two of :data:`SCENES` and the noise between 0.5 and 2 codes from curve to
+   curve, so that every combination has a quarter of the curves); the
+   statistics ``(H/N, h/N)`` of each bracket's green channel are
    assembled once; then ``θ = (b₀, b₁, b₂, b₃, ln λ)`` of
    ``ln β = b₀ + b₁ ln s + b₂ ln J + b₃ ln σ̂`` (σ̂ the bracket's own residual
    level, :func:`fitting._prior.strength_features`) minimises the mean over brackets of the
    log curve error (gauge-free ln RMS over well-observed codes) of the MAP
-   curve. The gradient flows through the solve by implicit differentiation
+   curve, each bracket solved with its fold's prior. The gradient flows through the solve by implicit differentiation
    (:func:`fitting._prior.map_curve_jax`, lineax), the minimiser is Optimistix
    BFGS (at most 30 steps). The mean of the *log* error weighs every bracket shape alike.
-3. **The number of factors**: the candidate with the lowest validation loss.
+3. **The number of factors**: the candidate with the lowest cross-validated loss.
 4. **κ**, the posterior scale: the 95 % band ``±1.96 √κ σ_g`` should cover the
-   true curve at 95 % of the validation brackets' well-observed codes; κ is the
+   true curve at 95 % of the training brackets' well-observed codes; κ is the
    squared 95th percentile of ``|ĝ − g| / (1.96 σ_g)``.
 5. **The bundled prior**: factor analysis with the chosen number of factors on
    every even curve, with the θ and κ learned above.
+
+(Until 2026-12-18 the hyperparameters were tuned on 10 even curves held out of
+one prior: on the held-out odd curves that β was 3–10 times too strong for
+3 and 5 exposures two stops apart.)
 
 ``--quick`` tries one candidate and writes the prior only to the output folder;
 the full run also installs it as the package's bundled prior.
@@ -47,25 +54,27 @@ from . import _brackets
 from ._common import Result, log_progress, markdown_table, new_figure, save_figure, write_report
 
 NAME = "response_prior"
-#: Curves that tune the hyperparameters, left out of the candidate priors: 10 even rows spread over
-#: DoRF (× 2 scenes × 6 bracket shapes × 2 noise levels = 240 brackets).
-VALIDATION_CURVES = _brackets.TRAIN[1::10]
-VALIDATION_CURVES_QUICK = VALIDATION_CURVES[::3]
-#: Numbers of factors tried beside the log-likelihood choice.
-FACTOR_CANDIDATES = (12, 20)
+#: Folds of the even curves: fold f holds TRAIN[f::FOLDS] (101 curves × 6 bracket shapes = 606
+#: training brackets).
+FOLDS = 5
+SCENES = _brackets.SCENES[:2]
+#: The quick run: every 25th even curve, two folds.
+QUICK_CURVES = _brackets.TRAIN[::25]
+#: Numbers of factors tried beside the log-likelihood choice (12 lost to 20 in every earlier run).
+FACTOR_CANDIDATES = (20,)
 NOISES = (0.5, 2.0)
 INITIAL = (math.log(3e-7), 1.5, 0.0, 0.0, math.log(1e-3))
 
 
-def _training_set(curves, scenes, noises, configs):
-    """Per bracket: ``(H/N, h/N, mask, truth g, log_times)`` of the green channel, and labels."""
+def _training_set(curves, scenes, noises, configs, folds):
+    """Per bracket: ``(H/N, h/N, mask, truth g, log_times)`` of the green channel, and labels (module doc)."""
     from fitting._prior import bracket_residual
     from fitting.response import Prepared
 
     rows = []
     for ci, curve in enumerate(curves):
-        for si, scene in enumerate(scenes):
-            for noise in noises:
+        for si, scene in [(ci % len(scenes), scenes[ci % len(scenes)])]:
+            for noise in [noises[(ci // len(scenes)) % len(noises)]]:
                 for count, stops in configs:
                     seed = 1000 * curve + 10 * si + int(noise * 2)
                     stack, truth = _brackets.bracket(scene, curve, count, stops, noise, seed)
@@ -76,6 +85,7 @@ def _training_set(curves, scenes, noises, configs):
                     rows.append({"H": eq.H / n, "h": eq.h / n, "mask": _brackets.observed_codes(stack, 1, truth),
                                  "truth": truth.log_exposure[:, 1], "log_times": prep.log_times, "residual": residual,
                                  "count": count, "stops": stops, "noise": noise, "curve": curve,
+                                 "fold": folds[curve],
                                  "scene": scene, "R": prep.R, "anchor": prep.anchor})
     return rows
 
@@ -86,8 +96,11 @@ def _features(rows):
     return np.array([strength_features(r["log_times"], r["residual"]) for r in rows])
 
 
-def learn_hyperparameters(prior, rows, *, max_steps: int = 60):
-    """BFGS on the mean log curve error through the MAP solve (module doc); returns θ and a log."""
+def learn_hyperparameters(priors, rows, *, max_steps: int = 60):
+    """BFGS on the mean log curve error through the MAP solve (module doc); returns θ and a log.
+
+    ``priors[f]`` is the prior that fold ``f``'s brackets are solved with.
+    """
     import jax
     import jax.numpy as jnp
     import optimistix as optx
@@ -96,7 +109,8 @@ def learn_hyperparameters(prior, rows, *, max_steps: int = 60):
 
     R = rows[0]["R"]
     anchor = rows[0]["anchor"]
-    mu, P = prior.coefficient_prior(_code_basis())
+    folds = sorted(priors)
+    mus, Ps = zip(*(priors[f].coefficient_prior(_code_basis()) for f in folds))
     with jax.enable_x64(True):
         Q = jnp.asarray(null_space(anchor))
         H = jnp.asarray(np.stack([r["H"] for r in rows]))
@@ -104,12 +118,14 @@ def learn_hyperparameters(prior, rows, *, max_steps: int = 60):
         mask = jnp.asarray(np.stack([r["mask"] for r in rows]).astype(np.float64))
         truth = jnp.asarray(np.stack([r["truth"] for r in rows]))
         feats = jnp.asarray(_features(rows))
-        Rj, muj, Pj = jnp.asarray(R), jnp.asarray(mu), jnp.asarray(P)
+        Rj, muj, Pj = jnp.asarray(R), jnp.asarray(np.stack(mus)), jnp.asarray(np.stack(Ps))
+        which = jnp.asarray([folds.index(r["fold"]) for r in rows])
 
         def errors(theta):
             beta = jnp.exp(feats @ theta[:4])
             lam = jnp.exp(theta[4])
-            c = jax.vmap(lambda Hk, hk, bk: map_curve_jax(Hk, hk, Rj, lam, bk, muj, Pj, Q))(H, h, beta)
+            c = jax.vmap(lambda Hk, hk, bk, f: map_curve_jax(Hk, hk, Rj, lam, bk, muj[f], Pj[f], Q))(
+                H, h, beta, which)
             d = (c - truth) * mask
             cnt = mask.sum(axis=1)
             mean = d.sum(axis=1) / cnt
@@ -139,14 +155,15 @@ def _code_basis():
     return _knots.make_basis(256, None, None)
 
 
-def calibrate_scale(prior, rows, theta) -> tuple[float, np.ndarray]:
+def calibrate_scale(priors, rows, theta) -> tuple[float, np.ndarray]:
     """κ with 95 % coverage of the training truth (module doc); returns κ and the ratios."""
     from fitting._prior import map_solve
 
-    mu, P = prior.coefficient_prior(_code_basis())
+    gaussians = {f: p.coefficient_prior(_code_basis()) for f, p in priors.items()}
     feats = _features(rows)
     ratios = []
     for r, f in zip(rows, feats):
+        mu, P = gaussians[r["fold"]]
         beta = math.exp(float(f @ theta[:4]))
         c, inv = map_solve(r["H"], r["h"], r["R"], math.exp(theta[4]), beta, mu, P, r["anchor"])
         sigma = np.sqrt(np.maximum(np.diag(beta * inv), 1e-30))
@@ -165,28 +182,33 @@ def run(out: Path, *, quick: bool = False) -> Result:
     t0 = time.perf_counter()
     out = Path(out)
     mat = irradiance.sample_data("crf", "dorf", "201_CRF_data.mat")
-    curves = VALIDATION_CURVES_QUICK if quick else VALIDATION_CURVES
-    held = sorted(set(_brackets.TEST) | set(curves))
+    curves = QUICK_CURVES if quick else _brackets.TRAIN
+    n_folds = 2 if quick else FOLDS
+    folds = {c: i % n_folds for i, c in enumerate(_brackets.TRAIN)}
     fallback = fitting._prior.FALLBACK_HYPERPARAMETERS
-    log_progress(NAME, "learning the candidate priors from the even DoRF curves without the validation ones")
-    auto = fitting.learn_response_prior(mat, exclude=held, hyperparameters=fallback)
-    assert all(int(n.split("[")[1].rstrip("]")) % 2 == 0 for n in auto.info["names"])
-    candidates = {auto.components: auto}
-    for k in () if quick else FACTOR_CANDIDATES:
-        if k not in candidates:
-            candidates[k] = fitting.learn_response_prior(mat, components=k, exclude=held, hyperparameters=fallback)
-    scenes = _brackets.SCENES[:2]
-    log_progress(NAME, f"simulating {len(curves) * len(scenes) * len(NOISES) * len(_brackets.CONFIGS)} "
-                       "validation brackets")
-    rows = _training_set(curves, scenes, NOISES, _brackets.CONFIGS)
+    log_progress(NAME, f"learning the candidate priors of {n_folds} folds of the even DoRF curves")
+    candidates: dict = {}      # k → {fold: prior without that fold's curves}
+    auto = None                # the log-likelihood choice of k, made on the first fold's training curves
+    for f in range(n_folds):
+        held = sorted(set(_brackets.TEST) | {c for c in _brackets.TRAIN if folds[c] == f})
+        if auto is None:
+            auto = fitting.learn_response_prior(mat, exclude=held, hyperparameters=fallback)
+            assert all(int(n.split("[")[1].rstrip("]")) % 2 == 0 for n in auto.info["names"])
+            candidates[auto.components] = {f: auto}
+        for k in sorted({auto.components, *(() if quick else FACTOR_CANDIDATES)}):
+            if f not in candidates.setdefault(k, {}):
+                candidates[k][f] = fitting.learn_response_prior(mat, components=k, exclude=held,
+                                                                hyperparameters=fallback)
+    scenes = SCENES
+    log_progress(NAME, f"simulating {len(curves) * len(_brackets.CONFIGS)} training brackets")
+    rows = _training_set(curves, scenes, NOISES, _brackets.CONFIGS, folds)
     fits = {}
-    for k, candidate in sorted(candidates.items()):
+    for k, fold_priors in sorted(candidates.items()):
         log_progress(NAME, f"{k} factors: learning β and λ by BFGS through the solve")
-        fits[k] = learn_hyperparameters(candidate, rows, max_steps=30)
+        fits[k] = learn_hyperparameters(fold_priors, rows, max_steps=30)
     best = min(fits, key=lambda k: fits[k][1]["final_loss"])
     theta, log = fits[best]
-    base = candidates[best]
-    kappa, ratios = calibrate_scale(base, rows, theta)
+    kappa, ratios = calibrate_scale(candidates[best], rows, theta)
     hyper = {"log_strength": [float(v) for v in theta[:4]], "smoothness": float(math.exp(theta[4])),
              "posterior_scale": kappa}
     log_progress(NAME, f"the bundled prior: {best} factors on every even curve")
@@ -195,7 +217,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
     info = dict(final.info)
     info.update(source="DoRF 201_CRF_data.mat, even rows (0-based); odd rows held out",
                 component_selection=auto.info["component_selection"],
-                hyperparameter_training={"validation_curves": list(curves), "scenes": list(scenes),
+                hyperparameter_training={"curves": list(curves), "folds": n_folds, "scenes": list(scenes),
                                          "noise_codes": list(NOISES),
                                          "configs": [list(c) for c in _brackets.CONFIGS],
                                          "brackets": len(rows), "loss": "mean ln(curve error + 1e-4)",
@@ -244,18 +266,18 @@ def run(out: Path, *, quick: bool = False) -> Result:
     ax = axes[0][1]
     ax.hist(np.minimum(ratios, 4), bins=60, color="tab:blue")
     ax.axvline(1.0, color="k", linestyle="--")
-    ax.set_xlabel("|ĝ − g| / (1.96 σ_g), validation brackets (after κ)")
+    ax.set_xlabel("|ĝ − g| / (1.96 σ_g), training brackets (after κ)")
     ax.set_title(f"κ = {kappa:.3g}")
     plot = save_figure(fig, out, NAME)
-    findings = (f"{prior.components} factors (lowest validation loss of {sorted(fits)}) explain "
+    findings = (f"{prior.components} factors (lowest cross-validated loss of {sorted(fits)}) explain "
                 f"{100 * info['variance_explained']:.2f} % of the training curves' variance; BFGS through the "
-                f"solve took the mean log validation error from {log['start_loss']:.3f} to {log['final_loss']:.3f} "
+                f"solve took the mean log cross-validated error from {log['start_loss']:.3f} to {log['final_loss']:.3f} "
                 f"in {log['steps']} steps: ln β = {theta[0]:.2f} + {theta[1]:.2f} ln s + {theta[2]:.2f} ln J "
                 f"+ {theta[3]:.2f} ln σ̂, "
                 f"λ = {math.exp(theta[4]):.3g}; posterior scale κ = {kappa:.3g}.")
     setup = (__doc__.split("\n\n", 1)[1]).strip()
-    sections = [("Validation error by bracket shape (green channel, ln RMS)", table),
-                ("Number of factors: validation loss of each candidate", k_table),
+    sections = [("Cross-validated training error by bracket shape (green channel, ln RMS)", table),
+                ("Number of factors: cross-validated loss of each candidate", k_table),
                 ("Held-out log-likelihood of the factor analysis (the first candidate)", sel_table)]
     md = write_report(out, NAME, title="Learning the DoRF response prior (training curves only)",
                       setup=setup, sections=sections, findings=findings, quick=quick,
