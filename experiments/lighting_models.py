@@ -50,7 +50,9 @@ def run(out: Path, *, quick: bool = False) -> Result:
     for name, image, mapping in _probes(quick):
         ref_s, refs = time_call(lambda: lm.references(image, mapping), repeats=3)
         for family in lm.FAMILIES:
-            fit_s, fit = time_call(lambda: lm.fit_family(family, refs), repeats=3)
+            # an SG fit refines by Levenberg–Marquardt for seconds: one warm call is its time
+            repeats = 1 if family.startswith("sg") else 3
+            fit_s, fit = time_call(lambda: lm.fit_family(family, refs), repeats=repeats)
             rows.append((name, family, fit.parameters, fit.error["mean"], fit.error["max"], 1000 * fit_s,
                          fit.shader["alu"], fit.shader["texture_reads"]))
         for label, kwargs in (("SH auto", {}), ("lights auto + SH", {"lights": "auto"})):
@@ -67,7 +69,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
     headers = ["probe", "model", "parameters", "mean error", "max error", "fit ms", "shader ALU", "texture reads"]
     by_family = {}
     for r in rows:
-        if r[3] is not None and r[1] in ("sh1", "sh2", "zh3", "ambient_cube"):
+        if r[3] is not None and r[1] in lm.FAMILIES:
             by_family.setdefault(r[1], []).append(r[3])
     summary_rows = [(f, len(v), float(np.median(v)), float(np.max(v)), sum(e <= 0.01 for e in v))
                     for f, v in by_family.items()]

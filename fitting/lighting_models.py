@@ -16,6 +16,11 @@ models, not divided by π):
 - ``ambient_cube``: Valve's ambient cube (McTaggart, "Half-Life 2 / Source Shading", GDC 2004),
   ``E(n) = n_x² C_{±x} + n_y² C_{±y} + n_z² C_{±z}`` with the sign of each component of ``n``
   choosing the colour; 6 colours.
+- ``sg``, ``sg_nonnegative``: K spherical Gaussians (:mod:`fitting._sg`: axis, sharpness, RGB amplitude;
+  exact irradiance of each lobe), added greedily and refined by Levenberg–Marquardt, K the smallest
+  whose error on the fit grid is within :data:`SG_TOLERANCE`, at most :data:`MAX_SG_LOBES`;
+  amplitudes free (least squares) or non-negative (NNLS, then a softplus in the refinement), so that
+  the lobes are a physical radiance. ``2 + 1 + C`` numbers per lobe.
 
 Shader cost (:data:`SHADER_COST`): the vector instructions of a direct GLSL evaluation
 (one vec3 multiply-add counts 1, a scalar operation 1) and the texture reads per pixel.
@@ -37,9 +42,14 @@ from irradiance import InputError
 from .lighting import _reference_irradiance, irradiance_error, normal_grid
 from .sh import _basis_jit, _probe_samples
 
-__all__ = ["FAMILIES", "SHADER_COST", "LIGHT_SHADER_ALU", "FamilyFit", "fit_family", "compare_families", "sh_shader_alu"]
+__all__ = ["FAMILIES", "LINEAR_FAMILIES", "SHADER_COST", "LIGHT_SHADER_ALU", "FamilyFit", "fit_family", "compare_families", "sh_shader_alu"]
 
-FAMILIES = ("sh1", "sh2", "zh3", "ambient_cube")
+FAMILIES = ("sh1", "sh2", "zh3", "ambient_cube", "sg", "sg_nonnegative")
+#: the families that are one linear solve (the default of :func:`compare_families`; SG fits refine)
+LINEAR_FAMILIES = ("sh1", "sh2", "zh3", "ambient_cube")
+#: the most spherical-Gaussian lobes a fit may use, and the error (on the fit grid) that stops adding them
+MAX_SG_LOBES = 8
+SG_TOLERANCE = 0.01
 
 #: GLSL cost per pixel of evaluating each family: vector ALU instructions and texture reads.
 #: sh1: 3 MADs on the constant term. sh2: the 5 quadratic monomials (5), 8 MADs. zh3: sh1's 3,
@@ -50,6 +60,9 @@ SHADER_COST = {
     "zh3": {"alu": 7, "texture_reads": 0},
     "ambient_cube": {"alu": 7, "texture_reads": 0},
 }
+#: per SG lobe: the dot product with the axis, the table coordinate and a MAD; one read of the
+#: (cos α, ln λ) table (:func:`fitting._sg.lobe_irradiance`)
+SG_LOBE_COST = {"alu": 3, "texture_reads": 1}
 _NUMBERS_PER_CHANNEL = {"sh1": 4, "sh2": 9, "zh3": 5, "ambient_cube": 6}
 
 
@@ -74,7 +87,9 @@ class FamilyFit:
     """One family fitted to one probe.
 
     ``coefficients``: ``(P, C)`` — the irradiance coefficients in the family's own basis
-    (:func:`design`); ``axis``: the zonal axis (``zh3``) or None; ``parameters``: numbers a
+    (:func:`design`; the lobes' amplitudes for SG); ``axis``: the zonal axis (``zh3``), the lobes'
+    axes and sharpness ``(K, 4)`` (SG) or None; ``converged``: whether every refinement converged
+    (SG); ``parameters``: numbers a
     shader stores; ``error``: ``{"mean", "max"}`` against the brute-force irradiance;
     ``fit_s``: seconds for the solve (the reference irradiance excluded).
     """
@@ -86,6 +101,7 @@ class FamilyFit:
     error: dict
     fit_s: float
     shader: dict
+    converged: bool = True
 
     def irradiance_at(self, normals) -> np.ndarray:
         """The model's irradiance ``E(n)`` at unit normals ``(M, 3)``: ``(M, C)`` float64."""
@@ -105,6 +121,12 @@ def design(family: str, normals: np.ndarray, axis=None) -> np.ndarray:
             raise InputError("zh3 needs its zonal axis (a unit 3-vector)")
         t = normals @ np.asarray(axis, np.float64)
         return np.stack([np.full_like(x, _Y00), _Y1 * y, _Y1 * z, _Y1 * x, 0.5 * (3 * t * t - 1)], -1)
+    if family in ("sg", "sg_nonnegative"):
+        from . import _sg
+
+        lobes = np.asarray(axis, np.float64).reshape(-1, 4)
+        with jax.enable_x64(True):
+            return np.asarray(_sg.design(jnp.asarray(normals), jnp.asarray(lobes[:, :3]), jnp.asarray(lobes[:, 3])))
     if family == "ambient_cube":
         columns = []
         for c in (x, y, z):
@@ -146,14 +168,31 @@ def fit_family(family: str, references) -> FamilyFit:
     """Fit ``family`` to precomputed ``references = (fit_normals, fit_target, error_normals, error_target)``."""
     fit_normals, fit_target, error_normals, error_target = references
     t0 = time.perf_counter()
-    axis = _zonal_axis(fit_normals, fit_target) if family == "zh3" else None
-    coefficients = _solve(design(family, fit_normals, axis), fit_target)
+    channels = fit_target.shape[1]
+    converged = True
+    if family in ("sg", "sg_nonnegative"):
+        from . import _sg
+
+        def enough(fit):
+            axes_k, sharp_k, amps_k, _ = fit
+            return irradiance_error(_sg.evaluate(fit_normals, axes_k, sharp_k, amps_k), fit_target)["mean"] \
+                <= SG_TOLERANCE
+
+        fits = _sg.fit_lobes(fit_normals, fit_target, MAX_SG_LOBES, nonnegative=family == "sg_nonnegative",
+                             enough=enough)
+        axes, sharpness, coefficients, _ = fits[-1]
+        converged = all(f[3] for f in fits)
+        axis = np.column_stack([axes, sharpness])
+        k = axes.shape[0]
+        parameters, shader = k * (3 + channels), {key: k * v for key, v in SG_LOBE_COST.items()}
+    else:
+        axis = _zonal_axis(fit_normals, fit_target) if family == "zh3" else None
+        coefficients = _solve(design(family, fit_normals, axis), fit_target)
+        parameters, shader = _NUMBERS_PER_CHANNEL[family] * channels, dict(SHADER_COST[family])
     fit_s = time.perf_counter() - t0
     model = design(family, error_normals, axis) @ coefficients
-    channels = fit_target.shape[1]
-    return FamilyFit(family=family, coefficients=coefficients, axis=axis,
-                     parameters=_NUMBERS_PER_CHANNEL[family] * channels,
-                     error=irradiance_error(model, error_target), fit_s=fit_s, shader=dict(SHADER_COST[family]))
+    return FamilyFit(family=family, coefficients=coefficients, axis=axis, parameters=parameters,
+                     error=irradiance_error(model, error_target), fit_s=fit_s, shader=shader, converged=converged)
 
 
 def references(envmap, mapping: str = "equirect", *, distance=None, mask=None):
@@ -164,7 +203,8 @@ def references(envmap, mapping: str = "equirect", *, distance=None, mask=None):
     return normal_grid(64, 32), fit_target, normal_grid(), error_target
 
 
-def compare_families(envmap, mapping: str = "equirect", *, families=FAMILIES, distance=None, mask=None) -> list:
+def compare_families(envmap, mapping: str = "equirect", *, families=LINEAR_FAMILIES, distance=None,
+                     mask=None) -> list:
     """Every family in ``families`` fitted to one probe, in order: a list of :class:`FamilyFit`."""
     unknown = [f for f in families if f not in FAMILIES]
     if unknown:

@@ -24,7 +24,7 @@ def test_a_uniform_sky_is_exact_for_every_family():
     np.testing.assert_allclose(cube.coefficients, math.pi, rtol=3e-3)   # all six colours are E = π
 
 
-@pytest.mark.parametrize("family", lm.FAMILIES)
+@pytest.mark.parametrize("family", lm.LINEAR_FAMILIES)
 def test_each_family_recovers_its_own_function(family, rng):
     normals = normal_grid(64, 32)
     axis = np.array([0.3, 0.8, -0.52]) / np.linalg.norm([0.3, 0.8, -0.52]) if family == "zh3" else None
@@ -66,7 +66,54 @@ def test_an_angular_map_takes_the_brute_force_path(data_dir):
 
 
 def test_family_errors():
-    with pytest.raises(InputError, match="unknown lighting family 'sg'"):
-        lm.compare_families(np.ones((64, 128, 3), np.float32), families=("sg",))
+    with pytest.raises(InputError, match="unknown lighting family 'sg9'"):
+        lm.compare_families(np.ones((64, 128, 3), np.float32), families=("sg9",))
     with pytest.raises(InputError, match="zonal axis"):
         lm.design("zh3", normal_grid())
+
+
+# --------------------------------------------------------------------------- spherical Gaussians
+def _lobe_probe(axis, sharpness, amplitude, height=128):
+    """A lat-long probe whose radiance is one spherical Gaussian (the frame of fitting.probe)."""
+    from irradiance import probe
+
+    d = probe.directions(height, 2 * height, "equirect")
+    lobe = np.exp(sharpness * (d @ axis - 1.0))
+    return (lobe[..., None] * np.asarray(amplitude)).astype(np.float32)
+
+
+def test_sg_lobe_irradiance_is_the_brute_force_sum():
+    """E(α; λ) of fitting._sg (quadrature, and the table the fit reads) against the brute-force
+    irradiance of a probe that holds one lobe."""
+    from fitting import _sg
+
+    axis = np.array([0.36, 0.8, -0.48])
+    axis /= np.linalg.norm(axis)
+    normals = normal_grid()
+    for sharpness in (0.5, 6.0, 40.0):
+        image = _lobe_probe(axis, sharpness, (1.0, 1.0, 1.0), height=256)
+        reference = brute_force_irradiance(image, normals)[:, 0]
+        exact = _sg.exact_irradiance(normals @ axis, sharpness)
+        np.testing.assert_allclose(exact, reference, rtol=0, atol=4e-3 * reference.max())
+        import jax
+        import jax.numpy as jnp
+
+        with jax.enable_x64(True):
+            table = np.asarray(_sg.lobe_irradiance(jnp.asarray(normals @ axis), jnp.asarray(sharpness)))
+        np.testing.assert_allclose(table, exact, rtol=0, atol=2e-3 * exact.max())
+    assert _sg.exact_irradiance(0.3, 1e-9) == pytest.approx(math.pi, rel=1e-6)     # uniform radiance
+    assert _sg.exact_irradiance(1.0, 200.0) == pytest.approx(2 * math.pi / 200 * (1 - 1 / 200), rel=1e-9)
+
+
+def test_sg_fit_finds_the_one_lobe_of_a_probe():
+    """A probe of one lobe: the SG family stops at K = 1 with the lobe's axis, sharpness and colour."""
+    axis = np.array([-0.5, 0.7, 0.5])
+    axis /= np.linalg.norm(axis)
+    image = _lobe_probe(axis, 8.0, (1.0, 2.0, 3.0))
+    for family in ("sg", "sg_nonnegative"):
+        fit = lm.fit_family(family, lm.references(image))
+        assert fit.axis.shape == (1, 4) and fit.parameters == 6 and fit.shader == {"alu": 3, "texture_reads": 1}
+        assert math.degrees(math.acos(min(1.0, float(fit.axis[0, :3] @ axis)))) < 1.0
+        assert fit.axis[0, 3] == pytest.approx(8.0, rel=0.05)
+        np.testing.assert_allclose(fit.coefficients[0], (1.0, 2.0, 3.0), rtol=0.05)
+        assert fit.error["mean"] < 0.01 and fit.converged
