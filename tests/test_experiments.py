@@ -117,4 +117,4 @@ def test_runner_rejects_an_unknown_experiment(capsys):
 def test_every_registered_experiment_is_listed():
     assert list(runner.EXPERIMENTS) == ["response", "merge", "self_consistency", "lighting", "lighting_models", "ao",
                                         "render_targets", "stability", "ground_truth", "response_prior",
-                                        "learned_response"]
+                                        "learned_response", "reliability"]
