@@ -327,27 +327,13 @@ def load_lighting(path) -> LightingFit:
     candidates tried are read back and checked: a damaged or foreign file is
     an :class:`~irradiance.InputError` naming it and what is wrong.
     """
-    import json
     from pathlib import Path
 
+    from irradiance._errors import read_json_file
+
     path = Path(path)
-    try:
-        if path.stat().st_size > MAX_FILE_BYTES:
-            raise InputError(f"{path}: {path.stat().st_size} bytes is not a lighting file (limit "
-                             f"{MAX_FILE_BYTES} bytes)")
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise InputError(f"cannot read lighting file {path}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError as exc:
-        raise InputError(f"{path} is not a UTF-8 text file (byte {exc.start}); give a light.json written by "
-                         "python -m fitting light") from None
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path} is not valid JSON ({exc.msg} at line {exc.lineno}); give a light.json "
-                         "written by python -m fitting light") from None
-    except RecursionError:
-        raise InputError(f"{path}: JSON nested too deeply; not a lighting file") from None
+    doc = read_json_file(path, what="lighting", hint="give a light.json written by python -m fitting light",
+                         max_bytes=MAX_FILE_BYTES)
     if not isinstance(doc, dict) or doc.get("format") != LIGHTING_FORMAT:
         raise InputError(f"{path}: not a sonda lighting file (its \"format\" must be {LIGHTING_FORMAT!r})")
     try:

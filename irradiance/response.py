@@ -576,19 +576,10 @@ class Response:
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Response":
         """Read a response saved by :meth:`save`. Bad JSON or keys → :class:`InputError` naming the file."""
+        from ._errors import read_json_file
+
         path = Path(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise InputError(f"cannot read response {path}: {exc.strerror or exc}") from None
-        except UnicodeDecodeError as exc:
-            raise InputError(f"{path} is not a UTF-8 text file (byte {exc.start}); give a response.json "
-                             "written by sonda") from None
-        try:
-            doc = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise InputError(f"{path} is not valid JSON ({exc.msg} at line {exc.lineno}); "
-                             "give a response.json written by sonda") from None
+        doc = read_json_file(path, what="response", hint="give a response.json written by sonda")
         return cls.from_dict(doc, source=str(path))
 
     # Constructors ---------------------------------------------------------------
