@@ -41,9 +41,10 @@ def test_bundled_prior_is_learned_from_the_even_curves_only(dorf_arrays, bundled
         np.testing.assert_allclose(relearned.noise, bundled.noise, rtol=1e-9, atol=1e-15)
     names = bundled.info["names"]
     assert len(names) == 101 and all(int(n.split("[")[1].rstrip("]")) % 2 == 0 for n in names)
-    # the hyperparameters were tuned on even curves that the candidate priors had not seen
-    validation = bundled.info["hyperparameter_training"]["validation_curves"]
-    assert validation and all(c % 2 == 0 for c in validation)
+    # the hyperparameters were cross-fitted on the even curves only (each fold's prior without that fold)
+    training = bundled.info["hyperparameter_training"]
+    assert len(training["curves"]) == 101 and all(c % 2 == 0 for c in training["curves"])
+    assert training["folds"] == 5
 
 
 def test_prior_describes_held_out_curves(dorf_arrays, bundled):
