@@ -190,7 +190,9 @@ def worker(name: str, start: int, count: int, work: Path, failures: Path, covera
             index = sorted(_fuzz.READERS).index(name)
             file_run = _file_case(name, index, work, tmp)
             run = None
-        if seeds_only or cover is not None:   # coverage counts the seeds, then what the cases add
+        # the seeds first, untimed: coverage counts them, and the first timed case then pays no imports
+        # or JIT compilation (the first run's "slow" first cases of each chunk were those)
+        if name in _fuzz.READERS:
             from irradiance import InputError
 
             for seed in _fuzz.READERS[name].seeds(work):
@@ -198,6 +200,8 @@ def worker(name: str, start: int, count: int, work: Path, failures: Path, covera
                     _fuzz.READERS[name].call(seed)
                 except InputError:
                     pass
+        if run is not None and not seeds_only:
+            run(_case_seed(index, -1 % (1 << 31)))    # one untimed argument list: the command's imports
         if not seeds_only:
             for i in range(start, start + count):
                 print(f"B {i}", flush=True)

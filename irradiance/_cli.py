@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from typing import Sequence
 
@@ -141,6 +142,12 @@ def run(args: argparse.Namespace) -> int:
     Python session that calls ``main()`` keeps its own SIGINT handling.)
     """
     enable_compilation_cache()
+    for name, value in vars(args).items():   # found by the reliability run: os calls raise ValueError on NUL
+        values = value if isinstance(value, (list, tuple)) else [value]
+        if any(isinstance(v, (str, os.PathLike)) and "\x00" in os.fspath(v) for v in values):
+            print(f"error: --{name.replace('_', '-')} holds a NUL byte, which no file name or value can contain",
+                  file=sys.stderr)
+            return USER_ERROR_STATUS
     try:
         return int(args.func(args) or 0)
     except InputError as exc:

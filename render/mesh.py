@@ -106,11 +106,22 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
         raise RenderError(f"--mesh {path}: trimesh cannot read it ({exc}); give an OBJ, PLY or glTF mesh") from None
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise RenderError(f"--mesh {path}: holds no triangles; give a triangle mesh")
-    # Normals from the file live in trimesh's cache until the geometry changes: read them first.
-    from_file = "vertex_normals" in loaded._cache
-    normals = np.asarray(loaded.vertex_normals)  # the file's, else area-weighted face normals
     vertices = np.asarray(loaded.vertices)
     faces = np.asarray(loaded.faces)
+    # found by the reliability run: a damaged face line reaches trimesh's normals as an IndexError
+    # (an index past the vertices) or a ValueError (a face that is not a triangle)
+    if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
+        raise RenderError(f"--mesh {path}: its faces are not triangles of vertex indices (shape {faces.shape}); "
+                          "the file is damaged")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise RenderError(f"--mesh {path}: a face refers to vertex {int(faces.max())} (or {int(faces.min())}) "
+                          f"but the file has {len(vertices)} vertices; the file is damaged")
+    # Normals from the file live in trimesh's cache until the geometry changes: read them first.
+    from_file = "vertex_normals" in loaded._cache
+    try:
+        normals = np.asarray(loaded.vertex_normals)  # the file's, else area-weighted face normals
+    except (ValueError, IndexError) as exc:
+        raise RenderError(f"--mesh {path}: trimesh cannot compute its normals ({exc}); the file is damaged") from None
     used = np.zeros(len(vertices), bool)
     used[faces.ravel()] = True  # drop unreferenced vertices, keep the file's order otherwise
     remap = np.cumsum(used) - 1

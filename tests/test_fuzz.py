@@ -189,3 +189,12 @@ def test_reliability_harness_runs_a_real_reader_reproducibly(tmp_path):
     reliability.run_chunk("png8", 20, 20, halves, work, tmp_path / "failures")
     assert sum(whole.counts.values()) == 40 and whole.counts == halves.counts
     assert not whole.violations
+
+
+def test_a_nul_byte_in_an_argument_is_a_clear_error(capsys):
+    """Found by the reliability run: ``--out $'\\x00'`` reached os.stat, whose ValueError was a traceback."""
+    import fitting.cli
+
+    code = fitting.cli.main(["calibrate", "data/memorial", "--out", "a\x00b"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--out holds a NUL byte" in err and "Traceback" not in err
