@@ -130,7 +130,7 @@ def _cli_case(package: str, command: str):
     return run
 
 
-def _file_case(name: str, reader_index: int, work: Path, cases_dir: Path):
+def _file_case(name: str, work: Path, cases_dir: Path):
     reader = _fuzz.READERS[name]
     seeds = reader.seeds(work)
     seed_bytes = [p.read_bytes() for p in seeds]
@@ -188,7 +188,7 @@ def worker(name: str, start: int, count: int, work: Path, failures: Path, covera
             index, run = 1000 + CLI_COMMANDS.index((package, command)), _cli_case(package, command)
         else:
             index = sorted(_fuzz.READERS).index(name)
-            file_run = _file_case(name, index, work, tmp)
+            file_run = _file_case(name, work, tmp)
             run = None
         # the seeds first, untimed: coverage counts them, and the first timed case then pays no imports
         # or JIT compilation (the first run's "slow" first cases of each chunk were those)
@@ -329,7 +329,7 @@ def run_chunk(name: str, start: int, count: int, tally: Tally, work: Path, failu
     return "".join(stderr_text)
 
 
-def _coverage(name: str, work: Path, failures: Path, tally: Tally, cases: int) -> tuple[float, float]:
+def _coverage(name: str, work: Path, failures: Path, cases: int) -> tuple[float, float]:
     """(share of statements the seeds run, share the seeds and the first ``cases`` fuzzed cases run)."""
     out = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -364,7 +364,7 @@ def fuzz(names: list[str], inputs: dict[str, int], work: Path, failures: Path, *
     cover = {}
     for n in names:
         if n in _fuzz.READERS and coverage_cases:
-            cover[n] = _coverage(n, work, failures, tallies[n], min(coverage_cases, inputs[n]))
+            cover[n] = _coverage(n, work, failures, min(coverage_cases, inputs[n]))
     return tallies, cover, dict(stderr)
 
 

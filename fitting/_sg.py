@@ -31,6 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from .lighting import _luminance
+
 #: Gauss–Legendre nodes of the irradiance integral (resolves lobes up to λ ≈ MAX_SHARPNESS)
 NODES = 128
 MAX_SHARPNESS = 400.0
@@ -137,10 +139,6 @@ def _amplitudes(a: np.ndarray, b: np.ndarray, nonnegative: bool) -> np.ndarray:
 
         return np.stack([scipy.optimize.nnls(a, b[:, c])[0] for c in range(b.shape[1])], axis=1)
     return np.linalg.lstsq(a, b, rcond=None)[0]
-
-
-def _luminance(x: np.ndarray) -> np.ndarray:
-    return x @ np.array([0.2126, 0.7152, 0.0722]) if x.shape[1] == 3 else x.mean(1)
 
 
 def fit_lobes(normals: np.ndarray, target: np.ndarray, max_lobes: int, *, nonnegative: bool = False,
