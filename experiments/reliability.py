@@ -75,6 +75,10 @@ SELFTEST = {"_selftest_crash": 7, "_selftest_hang": 11}
 
 
 # =========================================================================== the worker
+#: untimed random argument lists each command-line worker runs before its first case
+WARM_UP_ARGUMENT_LISTS = 64
+
+
 def _case_seed(reader_index: int, i: int) -> np.random.Generator:
     return np.random.default_rng([SEED, reader_index, i])
 
@@ -201,7 +205,10 @@ def worker(name: str, start: int, count: int, work: Path, failures: Path, covera
                 except InputError:
                     pass
         if run is not None and not seeds_only:
-            run(_case_seed(index, -1 % (1 << 31)))    # one untimed argument list: the command's imports
+            # untimed argument lists first, for the command's imports: one list left `--preview`'s
+            # first import (1.3 s alone, 5 s under the run's load) to a timed case of the first run
+            for warm in range(WARM_UP_ARGUMENT_LISTS):
+                run(_case_seed(index, (1 << 31) - 1 - warm))
         if not seeds_only:
             for i in range(start, start + count):
                 print(f"B {i}", flush=True)

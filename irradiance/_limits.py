@@ -11,9 +11,15 @@ The limits are environment variables, read at each call so a user (or a test) ca
 - ``SONDA_MAX_STACK_BYTES``: decoded bytes of one exposure bracket (default 8 GiB; 16 exposures of
   a 24 Mpx 8-bit camera are 1.2 GB).
 - ``SONDA_MAX_TRIANGLES``: triangles of one mesh (default 2²⁴ ≈ 16.8 M).
-- ``SONDA_MAX_INFLATE_RATIO``: how many times larger than its compressed bytes a PNG's image data may
-  inflate (default 1032, zlib's own maximum), so a decompression bomb is refused before it is
-  inflated.
+- ``SONDA_MAX_INFLATE_RATIO``: how many times larger than its compressed bytes a PNG's (or a deflate
+  TIFF's) image data may inflate (default 1032, zlib's own maximum), so a decompression bomb is refused
+  before it is inflated.
+
+A header within the pixel limit can still declare far more pixels than the file can hold (a 4 KB PNG
+that declares 64 × 2,097,200 pixels took 3 s and 400 MB to decode into zeros; a 14 KB TIFF declaring
+200 Mpx of float RGB allocated 2.4 GB before failing: both found by the reliability run).
+:func:`check_expansion` compares the declared bytes with what the file's codec can expand its own
+bytes into, before decoding.
 """
 
 from __future__ import annotations
@@ -82,6 +88,16 @@ def check_triangles(path, count: int) -> None:
         raise InputError(
             f"{path}: {count} triangles, over the limit of {_human(cap)}; decimate the mesh or raise "
             f"it with SONDA_MAX_TRIANGLES={count}")
+
+
+def check_expansion(path, stored: int, expected: int, codec: str, ratio: float) -> None:
+    """Refuse an image whose header declares more bytes of samples (``expected``) than ``stored`` bytes
+    of ``codec`` data can decode to: ``expected > ratio · stored`` (``ratio``: the codec's largest
+    expansion; 1 for uncompressed data, 1032 for deflate)."""
+    if int(expected) > ratio * int(stored):
+        raise InputError(
+            f"{path}: the header declares {_human(expected)}B of image data, but the file's {_human(stored)}B "
+            f"of {codec} data expand to at most {ratio:g} times that; the file is truncated or damaged")
 
 
 def inflate_bound(path, compressed: int, expected: int) -> int:

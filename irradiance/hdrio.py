@@ -628,6 +628,7 @@ def _read_tiff(path: Path, head: bytes) -> np.ndarray:
             page = tif.pages[0]
             axes = page.axes
             _limits.check_pixels(path, page.imagewidth, page.imagelength)
+            _check_tiff_expansion(path, page)
             image = page.asarray()
     except InputError:
         raise
@@ -655,11 +656,38 @@ def _read_tiff(path: Path, head: bytes) -> np.ndarray:
     return np.ascontiguousarray(image, dtype=np.float32)
 
 
+#: the largest expansion of each TIFF compression (tag 259) that can code float samples: none 1,
+#: LZW 4096 bytes per 9-bit code, PackBits 128 bytes per 2, deflate zlib's 1032 (``SONDA_MAX_INFLATE_RATIO``);
+#: any other codec (zstd, LZMA, ...) is bounded by a generous 1e5
+_TIFF_RATIO = {1: 1.0, 5: 4096 * 8 / 9, 32773: 64.0}
+_TIFF_BILEVEL = (2, 3, 4)   # CCITT RLE, Group 3 and Group 4 fax: 1-bit samples only
+
+
+def _check_tiff_expansion(path: Path, page) -> None:
+    """Refuse a TIFF page whose declared samples cannot come out of the file's bytes, before tifffile
+    allocates them (:func:`irradiance._limits.check_expansion`)."""
+    compression = int(page.compression)
+    bits = int(page.bitspersample)
+    if compression in _TIFF_BILEVEL and bits != 1:
+        raise InputError(f"{path}: the TIFF declares CCITT fax compression, which codes 1-bit images only, for "
+                         f"{bits}-bit samples; the file is damaged")
+    if compression in (8, 32946):
+        ratio = float(_limits.limit("SONDA_MAX_INFLATE_RATIO"))
+    else:
+        ratio = _TIFF_RATIO.get(compression, 1e5)
+    samples = int(page.imagewidth) * int(page.imagelength) * int(page.samplesperpixel)
+    expected = samples * bits // 8
+    codec = "uncompressed" if compression == 1 else f"compression {compression}"
+    _limits.check_expansion(path, path.stat().st_size, expected, codec, ratio)
+
+
 @contextlib.contextmanager
 def _tifffile_says():
-    """tifffile logs what it finds wrong in a file (``incorrect StripByteCounts``…): collect it for the
-    error message instead of letting it reach the terminal."""
+    """tifffile logs what it finds wrong in a file (``incorrect StripByteCounts``…), and NumPy warns of
+    overflow in its tag arithmetic on damaged values (found by the reliability run): collect both for the
+    error message instead of letting them reach the terminal."""
     import logging
+    import warnings
 
     said: list[str] = []
 
@@ -673,7 +701,10 @@ def _tifffile_says():
     logger.addHandler(handler)
     logger.propagate = False
     try:
-        yield said
+        with warnings.catch_warnings(record=True) as warned:
+            warnings.simplefilter("always")
+            yield said
+            said.extend(str(w.message) for w in warned)
     finally:
         logger.removeHandler(handler)
         logger.propagate = saved

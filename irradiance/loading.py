@@ -286,6 +286,21 @@ def _cannot_read(path: Path, exc: BaseException | str) -> InputError:
     )
 
 
+#: the fewest bits a pixel of each Pillow mode can take in a PNG ("P" and "1" may be 1-bit)
+_PNG_MIN_BITS = {"1": 1, "P": 1, "PA": 9, "L": 1, "LA": 16, "RGB": 24, "RGBA": 32,
+                 "I": 16, "I;16": 16, "I;16B": 16, "I;16L": 16}
+
+
+def _check_png_expansion(path: Path, im) -> None:
+    """A PNG's IDAT stream is deflate, which expands at most 1032:1, and the whole file bounds its size:
+    refuse a header that declares more filtered rows (1 filter byte + the row's bytes, PNG §7.2) than the
+    file can inflate to, before Pillow allocates and decodes them."""
+    width, height = im.size
+    bits = _PNG_MIN_BITS.get(im.mode, 1)
+    expected = height * (1 + (width * bits + 7) // 8)
+    _limits.inflate_bound(path, path.stat().st_size, expected)
+
+
 def _read_pillow(path: Path) -> tuple[np.ndarray, int, bool]:
     from PIL import Image, UnidentifiedImageError
 
@@ -300,6 +315,8 @@ def _read_pillow(path: Path) -> tuple[np.ndarray, int, bool]:
         with im, warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
             _limits.check_pixels(path, *im.size)
+            if im.format == "PNG":
+                _check_png_expansion(path, im)
             im.load()
             mode = im.mode
             if mode in ("P", "PA"):

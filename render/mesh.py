@@ -23,6 +23,10 @@ from irradiance._limits import check_triangles
 
 from .context import RenderError
 
+#: |coordinate| beyond which a mesh is refused as damaged: far past any real scene's units, far below
+#: where float64 cross products of edges overflow (~1e154)
+MAX_COORDINATE = 1e30
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Mesh:
@@ -72,8 +76,11 @@ def _finish(positions, normals, faces, name, from_file, *, normalise, on_ground)
     if on_ground:
         positions = positions - np.array([0.0, positions[:, 1].min(), 0.0])
     n = np.asarray(normals, dtype=np.float64)
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    n = np.where(length > 0, n / np.maximum(length, 1e-30), np.array([0.0, 1.0, 0.0]))
+    with np.errstate(all="ignore"):  # a damaged file's normal may be huge, zero or NaN: +Y instead
+        length = np.linalg.norm(n, axis=1, keepdims=True)
+        unit = n / np.maximum(length, 1e-30)
+    usable = (length > 0) & np.isfinite(unit).all(axis=1, keepdims=True)
+    n = np.where(usable, unit, np.array([0.0, 1.0, 0.0]))
     return Mesh(positions.astype("f4"), n.astype("f4"), np.asarray(faces, dtype=np.uint32),
                 name, from_file)
 
@@ -116,18 +123,27 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise RenderError(f"--mesh {path}: a face refers to vertex {int(faces.max())} (or {int(faces.min())}) "
                           f"but the file has {len(vertices)} vertices; the file is damaged")
+    # checked before the normals are computed: NaN or huge coordinates (a flipped exponent) made trimesh's
+    # normal arithmetic print NumPy overflow warnings on the terminal (found by the reliability run)
+    used = np.zeros(len(vertices), bool)
+    used[faces.ravel()] = True  # unreferenced vertices are dropped below, whatever they hold
+    if not np.all(np.isfinite(vertices[used])):
+        raise RenderError(f"--mesh {path}: vertex positions hold NaN/Inf; repair the mesh")
+    largest = float(np.abs(vertices[used]).max())
+    if largest > MAX_COORDINATE:
+        raise RenderError(f"--mesh {path}: a vertex coordinate is {largest:.3g}, beyond ±{MAX_COORDINATE:.0e}; "
+                          "the file is damaged (or rescale the mesh)")
     # Normals from the file live in trimesh's cache until the geometry changes: read them first.
     from_file = "vertex_normals" in loaded._cache
     try:
-        normals = np.asarray(loaded.vertex_normals)  # the file's, else area-weighted face normals
+        with np.errstate(all="ignore"):  # a zero-area face's normal is 0/0: replaced in _finish
+            normals = np.asarray(loaded.vertex_normals)  # the file's, else area-weighted face normals
     except (ValueError, IndexError) as exc:
         raise RenderError(f"--mesh {path}: trimesh cannot compute its normals ({exc}); the file is damaged") from None
-    used = np.zeros(len(vertices), bool)
-    used[faces.ravel()] = True  # drop unreferenced vertices, keep the file's order otherwise
+    # drop unreferenced vertices, keep the file's order otherwise
     remap = np.cumsum(used) - 1
     vertices, normals, faces = vertices[used], normals[used], remap[faces]
-    if not np.all(np.isfinite(vertices)):
-        raise RenderError(f"--mesh {path}: vertex positions hold NaN/Inf; repair the mesh")
+    normals = np.where(np.isfinite(normals), normals, 0.0)  # recomputed as +Y in _finish
     return _finish(vertices, normals, faces, path.name, bool(from_file),
                    normalise=normalise, on_ground=on_ground)
 

@@ -70,12 +70,18 @@ def _corpus():
 
 
 @pytest.mark.parametrize("case", _corpus(), ids=lambda p: f"{p.parent.name}/{p.name}")
-def test_fuzz_corpus_regressions(case):
-    """Inputs that once escaped the contract: each raises InputError naming the file now."""
+def test_fuzz_corpus_regressions(case, capfd):
+    """Inputs that once escaped the contract: each raises InputError naming the file now, quickly, with
+    no warning and nothing printed on the terminal on the way."""
+    import warnings
+
     reader = READERS[case.parent.name][2]
-    with pytest.raises(InputError) as info:
+    with warnings.catch_warnings(record=True) as warned, pytest.raises(InputError) as info:
+        warnings.simplefilter("always")
         reader(case)
     assert case.name in str(info.value)
+    assert [str(w.message) for w in warned] == []
+    assert capfd.readouterr().err == ""
 
 
 # --------------------------------------------------------------------------- command lines

@@ -175,3 +175,43 @@ def test_gltf_and_stl_triangle_counts_are_read_before_parsing(tmp_path, monkeypa
     assert len(load_mesh(stl).faces) == 1280
     monkeypatch.setenv("SONDA_MAX_TRIANGLES", "3000")
     assert len(load_mesh(glb).faces) == 2560
+
+
+def test_8bit_png_declaring_more_rows_than_its_bytes_inflate_to_is_refused(tmp_path):
+    # found by the reliability run: 64 x 2,097,200 RGB pixels declared in a few KB took 3 s and 400 MB
+    ihdr = struct.pack(">IIBBBBB", 64, 2_097_200, 8, 2, 0, 0, 0)
+    path = tmp_path / "tall.png"
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr)
+                     + _png_chunk(b"IDAT", zlib.compress(b"\x00" * 4000)) + _png_chunk(b"IEND", b""))
+    message = _refused_small(_load_one, path, "cannot hold the 404759600 bytes")
+    assert "1032× zlib's ratio" in message
+
+
+def test_images_at_their_codecs_best_ratio_still_load(tmp_path):
+    """The expansion bound never refuses a genuine file: all-zero images, which deflate compresses
+    close to its 1032:1 limit, load."""
+    from PIL import Image
+
+    png = tmp_path / "zeros.png"
+    Image.fromarray(np.zeros((4096, 4096), np.uint8)).save(png, compress_level=9)
+    assert png.stat().st_size < 4096 * 4097 / 500       # near deflate's limit indeed
+    assert _load_one(png).images.max() == 0
+    tif = tmp_path / "zeros.tif"
+    irradiance.write_hdr(tif, np.zeros((1024, 1024, 3), np.float32), compression="zlib")
+    assert tif.stat().st_size < 1024 * 1024 * 12 / 500
+    assert irradiance.read_hdr(tif).shape == (1024, 1024, 3)
+
+
+def test_uncompressed_tiff_shorter_than_its_declared_samples_is_refused(tmp_path):
+    import tifffile
+
+    path = tmp_path / "short.tif"
+    irradiance.write_hdr(path, np.ones((32, 48, 3), np.float32))
+    with tifffile.TiffFile(path) as tif:
+        tag = tif.pages[0].tags["ImageLength"]
+        offset, dtype = tag.valueoffset, tag.dtype
+    data = bytearray(path.read_bytes())
+    data[offset:offset + 4] = struct.pack("<I", 4_000_000)     # 32 rows become 4 M: 2.3 GB of floats
+    path.write_bytes(bytes(data))
+    message = _refused_small(irradiance.read_hdr, path, "uncompressed data expand to at most 1 times")
+    assert "2.3 GB of image data" in message
