@@ -286,19 +286,61 @@ def _cannot_read(path: Path, exc: BaseException | str) -> InputError:
     )
 
 
-#: the fewest bits a pixel of each Pillow mode can take in a PNG ("P" and "1" may be 1-bit)
-_PNG_MIN_BITS = {"1": 1, "P": 1, "PA": 9, "L": 1, "LA": 16, "RGB": 24, "RGBA": 32,
-                 "I": 16, "I;16": 16, "I;16B": 16, "I;16L": 16}
+_PNG_SAMPLES = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # colour type -> samples per pixel (3: palette index)
 
 
-def _check_png_expansion(path: Path, im) -> None:
-    """A PNG's IDAT stream is deflate, which expands at most 1032:1, and the whole file bounds its size:
-    refuse a header that declares more filtered rows (1 filter byte + the row's bytes, PNG §7.2) than the
-    file can inflate to, before Pillow allocates and decodes them."""
-    width, height = im.size
-    bits = _PNG_MIN_BITS.get(im.mode, 1)
-    expected = height * (1 + (width * bits + 7) // 8)
-    _limits.inflate_bound(path, path.stat().st_size, expected)
+def _png_rows_bytes(width: int, height: int, bits_per_pixel: int, interlace: int) -> int:
+    """The bytes a PNG's inflated image data hold: per pass of Adam7 (or the one image), a filter byte
+    and ``ceil(width · bits / 8)`` bytes per row (PNG spec §7.2, §8.2)."""
+    passes = _ADAM7 if interlace else ((0, 0, 1, 1),)
+    total = 0
+    for x0, y0, dx, dy in passes:
+        pw, ph = (width - x0 + dx - 1) // dx, (height - y0 + dy - 1) // dy
+        if pw > 0 and ph > 0:
+            total += ph * (1 + (pw * bits_per_pixel + 7) // 8)
+    return total
+
+
+def _check_png_image_data(path: Path) -> None:
+    """Refuse a PNG whose image data cannot fill the image its header declares, before Pillow decodes it.
+
+    Pillow decodes a zlib stream that ends early as rows of zeros, without an error: a 475 KB PNG whose
+    IHDR height became 262,912 rows loaded "fine" as 768 rows of Memorial and 262,144 of black, in 2 s
+    and 400 MB (the reliability run). The IDAT stream is inflated here once, counting its bytes in 1 MiB
+    pieces without keeping them; it first must be able to hold them at all (deflate's 1032:1,
+    :func:`irradiance._limits.inflate_bound`).
+    """
+    data = path.read_bytes()
+    pos, ihdr, idat = 8, None, []
+    while pos + 8 <= len(data):
+        length = int.from_bytes(data[pos:pos + 4], "big")
+        kind = data[pos + 4:pos + 8]
+        if kind == b"IHDR":
+            ihdr = data[pos + 8:pos + 8 + length]
+        elif kind == b"IDAT":
+            idat.append(data[pos + 8:pos + 8 + length])
+        elif kind == b"IEND":
+            break
+        pos += 12 + length
+    if ihdr is None or len(ihdr) != 13 or not idat:
+        return  # Pillow's own errors name what is missing
+    width, height = int.from_bytes(ihdr[0:4], "big"), int.from_bytes(ihdr[4:8], "big")
+    depth, colour_type, interlace = ihdr[8], ihdr[9], ihdr[12]
+    if colour_type not in _PNG_SAMPLES or interlace not in (0, 1) or depth not in (1, 2, 4, 8, 16):
+        return
+    expected = _png_rows_bytes(width, height, depth * _PNG_SAMPLES[colour_type], interlace)
+    stream = b"".join(idat)
+    _limits.inflate_bound(path, len(stream), expected)
+    inflater, inflated, rest = zlib.decompressobj(), 0, stream
+    try:
+        while rest and inflated < expected and not inflater.eof:
+            inflated += len(inflater.decompress(rest, 1 << 20))
+            rest = inflater.unconsumed_tail
+    except zlib.error as exc:
+        raise _cannot_read(path, f"its image data do not inflate ({exc})") from None
+    if inflated < expected:
+        raise _cannot_read(path, f"its image data inflate to {inflated} bytes, but {width} x {height} pixels "
+                                 f"need {expected} (the header or the data are damaged)")
 
 
 def _read_pillow(path: Path) -> tuple[np.ndarray, int, bool]:
@@ -316,7 +358,7 @@ def _read_pillow(path: Path) -> tuple[np.ndarray, int, bool]:
             warnings.simplefilter("ignore", UserWarning)
             _limits.check_pixels(path, *im.size)
             if im.format == "PNG":
-                _check_png_expansion(path, im)
+                _check_png_image_data(path)
             im.load()
             mode = im.mode
             if mode in ("P", "PA"):

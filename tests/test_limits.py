@@ -215,3 +215,18 @@ def test_uncompressed_tiff_shorter_than_its_declared_samples_is_refused(tmp_path
     path.write_bytes(bytes(data))
     message = _refused_small(irradiance.read_hdr, path, "uncompressed data expand to at most 1 times")
     assert "2.3 GB of image data" in message
+
+
+def test_png_whose_header_declares_more_rows_than_its_data_is_refused_not_zero_filled(tmp_path):
+    """Pillow decodes a complete zlib stream that ends before the last row as rows of zeros without an
+    error: a Memorial exposure whose IHDR height is doubled (its CRC recomputed) must be refused."""
+    data = bytearray((DATA / "memorial" / "memorial0061.png").read_bytes())
+    assert data[12:16] == b"IHDR"
+    height = int.from_bytes(data[20:24], "big")
+    data[20:24] = (2 * height).to_bytes(4, "big")
+    data[29:33] = zlib.crc32(bytes(data[12:29])).to_bytes(4, "big")
+    path = tmp_path / "taller.png"
+    path.write_bytes(bytes(data))
+    message = _refused_small(_load_one, path, "image data inflate to")
+    assert f"x {2 * height} pixels need" in message
+    assert _load_one(DATA / "memorial" / "memorial0061.png").images.shape[1] == height
