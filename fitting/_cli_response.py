@@ -167,7 +167,9 @@ def plot_response(path: Path, response, stack, radiance, seed: int = 0) -> None:
     ax.set_ylabel("g(z) = ln(E·Δt)")
     ax.set_title(f"response ({response.model})" + _lambda_text(response))
     ax.legend(loc="upper left")
-    fig.tight_layout()
+    # fixed margins rather than tight_layout, which draws the whole figure once more to measure it
+    # (half of a batch calibration item's write time)
+    fig.subplots_adjust(left=0.11, right=0.98, bottom=0.11, top=0.93)
     fig.savefig(path)
 
 

@@ -13,12 +13,13 @@ light. The fit and a shader read the same function from a 2-D table of ``(cos α
 (:func:`lobe_irradiance`, bilinear; within 1e-4·π of the quadrature, 1.3 % of it at worst where it is small): one texture read and a dot product per
 lobe.
 
-The fit (:func:`fit_sg`) is greedy and refined: a lobe is added at the normal where the irradiance is
-most under-predicted, the amplitudes are solved by linear least squares (or non-negative least
-squares, ``nonnegative=True``, so that the lobes are a physical radiance), and every axis, sharpness
-and amplitude is refined by Optimistix Levenberg–Marquardt on the irradiance residual (amplitudes
-through a softplus when non-negative). K is chosen by the data: the smallest K whose mean irradiance
-error meets the tolerance, up to ``max_lobes``.
+The fit (:func:`fit_lobes`) is greedy and refined: a lobe is added at the normal where the irradiance is
+most under-predicted, and the axes and sharpness are refined by Optimistix Levenberg–Marquardt on the
+irradiance residual with the amplitudes projected out (variable projection: they are linear, solved
+exactly inside the residual), then solved by linear least squares. With ``nonnegative=True`` (the
+lobes a physical radiance) every number is refined at once, the amplitudes as squares, started from
+non-negative least squares. K is chosen by the data: the smallest K whose mean irradiance error meets
+the tolerance, up to ``max_lobes``. The fit reads every other row and column of the 64 × 32 fit grid.
 """
 
 from __future__ import annotations
@@ -42,6 +43,12 @@ INITIAL_SHARPNESS = 4.0
 #: sharp lobes change fastest) × TABLE_SHARPNESS values of ln λ
 TABLE_ANGLES = 513
 TABLE_SHARPNESS = 161
+#: Levenberg–Marquardt's stopping rule for the refinement (optimistix's Cauchy test on the parameters, whose
+#: scale is 1: unit axes, logit sharpness, amplitudes over the mean irradiance: a change of 1e-4 moves the
+#: irradiance far less than the 1 % tolerance; 1e-6 gave the same errors in 1.5–2× the steps) and its budget
+REFINE_RTOL = 1e-4
+REFINE_ATOL = 1e-6
+REFINE_MAX_STEPS = 100
 
 
 @functools.lru_cache(maxsize=1)
@@ -97,13 +104,11 @@ def lobe_irradiance(cos_alpha, sharpness):
     return top * (1 - wl) + bottom * wl
 
 
-def _unpack(params, nonnegative: bool):
-    axes, log_sharpness, amplitudes = params
+def _unpack(params):
+    axes, sharpness_logit = params
     axes = axes / jnp.linalg.norm(axes, axis=-1, keepdims=True)
-    sharpness = MIN_SHARPNESS + (MAX_SHARPNESS - MIN_SHARPNESS) * jax.nn.sigmoid(log_sharpness)
-    if nonnegative:
-        amplitudes = jax.nn.softplus(amplitudes)
-    return axes, sharpness, amplitudes
+    sharpness = MIN_SHARPNESS + (MAX_SHARPNESS - MIN_SHARPNESS) * jax.nn.sigmoid(sharpness_logit)
+    return axes, sharpness
 
 
 def design(normals, axes, sharpness):
@@ -111,20 +116,59 @@ def design(normals, axes, sharpness):
     return lobe_irradiance(normals @ axes.T, jnp.broadcast_to(sharpness, (normals.shape[0], axes.shape[0])))
 
 
-def _residual(params, data, nonnegative):
+def _projected_amplitudes(a, target, active):
+    """The least-squares amplitudes of the active columns of ``a`` (inactive ones: 0): the K × K normal
+    equations, ridged by 1e-9 of the Gram matrix's mean diagonal (two lobes on one axis are collinear),
+    solved by LU. Inside the residual, so plain ``jnp.linalg.solve``: lineax's checks would raise on a
+    rejected trial step's NaN."""
+    a = a * active[None, :]
+    gram = a.T @ a
+    ridge = 1e-9 * jnp.trace(gram) / jnp.maximum(jnp.sum(active), 1.0)
+    gram = gram + jnp.diag(1.0 - active) + ridge * jnp.eye(gram.shape[0], dtype=gram.dtype)
+    return jnp.linalg.solve(gram, a.T @ target)
+
+
+def _residual(params, data):
+    """Variable projection (Golub & Pereyra 1973): the amplitudes are linear, so for given axes and
+    sharpness they are solved exactly, and Levenberg–Marquardt sees ``(I − A A⁺) b`` over the 4 K
+    nonlinear numbers alone."""
     normals, target, active = data
-    axes, sharpness, amplitudes = _unpack(params, nonnegative)
-    return design(normals, axes, sharpness) @ (amplitudes * active[:, None]) - target
+    axes, sharpness = _unpack(params)
+    a = design(normals, axes, sharpness)
+    # a trial step through a zero axis makes the design non-finite: that step is given a huge residual,
+    # which Levenberg–Marquardt rejects, and the solve below never sees a NaN
+    finite = jnp.all(jnp.isfinite(a))
+    a = jnp.where(finite, a, 0.0)
+    residual = (a * active[None, :]) @ _projected_amplitudes(a, target, active) - target
+    return jnp.where(finite, residual, 1e6)
 
 
-@functools.partial(jax.jit, static_argnums=(4,))
-def _refine(params0, normals, target, active, nonnegative):
-    """Levenberg–Marquardt on every lobe parameter; the lobes are padded to ``max_lobes`` and masked by
+@jax.jit
+def _refine(params0, normals, target, active):
+    """Levenberg–Marquardt on the axes and sharpness; the lobes are padded to ``max_lobes`` and masked by
     ``active`` so that one compilation serves every K."""
-    residual = functools.partial(_residual, nonnegative=nonnegative)
-    sol = optx.least_squares(residual, optx.LevenbergMarquardt(rtol=1e-6, atol=1e-8), params0,
-                             args=(normals, target, active), max_steps=100, throw=False)
-    return sol.value, sol.result
+    sol = optx.least_squares(_residual, optx.LevenbergMarquardt(rtol=REFINE_RTOL, atol=REFINE_ATOL), params0,
+                             args=(normals, target, active), max_steps=REFINE_MAX_STEPS, throw=False)
+    return sol.value, sol.result, sol.stats["num_steps"]
+
+
+def _joint_residual(params, data):
+    """All of a lobe's numbers at once, the amplitudes as squares so that they stay ≥ 0 (the non-negative
+    family, where projecting out least-squares amplitudes could make them negative). Squares rather than
+    a softplus: an amplitude that wants to be 0 reaches it at a finite parameter instead of drifting
+    towards −∞ (on pedestrian_overpass: 4 lobes and 2 s against 7 lobes, 4.6 s and no convergence)."""
+    normals, target, active = data
+    axes_raw, sharpness_logit, amplitudes_raw = params
+    axes, sharpness = _unpack((axes_raw, sharpness_logit))
+    return design(normals, axes, sharpness) @ (jnp.square(amplitudes_raw) * active[:, None]) - target
+
+
+@jax.jit
+def _refine_joint(params0, normals, target, active):
+    """Levenberg–Marquardt on every lobe number of :func:`_joint_residual` (padded as :func:`_refine`)."""
+    sol = optx.least_squares(_joint_residual, optx.LevenbergMarquardt(rtol=REFINE_RTOL, atol=REFINE_ATOL),
+                             params0, args=(normals, target, active), max_steps=REFINE_MAX_STEPS, throw=False)
+    return sol.value, sol.result, sol.stats["num_steps"]
 
 
 def _sharpness_parameter(lam: float) -> float:
@@ -142,16 +186,21 @@ def _amplitudes(a: np.ndarray, b: np.ndarray, nonnegative: bool) -> np.ndarray:
 
 
 def fit_lobes(normals: np.ndarray, target: np.ndarray, max_lobes: int, *, nonnegative: bool = False,
-              enough=None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, bool]]:
+              enough=None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, bool, int]]:
     """Greedy SG fits of 1, 2, … lobes to ``target (M, C)`` irradiance at ``normals (M, 3)`` (module doc).
 
-    Returns one ``(axes (K, 3), sharpness (K,), amplitudes (K, C), converged)`` per K, stopping at
-    ``max_lobes`` or as soon as ``enough(fit)`` says a fit is good enough.
+    Returns one ``(axes (K, 3), sharpness (K,), amplitudes (K, C), converged, LM steps)`` per K, stopping at
+    ``max_lobes`` or as soon as ``enough(fit)`` says a fit is good enough. The axes and sharpness are
+    refined with the amplitudes projected out (:func:`_residual`), and the amplitudes are then the least-
+    squares ones at those lobes; with ``nonnegative`` every number is refined at once, the amplitudes
+    as squares (:func:`_joint_residual`; projecting them out, then non-negative least squares, needed 8
+    lobes where the joint fit needs 4 on pedestrian_overpass).
     """
     scale = float(np.mean(np.abs(target))) or 1.0
     b = np.asarray(target, np.float64) / scale
     fits = []
-    axes, sharp, amps = np.zeros((0, 3)), np.zeros(0), np.zeros((0, b.shape[1]))
+    axes, sharp = np.zeros((0, 3)), np.zeros(0)
+    amps = np.zeros((0, b.shape[1]))
     pad = max_lobes
     with jax.enable_x64(True):
         n = jnp.asarray(normals, jnp.float64)
@@ -159,22 +208,29 @@ def fit_lobes(normals: np.ndarray, target: np.ndarray, max_lobes: int, *, nonneg
             under = _luminance(b) - _luminance(np.asarray(design(n, jnp.asarray(axes), jnp.asarray(sharp))) @ amps)
             axes = np.vstack([axes, normals[int(np.argmax(under))]])
             sharp = np.append(sharp, INITIAL_SHARPNESS)
-            amps = _amplitudes(np.asarray(design(n, jnp.asarray(axes), jnp.asarray(sharp))), b, nonnegative)
-            # padded to max_lobes (inactive lobes: +y, λ = INITIAL, no amplitude) for one compilation
+            # padded to max_lobes (inactive lobes: +y, λ = INITIAL, masked out) for one compilation
             axes_p = np.vstack([axes, np.tile([0.0, 1.0, 0.0], (pad - k, 1))])
             sharp_p = np.append(sharp, np.full(pad - k, INITIAL_SHARPNESS))
-            amps_p = np.vstack([amps, np.zeros((pad - k, b.shape[1]))])
-            if nonnegative:  # softplus⁻¹, amplitudes kept off zero so the refinement can move them
-                amps_p = np.log(np.expm1(np.maximum(amps_p, 1e-3)))
             active = np.arange(pad) < k
-            params0 = (jnp.asarray(axes_p), jnp.asarray([_sharpness_parameter(float(l)) for l in sharp_p]),
-                       jnp.asarray(amps_p))
-            value, result = _refine(params0, n, jnp.asarray(b), jnp.asarray(active, jnp.float64), nonnegative)
-            refined = [np.asarray(v)[:k] for v in _unpack(value, nonnegative)]
+            params0 = (jnp.asarray(axes_p), jnp.asarray([_sharpness_parameter(float(l)) for l in sharp_p]))
+            mask = jnp.asarray(active, jnp.float64)
+            if nonnegative:
+                start = _amplitudes(np.asarray(design(n, jnp.asarray(axes), jnp.asarray(sharp))), b, True)
+                start = np.vstack([start, np.zeros((pad - k, b.shape[1]))])
+                # square roots, kept off zero so that the refinement can move them
+                params0 += (jnp.asarray(np.sqrt(np.maximum(start, 1e-3))),)
+                value, result, steps = _refine_joint(params0, n, jnp.asarray(b), mask)
+            else:
+                value, result, steps = _refine(params0, n, jnp.asarray(b), mask)
+            refined = [np.asarray(v)[:k] for v in _unpack(value[:2])]
             ok = bool(result == optx.RESULTS.successful) and all(np.all(np.isfinite(v)) for v in refined)
             if ok:  # a failed refinement keeps the greedy start for the next lobe
-                axes, sharp, amps = refined
-            fits.append((axes.copy(), sharp.copy(), amps * scale, ok))
+                axes, sharp = refined
+            if nonnegative and ok:
+                amps = np.square(np.asarray(value[2]))[:k]
+            else:
+                amps = _amplitudes(np.asarray(design(n, jnp.asarray(axes), jnp.asarray(sharp))), b, nonnegative)
+            fits.append((axes.copy(), sharp.copy(), amps * scale, ok, int(steps)))
             if enough is not None and enough(fits[-1]):
                 break
     return fits

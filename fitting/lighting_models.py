@@ -19,8 +19,8 @@ models, not divided by π):
 - ``sg``, ``sg_nonnegative``: K spherical Gaussians (:mod:`fitting._sg`: axis, sharpness, RGB amplitude;
   exact irradiance of each lobe), added greedily and refined by Levenberg–Marquardt, K the smallest
   whose error on the fit grid is within :data:`SG_TOLERANCE`, at most :data:`MAX_SG_LOBES`;
-  amplitudes free (least squares) or non-negative (NNLS, then a softplus in the refinement), so that
-  the lobes are a physical radiance. ``2 + 1 + C`` numbers per lobe.
+  amplitudes free (projected out of the refinement, then least squares) or non-negative (refined
+  with the lobes, as squares), so that the lobes are a physical radiance. ``2 + 1 + C`` numbers per lobe.
 
 Shader cost (:data:`SHADER_COST`): the vector instructions of a direct GLSL evaluation
 (one vec3 multiply-add counts 1, a scalar operation 1) and the texture reads per pixel.
@@ -89,7 +89,7 @@ class FamilyFit:
     ``coefficients``: ``(P, C)`` — the irradiance coefficients in the family's own basis
     (:func:`design`; the lobes' amplitudes for SG); ``axis``: the zonal axis (``zh3``), the lobes'
     axes and sharpness ``(K, 4)`` (SG) or None; ``converged``: whether every refinement converged
-    (SG); ``parameters``: numbers a
+    (SG); ``refine_steps``: the Levenberg–Marquardt steps of each K tried (SG); ``parameters``: numbers a
     shader stores; ``error``: ``{"mean", "max"}`` against the brute-force irradiance;
     ``fit_s``: seconds for the solve (the reference irradiance excluded).
     """
@@ -102,6 +102,7 @@ class FamilyFit:
     fit_s: float
     shader: dict
     converged: bool = True
+    refine_steps: tuple = ()
 
     def irradiance_at(self, normals) -> np.ndarray:
         """The model's irradiance ``E(n)`` at unit normals ``(M, 3)``: ``(M, C)`` float64."""
@@ -164,24 +165,34 @@ def _zonal_axis(fit_normals, target) -> np.ndarray:
     return axis / norm if norm > 0 else np.array([0.0, 1.0, 0.0])
 
 
+def _every_other(values: np.ndarray, count: int) -> np.ndarray:
+    """Every other row and column of a 2:1 lat-long grid of ``count`` samples, ``(count / 4, C)``."""
+    height = int(round(math.sqrt(count / 2)))
+    return values.reshape(height, 2 * height, -1)[::2, ::2].reshape(-1, values.shape[-1])
+
+
 def fit_family(family: str, references) -> FamilyFit:
     """Fit ``family`` to precomputed ``references = (fit_normals, fit_target, error_normals, error_target)``."""
     fit_normals, fit_target, error_normals, error_target = references
     t0 = time.perf_counter()
     channels = fit_target.shape[1]
-    converged = True
+    converged, refine_steps = True, ()
     if family in ("sg", "sg_nonnegative"):
         from . import _sg
 
         def enough(fit):
-            axes_k, sharp_k, amps_k, _ = fit
+            axes_k, sharp_k, amps_k = fit[:3]
             return irradiance_error(_sg.evaluate(fit_normals, axes_k, sharp_k, amps_k), fit_target)["mean"] \
                 <= SG_TOLERANCE
 
-        fits = _sg.fit_lobes(fit_normals, fit_target, MAX_SG_LOBES, nonnegative=family == "sg_nonnegative",
+        # the lobes are refined on every other row and column of the fit grid (32 × 16 normals): the
+        # irradiance is smooth, and each Levenberg–Marquardt step costs in proportion to the normals
+        sub_normals, sub_target = (_every_other(a, fit_normals.shape[0]) for a in (fit_normals, fit_target))
+        fits = _sg.fit_lobes(sub_normals, sub_target, MAX_SG_LOBES, nonnegative=family == "sg_nonnegative",
                              enough=enough)
-        axes, sharpness, coefficients, _ = fits[-1]
+        axes, sharpness, coefficients = fits[-1][:3]
         converged = all(f[3] for f in fits)
+        refine_steps = tuple(f[4] for f in fits)
         axis = np.column_stack([axes, sharpness])
         k = axes.shape[0]
         parameters, shader = k * (3 + channels), {key: k * v for key, v in SG_LOBE_COST.items()}
@@ -192,7 +203,8 @@ def fit_family(family: str, references) -> FamilyFit:
     fit_s = time.perf_counter() - t0
     model = design(family, error_normals, axis) @ coefficients
     return FamilyFit(family=family, coefficients=coefficients, axis=axis, parameters=parameters,
-                     error=irradiance_error(model, error_target), fit_s=fit_s, shader=shader, converged=converged)
+                     error=irradiance_error(model, error_target), fit_s=fit_s, shader=shader, converged=converged,
+                     refine_steps=refine_steps)
 
 
 def references(envmap, mapping: str = "equirect", *, distance=None, mask=None):
