@@ -8,8 +8,9 @@ the ambient cube, each fitted by linear least squares to the brute-force irradia
 ``lights="auto"`` (directional lights + an SH remainder), tolerance 1 %. Errors: mean and max
 luminance irradiance error relative to the mean (:func:`fitting.irradiance_error`) on the
 32 × 16 grid. Fit time: the solve alone for the families (the reference irradiance, which every
-family shares, is timed on its own), the whole call for ``fit_lighting``; warm, median of 3.
-Shader cost: vector ALU instructions and texture reads per pixel
+family shares, is timed on its own), the whole call for ``fit_lighting``; warm, median of 3 (SG: one
+warm call, after one that compiles).
+Shader cost: vector ALU instructions and texture reads per pixel, ranked as ALU + 4 per read
 (:data:`fitting.lighting_models.SHADER_COST`; SH of order L > 2: ``(L+1)² − 1`` MADs and about
 ``(L+1)²`` for its basis, :func:`~fitting.lighting_models.sh_shader_alu`; a directional light: a dot
 product, a max and a MAD).
@@ -40,6 +41,15 @@ def _probes(quick: bool):
     return out
 
 
+def _win_counts(winners: dict) -> dict:
+    """How many probes each kind of model wins (SH auto / lights auto + SH grouped over orders)."""
+    counts = {}
+    for w in winners.values():
+        kind = "none" if w is None else w[1].split(" (")[0]
+        counts[kind] = counts.get(kind, 0) + 1
+    return counts
+
+
 def run(out: Path, *, quick: bool = False) -> Result:
     from fitting import fit_lighting
     from fitting import lighting_models as lm
@@ -62,7 +72,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
             rows.append((name, model, fit.parameters, fit.error["mean"], fit.error["max"], 1000 * fit_s,
                          lm.sh_shader_alu(fit.order) + lm.LIGHT_SHADER_ALU * len(fit.lights), 0))
         meeting = [r for r in rows if r[0] == name and r[3] <= 0.01]
-        winners[name] = min(meeting, key=lambda r: (r[6], r[2])) if meeting else None
+        winners[name] = min(meeting, key=lambda r: (lm.shader_cost(r[6], r[7]), r[2])) if meeting else None
         rows.append((name, "(reference irradiance, shared)", None, None, None, 1000 * ref_s, None, None))
         log_progress(NAME, f"{name} done")
 
@@ -74,7 +84,8 @@ def run(out: Path, *, quick: bool = False) -> Result:
     summary_rows = [(f, len(v), float(np.median(v)), float(np.max(v)), sum(e <= 0.01 for e in v))
                     for f, v in by_family.items()]
     win_rows = [(n, w[1] if w else "none within 1 %", w[2] if w else None, w[6] if w else None,
-                 w[3] if w else None) for n, w in winners.items()]
+                 w[7] if w else None, lm.shader_cost(w[6], w[7]) if w else None, w[3] if w else None)
+                for n, w in winners.items()]
     zh3_better = [n for n in winners if _err(rows, n, "zh3") < _err(rows, n, "sh1")]
     findings = (f"ZH3 (15 numbers) beats SH order 1 (12) on {len(zh3_better)}/{len(winners)} probes, at 7 ALU "
                 f"against 3; median mean error sh1 {np.median(by_family['sh1']):.3f}, zh3 "
@@ -82,11 +93,12 @@ def run(out: Path, *, quick: bool = False) -> Result:
                 f"sh2 {np.median(by_family['sh2']):.3f}. Probes within 1 %: "
                 + ", ".join(f"{f} {sum(e <= 0.01 for e in v)}/{len(v)}" for f, v in by_family.items())
                 + f"; lights + SH within 1 % on {sum(bool(r[3] is not None and r[3] <= 0.01) for r in rows if r[1].startswith('lights'))}"
-                f"/{len(winners)}. The cheapest model within 1 % (fewest shader instructions, then fewest "
-                "parameters) is in the first table.")
+                f"/{len(winners)}. The cheapest model within 1 % (the lowest shader cost, ALU + "
+                f"{lm.TEXTURE_READ_ALU} per texture read, then the fewest parameters) is in the first table: "
+                + ", ".join(f"{m} {c}" for m, c in _win_counts(winners).items()) + ".")
     sections = [
         ("Cheapest model within 1 % per probe", markdown_table(
-            ["probe", "model", "parameters", "shader ALU", "mean error"], win_rows)),
+            ["probe", "model", "parameters", "shader ALU", "texture reads", "cost", "mean error"], win_rows)),
         ("Families over all probes", markdown_table(
             ["family", "probes", "median mean error", "worst mean error", "probes within 1 %"], summary_rows)),
         ("Every probe × model", markdown_table(headers, rows)),

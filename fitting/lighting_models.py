@@ -42,7 +42,7 @@ from irradiance import InputError
 from .lighting import _reference_irradiance, irradiance_error, normal_grid
 from .sh import _basis_jit, _probe_samples
 
-__all__ = ["FAMILIES", "LINEAR_FAMILIES", "SHADER_COST", "LIGHT_SHADER_ALU", "FamilyFit", "fit_family", "compare_families", "sh_shader_alu"]
+__all__ = ["FAMILIES", "LINEAR_FAMILIES", "SHADER_COST", "LIGHT_SHADER_ALU", "TEXTURE_READ_ALU", "shader_cost", "FamilyFit", "fit_family", "compare_families", "sh_shader_alu"]
 
 FAMILIES = ("sh1", "sh2", "zh3", "ambient_cube", "sg", "sg_nonnegative")
 #: the families that are one linear solve (the default of :func:`compare_families`; SG fits refine)
@@ -64,6 +64,17 @@ SHADER_COST = {
 #: (cos α, ln λ) table (:func:`fitting._sg.lobe_irradiance`)
 SG_LOBE_COST = {"alu": 3, "texture_reads": 1}
 _NUMBERS_PER_CHANNEL = {"sh1": 4, "sh2": 9, "zh3": 5, "ambient_cube": 6}
+
+
+#: what one texture read costs in ALU instructions when models are ranked by :func:`shader_cost`: a bilinear
+#: fetch of a small, cached 2-D table is about four vector instructions of throughput on current GPUs (a
+#: stated convention, so that a model that reads textures is not counted as free)
+TEXTURE_READ_ALU = 4
+
+
+def shader_cost(alu: int, texture_reads: int) -> int:
+    """One number to rank models by: ``alu + TEXTURE_READ_ALU · texture_reads``."""
+    return int(alu) + TEXTURE_READ_ALU * int(texture_reads)
 
 
 def sh_shader_alu(order: int) -> int:
