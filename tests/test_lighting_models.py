@@ -117,3 +117,23 @@ def test_sg_fit_finds_the_one_lobe_of_a_probe():
         assert fit.axis[0, 3] == pytest.approx(8.0, rel=0.05)
         np.testing.assert_allclose(fit.coefficients[0], (1.0, 2.0, 3.0), rtol=0.05)
         assert fit.error["mean"] < 0.01 and fit.converged
+
+
+def test_sg_fit_separates_a_sun_from_a_sky():
+    """A probe of two lobes, a sharp bright one (a sun, λ = 30) and a broad dim one (a sky, λ = 1.5):
+    both families stop at K = 2 and recover both axes; the non-negative one's amplitudes are ≥ 0."""
+    sun, sky = np.array([0.6, 0.5, -0.62]), np.array([-0.2, 0.95, 0.24])
+    sun, sky = sun / np.linalg.norm(sun), sky / np.linalg.norm(sky)
+    image = _lobe_probe(sun, 30.0, (5.0, 4.5, 4.0)) + _lobe_probe(sky, 1.5, (0.3, 0.4, 0.6))
+    for family in ("sg", "sg_nonnegative"):
+        fit = lm.fit_family(family, lm.references(image))
+        assert fit.axis.shape == (2, 4) and fit.converged
+        assert fit.error["mean"] < 0.01
+        order = np.argsort(-fit.axis[:, 3])                 # the sharper lobe first
+        axes, sharpness = fit.axis[order, :3], fit.axis[order, 3]
+        for found, true in zip(axes, (sun, sky)):
+            assert math.degrees(math.acos(min(1.0, float(found @ true)))) < 3.0
+        assert sharpness[0] == pytest.approx(30.0, rel=0.15) and sharpness[1] == pytest.approx(1.5, rel=0.15)
+        np.testing.assert_allclose(fit.coefficients[order][0], (5.0, 4.5, 4.0), rtol=0.15)
+        if family == "sg_nonnegative":
+            assert np.all(fit.coefficients >= 0)
