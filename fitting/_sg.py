@@ -143,11 +143,11 @@ def _residual(params, data):
     return jnp.where(finite, residual, 1e6)
 
 
-@jax.jit
-def _refine(params0, normals, target, active):
-    """Levenberg–Marquardt on the axes and sharpness; the lobes are padded to ``max_lobes`` and masked by
-    ``active`` so that one compilation serves every K."""
-    sol = optx.least_squares(_residual, optx.LevenbergMarquardt(rtol=REFINE_RTOL, atol=REFINE_ATOL), params0,
+@functools.partial(jax.jit, static_argnums=0)
+def _refine(residual, params0, normals, target, active):
+    """Levenberg–Marquardt on ``residual`` (:func:`_residual` or :func:`_joint_residual`); the lobes are
+    padded to ``max_lobes`` and masked by ``active`` so that one compilation serves every K."""
+    sol = optx.least_squares(residual, optx.LevenbergMarquardt(rtol=REFINE_RTOL, atol=REFINE_ATOL), params0,
                              args=(normals, target, active), max_steps=REFINE_MAX_STEPS, throw=False)
     return sol.value, sol.result, sol.stats["num_steps"]
 
@@ -161,14 +161,6 @@ def _joint_residual(params, data):
     axes_raw, sharpness_logit, amplitudes_raw = params
     axes, sharpness = _unpack((axes_raw, sharpness_logit))
     return design(normals, axes, sharpness) @ (jnp.square(amplitudes_raw) * active[:, None]) - target
-
-
-@jax.jit
-def _refine_joint(params0, normals, target, active):
-    """Levenberg–Marquardt on every lobe number of :func:`_joint_residual` (padded as :func:`_refine`)."""
-    sol = optx.least_squares(_joint_residual, optx.LevenbergMarquardt(rtol=REFINE_RTOL, atol=REFINE_ATOL),
-                             params0, args=(normals, target, active), max_steps=REFINE_MAX_STEPS, throw=False)
-    return sol.value, sol.result, sol.stats["num_steps"]
 
 
 def _sharpness_parameter(lam: float) -> float:
@@ -219,9 +211,9 @@ def fit_lobes(normals: np.ndarray, target: np.ndarray, max_lobes: int, *, nonneg
                 start = np.vstack([start, np.zeros((pad - k, b.shape[1]))])
                 # square roots, kept off zero so that the refinement can move them
                 params0 += (jnp.asarray(np.sqrt(np.maximum(start, 1e-3))),)
-                value, result, steps = _refine_joint(params0, n, jnp.asarray(b), mask)
+                value, result, steps = _refine(_joint_residual, params0, n, jnp.asarray(b), mask)
             else:
-                value, result, steps = _refine(params0, n, jnp.asarray(b), mask)
+                value, result, steps = _refine(_residual, params0, n, jnp.asarray(b), mask)
             refined = [np.asarray(v)[:k] for v in _unpack(value[:2])]
             ok = bool(result == optx.RESULTS.successful) and all(np.all(np.isfinite(v)) for v in refined)
             if ok:  # a failed refinement keeps the greedy start for the next lobe

@@ -657,8 +657,8 @@ def _read_tiff(path: Path, head: bytes) -> np.ndarray:
 
 
 #: the largest expansion of each TIFF compression (tag 259) that can code float samples: none 1,
-#: LZW 4096 bytes per 9-bit code, PackBits 128 bytes per 2, deflate zlib's 1032 (``SONDA_MAX_INFLATE_RATIO``);
-#: any other codec (zstd, LZMA, ...) is bounded by a generous 1e5
+#: LZW under 4096 bytes per code of at least 9 bits, PackBits 128 bytes per 2, deflate zlib's 1032
+#: (``SONDA_MAX_INFLATE_RATIO``); any other codec (zstd, LZMA, ...) is bounded by a generous 1e5
 _TIFF_RATIO = {1: 1.0, 5: 4096 * 8 / 9, 32773: 64.0}
 _TIFF_BILEVEL = (2, 3, 4)   # CCITT RLE, Group 3 and Group 4 fax: 1-bit samples only
 

@@ -301,6 +301,37 @@ def _png_rows_bytes(width: int, height: int, bits_per_pixel: int, interlace: int
     return total
 
 
+def _png_chunks(data: bytes, *, strict: bool) -> tuple[bytes | None, list[bytes], bytes | None]:
+    """The IHDR body, the IDAT bodies and the sBIT body of a PNG file's bytes (PNG spec §5.3).
+
+    ``strict``: a truncated chunk, a failed CRC or a missing IEND is a ``ValueError`` (sonda's own 16-bit
+    decoder); otherwise the walk stops at the first truncated chunk and leaves the checks to Pillow.
+    """
+    pos, ihdr, idat, sbit = 8, None, [], None
+    while pos + 8 <= len(data):
+        length = int.from_bytes(data[pos:pos + 4], "big")
+        kind = data[pos + 4:pos + 8]
+        body = data[pos + 8:pos + 8 + length]
+        if len(body) != length or pos + 12 + length > len(data):
+            if not strict:
+                break
+            raise ValueError(f"chunk {kind.decode('latin-1')!r} is truncated")
+        if strict and zlib.crc32(kind + body) != int.from_bytes(data[pos + 8 + length:pos + 12 + length], "big"):
+            raise ValueError(f"chunk {kind.decode('latin-1')!r} fails its CRC check")
+        pos += 12 + length
+        if kind == b"IHDR":
+            ihdr = body
+        elif kind == b"IDAT":
+            idat.append(body)
+        elif kind == b"sBIT":
+            sbit = body
+        elif kind == b"IEND":
+            return ihdr, idat, sbit
+    if strict:
+        raise ValueError("no IEND chunk: the file is truncated")
+    return ihdr, idat, sbit
+
+
 def _check_png_image_data(path: Path) -> None:
     """Refuse a PNG whose image data cannot fill the image its header declares, before Pillow decodes it.
 
@@ -310,18 +341,7 @@ def _check_png_image_data(path: Path) -> None:
     pieces without keeping them; it first must be able to hold them at all (deflate's 1032:1,
     :func:`irradiance._limits.inflate_bound`).
     """
-    data = path.read_bytes()
-    pos, ihdr, idat = 8, None, []
-    while pos + 8 <= len(data):
-        length = int.from_bytes(data[pos:pos + 4], "big")
-        kind = data[pos + 4:pos + 8]
-        if kind == b"IHDR":
-            ihdr = data[pos + 8:pos + 8 + length]
-        elif kind == b"IDAT":
-            idat.append(data[pos + 8:pos + 8 + length])
-        elif kind == b"IEND":
-            break
-        pos += 12 + length
+    ihdr, idat, _ = _png_chunks(path.read_bytes(), strict=False)
     if ihdr is None or len(ihdr) != 13 or not idat:
         return  # Pillow's own errors name what is missing
     width, height = int.from_bytes(ihdr[0:4], "big"), int.from_bytes(ihdr[4:8], "big")
@@ -444,35 +464,14 @@ def _read_ldr(path: Path) -> tuple[np.ndarray, int, bool]:
 # --------------------------------------------------------------------------------------------
 # 16-bit PNG (Pillow reduces 16-bit colour PNGs to 8 bits)
 # --------------------------------------------------------------------------------------------
-_PNG_CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}  # colour type -> samples per pixel
 # Adam7 passes as (first column, first row, column step, row step), PNG spec §8.2.
 _ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2))
 
 
 def _read_png16(path: Path) -> tuple[np.ndarray, int, bool]:
     """Decode a 16-bit PNG (PNG spec, ISO/IEC 15948): chunks, zlib, per-row filters, Adam7."""
-    data = path.read_bytes()
-    pos, ihdr, idat, sbit = 8, None, [], None
     try:
-        while pos + 8 <= len(data):
-            length = int.from_bytes(data[pos:pos + 4], "big")
-            ctype = data[pos + 4:pos + 8]
-            body = data[pos + 8:pos + 8 + length]
-            if len(body) != length or pos + 12 + length > len(data):
-                raise ValueError(f"chunk {ctype.decode('latin-1')!r} is truncated")
-            if zlib.crc32(ctype + body) != int.from_bytes(data[pos + 8 + length:pos + 12 + length], "big"):
-                raise ValueError(f"chunk {ctype.decode('latin-1')!r} fails its CRC check")
-            pos += 12 + length
-            if ctype == b"IHDR":
-                ihdr = body
-            elif ctype == b"IDAT":
-                idat.append(body)
-            elif ctype == b"sBIT":
-                sbit = body
-            elif ctype == b"IEND":
-                break
-        else:
-            raise ValueError("no IEND chunk: the file is truncated")
+        ihdr, idat, sbit = _png_chunks(path.read_bytes(), strict=True)
         if ihdr is None or not idat:
             raise ValueError("missing IHDR or IDAT chunk")
         if len(ihdr) != 13:
@@ -483,17 +482,15 @@ def _read_png16(path: Path) -> tuple[np.ndarray, int, bool]:
             raise ValueError(f"bit depth {depth} where the signature said 16")
         if width == 0 or height == 0:
             raise ValueError(f"the image is {width} x {height} pixels")
-        if colour_type not in _PNG_CHANNELS:
+        if colour_type not in _PNG_SAMPLES or colour_type == 3:
             raise ValueError(f"colour type {colour_type} is not valid for 16-bit samples")
         if interlace not in (0, 1):
             raise ValueError(f"unknown interlace method {interlace}")
         _limits.check_pixels(path, width, height)
-        channels = _PNG_CHANNELS[colour_type]
+        channels = _PNG_SAMPLES[colour_type]
         bpp = 2 * channels  # bytes per pixel
         passes = _ADAM7 if interlace else ((0, 0, 1, 1),)
-        expected = sum(((height - y0 + dy - 1) // dy) * (1 + ((width - x0 + dx - 1) // dx) * bpp)
-                       for x0, y0, dx, dy in passes
-                       if (width - x0 + dx - 1) // dx > 0 and (height - y0 + dy - 1) // dy > 0)
+        expected = _png_rows_bytes(width, height, 8 * bpp, interlace)
         stream = b"".join(idat)
         # inflate no more than the declared image needs: a decompression bomb stops here
         inflater = zlib.decompressobj()

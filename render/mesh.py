@@ -127,9 +127,10 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
     # normal arithmetic print NumPy overflow warnings on the terminal (found by the reliability run)
     used = np.zeros(len(vertices), bool)
     used[faces.ravel()] = True  # unreferenced vertices are dropped below, whatever they hold
-    if not np.all(np.isfinite(vertices[used])):
+    kept = vertices[used]
+    if not np.all(np.isfinite(kept)):
         raise RenderError(f"--mesh {path}: vertex positions hold NaN/Inf; repair the mesh")
-    largest = float(np.abs(vertices[used]).max())
+    largest = float(np.abs(kept).max())
     if largest > MAX_COORDINATE:
         raise RenderError(f"--mesh {path}: a vertex coordinate is {largest:.3g}, beyond ±{MAX_COORDINATE:.0e}; "
                           "the file is damaged (or rescale the mesh)")
@@ -142,8 +143,7 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
         raise RenderError(f"--mesh {path}: trimesh cannot compute its normals ({exc}); the file is damaged") from None
     # drop unreferenced vertices, keep the file's order otherwise
     remap = np.cumsum(used) - 1
-    vertices, normals, faces = vertices[used], normals[used], remap[faces]
-    normals = np.where(np.isfinite(normals), normals, 0.0)  # recomputed as +Y in _finish
+    vertices, normals, faces = kept, normals[used], remap[faces]   # a non-finite normal becomes +Y in _finish
     return _finish(vertices, normals, faces, path.name, bool(from_file),
                    normalise=normalise, on_ground=on_ground)
 
