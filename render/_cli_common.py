@@ -56,11 +56,16 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--mapping", default="equirect",
                    help="probe mapping: equirect, angular, mirrorball, cross_vertical, cross_horizontal")
     g.add_argument("--mesh", type=Path, help="OBJ/PLY/glTF mesh (default: a sphere)")
-    g.add_argument("--material", choices=("custom", "diffuse", "mirror"), default="custom",
-                   help="diffuse: Lambertian (specular 0); mirror: F0 = 1, roughness 0; custom: the flags below")
-    g.add_argument("--albedo", default="0.5", help="diffuse albedo: one value or R,G,B in [0, 1]")
-    g.add_argument("--specular", type=float, default=0.0, help="Schlick F0 in [0, 1] (0: no specular lobe)")
-    g.add_argument("--roughness", type=float, default=0.4, help="GGX roughness in [0, 1]")
+    g.add_argument("--material", choices=("file", "custom", "diffuse", "mirror"), default="file",
+                   help="file (default): the mesh's own materials and vertex colours (OBJ's MTL, glTF's PBR "
+                        "material, PLY colours), or the flags below where it has none or where one is given; "
+                        "diffuse: Lambertian (specular 0); mirror: F0 = 1, roughness 0; custom: the flags below")
+    g.add_argument("--albedo", default=None,
+                   help="diffuse albedo: one value or R,G,B in [0, 1] (default 0.5); overrides the mesh's material")
+    g.add_argument("--specular", type=float, default=None,
+                   help="Schlick F0 in [0, 1] (default 0: no specular lobe); overrides the mesh's material")
+    g.add_argument("--roughness", type=float, default=None,
+                   help="GGX roughness in [0, 1] (default 0.4); overrides the mesh's material")
     g.add_argument("--ao", type=int, default=64, metavar="N",
                    help="bake ambient occlusion from N directions (0: off)")
     g.add_argument("--prt", action="store_true", help="shadowed SH transfer (order 2) instead of AO")
@@ -97,15 +102,27 @@ def add_post_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--white", type=float, default=4.0, help="Reinhard L_white (exposed units)")
 
 
+#: the material flags' values where neither they nor the mesh say otherwise
+DEFAULT_ALBEDO, DEFAULT_SPECULAR, DEFAULT_ROUGHNESS = "0.5", 0.0, 0.4
+
+
 def material_from_args(args):
+    """The material the flags ask for, or None: draw the mesh's own (``--material file`` and none of
+    ``--albedo/--specular/--roughness`` given; a mesh without materials then gets the flags' defaults)."""
     from .renderer import Material
 
+    albedo = getattr(args, "albedo", None)
+    specular = getattr(args, "specular", None)
+    roughness = getattr(args, "roughness", None)
     if args.material == "mirror":
         return Material.mirror()
-    albedo = parse_albedo(args.albedo)
+    if args.material == "file" and albedo is None and specular is None and roughness is None:
+        return None
+    albedo = parse_albedo(DEFAULT_ALBEDO if albedo is None else albedo)
     if args.material == "diffuse":
         return Material.diffuse(albedo)
-    return Material(albedo, args.specular, args.roughness)
+    return Material(albedo, DEFAULT_SPECULAR if specular is None else specular,
+                    DEFAULT_ROUGHNESS if roughness is None else roughness)
 
 
 def settings_from_args(args, **overrides):
@@ -167,7 +184,16 @@ def build_scene(ctx, args, *, progress=None):
     settings_from_args(args)  # validate before the slow steps
     say(f"reading probe {args.probe}")
     image = read_hdr(args.probe)[..., :3]
-    mesh = load_mesh(args.mesh) if args.mesh else sphere_mesh(0.5)
+    mesh = load_mesh(args.mesh, materials=material is None) if args.mesh else sphere_mesh(0.5)
+    if material is None and not (mesh.has_materials or mesh.colors is not None):
+        material = material_from_args(argparse.Namespace(material="custom", albedo=None, specular=None,
+                                                         roughness=None))
+    if material is not None:
+        say(f"material: albedo {', '.join(f'{v:g}' for v in material.albedo)}, specular {material.specular:g}, "
+            f"roughness {material.roughness:g}")
+    else:
+        say(f"materials from {mesh.name}: " + ", ".join(p.material.name for p in mesh.parts if p.material)
+            if mesh.parts else f"vertex colours from {mesh.name}")
     say("loading the probe onto the GPU (cube map, prefiltered mips, SH)")
     env = Environment.from_probe(ctx, image, args.mapping, cube_size=args.cube_size)
     renderer = Renderer(ctx, env)

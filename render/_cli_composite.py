@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -67,9 +68,11 @@ def add_composite_arguments(p: argparse.ArgumentParser) -> None:
     s = p.add_argument_group("object and local scene")
     s.add_argument("--mesh", type=Path, help="OBJ/PLY/glTF object (default: a sphere)")
     s.add_argument("--no-object", action="store_true", help="no object: the composite is the plate")
-    s.add_argument("--albedo", default="0.7", help="object's diffuse albedo: one value or R,G,B in [0, 1]")
-    s.add_argument("--specular", type=float, default=0.0, help="object's Schlick F0 in [0, 1]")
-    s.add_argument("--roughness", type=float, default=0.4, help="object's GGX roughness in [0, 1]")
+    s.add_argument("--albedo", default=None,
+                   help="object's diffuse albedo: one value or R,G,B in [0, 1] (default 0.7, or the mesh's own "
+                        "material where it has one and none of --albedo/--specular/--roughness is given)")
+    s.add_argument("--specular", type=float, default=None, help="object's Schlick F0 in [0, 1] (default 0)")
+    s.add_argument("--roughness", type=float, default=None, help="object's GGX roughness in [0, 1] (default 0.4)")
     s.add_argument("--ao", type=int, default=64, metavar="N", help="bake AO from N directions (0: no shadows)")
     s.add_argument("--prt", action="store_true", help="shadowed SH transfer (shadows follow the light)")
     s.add_argument("--sh-order", type=int, default=2, help="SH order of the diffuse lighting (0..8)")
@@ -118,7 +121,10 @@ class Setup:
         self.settings = RenderSettings(sh_order=args.sh_order, ao=args.ao > 0, prt=args.prt,
                                        supersample=args.supersample, local_ground=not args.no_local_ground,
                                        sun_shadows=not getattr(args, "no_sun_shadows", False))
-        material = Material(common.parse_albedo(args.albedo), args.specular, args.roughness)
+        # None: the mesh's own materials (when it has any: decided once the mesh is read)
+        material = None if (args.albedo is None and args.specular is None and args.roughness is None) else Material(
+            common.parse_albedo("0.7" if args.albedo is None else args.albedo),
+            0.0 if args.specular is None else args.specular, 0.4 if args.roughness is None else args.roughness)
         plane_albedo = None
         if args.plane_albedo is not None:
             values = common.parse_floats("--plane-albedo", args.plane_albedo, (1, 3))
@@ -146,7 +152,9 @@ class Setup:
                                                   material=material)
         self.mesh = None
         if not args.no_object:
-            self.mesh = load_mesh(args.mesh) if args.mesh else sphere_mesh(0.5)
+            self.mesh = load_mesh(args.mesh, materials=material is None) if args.mesh else sphere_mesh(0.5)
+            if material is None and not (self.mesh.has_materials or self.mesh.colors is not None):
+                self.scene = dataclasses.replace(self.scene, material=Material.diffuse((0.7, 0.7, 0.7)))
         self.ao = args.ao
         self.cube_size = args.cube_size
         self.cache = args.cache_dir if args.cache_dir else True

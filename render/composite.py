@@ -304,7 +304,7 @@ class CompositeScene:
 
     ``camera``: the plate's camera (object at the origin); ``size`` (W, H) of the plate;
     ``plane_half_size``: the proxy is |x|, |z| ≤ this on y = 0; ``plane_albedo``: RGB, or None to fit
-    it from the plate; ``material`` of the object; ``view``: the :class:`ProbeView` when the plate is
+    it from the plate; ``material`` of the object (None: the mesh's own materials); ``view``: the :class:`ProbeView` when the plate is
     cut from the probe (None for a photograph); ``camera_height``, ``aim_height``: how the view was
     placed (:func:`view_camera`). ``object_offset`` (x, z): where the object stands on the plane
     relative to where the camera was aimed (the preview's arrow keys change it); the renderer keeps
@@ -315,7 +315,7 @@ class CompositeScene:
     size: tuple[int, int]
     plane_half_size: float = 3.0
     plane_albedo: tuple[float, float, float] | None = None
-    material: Material = Material.diffuse((0.7, 0.7, 0.7))
+    material: Material | None = Material.diffuse((0.7, 0.7, 0.7))
     view: ProbeView | None = None
     camera_height: float | None = None
     aim_height: float | None = None
@@ -360,7 +360,7 @@ class CompositeScene:
                 "plane": {"y": 0.0, "half_size": float(self.plane_half_size),
                           "albedo": None if self.plane_albedo is None else [float(v) for v in self.plane_albedo]},
                 "object": {"position": [0.0, 0.0, 0.0], "on_ground": True, "unit_box": True,
-                           "albedo": [float(v) for v in self.material.albedo]},
+                           "albedo": None if self.material is None else [float(v) for v in self.material.albedo]},
                 "view": None if self.view is None else dataclasses.asdict(self.view),
                 "camera_height": self.camera_height}
 
@@ -540,9 +540,8 @@ class Compositor(Releasable):
         # spread the sunlit side's light round the object, into its sun shadow (a directional bounce is
         # not modelled here; the renderer's local-ground bleeding does include the sun).
         weight = (1.0 - n[:, 1]) / 2.0
-        material = self.scene.material
-        value = (np.asarray(material.albedo) * (1.0 - material.specular) / math.pi
-                 * (weight @ shade) / max(weight.sum(), 1e-12) * settings.env_scale)
+        k = obj.vertex_diffuse_color()  # (V, 3): ρ(1 − F0) at each vertex, the mesh's textures sampled there
+        value = (weight @ (k * shade)) / math.pi / max(weight.sum(), 1e-12) * settings.env_scale
         self._bounce_cache = (key, value)
         return value
 

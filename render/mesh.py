@@ -4,7 +4,7 @@ World frame: right-handed, +Y up, the camera looks down -Z (OpenGL). A loaded
 mesh is scaled so its largest bounding-box side is 1 and centred at the origin;
 with ``on_ground=True`` it is then lifted so that it rests on the plane y = 0.
 
-Public: :class:`Mesh`, :func:`load_mesh`, :func:`sphere_mesh`, :class:`OrbitCamera`,
+Public: :class:`Mesh`, :class:`MeshPart`, :func:`load_mesh`, :func:`vertex_tangents`, :func:`sphere_mesh`, :class:`OrbitCamera`,
 :func:`look_at`, :func:`perspective`, :func:`orthographic`.
 """
 
@@ -22,21 +22,42 @@ from irradiance import InputError
 from irradiance._limits import check_triangles
 
 from .context import RenderError
+from .material import DIELECTRIC_F0, Material, MaterialTexture, srgb_to_linear
 
 #: |coordinate| beyond which a mesh is refused as damaged: far past any real scene's units, far below
 #: where float64 cross products of edges overflow (~1e154)
 MAX_COORDINATE = 1e30
 
 
+@dataclasses.dataclass(frozen=True)
+class MeshPart:
+    """Faces ``first_face … first_face + face_count − 1`` of a :class:`Mesh` drawn with ``material``
+    (None: the object's material)."""
+
+    first_face: int
+    face_count: int
+    material: Material | None = None
+    name: str = "part"
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Mesh:
-    """An indexed triangle mesh: ``positions`` (V,3), ``normals`` (V,3) unit, ``faces`` (F,3) uint32."""
+    """An indexed triangle mesh: ``positions`` (V,3), ``normals`` (V,3) unit, ``faces`` (F,3) uint32.
+
+    Optional per-vertex ``uvs`` (V,2) (OpenGL's convention: v = 0 at the bottom row of a texture),
+    ``colors`` (V,3) linear RGB, ``tangents`` (V,4) (xyz unit, w = ±1 the bitangent's sign: glTF's
+    convention, B = w (N × T)); ``parts``: the face ranges drawn with the file's materials (empty: one
+    part, the object's material)."""
 
     positions: np.ndarray
     normals: np.ndarray
     faces: np.ndarray
     name: str = "mesh"
     normals_from_file: bool = False
+    uvs: np.ndarray | None = None
+    colors: np.ndarray | None = None
+    tangents: np.ndarray | None = None
+    parts: tuple[MeshPart, ...] = ()
 
     @property
     def vertex_count(self) -> int:
@@ -54,6 +75,11 @@ class Mesh:
     def bounding_radius(self) -> float:
         return float(np.linalg.norm(self.positions - self.centre, axis=1).max())
 
+    @property
+    def has_materials(self) -> bool:
+        """Whether the file gave any part a material of its own."""
+        return any(p.material is not None for p in self.parts)
+
     def digest(self) -> str:
         """SHA-256 of the geometry (positions, normals, faces): the key of cached bakes."""
         h = hashlib.sha256()
@@ -64,8 +90,33 @@ class Mesh:
     def translated(self, offset) -> "Mesh":
         return dataclasses.replace(self, positions=(self.positions + np.asarray(offset, "f4")).astype("f4"))
 
+    def without_materials(self) -> "Mesh":
+        """The same geometry with one part and neither materials nor vertex colours of its own (what
+        ``--albedo`` and friends draw: the file's look overridden)."""
+        return dataclasses.replace(self, parts=(), colors=None, tangents=None)
 
-def _finish(positions, normals, faces, name, from_file, *, normalise, on_ground) -> Mesh:
+    def vertex_base_color(self, material: Material | None = None) -> np.ndarray:
+        """(V, 3) the base colour at each vertex: each part's factor × its base-colour texture (nearest
+        texel at the vertex's uv) × the vertex colour; ``material`` replaces every part's (the object's
+        own, where the file gave none). For CPU terms that need the object's colour, e.g. its bounce."""
+        fallback = material if material is not None else Material()
+        out = np.empty((self.vertex_count, 3))
+        parts = self.parts or (MeshPart(0, int(self.faces.shape[0]), None),)
+        out[:] = np.asarray(fallback.albedo, np.float64)
+        for part in parts:
+            m = part.material if (part.material is not None and material is None) else fallback
+            used = np.unique(self.faces[part.first_face: part.first_face + part.face_count])
+            c = np.broadcast_to(np.asarray(m.albedo, np.float64), (used.size, 3)).copy()
+            if m.base_color_texture is not None and self.uvs is not None:
+                texel = m.base_color_texture.sample(self.uvs[used])
+                c *= texel[:, :3] if texel.shape[1] >= 3 else texel[:, :1]
+            out[used] = c
+        if self.colors is not None:
+            out *= self.colors
+        return out
+
+
+def _finish(positions, normals, faces, name, from_file, *, normalise, on_ground, **extra) -> Mesh:
     positions = np.asarray(positions, dtype=np.float64)
     if normalise:
         lo, hi = positions.min(0), positions.max(0)
@@ -82,16 +133,63 @@ def _finish(positions, normals, faces, name, from_file, *, normalise, on_ground)
     usable = (length > 0) & np.isfinite(unit).all(axis=1, keepdims=True)
     n = np.where(usable, unit, np.array([0.0, 1.0, 0.0]))
     return Mesh(positions.astype("f4"), n.astype("f4"), np.asarray(faces, dtype=np.uint32),
-                name, from_file)
+                name, from_file, **extra)
 
 
-def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: bool = True) -> Mesh:
-    """Load a mesh file through trimesh (OBJ, PLY, STL, OFF, glTF/GLB; a scene is concatenated).
+def vertex_tangents(positions, normals, uvs, faces) -> np.ndarray:
+    """Per-vertex tangent frames (V, 4) from texture coordinates (Lengyel 2001, "Computing Tangent Space
+    Basis Vectors for an Arbitrary Mesh"): each triangle's ∂p/∂u and ∂p/∂v, accumulated at its vertices
+    (weighted by the triangle's uv-area-scaled edges, as the formula gives), T Gram–Schmidt
+    orthogonalised against N, and w = sign((N × T) · ∂p/∂v) so that B = w (N × T) (glTF's convention).
+
+    glTF asks for MikkTSpace where a file has no tangents; this is the classic per-vertex average that
+    MikkTSpace refines (they agree on smooth, unmirrored UV charts; at seams and mirrored islands
+    MikkTSpace splits differently). Vertices no textured triangle reaches get any unit T ⟂ N.
+    """
+    p = np.asarray(positions, np.float64)
+    n = np.asarray(normals, np.float64)
+    uv = np.asarray(uvs, np.float64)
+    f = np.asarray(faces, np.int64)
+    e1, e2 = p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]]
+    d1, d2 = uv[f[:, 1]] - uv[f[:, 0]], uv[f[:, 2]] - uv[f[:, 0]]
+    det = d1[:, 0] * d2[:, 1] - d2[:, 0] * d1[:, 1]
+    ok = np.abs(det) > 1e-20
+    r = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)[:, None]
+    sdir = (e1 * d2[:, 1:2] - e2 * d1[:, 1:2]) * r  # ∂p/∂u
+    tdir = (e2 * d1[:, 0:1] - e1 * d2[:, 0:1]) * r  # ∂p/∂v
+    t_acc = np.zeros_like(p)
+    b_acc = np.zeros_like(p)
+    for k in range(3):
+        np.add.at(t_acc, f[:, k], sdir)
+        np.add.at(b_acc, f[:, k], tdir)
+    t = t_acc - n * np.sum(n * t_acc, axis=1, keepdims=True)
+    length = np.linalg.norm(t, axis=1, keepdims=True)
+    # no uv gradient here (untextured or degenerate): any unit vector perpendicular to n
+    helper = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    fallback = np.cross(n, helper)
+    fallback /= np.maximum(np.linalg.norm(fallback, axis=1, keepdims=True), 1e-30)
+    t = np.where(length > 1e-12, t / np.maximum(length, 1e-30), fallback)
+    w = np.where(np.sum(np.cross(n, t) * b_acc, axis=1) < 0.0, -1.0, 1.0)
+    return np.concatenate([t, w[:, None]], axis=1).astype(np.float32)
+
+
+def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: bool = True,
+              materials: bool = True) -> Mesh:
+    """Load a mesh file through trimesh (OBJ, PLY, STL, OFF, glTF/GLB; a scene's nodes are placed by
+    their transforms and joined), with its materials (:mod:`render.material`) unless ``materials=False``.
 
     Vertex normals come from the file when it has them, else they are computed
     (area-weighted face normals, trimesh's ``vertex_normals``). ``normalise`` scales
     the largest bounding-box side to 1 around the origin; ``on_ground`` then puts
     the lowest point on y = 0.
+
+    Materials, one :class:`MeshPart` per material: an OBJ's MTL (``Kd`` and ``map_Kd`` the base colour,
+    ``Ks`` → specular ``0.08·mean(Ks)`` and ``Ns`` → roughness ``1 − √(Ns/1000)`` as Blender's importer
+    maps them, ``Pr``/``Pm``/``Ke`` of the PBR extension where present), a glTF's metallic-roughness
+    material (factors and the five textures; ``normalTexture.scale``, ``occlusionTexture.strength``,
+    ``texCoord`` > 0 and KHR_texture_transform are not kept by trimesh: 1, 1, set 0, none), and vertex
+    colours (PLY/OFF/OBJ 8-bit colours decoded from sRGB, glTF's COLOR_0 taken as linear, as its
+    specification says). Tangents for normal maps are computed (:func:`vertex_tangents`).
     """
     import trimesh
 
@@ -106,13 +204,62 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
             raise RenderError(str(err)) from None
     try:
         loaded = trimesh.load(path, process=False)
-        if isinstance(loaded, trimesh.Scene):  # glTF and friends: bake node transforms, concatenate
-            parts = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
-            loaded = trimesh.util.concatenate(parts) if parts else None
+        if isinstance(loaded, trimesh.Scene):  # glTF and friends: node transforms applied to each geometry
+            geometries = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+        else:
+            geometries = [loaded] if isinstance(loaded, trimesh.Trimesh) and len(loaded.faces) else []
+    except RenderError:
+        raise
     except Exception as exc:  # trimesh raises many types for unreadable files
         raise RenderError(f"--mesh {path}: trimesh cannot read it ({exc}); give an OBJ, PLY or glTF mesh") from None
-    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+    if not geometries:
         raise RenderError(f"--mesh {path}: holds no triangles; give a triangle mesh")
+    if materials and path.suffix.lower() == ".obj":
+        _check_obj_textures(path)
+    srgb_colors = path.suffix.lower() not in (".gltf", ".glb")
+    pieces = [_piece(g, path, materials, srgb_colors) for g in geometries]
+    offsets = np.cumsum([0] + [len(pc["positions"]) for pc in pieces])
+    face_offsets = np.cumsum([0] + [len(pc["faces"]) for pc in pieces])
+    faces = np.concatenate([pc["faces"] + offsets[i] for i, pc in enumerate(pieces)])
+    positions = np.concatenate([pc["positions"] for pc in pieces])
+    normals = np.concatenate([pc["normals"] for pc in pieces])
+    from_file = all(pc["from_file"] for pc in pieces)
+    extra = {}
+    if materials:
+        if any(pc["uvs"] is not None for pc in pieces):
+            extra["uvs"] = np.concatenate([pc["uvs"] if pc["uvs"] is not None else np.zeros((len(pc["positions"]), 2))
+                                           for pc in pieces]).astype("f4")
+        if any(pc["colors"] is not None for pc in pieces):
+            extra["colors"] = np.concatenate([pc["colors"] if pc["colors"] is not None
+                                              else np.ones((len(pc["positions"]), 3)) for pc in pieces]).astype("f4")
+        parts = tuple(MeshPart(int(face_offsets[i]), len(pc["faces"]), pc["material"], pc["name"])
+                      for i, pc in enumerate(pieces))
+        if any(p.material is not None for p in parts):
+            extra["parts"] = _merge_parts(parts)
+    mesh = _finish(positions, normals, faces, path.name, bool(from_file),
+                   normalise=normalise, on_ground=on_ground, **extra)
+    if mesh.uvs is not None and any(p.material is not None and p.material.normal_texture is not None
+                                    for p in mesh.parts):
+        mesh = dataclasses.replace(mesh, tangents=vertex_tangents(mesh.positions, mesh.normals, mesh.uvs,
+                                                                  mesh.faces))
+    return mesh
+
+
+def _merge_parts(parts: tuple[MeshPart, ...]) -> tuple[MeshPart, ...]:
+    """Adjacent parts with the same material become one (one draw call each)."""
+    merged: list[MeshPart] = []
+    for p in parts:
+        if merged and merged[-1].material == p.material:
+            last = merged[-1]
+            merged[-1] = MeshPart(last.first_face, last.face_count + p.face_count, last.material, last.name)
+        else:
+            merged.append(p)
+    return tuple(merged)
+
+
+def _piece(loaded, path: Path, materials: bool, srgb_colors: bool) -> dict:
+    """One trimesh geometry checked and reduced to the vertices its faces use: positions, normals, faces,
+    uvs, colours, material."""
     vertices = np.asarray(loaded.vertices)
     faces = np.asarray(loaded.faces)
     # found by the reliability run: a damaged face line reaches trimesh's normals as an IndexError
@@ -141,11 +288,134 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
             normals = np.asarray(loaded.vertex_normals)  # the file's, else area-weighted face normals
     except (ValueError, IndexError) as exc:
         raise RenderError(f"--mesh {path}: trimesh cannot compute its normals ({exc}); the file is damaged") from None
-    # drop unreferenced vertices, keep the file's order otherwise
     remap = np.cumsum(used) - 1
-    vertices, normals, faces = kept, normals[used], remap[faces]   # a non-finite normal becomes +Y in _finish
-    return _finish(vertices, normals, faces, path.name, bool(from_file),
-                   normalise=normalise, on_ground=on_ground)
+    piece = dict(positions=kept, normals=normals[used], faces=remap[faces], from_file=from_file,
+                 uvs=None, colors=None, material=None,
+                 name=str(getattr(loaded, "metadata", {}).get("name") or path.stem))
+    if not materials:
+        return piece
+    visual = getattr(loaded, "visual", None)
+    kind = getattr(visual, "kind", None)
+    if kind == "vertex":
+        rgba = np.asarray(visual.vertex_colors)
+        if rgba.shape[:1] == (len(vertices),) and rgba.ndim == 2 and rgba.shape[1] >= 3:
+            codes = rgba[used, :3].astype(np.float32) / 255.0
+            piece["colors"] = srgb_to_linear(codes) if srgb_colors else codes
+    elif kind == "texture":
+        uv = getattr(visual, "uv", None)
+        if uv is not None and np.asarray(uv).shape == (len(vertices), 2):
+            uv = np.asarray(uv, np.float64)[used]
+            if not np.all(np.isfinite(uv)):
+                raise RenderError(f"--mesh {path}: texture coordinates hold NaN/Inf; repair the mesh")
+            piece["uvs"] = uv
+        piece["material"] = material_from_trimesh(getattr(visual, "material", None), path,
+                                                  has_uvs=piece["uvs"] is not None)
+    return piece
+
+
+def material_from_trimesh(m, path: Path, *, has_uvs: bool) -> Material | None:
+    """A :class:`Material` from trimesh's ``PBRMaterial`` (glTF) or ``SimpleMaterial`` (OBJ's MTL); None
+    for none. Textures need texture coordinates: without them only the factors are kept."""
+    if m is None:
+        return None
+    name = str(getattr(m, "name", None) or "material")
+    where = f"--mesh {path}: material {name!r}"
+
+    def texture(image, srgb, what):
+        if image is None or not has_uvs:
+            return None
+        return MaterialTexture.from_image(image, srgb=srgb, name=f"{where} {what}")
+
+    def unit(value, default, what):
+        if value is None:
+            return default
+        try:
+            v = float(np.asarray(value, np.float64).ravel()[0])
+        except (TypeError, ValueError, IndexError):
+            raise RenderError(f"{where}: {what} {value!r} is not a number; the file is damaged") from None
+        if not math.isfinite(v):
+            raise RenderError(f"{where}: {what} is {v}; the file is damaged")
+        return min(max(v, 0.0), 1.0)
+
+    def rgb(value, default):
+        if value is None:
+            return default
+        a = np.asarray(value, np.float64).ravel()
+        if a.size < 3 or not np.all(np.isfinite(a)):
+            raise RenderError(f"{where}: the colour {value!r} is not RGB; the file is damaged")
+        if np.issubdtype(np.asarray(value).dtype, np.integer):
+            a = a / 255.0
+        return tuple(float(min(max(x, 0.0), 1.0)) for x in a[:3])
+
+    if hasattr(m, "baseColorFactor"):  # glTF metallic-roughness (trimesh.visual.material.PBRMaterial)
+        emissive = m.emissiveFactor
+        return Material(
+            albedo=rgb(m.baseColorFactor, (1.0, 1.0, 1.0)),
+            specular=DIELECTRIC_F0,
+            metallic=unit(m.metallicFactor, 1.0, "metallicFactor"),  # glTF's defaults: 1 and 1
+            roughness=unit(m.roughnessFactor, 1.0, "roughnessFactor"),
+            emissive=tuple(float(max(x, 0.0)) for x in np.asarray(emissive, np.float64).ravel()[:3])
+            if emissive is not None and np.all(np.isfinite(np.asarray(emissive, np.float64))) else (0.0, 0.0, 0.0),
+            base_color_texture=texture(m.baseColorTexture, True, "baseColorTexture"),
+            metallic_roughness_texture=texture(m.metallicRoughnessTexture, False, "metallicRoughnessTexture"),
+            normal_texture=texture(m.normalTexture, False, "normalTexture"),
+            occlusion_texture=texture(m.occlusionTexture, False, "occlusionTexture"),
+            emissive_texture=texture(m.emissiveTexture, True, "emissiveTexture"),
+            name=name)
+    # OBJ's MTL (trimesh.visual.material.SimpleMaterial); trimesh keeps Kd etc. as RGBA uint8
+    kwargs = getattr(m, "kwargs", {}) or {}
+    diffuse = rgb(getattr(m, "diffuse", None), (0.8, 0.8, 0.8))
+    ks = getattr(m, "specular", None)
+    specular = 0.08 * float(np.mean(rgb(ks, (0.5, 0.5, 0.5))))  # Blender: Ks -> specular, F0 = 0.08 specular
+    ns = kwargs.get("ns", getattr(m, "glossiness", None))
+    roughness = 1.0 - math.sqrt(min(max(unit_free(ns, 250.0, where, "Ns"), 0.0), 1000.0) / 1000.0)
+    if "pr" in kwargs:
+        roughness = unit(kwargs["pr"], roughness, "Pr")
+    metallic = unit(kwargs.get("pm"), 0.0, "Pm")
+    emissive = (0.0, 0.0, 0.0)
+    if "ke" in kwargs:
+        emissive = rgb([unit_free(v, 0.0, where, "Ke") for v in np.ravel(kwargs["ke"])[:3]], (0.0, 0.0, 0.0))
+    return Material(albedo=diffuse, specular=specular, roughness=roughness, metallic=metallic, emissive=emissive,
+                    base_color_texture=texture(getattr(m, "image", None), True, "map_Kd"), name=name)
+
+
+def unit_free(value, default: float, where: str, what: str) -> float:
+    """A finite float from an MTL value (a string, a list of strings or a number); ``default`` for None."""
+    if value is None:
+        return default
+    try:
+        v = float(np.ravel(np.asarray(value, dtype=object))[0])
+    except (TypeError, ValueError, IndexError):
+        raise RenderError(f"{where}: {what} {value!r} is not a number; the file is damaged") from None
+    if not math.isfinite(v):
+        raise RenderError(f"{where}: {what} is {v}; the file is damaged")
+    return v
+
+
+def _check_obj_textures(path: Path) -> None:
+    """An OBJ's ``map_Kd`` images must exist: trimesh drops a missing one silently (a grey object)."""
+    mtllibs = []
+    try:
+        with open(path, "rb") as fh:
+            for raw in fh:
+                if raw[:6] == b"mtllib":
+                    mtllibs.append(raw[6:].decode("utf-8", "replace").strip())
+    except OSError as exc:
+        raise RenderError(f"--mesh {path}: cannot read it ({exc})") from None
+    for lib in mtllibs:
+        mtl = path.parent / lib
+        if not mtl.is_file():
+            raise RenderError(f"--mesh {path}: its material library {lib!r} is missing (looked for {mtl}); "
+                              "restore it, or render with --albedo/--material to ignore the file's materials")
+        with open(mtl, "rb") as fh:
+            for raw in fh:
+                words = raw.decode("utf-8", "replace").strip()
+                if words[:6].lower() == "map_kd":
+                    image = words[6:].strip()  # the rest of the line, as trimesh reads it
+                    if image and not (mtl.parent / image).is_file():
+                        raise RenderError(f"--mesh {path}: material library {lib!r} names the texture {image!r}, "
+                                          f"which is missing (looked for {mtl.parent / image}); restore it, or "
+                                          "render with --albedo/--material to ignore the file's materials")
 
 
 def declared_faces(path: Path) -> int | None:

@@ -34,43 +34,17 @@ from . import _adapters
 from .context import (Releasable, RenderError, ResourceList, StageTimer, attach_cube_face, load_program,
                       mat_bytes, park_framebuffer, release_cube_face_target)
 from .environment import MAX_SH_ORDER, Environment
+from .material import Material, MaterialTexture
 from .mesh import Mesh, OrbitCamera, look_at, perspective
 from .post import PostChain, PostSettings
 from .shadow import shadow_defines
 
-_STRIDE = 19  # floats per vertex: position 3, normal 3, ao 1, bent normal 3, transfer 9
+# floats per vertex: position 3, normal 3, ao 1, bent normal 3, transfer 9, uv 2, colour 3, tangent 4
 _LAYOUT = (("in_position", 3), ("in_normal", 3), ("in_ao", 1), ("in_bent", 3),
-           ("in_t0", 3), ("in_t1", 3), ("in_t2", 3))
+           ("in_t0", 3), ("in_t1", 3), ("in_t2", 3), ("in_uv", 2), ("in_color", 3), ("in_tangent", 4))
+_STRIDE = sum(n for _, n in _LAYOUT)
 MAX_LIGHTS = 8
-
-
-@dataclasses.dataclass(frozen=True)
-class Material:
-    """``albedo`` (linear RGB, diffuse reflectance), ``specular`` = Schlick's F0 (0: no specular lobe),
-    ``roughness`` in [0, 1] (GGX α = roughness²). The diffuse lobe is weighted by 1 − F0, so
-    ``specular=1, roughness=0`` is a perfect mirror and ``specular=0`` is Lambertian."""
-
-    albedo: tuple[float, float, float] = (0.5, 0.5, 0.5)
-    specular: float = 0.0
-    roughness: float = 0.5
-    shininess: float = 64.0  # Blinn–Phong exponent for the analytic lights
-
-    def __post_init__(self):
-        a = np.asarray(self.albedo, dtype=np.float64)
-        if a.shape != (3,) or not np.all(np.isfinite(a)) or np.any(a < 0) or np.any(a > 1):
-            raise RenderError(f"albedo {self.albedo!r} must be three values in [0, 1]")
-        if not 0.0 <= self.specular <= 1.0:
-            raise RenderError(f"specular {self.specular!r} must be in [0, 1] (Schlick's F0)")
-        if not 0.0 <= self.roughness <= 1.0:
-            raise RenderError(f"roughness {self.roughness!r} must be in [0, 1]")
-
-    @classmethod
-    def diffuse(cls, albedo=(0.5, 0.5, 0.5)) -> "Material":
-        return cls(tuple(np.broadcast_to(np.asarray(albedo, float), (3,))), 0.0, 1.0)
-
-    @classmethod
-    def mirror(cls) -> "Material":
-        return cls((0.0, 0.0, 0.0), 1.0, 0.0)
+_MATERIAL_TEXTURE_UNIT = 8  # units 8..12: a material's textures (1, 2: reflections, 5: sun shadow)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,20 +134,68 @@ def _sh_defines(order: int) -> dict:
 
 
 class SceneObject(Releasable):
-    """A mesh on the GPU with its material, model matrix and optional AO bake (:class:`render.ao.AOBake`)."""
+    """A mesh on the GPU with its materials, model matrix and optional AO bake (:class:`render.ao.AOBake`).
 
-    def __init__(self, ctx: moderngl.Context, mesh: Mesh, material: Material, model=None, ao=None):
+    ``material``: one :class:`Material` for the whole mesh, overriding the file's; None (the default of
+    :meth:`Renderer.add_object`) draws each of the mesh's parts with its own material (the file's; a part
+    without one, or a mesh without parts, gets ``Material()``). ``self.material`` is the one material
+    or, for a mesh drawn with its own, the first part's."""
+
+    def __init__(self, ctx: moderngl.Context, mesh: Mesh, material: Material | None = None, model=None, ao=None):
+        if material is not None and not isinstance(material, Material):
+            raise RenderError(f"material must be a render.Material or None, got {type(material).__name__}")
         self.ctx = ctx
         self.mesh = mesh
-        self.material = material
+        fallback = material if material is not None else Material()
+        parts = mesh.parts if (material is None and mesh.parts) else ()
+        #: (first_face, face_count, material) drawn in turn
+        self.parts = tuple((p.first_face, p.face_count, p.material if p.material is not None else fallback)
+                           for p in parts) or ((0, int(mesh.faces.shape[0]), fallback),)
+        self.material = self.parts[0][2]
+        self._override = material
         self.model = np.eye(4) if model is None else np.asarray(model, np.float64)
         self.visible = True
         self._res = ResourceList()
         self._vaos: dict[int, moderngl.VertexArray] = {}
+        self._textures: dict[int, moderngl.Texture] = {}
         self.ibo = self._res.add(ctx.buffer(np.ascontiguousarray(mesh.faces, np.uint32).tobytes()))
         self.vbo = self._res.add(ctx.buffer(reserve=mesh.vertex_count * _STRIDE * 4))
         self.dynamic_cube: moderngl.TextureCube | None = None
+        for _, _, m in self.parts:
+            if m.textures and mesh.uvs is None:
+                raise RenderError(f"material {m.name!r} has textures but mesh {mesh.name} has no texture "
+                                  "coordinates; give a mesh with uvs or a material without textures")
+            for t in m.textures.values():
+                self._texture(t)
         self.set_ao(ao)
+
+    def _texture(self, t: MaterialTexture) -> moderngl.Texture:
+        """The GPU copy of a material texture (made once): float32 texels, trilinear, mipmapped."""
+        tex = self._textures.get(id(t))
+        if tex is None:
+            h, w, c = t.pixels.shape
+            tex = self._res.add(self.ctx.texture((w, h), c, np.ascontiguousarray(t.pixels).tobytes(), dtype="f4"))
+            tex.build_mipmaps()
+            tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+            tex.repeat_x = tex.repeat_y = bool(t.repeat)
+            self._textures[id(t)] = tex
+        return tex
+
+    @property
+    def has_specular(self) -> bool:
+        """Whether any part reflects specularly (its reflections need the environment)."""
+        return any(m.has_specular for _, _, m in self.parts)
+
+    def vertex_diffuse_color(self) -> np.ndarray:
+        """(V, 3) the diffuse reflectance ``c (1 − m)(1 − specular)`` at each vertex, base-colour textures
+        sampled at the vertices (nearest texel): the object's colour in the CPU bounce terms."""
+        mesh = self.mesh
+        base = mesh.vertex_base_color(self._override)
+        out = np.empty((mesh.vertex_count, 3))
+        for first, count, m in self.parts:
+            used = np.unique(mesh.faces[first: first + count])
+            out[used] = m.diffuse_color(base[used], np.full(used.size, m.metallic))
+        return out
 
     def set_ao(self, ao) -> None:
         """Attach an AO bake (or None) and refresh the vertex buffer."""
@@ -189,6 +211,11 @@ class SceneObject(Releasable):
             v[:, 6] = ao.vertex_ao
             v[:, 7:10] = ao.bent_normals
             v[:, 10:19] = ao.vertex_transfer[:, :9]
+        if mesh.uvs is not None:
+            v[:, 19:21] = mesh.uvs
+        v[:, 21:24] = mesh.colors if mesh.colors is not None else 1.0
+        if mesh.tangents is not None:
+            v[:, 24:28] = mesh.tangents
         self.ao = ao
         self.vbo.write(v.tobytes())
 
@@ -213,6 +240,7 @@ class SceneObject(Releasable):
 
     def release(self) -> None:
         self._vaos.clear()
+        self._textures.clear()
         if self.dynamic_cube is not None:
             self.dynamic_cube.release()
             self.dynamic_cube = None
@@ -316,7 +344,8 @@ class Renderer(Releasable):
 
     # -- scene -----------------------------------------------------------------------------
 
-    def add_object(self, mesh: Mesh, material: Material = Material(), *, model=None, ao=None) -> SceneObject:
+    def add_object(self, mesh: Mesh, material: Material | None = None, *, model=None, ao=None) -> SceneObject:
+        """Add ``mesh`` drawn with ``material`` (None: the mesh's own materials, else ``Material()``)."""
         obj = SceneObject(self.ctx, mesh, material, model, ao)
         self.objects.append(obj)
         return obj
@@ -422,55 +451,71 @@ class Renderer(Releasable):
         for obj in self.objects:
             if not obj.visible or obj is exclude:
                 continue
-            m = obj.material
-            defines = {"LIGHT_COUNT": len(lights)}
-            if settings.ibl:
-                defines["USE_IBL"] = 1
-                defines.update(_sh_defines(sh_order))
-                if m.specular > 0:
-                    defines["USE_SPECULAR"] = 1
-                if obj.ao is not None:
-                    if settings.prt:
-                        defines["USE_PRT"] = 1
-                    elif settings.bent_normals:
-                        defines["USE_BENT_NORMALS"] = 1
-                if sun is not None:
-                    defines.update(USE_SUN=1, **shadow_defines())
-            if aov:
-                defines["OUTPUT_NORMAL"] = 1
-            prog = load_program(ctx, "scene", defines)
-            normal_matrix = np.linalg.inv(obj.model[:3, :3]).T
-            self._set(prog, "u_model", mat_bytes(obj.model))
-            self._set(prog, "u_normal_matrix", mat_bytes(normal_matrix))
-            self._set(prog, "u_view_proj", mat_bytes(view_proj))
-            self._set(prog, "u_eye", tuple(float(x) for x in eye))
-            self._set(prog, "u_albedo", tuple(float(a) for a in m.albedo))
-            self._set(prog, "u_specular", float(m.specular))
-            self._set(prog, "u_roughness", float(m.roughness))
-            self._set(prog, "u_ao_amount", 1.0 if settings.ao and obj.ao is not None else 0.0)
-            self._set(prog, "u_env_scale", settings.env_scale)
-            self._set(prog, "u_shininess", float(m.shininess))
-            if "u_sh" in prog or "u_sh_radiance" in prog:
-                radiance, irradiance = self.object_lighting(obj, settings)
-                if "u_sh" in prog:
-                    prog["u_sh"].write(irradiance[: (sh_order + 1) ** 2].astype("f4").tobytes())
-                if "u_sh_radiance" in prog:
-                    prog["u_sh_radiance"].write(radiance[:9].astype("f4").tobytes())
-            if "u_env_specular" in prog:
-                cube, max_lod = env.specular, float(env.levels - 1)
-                if obj.dynamic_cube is not None and settings.dynamic_env:
-                    cube = obj.dynamic_cube
-                    max_lod = float(int(math.log2(cube.size[0])))
-                cube.use(1)
-                self._set(prog, "u_env_specular", 1)
-                self._set(prog, "u_specular_max_lod", max_lod)
-                env.brdf_lut.use(2)
-                self._set(prog, "u_brdf_lut", 2)
+            for first, count, m in obj.parts:
+                self._draw_part(obj, first, count, m, settings, view_proj, eye, sun, lights, aov)
+
+    def _draw_part(self, obj: SceneObject, first: int, count: int, m: Material, settings: RenderSettings,
+                   view_proj, eye, sun, lights, aov) -> None:
+        """Faces first … first + count − 1 of ``obj`` with material ``m`` (one draw call)."""
+        ctx, env, sh_order = self.ctx, self.environment, settings.sh_order
+        defines = {"LIGHT_COUNT": len(lights)}
+        if settings.ibl:
+            defines["USE_IBL"] = 1
+            defines.update(_sh_defines(sh_order))
+            if m.has_specular:
+                defines["USE_SPECULAR"] = 1
+            if obj.ao is not None:
+                if settings.prt:
+                    defines["USE_PRT"] = 1
+                elif settings.bent_normals:
+                    defines["USE_BENT_NORMALS"] = 1
             if sun is not None:
-                self._shadow.set_uniforms(prog, 5, sun)
-            if lights:
-                self._write_lights(prog, lights)
-            obj.vertex_array(prog).render(moderngl.TRIANGLES)
+                defines.update(USE_SUN=1, **shadow_defines())
+        textures = m.textures
+        for uniform in textures:
+            defines["USE_" + uniform[2:].upper()] = 1  # u_base_color_map -> USE_BASE_COLOR_MAP
+        if aov:
+            defines["OUTPUT_NORMAL"] = 1
+        prog = load_program(ctx, "scene", defines)
+        normal_matrix = np.linalg.inv(obj.model[:3, :3]).T
+        self._set(prog, "u_model", mat_bytes(obj.model))
+        self._set(prog, "u_normal_matrix", mat_bytes(normal_matrix))
+        self._set(prog, "u_view_proj", mat_bytes(view_proj))
+        self._set(prog, "u_eye", tuple(float(x) for x in eye))
+        self._set(prog, "u_albedo", tuple(float(a) for a in m.albedo))
+        self._set(prog, "u_specular", float(m.specular))
+        self._set(prog, "u_metallic", float(m.metallic))
+        self._set(prog, "u_roughness", float(m.roughness))
+        self._set(prog, "u_emissive", tuple(float(a) for a in m.emissive))
+        self._set(prog, "u_normal_scale", float(m.normal_scale))
+        self._set(prog, "u_occlusion_strength", float(m.occlusion_strength))
+        self._set(prog, "u_ao_amount", 1.0 if settings.ao and obj.ao is not None else 0.0)
+        self._set(prog, "u_env_scale", settings.env_scale)
+        self._set(prog, "u_shininess", float(m.shininess))
+        if "u_sh" in prog or "u_sh_radiance" in prog:
+            radiance, irradiance = self.object_lighting(obj, settings)
+            if "u_sh" in prog:
+                prog["u_sh"].write(irradiance[: (sh_order + 1) ** 2].astype("f4").tobytes())
+            if "u_sh_radiance" in prog:
+                prog["u_sh_radiance"].write(radiance[:9].astype("f4").tobytes())
+        if "u_env_specular" in prog:
+            cube, max_lod = env.specular, float(env.levels - 1)
+            if obj.dynamic_cube is not None and settings.dynamic_env:
+                cube = obj.dynamic_cube
+                max_lod = float(int(math.log2(cube.size[0])))
+            cube.use(1)
+            self._set(prog, "u_env_specular", 1)
+            self._set(prog, "u_specular_max_lod", max_lod)
+            env.brdf_lut.use(2)
+            self._set(prog, "u_brdf_lut", 2)
+        if sun is not None:
+            self._shadow.set_uniforms(prog, 5, sun)
+        for unit, (uniform, texture) in enumerate(textures.items(), start=_MATERIAL_TEXTURE_UNIT):
+            obj._texture(texture).use(unit)
+            self._set(prog, uniform, unit)
+        if lights:
+            self._write_lights(prog, lights)
+        obj.vertex_array(prog).render(moderngl.TRIANGLES, vertices=3 * count, first=3 * first)
 
     def uses_local_ground(self, obj: SceneObject, settings: RenderSettings) -> bool:
         """Whether ``obj`` is lit by the ground-aware SH under ``settings`` (see :class:`RenderSettings`)."""
@@ -546,7 +591,7 @@ class Renderer(Releasable):
         casters = self._casters() if sun is not None else []
         key = (tuple(np.round(obj.centre, 9)), p.half_size, p.albedo, tuple(float(v) for v in sky),
                p.ao if shadows else None, tuple(float(v) for v in p.ao_offset) if shadows else None, prt,
-               settings.local_ground_bleeding, obj.material, obj.model.tobytes(), obj.ao,  # bakes compare by identity
+               settings.local_ground_bleeding, obj.parts, obj.model.tobytes(), obj.ao,  # bakes compare by identity
                sun.key() if sun is not None else None, settings.shadow_resolution if sun is not None else None,
                tuple((id(o.mesh), o.model.tobytes(), o.ao) for o in casters))
         cached = self._ground_sh.get(id(obj))
@@ -622,15 +667,14 @@ class Renderer(Releasable):
         sun = self.active_sun(settings)
         prt = settings.prt and obj.ao is not None
         order = settings.sh_order
-        key = (id(obj), id(obj.mesh), obj.model.tobytes(), obj.material, obj.ao, p.ao,
+        key = (id(obj), id(obj.mesh), obj.model.tobytes(), obj.parts, obj.ao, p.ao,
                tuple(float(v) for v in p.ao_offset), order, prt, settings.bent_normals and obj.ao is not None,
                radiance[:9].tobytes() if prt else irradiance[: (order + 1) ** 2].tobytes(),
                sun.key() if sun is not None else None, settings.shadow_resolution if sun is not None else None,
                tuple((id(o.mesh), o.model.tobytes(), o.ao) for o in self._casters()) if sun is not None else None)
         if self._bounce is not None and self._bounce[0] == key:
             return self._bounce[1]
-        m = obj.material
-        k = np.asarray(m.albedo, np.float64) * (1.0 - m.specular)
+        k = obj.vertex_diffuse_color()  # (V, 3): ρ(1 − F0) at each vertex, textures sampled there
         inv = np.linalg.inv(obj.model[:3, :3])
         n = obj.mesh.normals.astype(np.float64) @ inv  # (M⁻ᵀ n)ᵀ = nᵀ M⁻¹
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
@@ -745,7 +789,7 @@ class Renderer(Releasable):
         if settings.dynamic_env and objects and aov is None:
             with timer.stage("dynamic_env"):
                 for obj in self.objects:
-                    if obj.visible and obj.material.specular > 0:
+                    if obj.visible and obj.has_specular:
                         self.update_dynamic_environment(obj, settings)
         with timer.stage("scene"):
             color, _, fbo = self._target((w * k, h * k))
@@ -868,8 +912,8 @@ def _mean_downward_exit_radiance(obj: SceneObject, irradiance: np.ndarray, order
         e = e * ao[:, None] + sun
         ao = np.ones(n.shape[0])
     w = (1.0 - n[:, 1]) / 2.0
-    m = obj.material
-    return np.asarray(m.albedo) * (1.0 - m.specular) / math.pi * (w @ (e * ao[:, None])) / max(w.sum(), 1e-12)
+    k = obj.vertex_diffuse_color()  # (V, 3): ρ(1 − F0) at each vertex
+    return (w @ (k * e * ao[:, None])) / math.pi / max(w.sum(), 1e-12)
 
 
 def _vertex_areas(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:

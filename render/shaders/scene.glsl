@@ -9,8 +9,12 @@
 //  [5] Blinn 1977, "Models of Light Reflection for Computer Synthesized Pictures": analytic lights.
 //  [6] _shadow.glsl: the probe's sun as a disk light with a soft shadow map (render/sun.py, shadow.py);
 //      the SH coefficients are then the probe's remainder without the sun.
+//  [7] Khronos, glTF 2.0 specification, appendix B (metallic-roughness BRDF): F0 = mix(0.04, c, m),
+//      c_diff = c (1 - m); textures: base colour (sRGB, decoded on the CPU), metallic (b) and roughness
+//      (g), tangent-space normals (B = w N x T), occlusion (r: the image-based terms only), emissive.
 // Defines: SH_ORDER (0..8), SH_NORMS, USE_BENT_NORMALS, USE_PRT, USE_SPECULAR, USE_IBL, USE_SUN,
-//          LIGHT_COUNT (0..8), OUTPUT_NORMAL (an AOV: world normal instead of radiance).
+//          USE_BASE_COLOR_MAP, USE_METALLIC_ROUGHNESS_MAP, USE_NORMAL_MAP, USE_OCCLUSION_MAP,
+//          USE_EMISSIVE_MAP, LIGHT_COUNT (0..8), OUTPUT_NORMAL (an AOV: world normal instead of radiance).
 #if defined VERTEX_SHADER
 in vec3 in_position;
 in vec3 in_normal;
@@ -19,6 +23,9 @@ in vec3 in_bent;
 in vec3 in_t0;
 in vec3 in_t1;
 in vec3 in_t2;
+in vec2 in_uv;
+in vec3 in_color;
+in vec4 in_tangent;
 uniform mat4 u_model;
 uniform mat3 u_normal_matrix;
 uniform mat4 u_view_proj;
@@ -29,10 +36,16 @@ out float v_ao;
 out vec3 v_t0;
 out vec3 v_t1;
 out vec3 v_t2;
+out vec2 v_uv;
+out vec3 v_color;
+out vec4 v_tangent;
 void main() {
     vec4 w = u_model * vec4(in_position, 1.0);
     v_world = w.xyz;
     v_normal = u_normal_matrix * in_normal;
+    v_uv = in_uv;
+    v_color = in_color;
+    v_tangent = vec4(mat3(u_model) * in_tangent.xyz, in_tangent.w);
     v_bent = u_normal_matrix * in_bent;
     v_ao = in_ao;
     v_t0 = in_t0; v_t1 = in_t1; v_t2 = in_t2;
@@ -50,11 +63,33 @@ in float v_ao;
 in vec3 v_t0;
 in vec3 v_t1;
 in vec3 v_t2;
+in vec2 v_uv;
+in vec3 v_color;
+in vec4 v_tangent;
 out vec4 f_color;
 uniform vec3 u_eye;
-uniform vec3 u_albedo;
-uniform float u_specular;      // Schlick F0 (0: no specular lobe)
+uniform vec3 u_albedo;         // base colour factor [7]
+uniform float u_specular;      // dielectric Schlick F0 (0: no specular lobe)
+uniform float u_metallic;
 uniform float u_roughness;
+uniform vec3 u_emissive;
+uniform float u_normal_scale;
+uniform float u_occlusion_strength;
+#ifdef USE_BASE_COLOR_MAP
+uniform sampler2D u_base_color_map;
+#endif
+#ifdef USE_METALLIC_ROUGHNESS_MAP
+uniform sampler2D u_metallic_roughness_map;
+#endif
+#ifdef USE_NORMAL_MAP
+uniform sampler2D u_normal_map;
+#endif
+#ifdef USE_OCCLUSION_MAP
+uniform sampler2D u_occlusion_map;
+#endif
+#ifdef USE_EMISSIVE_MAP
+uniform sampler2D u_emissive_map;
+#endif
 uniform float u_ao_amount;     // 1: baked AO on, 0: off (a uniform, so the preview toggles it freely)
 uniform float u_env_scale;
 #ifdef SH_ORDER
@@ -75,16 +110,47 @@ uniform float u_shininess;
 #endif
 
 void main() {
-    vec3 n = normalize(v_normal);
+    vec3 n_geometric = normalize(v_normal);
     vec3 v = normalize(u_eye - v_world);
-    if (dot(n, v) < 0.0 && !gl_FrontFacing) n = -n;  // open meshes: shade the side we see
+    float facing = 1.0;
+    if (dot(n_geometric, v) < 0.0 && !gl_FrontFacing) facing = -1.0;  // open meshes: shade the side we see
+    n_geometric *= facing;
 #ifdef OUTPUT_NORMAL
-    f_color = vec4(n, 1.0);
+    f_color = vec4(n_geometric, 1.0);
     return;
 #else
+    vec3 n = n_geometric;
+#ifdef USE_NORMAL_MAP
+    {
+        // the tangent frame of [7], flipped with the normal on a back face
+        vec3 t = v_tangent.xyz - n * dot(n, v_tangent.xyz);
+        t = dot(t, t) > 1e-20 ? normalize(t) * facing : vec3(0.0);
+        vec3 b = v_tangent.w * cross(n, t);
+        vec3 tn = texture(u_normal_map, v_uv).xyz * 2.0 - 1.0;
+        tn.xy *= u_normal_scale;
+        vec3 mapped = tn.x * t + tn.y * b + tn.z * n;
+        if (dot(t, t) > 0.0 && dot(mapped, mapped) > 1e-20) n = normalize(mapped);
+    }
+#endif
+    vec3 base = u_albedo * v_color;
+#ifdef USE_BASE_COLOR_MAP
+    base *= texture(u_base_color_map, v_uv).rgb;
+#endif
+    float metallic = u_metallic;
+    float roughness = u_roughness;
+#ifdef USE_METALLIC_ROUGHNESS_MAP
+    vec4 mr = texture(u_metallic_roughness_map, v_uv);
+    roughness *= mr.g;
+    metallic *= mr.b;
+#endif
+    float occlusion = 1.0;
+#ifdef USE_OCCLUSION_MAP
+    occlusion = 1.0 + u_occlusion_strength * (texture(u_occlusion_map, v_uv).r - 1.0);
+#endif
+    vec3 f0 = mix(vec3(u_specular), base, metallic);
+    vec3 diffuse_color = base * ((1.0 - metallic) * (1.0 - u_specular));  // the rest is the specular lobe's
     float n_dot_v = clamp(dot(n, v), 1e-4, 1.0);
     vec3 color = vec3(0.0);
-    float diffuse_weight = 1.0 - u_specular;   // energy the specular lobe takes at normal incidence
 #ifdef USE_IBL
 #if defined(USE_PRT)
     // transfer packed 3 per attribute: T_0..T_8 as (t0.xyz, t1.xyz, t2.xyz)
@@ -92,36 +158,37 @@ void main() {
     vec3 shadowed = vec3(0.0);
     for (int k = 0; k < 9; ++k) shadowed += tk[k] * u_sh_radiance[k];
 #ifdef SH_ORDER
-    vec3 unshadowed = u_albedo / PI * max(sh_eval(u_sh, n), vec3(0.0));
+    vec3 unshadowed = diffuse_color / PI * max(sh_eval(u_sh, n), vec3(0.0));
 #else
     vec3 unshadowed = vec3(0.0);
 #endif
-    color += diffuse_weight * mix(unshadowed, u_albedo * max(shadowed, vec3(0.0)), u_ao_amount) * u_env_scale;
+    color += mix(unshadowed, diffuse_color * max(shadowed, vec3(0.0)), u_ao_amount) * (u_env_scale * occlusion);
 #elif defined(SH_ORDER)
 #ifdef USE_BENT_NORMALS
-    vec3 n_diffuse = normalize(mix(n, normalize(v_bent), u_ao_amount));
+    // the bake's bent normal moves the (mapped) normal as it moves the surface's
+    vec3 n_diffuse = normalize(n + u_ao_amount * (normalize(v_bent) - n_geometric));
 #else
     vec3 n_diffuse = n;
 #endif
     vec3 irradiance = max(sh_eval(u_sh, n_diffuse), vec3(0.0));
     float ao = mix(1.0, v_ao, u_ao_amount);
-    color += diffuse_weight * u_albedo / PI * irradiance * ao * u_env_scale;
+    color += diffuse_color / PI * irradiance * (ao * u_env_scale * occlusion);
 #endif
 #ifdef USE_SUN
     // the sun [6]: Lambert with its shadow instead of AO (the AO is the remainder's occlusion)
     float sun_cos = max(dot(n, u_sun_direction), 0.0);
     if (sun_cos > 0.0)
-        color += diffuse_weight * u_albedo / PI * u_sun_irradiance * sun_cos * sun_visibility(v_world, n) * u_env_scale;
+        color += diffuse_color / PI * u_sun_irradiance * sun_cos * sun_visibility(v_world, n_geometric) * u_env_scale;
 #endif
 #ifdef USE_SPECULAR
     vec3 r = reflect(-v, n);
-    vec3 prefiltered = textureLod(u_env_specular, r, u_roughness * u_specular_max_lod).rgb;
-    vec2 ab = texture(u_brdf_lut, vec2(n_dot_v, u_roughness)).rg;
+    vec3 prefiltered = textureLod(u_env_specular, r, roughness * u_specular_max_lod).rgb;
+    vec2 ab = texture(u_brdf_lut, vec2(n_dot_v, roughness)).rg;
     // Split sum [2]: (F0 A + B); with F0 = 1 and roughness 0 this is 1 (a perfect mirror).
-    vec3 specular = prefiltered * (u_specular * ab.x + ab.y * step(1e-6, u_specular));
+    vec3 specular = prefiltered * (f0 * ab.x + ab.y * step(1e-6, max(f0.r, max(f0.g, f0.b))));
     // Specular occlusion: a heuristic, AO applied in proportion to roughness (a mirror's reflection
     // direction is mostly unoccluded where AO is low; a rough lobe sees the occluders as diffuse does).
-    color += specular * mix(1.0, v_ao, u_ao_amount * u_roughness) * u_env_scale;
+    color += specular * (mix(1.0, v_ao, u_ao_amount * roughness) * u_env_scale * occlusion);
 #endif
 #endif
 #if LIGHT_COUNT > 0
@@ -140,9 +207,14 @@ void main() {
         vec3 h = normalize(l + v);
         // Energy-normalised Blinn-Phong: (s + 8) / (8 pi) (n.h)^s  [5]
         float spec = (u_shininess + 8.0) / (8.0 * PI) * pow(max(dot(n, h), 0.0), u_shininess);
-        color += (diffuse_weight * u_albedo / PI + u_specular * spec) * e * n_dot_l;
+        color += (diffuse_color / PI + f0 * spec) * e * n_dot_l;
     }
 #endif
+    vec3 emitted = u_emissive;
+#ifdef USE_EMISSIVE_MAP
+    emitted *= texture(u_emissive_map, v_uv).rgb;
+#endif
+    color += emitted;
     f_color = vec4(color, 1.0);
 #endif
 }
