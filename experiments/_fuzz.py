@@ -339,5 +339,8 @@ READERS: dict[str, Reader] = {
     "obj": Reader(".obj", mesh, DATA / "meshes" / "teapot.obj", [("part.obj", _obj_part)], ("render/mesh.py",)),
     "ply": Reader(".ply", mesh, DATA / "meshes" / "bun_zipper_res2.ply", [("part.ply", _ply_part)],
                   ("render/mesh.py",)),
+    # a glTF with its buffer and a PNG texture as data URIs: the materials path (PBR factors, textures)
+    "gltf": Reader(".gltf", mesh, DATA / "meshes" / "gltf" / "BoxTextured.gltf", (),
+                   ("render/mesh.py", "render/material.py")),
     "prior_npz": Reader(".npz", prior, _bundled_prior, (), ("fitting/_prior.py",)),
 }

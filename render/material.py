@@ -110,8 +110,8 @@ def _image_array(image, name: str) -> np.ndarray:
                 if image.mode not in ("L", "LA", "RGB", "RGBA"):
                     image = image.convert("RGBA" if "A" in image.mode or "transparency" in image.info else "RGB")
                 a = np.asarray(image, np.float32) / 255.0
-        except (OSError, ValueError, SyntaxError) as exc:  # Pillow decodes lazily: a damaged file fails here
-            raise RenderError(f"texture {name}: cannot decode the image ({exc})") from None
+        except Exception as exc:  # Pillow decodes lazily: a damaged image fails here, with many exception types
+            raise RenderError(f"texture {name}: cannot decode the image ({type(exc).__name__}: {exc})") from None
     else:
         a = np.asarray(image)
         if a.dtype == np.uint8:
