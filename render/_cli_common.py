@@ -55,7 +55,9 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--probe", required=True, type=Path, help="light probe (.hdr, .exr, .pfm, .tif)")
     g.add_argument("--mapping", default="equirect",
                    help="probe mapping: equirect, angular, mirrorball, cross_vertical, cross_horizontal")
-    g.add_argument("--mesh", type=Path, help="OBJ/PLY/glTF mesh (default: a sphere)")
+    g.add_argument("--mesh", type=Path, action="append",
+                   help="OBJ/PLY/glTF mesh (default: a sphere); repeat it for several objects, set in a row "
+                        "on the plane, each shadowing the others")
     g.add_argument("--material", choices=("file", "custom", "diffuse", "mirror"), default="file",
                    help="file (default): the mesh's own materials and vertex colours (OBJ's MTL, glTF's PBR "
                         "material, PLY colours), or the flags below where it has none or where one is given; "
@@ -157,13 +159,22 @@ def camera_from_args(args):
     return OrbitCamera(azimuth=az, elevation=el, distance=dist, fov=args.fov)
 
 
+def load_meshes(paths, *, materials: bool = True):
+    """The ``--mesh`` files (one or several, each normalised to a unit box on the ground) as one mesh:
+    several are set in a row along x (:func:`render.mesh.combine_meshes`)."""
+    from .mesh import combine_meshes, load_mesh
+
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    return combine_meshes([load_mesh(p, materials=materials) for p in paths])
+
+
 def build_scene(ctx, args, *, progress=None):
     """Load the probe and mesh, bake AO, and return ``(renderer, environment)`` ready to render."""
     from irradiance import read_hdr
 
     from .ao import AOSettings, bake_ao, ground_occludes
     from .environment import Environment
-    from .mesh import load_mesh, sphere_mesh
+    from .mesh import sphere_mesh
     from .renderer import Renderer
 
     say = progress or (lambda msg: None)
@@ -184,7 +195,7 @@ def build_scene(ctx, args, *, progress=None):
     settings_from_args(args)  # validate before the slow steps
     say(f"reading probe {args.probe}")
     image = read_hdr(args.probe)[..., :3]
-    mesh = load_mesh(args.mesh, materials=material is None) if args.mesh else sphere_mesh(0.5)
+    mesh = load_meshes(args.mesh, materials=material is None) if args.mesh else sphere_mesh(0.5)
     if material is None and not (mesh.has_materials or mesh.colors is not None):
         material = material_from_args(argparse.Namespace(material="custom", albedo=None, specular=None,
                                                          roughness=None))

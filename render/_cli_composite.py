@@ -66,7 +66,8 @@ def add_composite_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --view: camera height above the plane (the object is about 1 unit tall)")
     g.add_argument("--size", help="output WIDTHxHEIGHT (default: the plate's size, or 640x480 for a view)")
     s = p.add_argument_group("object and local scene")
-    s.add_argument("--mesh", type=Path, help="OBJ/PLY/glTF object (default: a sphere)")
+    s.add_argument("--mesh", type=Path, action="append",
+                   help="OBJ/PLY/glTF object (default: a sphere); repeat it for several, set in a row")
     s.add_argument("--no-object", action="store_true", help="no object: the composite is the plate")
     s.add_argument("--albedo", default=None,
                    help="object's diffuse albedo: one value or R,G,B in [0, 1] (default 0.7, or the mesh's own "
@@ -97,7 +98,7 @@ class Setup:
         from irradiance import probe as probe_module
 
         from .composite import CompositeScene, ProbeView, load_plate, view_camera
-        from .mesh import load_mesh, sphere_mesh
+        from .mesh import sphere_mesh
         from .renderer import Material, RenderSettings
 
         # Cheap checks first, so a bad argument costs nothing.
@@ -152,7 +153,8 @@ class Setup:
                                                   material=material)
         self.mesh = None
         if not args.no_object:
-            self.mesh = load_mesh(args.mesh, materials=material is None) if args.mesh else sphere_mesh(0.5)
+            self.mesh = (common.load_meshes(args.mesh, materials=material is None) if args.mesh
+                         else sphere_mesh(0.5))
             if material is None and not (self.mesh.has_materials or self.mesh.colors is not None):
                 self.scene = dataclasses.replace(self.scene, material=Material.diffuse((0.7, 0.7, 0.7)))
         self.ao = args.ao

@@ -4,7 +4,7 @@ World frame: right-handed, +Y up, the camera looks down -Z (OpenGL). A loaded
 mesh is scaled so its largest bounding-box side is 1 and centred at the origin;
 with ``on_ground=True`` it is then lifted so that it rests on the plane y = 0.
 
-Public: :class:`Mesh`, :class:`MeshPart`, :func:`load_mesh`, :func:`vertex_tangents`, :func:`sphere_mesh`, :class:`OrbitCamera`,
+Public: :class:`Mesh`, :class:`MeshPart`, :func:`load_mesh`, :func:`combine_meshes`, :func:`vertex_tangents`, :func:`sphere_mesh`, :class:`OrbitCamera`,
 :func:`look_at`, :func:`perspective`, :func:`orthographic`.
 """
 
@@ -243,6 +243,60 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
         mesh = dataclasses.replace(mesh, tangents=vertex_tangents(mesh.positions, mesh.normals, mesh.uvs,
                                                                   mesh.faces))
     return mesh
+
+
+#: the space left between meshes laid out in a row by :func:`combine_meshes` (world units)
+ROW_GAP = 0.25
+
+
+def combine_meshes(meshes, offsets=None, *, gap: float = ROW_GAP, name: str | None = None) -> Mesh:
+    """Several meshes as one, each keeping its parts and materials (a part without a material stays
+    without: the object's material), its uvs, colours and tangents.
+
+    ``offsets`` (N, 3): each mesh's translation; None lays them out in a row along x, ``gap`` apart,
+    centred on x = 0 (each keeps its y and z). One mesh: returned as is. Drawn as one object, the meshes
+    share one AO bake (:func:`render.ao.bake_ao` of the union), so each shadows the others and all
+    cast contact shadows on the plane; the sun's shadow map sees them all either way.
+    """
+    meshes = list(meshes)
+    if not meshes:
+        raise RenderError("combine_meshes: give at least one mesh")
+    if offsets is None:
+        if len(meshes) == 1:
+            return meshes[0]
+        widths = [float(m.bounds[1, 0] - m.bounds[0, 0]) for m in meshes]
+        total = sum(widths) + gap * (len(meshes) - 1)
+        x, offsets = -total / 2, []
+        for m, w in zip(meshes, widths):
+            offsets.append((x - float(m.bounds[0, 0]), 0.0, 0.0))
+            x += w + gap
+    offsets = np.asarray(offsets, np.float64).reshape(len(meshes), 3)
+    if not np.all(np.isfinite(offsets)):
+        raise RenderError("combine_meshes: offsets must be finite")
+    vertex_start = np.cumsum([0] + [m.vertex_count for m in meshes])
+    face_start = np.cumsum([0] + [len(m.faces) for m in meshes])
+    parts = []
+    for m, f0 in zip(meshes, face_start):
+        for p in (m.parts or (MeshPart(0, len(m.faces), None, m.name),)):
+            parts.append(MeshPart(int(f0) + p.first_face, p.face_count, p.material, p.name))
+
+    def stacked(field, width, fill):
+        if all(getattr(m, field) is None for m in meshes):
+            return None
+        return np.concatenate([getattr(m, field) if getattr(m, field) is not None
+                               else np.full((m.vertex_count, width), fill, np.float32) for m in meshes]).astype("f4")
+
+    tangents = None
+    if any(m.tangents is not None for m in meshes):
+        tangents = np.concatenate([m.tangents if m.tangents is not None else
+                                   vertex_tangents(m.positions, m.normals, np.zeros((m.vertex_count, 2)), m.faces)
+                                   for m in meshes]).astype("f4")
+    return Mesh(np.concatenate([m.positions + o.astype("f4") for m, o in zip(meshes, offsets)]).astype("f4"),
+                np.concatenate([m.normals for m in meshes]).astype("f4"),
+                np.concatenate([m.faces + np.uint32(v0) for m, v0 in zip(meshes, vertex_start)]).astype(np.uint32),
+                name or " + ".join(m.name for m in meshes), all(m.normals_from_file for m in meshes),
+                uvs=stacked("uvs", 2, 0.0), colors=stacked("colors", 3, 1.0), tangents=tangents,
+                parts=_merge_parts(tuple(parts)) if any(p.material is not None for p in parts) else ())
 
 
 def _merge_parts(parts: tuple[MeshPart, ...]) -> tuple[MeshPart, ...]:
