@@ -31,6 +31,7 @@ EXPERIMENTS: dict[str, str] = {
     "lighting_models": "diffuse lighting families (SH 1/2, ZH3, ambient cube, lights + SH) × probe → error, cost",
     "ao": "ambient occlusion: samples and bake method → error vs high-sample reference, bake time",
     "render_targets": "renderer: fps and per-stage time against render-target size",
+    "texture_formats": "environment in RGBA32F/16F, R11G11B10F, RGBE8, RGBM8, LogLuv: memory, frame time, error",
     "stability": "the extremes: each case's outcome (result and error, or a clear error)",
     "ground_truth": "Mitsuba 3 path-traced references",
     "response_prior": "learn the bundled DoRF response prior and its β, λ, κ from the even (training) curves",

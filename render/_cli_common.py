@@ -89,6 +89,11 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--dynamic-env", action="store_true",
                    help="re-render the object's reflections from its centre (plane and other objects)")
     g.add_argument("--cube-size", type=int, default=128, help="probe cube-map face size (texels)")
+    g.add_argument("--env-format", default="rgba16f",
+                   choices=("rgba32f", "rgba16f", "r11g11b10f", "rgbe8", "rgbm8", "logluv"),
+                   help="how the sky and the prefiltered reflections are stored on the GPU: float, or encoded in "
+                        "8-bit RGBA and decoded (then filtered) in the shaders (render.environment; "
+                        "experiments/results/texture_formats.md measures the trade)")
     g.add_argument("--env-scale", type=float, default=1.0, help="multiply the probe's radiance")
     g.add_argument("--camera", default="30,15,2.4", help="orbit camera AZ,EL,DIST (degrees, degrees, units)")
     g.add_argument("--fov", type=float, default=40.0, help="vertical field of view (degrees)")
@@ -206,7 +211,8 @@ def build_scene(ctx, args, *, progress=None):
         say(f"materials from {mesh.name}: " + ", ".join(p.material.name for p in mesh.parts if p.material)
             if mesh.parts else f"vertex colours from {mesh.name}")
     say("loading the probe onto the GPU (cube map, prefiltered mips, SH)")
-    env = Environment.from_probe(ctx, image, args.mapping, cube_size=args.cube_size)
+    env = Environment.from_probe(ctx, image, args.mapping, cube_size=args.cube_size,
+                                 env_format=getattr(args, "env_format", "rgba16f"))
     renderer = Renderer(ctx, env)
     bake = None
     if args.ao > 0:

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Iterator, Mapping
 
 import moderngl
+import numpy as np
 
 from irradiance import InputError
 
@@ -295,6 +296,10 @@ class ResourceList:
         self._items.append(obj)
         return obj
 
+    def remove(self, obj) -> None:
+        """Forget ``obj`` (the caller releases it now)."""
+        self._items = [o for o in self._items if o is not obj]
+
     def release(self) -> None:
         while self._items:
             obj = self._items.pop()
@@ -404,3 +409,34 @@ class StageTimer:
     def ms(self) -> dict[str, float]:
         """The preferred timing per stage: GPU time when measured, else wall time."""
         return self.gpu_ms if self.mode in ("gpu", "both") else dict(self.wall_ms)
+
+
+_GL_TEXTURE_2D_ARRAY = 0x8C1A
+_GL_RGB, _GL_RGBA = 0x1907, 0x1908
+_GL_UNSIGNED_BYTE, _GL_FLOAT = 0x1401, 0x1406
+_GL_UNPACK_ALIGNMENT = 0x0CF5
+
+
+def upload_level(texture, level: int, data: np.ndarray, face: int | None = None) -> None:
+    """Write mip ``level`` of a cube map (one ``face``, data (S, S, C)) or of a 2D array texture (every
+    layer, data (L, S, S, C)) from uint8 or float32 texels: moderngl 5 writes level 0 of those only.
+    The level must be allocated (``build_mipmaps`` allocates every level)."""
+    data = np.ascontiguousarray(data)
+    kind = _GL_UNSIGNED_BYTE if data.dtype == np.uint8 else _GL_FLOAT
+    if kind == _GL_FLOAT:
+        data = np.ascontiguousarray(data, np.float32)
+    fmt = {3: _GL_RGB, 4: _GL_RGBA}[data.shape[-1]]
+    texture.use(0)  # binds it to unit 0 on its own target
+    _gl_proc("glPixelStorei", None, ctypes.c_uint, ctypes.c_int)(_GL_UNPACK_ALIGNMENT, 1)
+    pointer = data.ctypes.data_as(ctypes.c_void_p)
+    if face is None:
+        layers, h, w = data.shape[:3]
+        sub = _gl_proc("glTexSubImage3D", None, ctypes.c_uint, ctypes.c_int, ctypes.c_int, ctypes.c_int,
+                       ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_uint, ctypes.c_uint,
+                       ctypes.c_void_p)
+        sub(_GL_TEXTURE_2D_ARRAY, level, 0, 0, 0, w, h, layers, fmt, kind, pointer)
+    else:
+        h, w = data.shape[:2]
+        sub = _gl_proc("glTexSubImage2D", None, ctypes.c_uint, ctypes.c_int, ctypes.c_int, ctypes.c_int,
+                       ctypes.c_int, ctypes.c_int, ctypes.c_uint, ctypes.c_uint, ctypes.c_void_p)
+        sub(_GL_TEXTURE_CUBE_MAP_POSITIVE_X + face, level, 0, 0, w, h, fmt, kind, pointer)

@@ -24,7 +24,20 @@
   remainder when it draws the sun as a shadowed light (``RenderSettings.sun_shadows``); the
   skybox and the specular reflections always use the whole probe (``cube``, ``specular``).
 
-Public: :class:`Environment`, :data:`MAX_SH_ORDER`.
+* Storage format (``env_format``, the dissertation's trade of precision for memory and for GPUs
+  without float textures): the sky cube (level 0) and the prefiltered specular chain live in one of
+  :data:`ENV_FORMATS`. ``rgba16f`` (the default) is the path above. The others are made from the same
+  float work: the probe is uploaded and prefiltered in RGBA32F, then stored as RGBA32F, as
+  R11G11B10F (GL converts; filtered by the hardware), or encoded on the CPU
+  (:mod:`irradiance.encodings`) as RGBE8 (Ward), RGBM8 (Karis; its range the environment's maximum,
+  so nothing clips) or LogLuv32 (Ward Larson) in an RGBA8 2D array texture (6 layers, one per face).
+  Encoded texels cannot be filtered as stored (a mean of RGBE codes is not the code of the mean), so
+  the shaders fetch the 2×2 texels round a lookup with ``texelFetch``, decode each and blend them
+  (bilinear), and blend the two nearest mips (trilinear): "filter after decoding". A footprint texel
+  past a face's edge is read from the neighbouring face (where its centre's direction meets it), so
+  the filtering is seamless like GL's; ``experiments/texture_formats.py`` measures what is left.
+
+Public: :class:`Environment`, :data:`MAX_SH_ORDER`, :data:`ENV_FORMATS`.
 """
 
 from __future__ import annotations
@@ -39,6 +52,11 @@ from .context import (Releasable, ResourceList, attach_cube_face, load_program, 
                       release_cube_face_target)
 
 MAX_SH_ORDER = 8
+#: storage formats of the environment's textures, and bytes per texel each
+ENV_FORMATS = {"rgba32f": 16, "rgba16f": 8, "r11g11b10f": 4, "rgbe8": 4, "rgbm8": 4, "logluv": 4}
+#: the encoded formats: the shaders' ENV_ENCODING (1 RGBE, 2 RGBM, 3 LogLuv)
+ENV_ENCODINGS = {"rgbe8": 1, "rgbm8": 2, "logluv": 3}
+_GL_R11F_G11F_B10F = 0x8C3A
 
 
 class Environment(Releasable):
@@ -56,7 +74,10 @@ class Environment(Releasable):
 
     def __init__(self, ctx: moderngl.Context, faces: np.ndarray, sh_radiance: np.ndarray, *,
                  levels: int = 6, samples: int = 128, lut_size: int = 64, lut_samples: int = 256,
-                 sun=None, remainder_sh_radiance=None, remainder_faces=None):
+                 sun=None, remainder_sh_radiance=None, remainder_faces=None, env_format: str = "rgba16f"):
+        if env_format not in ENV_FORMATS:
+            raise InputError(f"--env-format {env_format!r}: choose one of {', '.join(ENV_FORMATS)}")
+        self.format = env_format
         faces = np.asarray(faces, dtype=np.float32)
         if faces.ndim != 4 or faces.shape[0] != 6 or faces.shape[1] != faces.shape[2]:
             raise InputError(f"cube faces must be (6, S, S, 3), got {faces.shape}")
@@ -69,7 +90,9 @@ class Environment(Releasable):
         self.levels = int(max(1, min(levels, int(np.log2(size)) + 1)))
         self.samples = int(samples)
         rgba = np.concatenate([self.cube_faces, np.ones(faces.shape[:3] + (1,), np.float32)], -1)
-        self.cube = self._res.add(ctx.texture_cube((size, size), 4, rgba.astype("f2").tobytes(), dtype="f2"))
+        # the probe as the prefilter reads it: RGBA16F as always, or RGBA32F for the other formats
+        work = "f2" if env_format == "rgba16f" else "f4"
+        self.cube = self._res.add(ctx.texture_cube((size, size), 4, rgba.astype(work).tobytes(), dtype=work))
         self.cube.build_mipmaps()
         self.cube.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
         self.sh_radiance = np.asarray(sh_radiance, dtype=np.float64)
@@ -83,7 +106,11 @@ class Environment(Releasable):
             self.remainder_sh_radiance = np.asarray(remainder_sh_radiance, np.float64)
             self.remainder_sh_irradiance = _adapters.irradiance_sh(self.remainder_sh_radiance)
         self._remainder_faces = remainder_faces
-        self.specular = self._res.add(self._prefilter())
+        self.specular = self._res.add(self._prefilter(work))
+        #: RGBM's range (the largest value stored): a uniform of the decoding shaders
+        self.rgbm_range = 1.0
+        if env_format not in ("rgba16f", "rgba32f"):
+            self._store(env_format)
         self.brdf_lut = self._res.add(self._integrate_brdf(lut_size, lut_samples))
         self.timings_ms: dict[str, float] = {}
 
@@ -92,9 +119,13 @@ class Environment(Releasable):
     @classmethod
     def from_probe(cls, ctx: moderngl.Context, image: np.ndarray, mapping: str = "equirect", *,
                    cube_size: int = 128, levels: int = 6, samples: int = 128,
-                   sh_order: int = MAX_SH_ORDER, distance=None, sun: bool = True) -> "Environment":
+                   sh_order: int = MAX_SH_ORDER, distance=None, sun: bool = True,
+                   env_format: str = "rgba16f") -> "Environment":
         """From a probe image in any :mod:`irradiance.probe` mapping (equirect, angular, mirrorball, cross).
-        ``sun``: extract the dominant light (:func:`render.sun.extract_sun`; False: ``self.sun`` is None)."""
+        ``sun``: extract the dominant light (:func:`render.sun.extract_sun`; False: ``self.sun`` is None);
+        ``env_format``: how the sky and reflections are stored (:data:`ENV_FORMATS`)."""
+        if env_format not in ENV_FORMATS:
+            raise InputError(f"--env-format {env_format!r}: choose one of {', '.join(ENV_FORMATS)}")
         from irradiance import probe
 
         image = np.asarray(image, dtype=np.float32)
@@ -113,7 +144,7 @@ class Environment(Releasable):
                 sun_kw = dict(sun=light, remainder_sh_radiance=_adapters.project_sh(remainder, sh_order, mapping,
                                                                                    distance=distance),
                               remainder_faces=lambda: probe.cube_faces(remainder, mapping, cube_size, distance=distance))
-        return cls(ctx, faces, coeffs, levels=levels, samples=samples, **sun_kw)
+        return cls(ctx, faces, coeffs, levels=levels, samples=samples, env_format=env_format, **sun_kw)
 
     @classmethod
     def uniform(cls, ctx: moderngl.Context, radiance=(1.0, 1.0, 1.0), *, cube_size: int = 16,
@@ -127,10 +158,59 @@ class Environment(Releasable):
 
     # -- GPU passes ----------------------------------------------------------------------
 
-    def _prefilter(self) -> moderngl.TextureCube:
+    @property
+    def encoding(self) -> int:
+        """The shaders' ENV_ENCODING of the stored format (0: a float cube map, sampled by the hardware)."""
+        return ENV_ENCODINGS.get(self.format, 0)
+
+    def memory_bytes(self) -> int:
+        """Bytes of the textures a frame reads from: the sky (level 0) and the specular levels in use."""
+        texel = ENV_FORMATS[self.format]
+        return int(6 * texel * sum(max(1, self.size >> l) ** 2 for l in [0, *range(self.levels)]))
+
+    def _store(self, env_format: str) -> None:
+        """Replace the float sky cube and specular chain by ``env_format`` (module docstring)."""
+        from irradiance import encodings
+
+        from .context import upload_level
+
+        ctx, size = self.ctx, self.size
+        levels = [np.stack([self.read_specular_face(f, l) for f in range(6)]) for l in range(self.levels)]
+        sky = self.cube_faces
+        old = (self.cube, self.specular)
+        if env_format == "r11g11b10f":
+            cube = ctx.texture_cube((size, size), 3, np.ascontiguousarray(sky, np.float32).tobytes(), dtype="f4",
+                                    internal_format=_GL_R11F_G11F_B10F)
+            spec = ctx.texture_cube((size, size), 3, dtype="f4", internal_format=_GL_R11F_G11F_B10F)
+            spec.build_mipmaps()
+            for l, faces in enumerate(levels):
+                for f in range(6):
+                    upload_level(spec, l, faces[f], face=f)
+            cube.filter = (moderngl.LINEAR, moderngl.LINEAR)  # level 0 only: the sky
+            spec.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+        else:
+            if env_format == "rgbm8":
+                self.rgbm_range = float(max(sky.max(), max(float(f.max()) for f in levels), 1e-30))
+            encode = {"rgbe8": encodings.encode_rgbe, "logluv": encodings.encode_logluv32,
+                      "rgbm8": lambda a: encodings.encode_rgbm(np.minimum(a, self.rgbm_range),
+                                                               max_value=self.rgbm_range)}[env_format]
+            cube = ctx.texture_array((size, size, 6), 4, np.ascontiguousarray(encode(sky)).tobytes(), dtype="f1")
+            spec = ctx.texture_array((size, size, 6), 4, dtype="f1")
+            spec.build_mipmaps()
+            for l, faces in enumerate(levels):
+                upload_level(spec, l, encode(np.maximum(faces, 0.0)))
+            for t in (cube, spec):  # fetched texel by texel and filtered after decoding
+                t.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        self.cube = self._res.add(cube)
+        self.specular = self._res.add(spec)
+        for t in old:
+            self._res.remove(t)
+            t.release()
+
+    def _prefilter(self, dtype: str = "f2") -> moderngl.TextureCube:
         ctx = self.ctx
         size = self.size
-        spec = ctx.texture_cube((size, size), 4, dtype="f2")
+        spec = ctx.texture_cube((size, size), 4, dtype=dtype)
         spec.build_mipmaps()  # allocates every level; levels >= self.levels stay unused
         spec.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
         prog = load_program(ctx, "prefilter", {"SAMPLE_COUNT": self.samples})

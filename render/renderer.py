@@ -402,11 +402,18 @@ class Renderer(Releasable):
             rot = view.copy()
             rot[:3, 3] = 0.0
             inv = np.linalg.inv(proj @ rot)
+            skybox, vao = self._skybox, self._skybox_vao
+            if env.encoding:  # an encoded sky: the decoding variant (its own vertex array, made once)
+                skybox = load_program(ctx, "skybox", {"ENV_ENCODING": env.encoding})
+                vao = self._targets.get(("skybox_vao", skybox.glo))
+                if vao is None:
+                    vao = self._targets[("skybox_vao", skybox.glo)] = ctx.vertex_array(skybox, [])
             env.cube.use(0)
-            self._skybox["u_env"].value = 0
-            self._skybox["u_inv_view_proj_rot"].write(mat_bytes(inv))
-            self._skybox["u_env_scale"].value = settings.env_scale
-            self._skybox_vao.render(moderngl.TRIANGLES, vertices=3)
+            self._set(skybox, "u_env", 0)
+            self._set(skybox, "u_env_rgbm_range", env.rgbm_range)
+            skybox["u_inv_view_proj_rot"].write(mat_bytes(inv))
+            skybox["u_env_scale"].value = settings.env_scale
+            vao.render(moderngl.TRIANGLES, vertices=3)
         ctx.enable(moderngl.DEPTH_TEST)
         view_proj = proj @ view
         sh_order = settings.sh_order
@@ -464,6 +471,8 @@ class Renderer(Releasable):
             defines.update(_sh_defines(sh_order))
             if m.has_specular:
                 defines["USE_SPECULAR"] = 1
+                if env.encoding and not (obj.dynamic_cube is not None and settings.dynamic_env):
+                    defines["ENV_ENCODING"] = env.encoding  # the dynamic cube is always float
             if obj.ao is not None:
                 if settings.prt:
                     defines["USE_PRT"] = 1
@@ -506,6 +515,7 @@ class Renderer(Releasable):
             cube.use(1)
             self._set(prog, "u_env_specular", 1)
             self._set(prog, "u_specular_max_lod", max_lod)
+            self._set(prog, "u_env_rgbm_range", env.rgbm_range)
             env.brdf_lut.use(2)
             self._set(prog, "u_brdf_lut", 2)
         if sun is not None:

@@ -99,7 +99,12 @@ uniform vec3 u_sh[SH_COUNT];   // irradiance coefficients E_k [1]
 uniform vec3 u_sh_radiance[9]; // radiance coefficients L_k, order 2 [4]
 #endif
 #ifdef USE_SPECULAR
+#include "_env.glsl"
+#ifdef ENV_ENCODING
+uniform sampler2DArray u_env_specular;  // an encoded format, filtered after decoding (_env.glsl)
+#else
 uniform samplerCube u_env_specular;
+#endif
 uniform float u_specular_max_lod;
 uniform sampler2D u_brdf_lut;
 #endif
@@ -182,7 +187,11 @@ void main() {
 #endif
 #ifdef USE_SPECULAR
     vec3 r = reflect(-v, n);
+#ifdef ENV_ENCODING
+    vec3 prefiltered = env_lookup(u_env_specular, r, roughness * u_specular_max_lod, u_specular_max_lod);
+#else
     vec3 prefiltered = textureLod(u_env_specular, r, roughness * u_specular_max_lod).rgb;
+#endif
     vec2 ab = texture(u_brdf_lut, vec2(n_dot_v, roughness)).rg;
     // Split sum [2]: (F0 A + B); with F0 = 1 and roughness 0 this is 1 (a perfect mirror).
     vec3 specular = prefiltered * (f0 * ab.x + ab.y * step(1e-6, max(f0.r, max(f0.g, f0.b))));
