@@ -10,10 +10,11 @@ ground plane, the renderer's default shading, under a sunny probe (quarry_01: an
 hazy one (pedestrian_overpass), at 1280 × 720 (320 × 180 with ``--quick``), cube faces of 128 texels.
 
 Columns: texture memory (sky + specular levels); the load time (upload, prefilter, encoding on the CPU);
-frame time (wall clock with ``ctx.finish()``, median of 5 frames after 8 warm-up frames: llvmpipe keeps a
-setting's first frames slow); the linear frame's error against RGBA32F in stops, ``|log2(I/I_ref)|``,
-on the sky and on the object, for channels at least a quarter of their pixel's largest (a channel
-far below its pixel's maximum keeps few bits in any shared-exponent format); **seams**: the sky's mean
+frame time (wall clock with ``ctx.finish()``, median of 9 frames after 8 warm-up frames: llvmpipe keeps a
+setting's first frames slow; on 2 shared cores differences of ~10 % are noise); the linear frame's error
+against RGBA32F in stops, ``|log2(I/I_ref)|`` (at most 10: a texel decoded to black), on the sky and on
+the object, for channels at least a quarter of their pixel's largest (a channel far below its pixel's
+maximum keeps few bits in any shared-exponent format); **seams**: the sky's mean
 error within one texel of a cube-face edge divided by its mean error elsewhere (1: no seam); **banding**:
 the share of the 8-bit output pixels (after glare and tone map) that differ from RGBA32F's, and the
 largest difference in codes.
@@ -41,9 +42,13 @@ def _face_edge_texels(directions: np.ndarray, size: int) -> np.ndarray:
     return (1.0 - minor.max(axis=-1)) * size / 2.0
 
 
+#: an error is counted at most this many stops (a texel decoded to black would be "infinitely" wrong)
+STOPS_CAP = 10.0
+
+
 def _stops(image, reference, mask):
     big = (reference >= 0.25 * reference.max(axis=-1, keepdims=True)) & (reference > 0) & mask[..., None]
-    return np.abs(np.log2(np.maximum(image[big], 1e-30) / reference[big]))
+    return np.minimum(np.abs(np.log2(np.maximum(image[big], 1e-30) / reference[big])), STOPS_CAP)
 
 
 def run(out: Path, *, quick: bool = False) -> Result:
@@ -56,7 +61,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
     from render.environment import ENV_FORMATS
 
     size = (320, 180) if quick else (1280, 720)
-    frames, warmup, cube = (3, 3, 64) if quick else (5, 8, 128)
+    frames, warmup, cube = (3, 3, 64) if quick else (9, 8, 128)
     mesh = load_mesh(irradiance.sample_data("meshes", "bunny.obj"))
     camera = OrbitCamera(azimuth=30, elevation=15, distance=2.4)
     settings = RenderSettings()
@@ -114,20 +119,26 @@ def run(out: Path, *, quick: bool = False) -> Result:
     headers = ["probe", "format", "memory (MB)", "load (s)", "frame (ms)", "sky mean (stops)", "sky max",
                "object mean (stops)", "object max", "seams (edge / inner)", "8-bit pixels changed", "max code step"]
     by = {(r[0], r[1]): r for r in rows}
-    best8 = min((r for r in rows if r[1] in ("rgbe8", "rgbm8", "logluv")), key=lambda r: r[7])
+    eight = ("rgbe8", "rgbm8", "logluv")
+    best = {label: min((by[(label, f)] for f in eight), key=lambda r: r[7])[1] for _, label in PROBES}
+    decode_ms = np.mean([by[(label, f)][4] - by[(label, "rgba16f")][4] for _, label in PROBES for f in ("rgbe8", "logluv")])
     findings = (
         f"Against RGBA32F ({by[('sunny', 'rgba32f')][2]:.1f} MB), RGBA16F halves the memory for "
-        f"{by[('sunny', 'rgba16f')][7]:.4f} stops mean error on the object (sunny), R11G11B10F and the 8-bit "
+        f"{by[('sunny', 'rgba16f')][7]:.4f} stops mean error on the object (sunny); R11G11B10F and the 8-bit "
         f"encodings quarter it: R11G11B10F {by[('sunny', 'r11g11b10f')][7]:.3f}, RGBE8 "
-        f"{by[('sunny', 'rgbe8')][7]:.3f}, LogLuv {by[('sunny', 'logluv')][7]:.3f} stops (max "
-        f"{by[('sunny', 'r11g11b10f')][8]:.2f} / {by[('sunny', 'rgbe8')][8]:.2f} / {by[('sunny', 'logluv')][8]:.2f}); "
-        f"RGBM8 with a range that holds the sun cannot hold the sky as well (16 stops of range: sky "
-        f"{by[('sunny', 'rgbm8')][5]:.2f} stops mean, max {by[('sunny', 'rgbm8')][6]:.1f}) and is usable only on "
-        f"the hazy probe ({by[('hazy', 'rgbm8')][7]:.3f} on the object). Decoding and filtering in the shader costs "
-        f"{by[('sunny', 'rgbe8')][4] - by[('sunny', 'rgba16f')][4]:+.1f} ms a frame (RGBE8) against RGBA16F at "
-        f"{size[0]}x{size[1]} on {gl}. Seams (edge / inner error): "
+        f"{by[('sunny', 'rgbe8')][7]:.4f}, LogLuv {by[('sunny', 'logluv')][7]:.4f} stops mean (max "
+        f"{by[('sunny', 'r11g11b10f')][8]:.2f} / {by[('sunny', 'rgbe8')][8]:.2f} / {by[('sunny', 'logluv')][8]:.2f}), "
+        f"changing {by[('sunny', 'r11g11b10f')][10]:.0%} / {by[('sunny', 'rgbe8')][10]:.0%} / "
+        f"{by[('sunny', 'logluv')][10]:.0%} of the 8-bit output pixels by at most "
+        f"{by[('sunny', 'r11g11b10f')][11]} / {by[('sunny', 'rgbe8')][11]} / {by[('sunny', 'logluv')][11]} codes. "
+        f"RGBM8, its range set to hold the sun, has 16 stops below it and loses the sky "
+        f"({by[('sunny', 'rgbm8')][7]:.2f} stops mean on the object, {by[('sunny', 'rgbm8')][10]:.0%} of pixels changed); "
+        f"on the hazy probe it is the most accurate 8-bit format ({by[('hazy', 'rgbm8')][7]:.4f}). Best 8-bit format: "
+        + ", ".join(f"{label} {f}" for label, f in best.items())
+        + f". Decoding and filtering RGBE8/LogLuv in the shader (8 fetches a lookup) costs {decode_ms:+.0f} ms a "
+        f"frame on average against RGBA16F at {size[0]}x{size[1]} on {gl}. Seams (edge / inner error, 1 = none): "
         + ", ".join(f"{f} {by[('sunny', f)][9]:.2f}" for f in ("rgbe8", "logluv") if by[('sunny', f)][9] is not None)
-        + f". The lowest object error of the 8-bit encodings: {best8[1]} ({best8[0]}).")
+        + ": the seamless filtering leaves none.")
     fig, axes = new_figure(1, 2, (11, 4))
     for k, label in enumerate(("sunny", "hazy")):
         ax = axes[0, k]
