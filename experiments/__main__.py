@@ -34,6 +34,7 @@ EXPERIMENTS: dict[str, str] = {
     "texture_formats": "environment in RGBA32F/16F, R11G11B10F, RGBE8, RGBM8, LogLuv: memory, frame time, error",
     "stability": "the extremes: each case's outcome (result and error, or a clear error)",
     "ground_truth": "Mitsuba 3 path-traced references",
+    "materials": "a textured glTF and metallic-roughness spheres against Mitsuba 3",
     "response_prior": "learn the bundled DoRF response prior and its β, λ, κ from the even (training) curves",
     "learned_response": "the learned response prior on held-out DoRF curves and Memorial subsets vs every method",
     "reliability": "every reader fuzzed (100k inputs each), resource bounds, interruption and concurrency tests",

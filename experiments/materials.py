@@ -5,9 +5,10 @@ scene), under quarry_01 (its sun drawn as a disk light with a soft shadow) and p
 (hazy), 256 × 256 pixels (128 × 128 with ``--quick``):
 
 * **textured**: the Khronos glTF sample BoxTextured (``data/meshes/gltf``, its base-colour texture on
-  every face; metallic 0, roughness 1, F0 0.04), seen from a corner so that three faces show; and the
-  same box with one constant colour, the texture's mean, to tell the texture's own error from the
-  lighting model's;
+  every face; metallic 0), seen from a corner so that three faces show, drawn Lambertian (its F0 set
+  from glTF's 0.04 to 0, so that both renderers draw the same BSDF: Mitsuba's ``diffuse`` with the
+  texture); and the same box with one constant colour, the texture's mean, to tell the texture's own
+  error from the lighting model's;
 * **metal-rough**: a sphere as gold metal (base (1.0, 0.78, 0.34), metallic 1) at roughness 0.2 and 0.6,
   and as a dielectric (base 0.6, metallic 0, roughness 0.4).
 
@@ -72,8 +73,12 @@ def run(out: Path, *, quick: bool = False) -> Result:
 
     size = (128, 128) if quick else (256, 256)
     spp = 64 if quick else 512
+    import dataclasses
+
     box = load_mesh(irradiance.sample_data("meshes", "gltf", "BoxTextured.gltf"))
     texture = box.parts[0].material.base_color_texture
+    box = dataclasses.replace(box, parts=(dataclasses.replace(box.parts[0], material=box.parts[0].material.replace(
+        specular=0.0)),))
     mean_colour = tuple(float(v) for v in texture.mean())
     sphere = sphere_mesh(0.5, subdivisions=5)
     cam_box = OrbitCamera(azimuth=35.0, elevation=25.0, distance=2.6, fov=40.0, target=(0.0, 0.5, 0.0))
@@ -84,7 +89,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
          {"type": "diffuse", "reflectance": {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(
              texture.pixels[::-1], np.float32)), "raw": True, "filter_type": "bilinear", "wrap_mode": "repeat"}},
          box.uvs),
-        ("box, texture's mean colour", box.without_materials(), Material(mean_colour, 0.04, 1.0), cam_box,
+        ("box, texture's mean colour", box.without_materials(), Material(mean_colour, 0.0, 1.0), cam_box,
          {"type": "diffuse", "reflectance": {"type": "rgb", "value": list(mean_colour)}}, None),
         ("gold, roughness 0.2", sphere, Material(gold, 0.04, 0.2, metallic=1.0), cam_sphere,
          {"type": "principled", "base_color": {"type": "rgb", "value": list(gold)}, "metallic": 1.0,

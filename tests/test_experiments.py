@@ -116,5 +116,6 @@ def test_runner_rejects_an_unknown_experiment(capsys):
 
 def test_every_registered_experiment_is_listed():
     assert list(runner.EXPERIMENTS) == ["response", "merge", "self_consistency", "lighting", "lighting_models", "ao",
-                                        "render_targets", "stability", "ground_truth", "response_prior",
+                                        "render_targets", "texture_formats", "stability", "ground_truth",
+                                        "materials", "response_prior",
                                         "learned_response", "reliability"]

@@ -379,3 +379,24 @@ def test_damaged_texture_values_are_refused():
         MaterialTexture(np.full((2, 2, 3), np.nan, np.float32))
     with pytest.raises(RenderError, match="metallic"):
         Material(metallic=1.5)
+
+
+def _ggx_albedo_at_normal_incidence(alpha: float) -> float:
+    """E(n.v = 1) = ∫ D V (n.l) dω of GGX with the height-correlated Smith V and F = 1 (glTF 2.0's BRDF),
+    by quadrature over the polar angle of l (with v = n, the half vector's angle is half of l's)."""
+    theta = (np.arange(200000) + 0.5) / 200000 * (np.pi / 2)
+    nl = np.cos(theta)
+    nh = np.cos(theta / 2)
+    a2 = alpha * alpha
+    d = a2 / (np.pi * (nh * nh * (a2 - 1) + 1) ** 2)
+    v = 0.5 / (nl * 1.0 + 1.0 * np.sqrt(nl * nl * (1 - a2) + a2))
+    return float(np.sum(d * v * nl * np.sin(theta)) * (np.pi / 2 / theta.size) * 2 * np.pi)
+
+
+@pytest.mark.parametrize("roughness", [0.3, 0.6, 0.9])
+def test_rough_metal_in_the_white_furnace_reflects_the_ggx_albedo(gl_context, roughness):
+    # facing the camera (n.v = 1) a white metal reflects E(1) of its BRDF: the BRDF table's integral
+    m = Material((1.0, 1.0, 1.0), 0.04, roughness, metallic=1.0)
+    hdr = _render(gl_context, _quad(m))
+    expected = _ggx_albedo_at_normal_incidence(roughness ** 2)
+    np.testing.assert_allclose(hdr[_at_uv(0.5, 0.5)][:3], expected, rtol=0.01)

@@ -187,6 +187,15 @@ void main() {
 #endif
 #ifdef USE_SPECULAR
     vec3 r = reflect(-v, n);
+#ifndef NO_DOMINANT_DIRECTION
+    {
+        // the lobe's dominant direction moves from r towards n as it widens (Lagarde & de Rousiers 2014,
+        // "Moving Frostbite to PBR", eq. 55-56, their fit for GGX): the prefiltered lookup then reads
+        // where a rough lobe gathers its light
+        float a = roughness * roughness;
+        r = normalize(mix(n, r, (1.0 - a) * (sqrt(1.0 - a) + a)));
+    }
+#endif
 #ifdef ENV_ENCODING
     vec3 prefiltered = env_lookup(u_env_specular, r, roughness * u_specular_max_lod, u_specular_max_lod);
 #else
