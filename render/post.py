@@ -10,7 +10,8 @@ Stages (each switchable in :class:`PostSettings`, each timed by :class:`~render.
 2. ``downsample`` + ``bright``: half resolution with the soft-knee bright pass in
    exposed units (threshold T, knee K·T), then a chain of further halvings.
 3. ``blur``: a separable Gaussian (σ = ``glare_sigma`` texels of each level) at four
-   levels of the chain (1/2 … 1/16: four radii), combined with ``glare_weights``.
+   levels of the chain (1/2 … 1/16: four radii); ``combine``: their sum weighted by ``glare_weights``,
+   at half resolution, so that the tone map reads one glare texture (not four).
 4. ``tonemap``: L = a/L̄_w · 2^EV · L_w, L_d = L (1 + L/L_white²)/(1 + L) (eq. 2, 4),
    plus the glare, then the sRGB transfer function into an RGBA8 target.
 
@@ -75,6 +76,8 @@ class PostChain(Releasable):
             "bright": load_program(ctx, "downsample", {"BRIGHT_PASS": 1}),
             "blur": load_program(ctx, "blur"),
             "tonemap": load_program(ctx, "tonemap"),
+            "tonemap_glare": load_program(ctx, "tonemap", {"GLARE": 1}),
+            "combine": load_program(ctx, "glare_combine"),
         }
         self._vaos = {k: r.add(ctx.vertex_array(p, [])) for k, p in self._progs.items()}
         # log-luminance reduction target
@@ -97,6 +100,11 @@ class PostChain(Releasable):
                 t.repeat_x = t.repeat_y = False
                 lst.append(t)
                 fl.append(r.add(ctx.framebuffer([t])))
+        # the weighted sum of the blurred levels at the first level's size: the tone map's one glare read
+        self.glare = r.add(ctx.texture(self.chain[0].size, 4, dtype="f2"))
+        self.glare.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        self.glare.repeat_x = self.glare.repeat_y = False
+        self._glare_fbo = r.add(ctx.framebuffer([self.glare]))
         self.output = r.add(ctx.texture(self.size, 4, dtype="f1"))
         self._output_fbo = r.add(ctx.framebuffer([self.output]))
         self.log_average: float | None = None
@@ -141,7 +149,6 @@ class PostChain(Releasable):
                 self._current = nxt
         adapted = self.adapted[self._current]
         exposure = 2.0 ** settings.exposure_ev
-        weights = (0.0, 0.0, 0.0, 0.0)
         if settings.glare:
             with timer.stage("bright"):
                 p = self._progs["bright"]
@@ -177,25 +184,31 @@ class PostChain(Releasable):
                     self._tmp[i].use(0)
                     p["u_step"].value = (0.0, 1.0 / h)
                     self._vaos["blur"].render(moderngl.TRIANGLES, vertices=3)
-            weights = tuple(float(x) for x in settings.glare_weights)
+            with timer.stage("combine"):
+                p = self._progs["combine"]
+                self._glare_fbo.use()
+                for i in range(GLARE_LEVELS):
+                    self.blurred[i].use(2 + i)
+                    p[f"u_glare{i}"].value = 2 + i
+                p["u_glare_weights"].value = tuple(float(x) for x in settings.glare_weights)
+                self._vaos["combine"].render(moderngl.TRIANGLES, vertices=3)
         with timer.stage("tonemap"):
-            p = self._progs["tonemap"]
+            p = self._progs["tonemap_glare" if settings.glare else "tonemap"]
             self._output_fbo.use()
             scene.use(0)
             adapted.use(1)
-            for i in range(GLARE_LEVELS):
-                self.blurred[i].use(2 + i)
-                p[f"u_glare{i}"].value = 2 + i
+            if settings.glare:
+                self.glare.use(2)
+                p["u_glare"].value = 2
             p["u_scene"].value = 0
             p["u_adapted"].value = 1
-            p["u_glare_weights"].value = weights
             p["u_exposure"].value = exposure
             p["u_key"].value = settings.key
             p["u_white"].value = settings.white
             p["u_auto_exposure"].value = int(auto)
             p["u_tonemap"].value = int(settings.tonemap)
             p["u_srgb"].value = int(settings.srgb)
-            self._vaos["tonemap"].render(moderngl.TRIANGLES, vertices=3)
+            self._vaos["tonemap_glare" if settings.glare else "tonemap"].render(moderngl.TRIANGLES, vertices=3)
         return self.output
 
     def adapted_luminance(self) -> float:

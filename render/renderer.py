@@ -96,7 +96,11 @@ class RenderSettings:
     ``plane_bounce`` (default on): the drawn plane gets the light the object casting its contact shadow
     bounces onto it, ``ρ_p (1 − A_p(x)) L̄(x)`` (A_p the plane's baked AO, L̄(x) the object's exit
     radiance as seen from x, sun included: :meth:`Renderer.plane_bounce`), wherever the contact shadows
-    are drawn (AO on, a plane bake, the object in the pass). Off: the plane as before, bit for bit."""
+    are drawn (AO on, a plane bake, the object in the pass). Off: the plane as before, bit for bit.
+
+    ``plane_sun_mask`` (default on): the plane reads the sun's soft shadow from a texture baked in the
+    shadow map's texels (:meth:`render.shadow.ShadowMap.plane_mask`, redrawn only when a caster or the sun
+    moves) instead of searching and filtering the shadow map at every pixel; off: per pixel, as before."""
 
     sh_order: int = 2
     ao: bool = True
@@ -114,6 +118,7 @@ class RenderSettings:
     sun_shadows: bool = True
     shadow_resolution: int = 1024
     plane_bounce: bool = True
+    plane_sun_mask: bool = True
 
     def __post_init__(self):
         if not (isinstance(self.sh_order, int) and 0 <= self.sh_order <= MAX_SH_ORDER):
@@ -381,6 +386,7 @@ class Renderer(Releasable):
         env = self.environment
         sun = self.active_sun(settings) if aov is None else None
         bounce = None
+        sun_mask = None
         if plane and objects and aov is None and self.plane is not None and self.plane.visible:
             # before the target is bound and before this pass's shadow map (it may read the sun's shadow back)
             caster = self.plane_bounce_caster()
@@ -394,30 +400,22 @@ class Renderer(Releasable):
                     self.object_lighting(obj, settings)
             # the sun's depth pass (before the target is bound): the objects this pass draws cast
             self.shadow_map(settings).update(self._casters(objects, exclude), sun.direction)
+            if plane and settings.plane_sun_mask and self._shadow.has_casters and self.plane is not None:
+                sun_mask = self._shadow.plane_mask(sun)  # the plane's sun visibility, baked once per content
         fbo.use()
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         ctx.disable(moderngl.BLEND | moderngl.CULL_FACE)
-        if background and aov is None:
-            ctx.disable(moderngl.DEPTH_TEST)
-            rot = view.copy()
-            rot[:3, 3] = 0.0
-            inv = np.linalg.inv(proj @ rot)
-            skybox, vao = self._skybox, self._skybox_vao
-            if env.encoding:  # an encoded sky: the decoding variant (its own vertex array, made once)
-                skybox = load_program(ctx, "skybox", {"ENV_ENCODING": env.encoding})
-                vao = self._targets.get(("skybox_vao", skybox.glo))
-                if vao is None:
-                    vao = self._targets[("skybox_vao", skybox.glo)] = ctx.vertex_array(skybox, [])
-            env.cube.use(0)
-            self._set(skybox, "u_env", 0)
-            self._set(skybox, "u_env_rgbm_range", env.rgbm_range)
-            skybox["u_inv_view_proj_rot"].write(mat_bytes(inv))
-            skybox["u_env_scale"].value = settings.env_scale
-            vao.render(moderngl.TRIANGLES, vertices=3)
         ctx.enable(moderngl.DEPTH_TEST)
         view_proj = proj @ view
         sh_order = settings.sh_order
         lights = settings.lights if not aov else ()
+        # the objects first, then the plane and the sky behind them: early depth tests skip what they hide
+        if objects:
+            for obj in self.objects:
+                if not obj.visible or obj is exclude:
+                    continue
+                for first, count, m in obj.parts:
+                    self._draw_part(obj, first, count, m, settings, view_proj, eye, sun, lights, aov)
         if plane and self.plane is not None and self.plane.visible:
             p = self.plane
             defines = {"LIGHT_COUNT": len(lights)}
@@ -425,6 +423,8 @@ class Renderer(Releasable):
                 defines["USE_PRT"] = 1
             if sun is not None:
                 defines.update(USE_SUN=1, **shadow_defines())
+                if sun_mask is not None:
+                    defines["USE_SUN_MASK"] = 1
             if bounce is not None:
                 defines["USE_BOUNCE"] = 1
             if aov:
@@ -445,6 +445,9 @@ class Renderer(Releasable):
             self._set(prog, "u_sky_irradiance", tuple(float(v) for v in sky))
             if sun is not None:
                 self._shadow.set_uniforms(prog, 5, sun)
+                if sun_mask is not None:
+                    sun_mask.use(6)
+                    self._set(prog, "u_sun_mask", 6)
             if "u_sh_radiance" in prog:
                 prog["u_sh_radiance"].write(env.radiance_uniform(2, without_sun=sun is not None).tobytes())
                 for i, t in enumerate(p.transfer_textures):
@@ -453,13 +456,25 @@ class Renderer(Releasable):
             if lights:
                 self._write_lights(prog, lights)
             p.vertex_array(prog).render(moderngl.TRIANGLE_STRIP)
-        if not objects:
-            return
-        for obj in self.objects:
-            if not obj.visible or obj is exclude:
-                continue
-            for first, count, m in obj.parts:
-                self._draw_part(obj, first, count, m, settings, view_proj, eye, sun, lights, aov)
+        if background and aov is None:
+            # last, at the far plane behind a depth test: only the pixels nothing covers run the sky's lookup
+            ctx.depth_func = "<="
+            rot = view.copy()
+            rot[:3, 3] = 0.0
+            inv = np.linalg.inv(proj @ rot)
+            skybox, vao = self._skybox, self._skybox_vao
+            if env.encoding:  # an encoded sky: the decoding variant (its own vertex array, made once)
+                skybox = load_program(ctx, "skybox", {"ENV_ENCODING": env.encoding})
+                vao = self._targets.get(("skybox_vao", skybox.glo))
+                if vao is None:
+                    vao = self._targets[("skybox_vao", skybox.glo)] = ctx.vertex_array(skybox, [])
+            env.cube.use(0)
+            self._set(skybox, "u_env", 0)
+            self._set(skybox, "u_env_rgbm_range", env.rgbm_range)
+            skybox["u_inv_view_proj_rot"].write(mat_bytes(inv))
+            skybox["u_env_scale"].value = settings.env_scale
+            vao.render(moderngl.TRIANGLES, vertices=3)
+            ctx.depth_func = "<"
 
     def _draw_part(self, obj: SceneObject, first: int, count: int, m: Material, settings: RenderSettings,
                    view_proj, eye, sun, lights, aov) -> None:

@@ -83,6 +83,7 @@ class ShadowMap(Releasable):
         self.texel = 1.0             # world size of one texel
         self.has_casters = False
         self.key: tuple | None = None
+        self._mask: tuple | None = None  # (key, R32F texture): the plane's baked sun visibility
         self._cpu: tuple | None = None  # (key, depth (res, res) float32, row 0 = v 0)
 
     @staticmethod
@@ -140,6 +141,31 @@ class ShadowMap(Releasable):
             self._program["u_mvp"].write(mat_bytes(light_vp @ np.asarray(obj.model, np.float64)))
             obj.vertex_array(self._program).render(moderngl.TRIANGLES)
         return True
+
+    def plane_mask(self, sun) -> moderngl.Texture:
+        """The sun's visibility on the plane y = 0 in this map's texels (``shaders/sun_mask.glsl``), an R32F
+        texture of ``resolution``² with bilinear filtering, baked once per map content and sun."""
+        key = (self.key, sun.key())
+        if self._mask is not None and self._mask[0] == key:
+            return self._mask[1]
+        ctx = self.ctx
+        if self._mask is None:
+            tex = ctx.texture((self.resolution, self.resolution), 1, dtype="f4")
+            tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+            tex.repeat_x = tex.repeat_y = False
+            fbo = ctx.framebuffer([tex])
+        else:
+            _, tex, fbo = self._mask
+        prog = load_program(ctx, "sun_mask", shadow_defines())
+        self.set_uniforms(prog, 5, sun)
+        prog["u_shadow_inverse"].write(mat_bytes(np.linalg.inv(self.matrix)))
+        vao = ctx.vertex_array(prog, [])
+        fbo.use()
+        ctx.disable(moderngl.DEPTH_TEST | moderngl.BLEND)
+        vao.render(moderngl.TRIANGLES, vertices=3)
+        vao.release()
+        self._mask = (key, tex, fbo)
+        return tex
 
     def set_uniforms(self, prog, unit: int, sun, *, casters: bool | None = None) -> None:
         """The ``_shadow.glsl`` uniforms of ``prog``: the map on texture ``unit`` and the ``sun``."""
@@ -207,5 +233,9 @@ class ShadowMap(Releasable):
 
     def release(self) -> None:
         park_framebuffer(self.ctx)
+        if self._mask is not None:
+            self._mask[2].release()
+            self._mask[1].release()
+            self._mask = None
         self.fbo.release()
         self.depth.release()

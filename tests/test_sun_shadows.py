@@ -249,3 +249,25 @@ def test_composite_carries_the_sun_shadow(gl_context):
     np.testing.assert_allclose(diff[lit], 0.0, atol=2 * F16_REL * (sun_part + RHO * SKY))
     # the albedo fit's irradiance is the remainder's plus the unshadowed sun: what the proxy renders lit
     np.testing.assert_allclose(RHO / np.pi * e_up.mean(), without_pass[lit][:, :3].mean(), rtol=2 * F16_REL)
+
+
+def test_plane_sun_mask_equals_the_per_pixel_shadow_but_in_the_penumbra(gl_context):
+    # the baked mask (ShadowMap.plane_mask: the visibility at each shadow texel's plane point, read
+    # bilinearly) against the blocker search and PCF at every pixel: the same in the lit and umbra
+    # regions, within a few PCF steps in the penumbra, which is a small share of the plane
+    img, _ = _sun_probe()
+    size = (160, 160)
+    with Environment.from_probe(gl_context, img, "equirect", cube_size=32) as env, \
+            Renderer(gl_context, env, timer=None) as r:
+        r.add_object(sphere_mesh(SPHERE_R, centre=tuple(SPHERE_C)), Material.diffuse(0.5))
+        r.set_plane(4.0, RHO)
+        cam = OrbitCamera(azimuth=0.0, elevation=60.0, distance=5.0, fov=50.0, target=(0.0, 0.0, 0.0))
+        per_pixel = r.render_hdr(cam, size, RenderSettings(ao=False, plane_sun_mask=False))
+        masked = r.render_hdr(cam, size, RenderSettings(ao=False))
+        sun = env.sun
+    plane = per_pixel[..., 3] == 0
+    sun_part = RHO / np.pi * float(sun.irradiance.mean()) * sun.direction[1]
+    diff = np.abs(masked[..., :3].mean(-1) - per_pixel[..., :3].mean(-1))[plane] / sun_part  # in visibility
+    assert np.quantile(diff, 0.97) < 2 * F16_REL * (1 + SKY * RHO / sun_part)
+    assert diff.max() < 0.2
+    np.testing.assert_array_equal(masked[~plane], per_pixel[~plane])  # the object is drawn as before

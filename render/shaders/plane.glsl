@@ -21,6 +21,9 @@ void main() {
 #include "_common.glsl"
 #ifdef USE_SUN
 #include "_shadow.glsl"
+#ifdef USE_SUN_MASK
+uniform sampler2D u_sun_mask;   // the plane's sun visibility in the shadow map's texels (sun_mask.glsl)
+#endif
 #endif
 in vec3 v_world;
 out vec4 f_color;
@@ -66,7 +69,13 @@ void main() {
 #endif
     }
 #ifdef USE_SUN
-    color += u_albedo / PI * u_sun_irradiance * max(u_sun_direction.y, 0.0) * sun_visibility(v_world, vec3(0.0, 1.0, 0.0));
+#ifdef USE_SUN_MASK
+    vec2 s = (u_shadow_matrix * vec4(v_world, 1.0)).xy;
+    float lit = any(lessThan(s, vec2(0.0))) || any(greaterThan(s, vec2(1.0))) ? 1.0 : texture(u_sun_mask, s).r;
+#else
+    float lit = sun_visibility(v_world, vec3(0.0, 1.0, 0.0));
+#endif
+    color += u_albedo / PI * u_sun_irradiance * max(u_sun_direction.y, 0.0) * lit;
 #endif
     color *= u_env_scale;
 #if LIGHT_COUNT > 0

@@ -1,5 +1,6 @@
 // The environment behind the scene: the probe cube map at each pixel's view direction (level 0).
 #if defined VERTEX_SHADER
+#define FAR_PLANE
 #include "_fullscreen.glsl"
 #elif defined FRAGMENT_SHADER
 #include "_env.glsl"

@@ -12,11 +12,9 @@ in vec2 v_uv;
 out vec4 f_color;
 uniform sampler2D u_scene;
 uniform sampler2D u_adapted;
-uniform sampler2D u_glare0;
-uniform sampler2D u_glare1;
-uniform sampler2D u_glare2;
-uniform sampler2D u_glare3;
-uniform vec4 u_glare_weights;   // zero when glare is off
+#ifdef GLARE
+uniform sampler2D u_glare;      // the weighted glare levels, at half resolution (glare_combine.glsl)
+#endif
 uniform float u_exposure;
 uniform float u_key;
 uniform float u_white;
@@ -31,8 +29,9 @@ void main() {
     vec3 c = texture(u_scene, v_uv).rgb;
     float scale = u_exposure * (u_auto_exposure == 1 ? u_key / max(texelFetch(u_adapted, ivec2(0), 0).r, 1e-6) : 1.0);
     c = max(c * scale, vec3(0.0));
-    c += u_glare_weights.x * texture(u_glare0, v_uv).rgb + u_glare_weights.y * texture(u_glare1, v_uv).rgb
-       + u_glare_weights.z * texture(u_glare2, v_uv).rgb + u_glare_weights.w * texture(u_glare3, v_uv).rgb;
+#ifdef GLARE
+    c += texture(u_glare, v_uv).rgb;
+#endif
     if (u_tonemap == 1) {
         float l = luminance(c);
         float ld = l * (1.0 + l / (u_white * u_white)) / (1.0 + l);
