@@ -263,5 +263,15 @@ def downsample(image: np.ndarray, factor: int) -> np.ndarray:
     return x.reshape(h2, factor, w2, factor, c).mean(axis=(1, 3)).astype(np.float32)
 
 
+def gl_context_or_skip():
+    """A headless OpenGL context (the caller releases it), or :class:`Skip` when there is none."""
+    from render.context import RenderError, headless_context
+
+    try:
+        return headless_context()
+    except RenderError as exc:
+        raise Skip(f"no OpenGL 3.3 context: {exc}") from None
+
+
 def log_progress(name: str, message: str) -> None:
     print(f"[{name}] {message}", file=sys.stderr, flush=True)

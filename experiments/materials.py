@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from . import _mitsuba_scene as ms
-from ._common import Result, Skip, log_progress, markdown_table, new_figure, save_figure, write_report
+from ._common import Result, Skip, gl_context_or_skip, log_progress, markdown_table, new_figure, save_figure, write_report
 
 NAME = "materials"
 PROBES = ("quarry_01_1k", "pedestrian_overpass_1k")
@@ -69,7 +69,6 @@ def run(out: Path, *, quick: bool = False) -> Result:
     import irradiance
     from irradiance import read_hdr
     from render import Environment, Material, OrbitCamera, Renderer, RenderSettings, load_mesh, sphere_mesh
-    from render.context import RenderError, open_headless
 
     size = (128, 128) if quick else (256, 256)
     spp = 64 if quick else 512
@@ -102,11 +101,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
           "roughness": 0.4, "specular": 0.5}, None),
     ]
     rows, examples = [], {}
-    try:
-        ctx_manager = open_headless()
-        ctx = ctx_manager.__enter__()
-    except RenderError as exc:
-        raise Skip(f"no OpenGL 3.3 context: {exc}") from None
+    ctx = gl_context_or_skip()
     try:
         for probe_name in PROBES:
             probe = read_hdr(irradiance.sample_data("equirect", probe_name + ".hdr"))[..., :3]
@@ -126,7 +121,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
                     examples[(probe_name, label)] = (hdr[..., :3], ref)
                     log_progress(NAME, f"{probe_name} {label}: {mre:.4f} (Mitsuba {mitsuba_s:.1f} s)")
     finally:
-        ctx_manager.__exit__(None, None, None)
+        ctx.release()
 
     by = {(r[0], r[1]): r for r in rows}
     q, h = "quarry_01", "pedestrian_overpass"

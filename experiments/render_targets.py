@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 SIZES = ((320, 240), (640, 480), (800, 600), (1024, 768), (1280, 720), (1920, 1080))
-STAGES = ("scene", "luminance", "adapt", "bright", "downsample", "blur", "tonemap")
+STAGES = ("scene", "luminance", "adapt", "bright", "downsample", "blur", "combine", "tonemap")
 RESULTS = Path(__file__).resolve().parent / "results"
 
 

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._common import Result, Skip, log_progress, markdown_table, new_figure, save_figure, write_report
+from ._common import Result, gl_context_or_skip, log_progress, markdown_table, new_figure, save_figure, write_report
 
 NAME = "texture_formats"
 PROBES = (("quarry_01_1k.hdr", "sunny"), ("pedestrian_overpass_1k.hdr", "hazy"))
@@ -57,7 +57,6 @@ def run(out: Path, *, quick: bool = False) -> Result:
     from irradiance import read_hdr
     from render import Environment, Material, OrbitCamera, PostSettings, Renderer, RenderSettings, load_mesh
     from render.ao import AOSettings, bake_ao
-    from render.context import RenderError, open_headless
     from render.environment import ENV_FORMATS
 
     size = (320, 180) if quick else (1280, 720)
@@ -70,11 +69,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
     directions = camera.ray_directions(size)
     edge = _face_edge_texels(directions, cube) <= 1.0
     rows, figure_rows = [], {}
-    try:
-        ctx_manager = open_headless()
-        ctx = ctx_manager.__enter__()
-    except RenderError as exc:
-        raise Skip(f"no OpenGL 3.3 context: {exc}") from None
+    ctx = gl_context_or_skip()
     try:
         gl = ctx.info.get("GL_RENDERER", "?")
         bake = bake_ao(ctx, mesh, AOSettings(directions=64, ground=False), cache=True)
@@ -114,7 +109,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
                              float(obj.mean()), float(obj.max()), seam, float((codes > 0).mean()), int(codes.max())))
                 figure_rows.setdefault(fmt, []).append((label, float(obj.mean()), float(sky.mean())))
     finally:
-        ctx_manager.__exit__(None, None, None)
+        ctx.release()
 
     headers = ["probe", "format", "memory (MB)", "load (s)", "frame (ms)", "sky mean (stops)", "sky max",
                "object mean (stops)", "object max", "seams (edge / inner)", "8-bit pixels changed", "max code step"]
