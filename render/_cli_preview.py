@@ -15,6 +15,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--size", default="800x600", help="window WIDTHxHEIGHT")
     p.add_argument("--frames", type=int, help="stop after N frames (for tests and benchmarks)")
     p.add_argument("--screenshot", help="save the last frame as PNG (with --frames)")
+    p.add_argument("--no-panel", action="store_true",
+                   help="no on-screen panel (the keys still toggle the pipeline; the frame time stays top-left)")
     from ._cli_composite import add_preview_composite_arguments
 
     add_preview_composite_arguments(p)
@@ -45,8 +47,11 @@ def run(args) -> int:
             renderer, env = common.build_scene(ctx, args, progress=say)
             return renderer, [env]
 
+    labels = {"probe": args.probe.name}
+    if getattr(args, "mesh", None):
+        labels["mesh"] = ", ".join(p.name for p in args.mesh)
     summary = run_preview(factory, size=size, settings=settings, post=post, camera=camera,
-                          frames=args.frames, screenshot=args.screenshot)
+                          frames=args.frames, screenshot=args.screenshot, panel=not args.no_panel, labels=labels)
     print(f"{summary['frames']} frames, mean {summary['mean_frame_ms']:.1f} ms/frame")
     if args.screenshot:
         print(f"wrote {args.screenshot}")

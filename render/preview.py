@@ -1,5 +1,7 @@
 """The preview window: orbit with the mouse, zoom with the wheel, keys toggle the pipeline.
 
+A panel (:mod:`render.panel`, Dear ImGui) in the top-right corner has the same switches and more
+(exposure, SH order, the first object's material, a frame-time graph, each stage's time).
 Keys: G glare · A ambient occlusion · T tone mapping · P shadowed transfer ·
 S next SH order (0..8) · + / − exposure ±½ EV · R reset the camera · Esc / Q quit.
 The frame time (and each stage's GPU time) is shown in the window title, as a bar
@@ -73,10 +75,12 @@ _KEYS = {"G": "g", "A": "a", "T": "t", "P": "p", "S": "s", "R": "r", "Q": "q", "
 
 def run_preview(renderer_factory, *, size=(800, 600), settings=RenderSettings(), post=PostSettings(adaptation=True),
                 camera: OrbitCamera | None = None, frames: int | None = None, screenshot=None,
-                visible: bool = True) -> dict:
+                visible: bool = True, panel: bool = True, labels: dict | None = None, events=None) -> dict:
     """Open the window and loop. ``renderer_factory(ctx) -> (Renderer, releasables)`` builds the scene on the
-    window's context. ``frames``: stop after that many; ``screenshot``: save the last frame (PNG).
-    Returns a summary (frames drawn, mean frame time)."""
+    window's context. ``frames``: stop after that many; ``screenshot``: save the last frame (PNG);
+    ``panel``: draw the ImGui panel (:mod:`render.panel`; ``labels``: its probe and mesh names);
+    ``events(frame_index, panel)``: called before each frame (tests feed the panel's pointer with it).
+    Returns a summary (frames drawn, mean frame time, the final settings)."""
     import glfw
 
     from .context import window_context
@@ -85,7 +89,13 @@ def run_preview(renderer_factory, *, size=(800, 600), settings=RenderSettings(),
     drag = {"on": False, "x": 0.0, "y": 0.0}
     with window_context(size, "sonda preview", visible=visible) as (window, ctx):
         renderer, extras = renderer_factory(ctx)
+        gui = None
         try:
+            if panel:
+                from .panel import Panel
+
+                gui = Panel(ctx, labels)
+
             def on_key(win, key, scancode, action, mods):
                 if action != glfw.PRESS:
                     return
@@ -94,16 +104,26 @@ def run_preview(renderer_factory, *, size=(800, 600), settings=RenderSettings(),
                         state.handle_key(value)
 
             def on_button(win, button, action, mods):
+                x, y = glfw.get_cursor_pos(win)
+                if gui is not None:
+                    gui.mouse(x, y, button=button, down=action == glfw.PRESS)
                 if button == glfw.MOUSE_BUTTON_LEFT:
-                    drag["on"] = action == glfw.PRESS
-                    drag["x"], drag["y"] = glfw.get_cursor_pos(win)
+                    # a press on the panel works its widgets, not the camera
+                    drag["on"] = action == glfw.PRESS and not (gui is not None and gui.wants_mouse)
+                    drag["x"], drag["y"] = x, y
 
             def on_move(win, x, y):
+                if gui is not None:
+                    gui.mouse(x, y)
                 if drag["on"]:
                     state.camera.orbit(-(x - drag["x"]) * 0.4, (y - drag["y"]) * 0.4)
                     drag["x"], drag["y"] = x, y
 
             def on_scroll(win, dx, dy):
+                if gui is not None:
+                    gui.mouse(*glfw.get_cursor_pos(win), wheel=dy)
+                    if gui.wants_mouse:
+                        return
                 state.camera.zoom(0.9 ** dy)
 
             glfw.set_key_callback(window, on_key)
@@ -121,6 +141,8 @@ def run_preview(renderer_factory, *, size=(800, 600), settings=RenderSettings(),
                 if w == 0 or h == 0:
                     glfw.wait_events()
                     continue
+                if events is not None:
+                    events(drawn, gui)
                 renderer.timer.begin_frame()
                 tex = renderer.render_hdr_texture(state.camera, (w, h), state.settings)
                 chain = renderer._post_chain((w, h))
@@ -130,6 +152,9 @@ def run_preview(renderer_factory, *, size=(800, 600), settings=RenderSettings(),
                 screen.use()
                 ctx.viewport = (0, 0, w, h)
                 bar.draw(out, stages, (w, h), f"{frame_ms:.1f} ms" if drawn else "")
+                if gui is not None:
+                    gui.draw(state, stages, frame_ms if drawn else 0.0, (w, h), dt,
+                             renderer.objects[0] if renderer.objects else None)
                 if screenshot is not None and frames is not None and drawn == frames - 1:
                     image = np.frombuffer(screen.read(components=3, viewport=(0, 0, w, h)), np.uint8)
                     image = image.reshape(h, w, 3)[::-1].copy()
@@ -153,6 +178,8 @@ def run_preview(renderer_factory, *, size=(800, 600), settings=RenderSettings(),
             return {"frames": drawn, "mean_frame_ms": total / max(drawn, 1), "title": state.title(frame_ms, stages)
                     if drawn else "", "settings": state.settings, "post": state.post}
         finally:
+            if gui is not None:
+                gui.release()
             renderer.release()
             for obj in extras:
                 obj.release()

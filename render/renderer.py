@@ -186,6 +186,20 @@ class SceneObject(Releasable):
             self._textures[id(t)] = tex
         return tex
 
+    def set_material(self, material: Material, part: int = 0) -> None:
+        """Draw part ``part`` (the whole mesh when it has one) with ``material`` (the preview's panel edits it)."""
+        if not isinstance(material, Material):
+            raise RenderError(f"material must be a render.Material, got {type(material).__name__}")
+        if material.textures and self.mesh.uvs is None:
+            raise RenderError(f"material {material.name!r} has textures but mesh {self.mesh.name} has no uvs")
+        for t in material.textures.values():
+            self._texture(t)
+        parts = list(self.parts)
+        first, count, _ = parts[part]
+        parts[part] = (first, count, material)
+        self.parts = tuple(parts)
+        self.material = self.parts[0][2]
+
     @property
     def has_specular(self) -> bool:
         """Whether any part reflects specularly (its reflections need the environment)."""

@@ -119,7 +119,7 @@ def test_preview_window_under_xvfb(tmp_path, data_dir):
     shot = tmp_path / "shot.png"
     cmd = [xvfb_run, "-a", "-s", "-screen 0 640x480x24", sys.executable, "-m", "render", "preview",
            "--probe", str(data_dir / "probes" / "grace.hdr"), "--size", "96x72", "--ao", "0",
-           "--cube-size", "32", "--frames", "3", "--screenshot", str(shot)]
+           "--cube-size", "32", "--frames", "3", "--screenshot", str(shot), "--no-panel"]  # test_panel: the panel
     env = dict(os.environ, SONDA_CACHE=str(tmp_path / "cache"))
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
     assert result.returncode == 0, result.stderr[-2000:]

@@ -155,7 +155,7 @@ def test_preview_white_furnace_under_xvfb(tmp_path, uniform_probe):
     cmd = [xvfb_run, "-a", "-s", "-screen 0 640x480x24", sys.executable, "-m", "render", "preview",
            "--probe", str(uniform_probe), "--size", "96x96", "--ao", "32", "--no-plane", "--albedo", "0.5",
            "--specular", "0", "--no-glare", "--no-tonemap", "--exposure", "0", "--cube-size", "16",
-           "--frames", "2", "--screenshot", str(shot)]
+           "--frames", "2", "--screenshot", str(shot), "--no-panel"]  # the scene's pixels, not the panel's
     env = dict(os.environ, SONDA_CACHE=str(tmp_path / "cache"))
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
     assert result.returncode == 0, result.stderr[-2000:]
