@@ -6,7 +6,7 @@ post chain, differential-rendering composites, stills and the preview window
 
 Public API (see each module): contexts (``headless_context``, ``open_headless``,
 ``window_context``, ``RenderError``, ``StageTimer``), meshes and camera (``load_mesh``,
-``sphere_mesh``, ``Mesh``, ``MeshPart``, ``vertex_tangents``, ``OrbitCamera``), materials (``Material``,
+``sphere_mesh``, ``combine_meshes``, ``Mesh``, ``MeshPart``, ``vertex_tangents``, ``OrbitCamera``), materials (``Material``,
 ``MaterialTexture``, ``srgb_to_linear``), the probe on the GPU (``Environment``),
 the scene (``Renderer``, ``Material``, ``Light``, ``RenderSettings``, ``Frame``,
 ``SceneObject``, ``GroundPlane``, ``read_texture``), the post chain (``PostChain``,
@@ -22,7 +22,7 @@ from .context import (
     StageTimer as StageTimer,
 )
 from .mesh import (Mesh as Mesh, MeshPart as MeshPart, load_mesh as load_mesh, sphere_mesh as sphere_mesh,
-                   OrbitCamera as OrbitCamera, vertex_tangents as vertex_tangents)
+                   OrbitCamera as OrbitCamera, vertex_tangents as vertex_tangents, combine_meshes as combine_meshes)
 from .material import MaterialTexture as MaterialTexture, srgb_to_linear as srgb_to_linear
 from .environment import Environment as Environment, MAX_SH_ORDER as MAX_SH_ORDER
 from .post import PostSettings as PostSettings, PostChain as PostChain

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 
 import numpy as np
 
@@ -159,12 +160,13 @@ class Material:
             raise RenderError(f"emissive {self.emissive!r} must be three finite values >= 0")
         for field in ("specular", "roughness", "metallic", "occlusion_strength"):
             value = getattr(self, field)
-            if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
+            if not (isinstance(value, numbers.Real) and 0.0 <= value <= 1.0):
                 raise RenderError(f"{field} {value!r} must be in [0, 1]" +
                                   (" (Schlick's F0)" if field == "specular" else ""))
-        if not (math.isfinite(self.normal_scale) and self.normal_scale >= 0):
+        if not (isinstance(self.normal_scale, numbers.Real) and math.isfinite(self.normal_scale)
+                and self.normal_scale >= 0):
             raise RenderError(f"normal_scale {self.normal_scale!r} must be finite and >= 0")
-        if not (math.isfinite(self.shininess) and self.shininess > 0):
+        if not (isinstance(self.shininess, numbers.Real) and math.isfinite(self.shininess) and self.shininess > 0):
             raise RenderError(f"shininess {self.shininess!r} must be finite and > 0")
         for field in ("base_color_texture", "metallic_roughness_texture", "normal_texture",
                       "occlusion_texture", "emissive_texture"):
