@@ -23,7 +23,9 @@
   the sun: remainder + sun = probe) and, on first use, its cube faces
   (``remainder_cube_faces``, for :mod:`render.ground`). The renderer's diffuse terms use the
   remainder when it draws the sun as a shadowed light (``RenderSettings.sun_shadows``); the
-  skybox and the specular reflections always use the whole probe (``cube``, ``specular``).
+  skybox always uses the whole probe (``cube``); the reflections use the whole probe's chain
+  (``specular``) or, beside the sun drawn as a light, the remainder's (``specular_remainder``, made on
+  first use), the sun's highlight then being the renderer's analytic GGX light with its shadow.
 
 * Storage format (``env_format``, the dissertation's trade of precision for memory and for GPUs
   without float textures): the sky cube (level 0) and the prefiltered specular chain live in one of
@@ -107,6 +109,7 @@ class Environment(Releasable):
             self.remainder_sh_radiance = np.asarray(remainder_sh_radiance, np.float64)
             self.remainder_sh_irradiance = _adapters.irradiance_sh(self.remainder_sh_radiance)
         self._remainder_faces = remainder_faces
+        self._specular_remainder = None
         self.specular = self._res.add(self._prefilter(work))
         #: RGBM's range (the largest value stored): a uniform of the decoding shaders
         self.rgbm_range = 1.0
@@ -165,50 +168,95 @@ class Environment(Releasable):
         return ENV_ENCODINGS.get(self.format, 0)
 
     def memory_bytes(self) -> int:
-        """Bytes of the textures a frame reads from: the sky (level 0) and the specular levels in use."""
+        """Bytes of the environment's textures the frames read: the sky (level 0) and the specular levels in
+        use (twice, once :attr:`specular_remainder` is made: the reflections beside a sun drawn as a light)."""
         texel = ENV_FORMATS[self.format]
-        return int(6 * texel * sum(max(1, self.size >> l) ** 2 for l in [0, *range(self.levels)]))
+        chains = 2 if self._specular_remainder is not None else 1  # the sun's remainder has its own chain
+        return int(6 * texel * (self.size ** 2 + chains * sum(max(1, self.size >> l) ** 2 for l in range(self.levels))))
 
     def _store(self, env_format: str) -> None:
         """Replace the float sky cube and specular chain by ``env_format`` (module docstring)."""
-        from irradiance import encodings
-
-        from .context import upload_level
-
         ctx, size = self.ctx, self.size
-        levels = [np.stack([self.read_specular_face(f, l) for f in range(6)]) for l in range(self.levels)]
+        levels = self._read_chain(self.specular)
         sky = self.cube_faces
         old = (self.cube, self.specular)
         if env_format == "r11g11b10f":
             cube = ctx.texture_cube((size, size), 3, np.ascontiguousarray(sky, np.float32).tobytes(), dtype="f4",
                                     internal_format=_GL_R11F_G11F_B10F)
+            cube.filter = (moderngl.LINEAR, moderngl.LINEAR)  # level 0 only: the sky
+        else:
+            if env_format == "rgbm8":  # the largest value of anything stored (the remainder's is lower)
+                self.rgbm_range = float(max(sky.max(), max(float(f.max()) for f in levels), 1e-30))
+            cube = ctx.texture_array((size, size, 6), 4, np.ascontiguousarray(self._encode(sky)).tobytes(), dtype="f1")
+            cube.filter = (moderngl.NEAREST, moderngl.NEAREST)  # fetched texel by texel, filtered after decoding
+        self.cube = self._res.add(cube)
+        self.specular = self._res.add(self._stored_chain(levels))
+        for t in old:
+            self._res.remove(t)
+            t.release()
+
+    def _encode(self, rgb: np.ndarray) -> np.ndarray:
+        """RGBA8 codes of float RGB in this environment's encoded format."""
+        from irradiance import encodings
+
+        rgb = np.maximum(rgb, 0.0)
+        if self.format == "rgbe8":
+            return encodings.encode_rgbe(rgb)
+        if self.format == "logluv":
+            return encodings.encode_logluv32(rgb)
+        return encodings.encode_rgbm(np.minimum(rgb, self.rgbm_range), max_value=self.rgbm_range)
+
+    def _read_chain(self, chain) -> list[np.ndarray]:
+        """The float levels (6, S, S, 3) of a prefiltered float cube, level 0 first."""
+        return [np.stack([self._read_face(chain, f, l) for f in range(6)]) for l in range(self.levels)]
+
+    def _stored_chain(self, levels: list[np.ndarray]):
+        """A specular chain of the stored format from its float levels."""
+        from .context import upload_level
+
+        ctx, size = self.ctx, self.size
+        if self.format == "r11g11b10f":
             spec = ctx.texture_cube((size, size), 3, dtype="f4", internal_format=_GL_R11F_G11F_B10F)
             spec.build_mipmaps()
             for l, faces in enumerate(levels):
                 for f in range(6):
                     upload_level(spec, l, faces[f], face=f)
-            cube.filter = (moderngl.LINEAR, moderngl.LINEAR)  # level 0 only: the sky
             spec.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
         else:
-            if env_format == "rgbm8":
-                self.rgbm_range = float(max(sky.max(), max(float(f.max()) for f in levels), 1e-30))
-            encode = {"rgbe8": encodings.encode_rgbe, "logluv": encodings.encode_logluv32,
-                      "rgbm8": lambda a: encodings.encode_rgbm(np.minimum(a, self.rgbm_range),
-                                                               max_value=self.rgbm_range)}[env_format]
-            cube = ctx.texture_array((size, size, 6), 4, np.ascontiguousarray(encode(sky)).tobytes(), dtype="f1")
             spec = ctx.texture_array((size, size, 6), 4, dtype="f1")
             spec.build_mipmaps()
             for l, faces in enumerate(levels):
-                upload_level(spec, l, encode(np.maximum(faces, 0.0)))
-            for t in (cube, spec):  # fetched texel by texel and filtered after decoding
-                t.filter = (moderngl.NEAREST, moderngl.NEAREST)
-        self.cube = self._res.add(cube)
-        self.specular = self._res.add(spec)
-        for t in old:
-            self._res.remove(t)
-            t.release()
+                upload_level(spec, l, self._encode(faces))
+            spec.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        return spec
 
-    def _prefilter(self, dtype: str = "f2") -> moderngl.TextureCube:
+    @property
+    def specular_remainder(self):
+        """The prefiltered specular chain of the probe without its sun (``specular`` when it has none), in
+        the stored format: the reflections when the renderer draws the sun as a light of its own. Made
+        on first use (one more prefilter at load)."""
+        if self.sun is None:
+            return self.specular
+        if self._specular_remainder is None:
+            ctx, size = self.ctx, self.size
+            work = "f2" if self.format == "rgba16f" else "f4"
+            faces = self.remainder_cube_faces
+            rgba = np.concatenate([faces, np.ones(faces.shape[:3] + (1,), np.float32)], -1)
+            source = ctx.texture_cube((size, size), 4, rgba.astype(work).tobytes(), dtype=work)
+            source.build_mipmaps()
+            source.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+            try:
+                chain = self._prefilter(work, source=source)
+            finally:
+                source.release()
+            if self.format not in ("rgba16f", "rgba32f"):
+                stored = self._stored_chain(self._read_chain(chain))
+                chain.release()
+                chain = stored
+            self._specular_remainder = self._res.add(chain)
+        return self._specular_remainder
+
+    def _prefilter(self, dtype: str = "f2", source=None) -> moderngl.TextureCube:
         ctx = self.ctx
         size = self.size
         spec = ctx.texture_cube((size, size), 4, dtype=dtype)
@@ -216,7 +264,7 @@ class Environment(Releasable):
         spec.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
         prog = load_program(ctx, "prefilter", {"SAMPLE_COUNT": self.samples})
         vao = ctx.vertex_array(prog, [])
-        self.cube.use(0)
+        (self.cube if source is None else source).use(0)
         prog["u_source"].value = 0
         prog["u_source_size"].value = float(size)
         import time
@@ -300,8 +348,11 @@ class Environment(Releasable):
 
     def read_specular_face(self, face: int, level: int) -> np.ndarray:
         """A prefiltered face at ``level`` as float32 (S, S, 3) (for tests and inspection)."""
+        return self._read_face(self.specular, face, level)
+
+    def _read_face(self, chain, face: int, level: int) -> np.ndarray:
         side = max(1, self.size >> level)
-        fbo = attach_cube_face(self.ctx, self.specular, face, level)
+        fbo = attach_cube_face(self.ctx, chain, face, level)
         data = np.frombuffer(fbo.read(components=4, dtype="f4"), np.float32).reshape(side, side, 4)
         release_cube_face_target(fbo)
         return data[..., :3].copy()

@@ -14,7 +14,9 @@ baked with ``AOSettings(ground=False)``); sky and plane use the probe as is.
 Where the probe has a dominant compact light (:mod:`render.sun`), it is drawn as a
 disk light with a soft shadow map (:mod:`render.shadow`, ``RenderSettings.sun_shadows``)
 on the objects and the plane, and the diffuse SH (and the local ground) are those of
-the probe without it; reflections and the sky keep the whole probe.
+the probe without it. The reflections are then those of the probe without it too, and the sun's
+highlight is a GGX light of its own, shadowed (a metal in the shadow no longer mirrors the sun); the
+sky keeps the whole probe.
 Supersampling (render at k× and box-filter down) replaces multisampling, which
 headless drivers do unreliably.
 
@@ -90,7 +92,9 @@ class RenderSettings:
     :func:`render.sun.extract_sun`), the objects and the plane get it as a disk light, ``ρ/π E_sun
     max(n·l, 0) V(p)`` with V the soft shadow of every visible object (:class:`render.shadow.ShadowMap`,
     ``shadow_resolution``² texels), and their SH (ground-aware or not) is that of the probe without the
-    sun (the remainder); the plane radiance the local ground feeds the object includes the sun with
+    sun (the remainder); a specular object reflects the remainder's prefiltered chain and gets the sun
+    as a shadowed GGX highlight, ``E_sun D V F (n·l) V(p)``, its lobe widened by the sun's disk and by the
+    normal's spread across the pixel (specular antialiasing); the plane radiance the local ground feeds the object includes the sun with
     its shadow. Off, or without a dominant light, the frame is the SH of the whole probe as before.
 
     ``plane_bounce`` (default on): the drawn plane gets the light the object casting its contact shadow
@@ -414,6 +418,8 @@ class Renderer(Releasable):
                     self.object_lighting(obj, settings)
             # the sun's depth pass (before the target is bound): the objects this pass draws cast
             self.shadow_map(settings).update(self._casters(objects, exclude), sun.direction)
+            if objects and settings.ibl and any(o.visible and o.has_specular for o in self.objects):
+                env.specular_remainder  # noqa: B018 -- made on first use, by its own passes: before the target is bound
             if plane and settings.plane_sun_mask and self._shadow.has_casters and self.plane is not None:
                 sun_mask = self._shadow.plane_mask(sun)  # the plane's sun visibility, baked once per content
         fbo.use()
@@ -500,8 +506,11 @@ class Renderer(Releasable):
             defines.update(_sh_defines(sh_order))
             if m.has_specular:
                 defines["USE_SPECULAR"] = 1
-                if env.encoding and not (obj.dynamic_cube is not None and settings.dynamic_env):
+                dynamic = obj.dynamic_cube is not None and settings.dynamic_env
+                if env.encoding and not dynamic:
                     defines["ENV_ENCODING"] = env.encoding  # the dynamic cube is always float
+                if dynamic:
+                    defines["NO_SUN_SPECULAR"] = 1  # the dynamic cube's sky has the sun in it
             if obj.ao is not None:
                 if settings.prt:
                     defines["USE_PRT"] = 1
@@ -537,7 +546,8 @@ class Renderer(Releasable):
             if "u_sh_radiance" in prog:
                 prog["u_sh_radiance"].write(radiance[:9].astype("f4").tobytes())
         if "u_env_specular" in prog:
-            cube, max_lod = env.specular, float(env.levels - 1)
+            # beside the sun drawn as a light, the reflections are those of the probe without it
+            cube, max_lod = (env.specular_remainder if sun is not None else env.specular), float(env.levels - 1)
             if obj.dynamic_cube is not None and settings.dynamic_env:
                 cube = obj.dynamic_cube
                 max_lod = float(int(math.log2(cube.size[0])))

@@ -9,7 +9,7 @@ import pytest
 
 from _gl import gl_context, gl_module_context  # noqa: F401  (fixtures)
 from irradiance import InputError, probe, read_hdr
-from render import Environment, Material, OrbitCamera, Renderer, RenderSettings, sphere_mesh
+from render import Environment, Material, Mesh, OrbitCamera, Renderer, RenderSettings, sphere_mesh
 from render.composite import CompositeScene, Compositor
 from render.ground import plane_radiance_function
 from render.sun import extract_sun
@@ -271,3 +271,45 @@ def test_plane_sun_mask_equals_the_per_pixel_shadow_but_in_the_penumbra(gl_conte
     assert np.quantile(diff, 0.97) < 2 * F16_REL * (1 + SKY * RHO / sun_part)
     assert diff.max() < 0.2
     np.testing.assert_array_equal(masked[~plane], per_pixel[~plane])  # the object is drawn as before
+
+
+def _ggx_highlight(n, v, l, alpha, e_sun):
+    """E_sun · D · V · F · (n·l) for a white metal (F = 1), GGX with glTF's height-correlated V."""
+    h = (v + l) / np.linalg.norm(v + l)
+    nh, nv, nl = float(n @ h), float(n @ v), float(n @ l)
+    a2 = alpha * alpha
+    d = a2 / (np.pi * (nh * nh * (a2 - 1) + 1) ** 2)
+    vis = 0.5 / (nl * np.sqrt(nv * nv * (1 - a2) + a2) + nv * np.sqrt(nl * nl * (1 - a2) + a2))
+    return e_sun * d * vis * nl
+
+
+@pytest.mark.parametrize("roughness", [0.35, 0.6])
+def test_the_suns_highlight_is_a_shadowed_ggx_light(gl_context, roughness):
+    # a white metal quad facing the camera (n = v = -Z, the sun's side); the sun off to the side. The frame with
+    # the sun minus the frame of the sky alone is the highlight: E D V F (n.l), and none in the shadow
+    # of a sphere held between the quad and the sun
+    img, _ = _sun_probe()
+    sky_only = np.full_like(img, SKY)
+    quad = Mesh(np.array([[-0.5, 0, 0], [0.5, 0, 0], [0.5, 1, 0], [-0.5, 1, 0]], np.float32),
+                np.tile(np.float32([0, 0, -1]), (4, 1)), np.array([[0, 2, 1], [0, 3, 2]], np.uint32), "quad", True)
+    metal = Material((1.0, 1.0, 1.0), 0.04, roughness, metallic=1.0)
+    cam = OrbitCamera(azimuth=180.0, elevation=0.0, distance=2.0, fov=40.0, target=(0.0, 0.5, 0.0))
+    frames = {}
+    for name, probe_image in (("sun", img), ("sky", sky_only)):
+        with Environment.from_probe(gl_context, probe_image, "equirect", cube_size=64) as env, \
+                Renderer(gl_context, env, timer=None) as r:
+            r.add_object(quad, metal)
+            frames[name] = r.render_hdr(cam, (96, 96), RenderSettings(ao=False))[..., :3]
+            if name == "sun":
+                sun = env.sun
+                # the same with a sphere between the quad's centre and the sun: its shadow falls there
+                r.add_object(sphere_mesh(0.08, centre=tuple(np.array([0.0, 0.5, 0.0]) + 0.4 * sun.direction)),
+                             Material.diffuse(0.5))
+                frames["shadowed"] = r.render_hdr(cam, (96, 96), RenderSettings(ao=False))[..., :3]
+    assert sun is not None
+    centre = (48, 48)
+    expected = _ggx_highlight(np.array([0.0, 0.0, -1.0]), np.array([0.0, 0.0, -1.0]), sun.direction,
+                              roughness ** 2, float(sun.irradiance.mean()))
+    got = float((frames["sun"][centre] - frames["sky"][centre]).mean())
+    assert got == pytest.approx(expected, rel=0.03)
+    assert float((frames["shadowed"][centre] - frames["sky"][centre]).mean()) < 0.05 * expected

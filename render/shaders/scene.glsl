@@ -182,8 +182,8 @@ void main() {
 #ifdef USE_SUN
     // the sun [6]: Lambert with its shadow instead of AO (the AO is the remainder's occlusion)
     float sun_cos = max(dot(n, u_sun_direction), 0.0);
-    if (sun_cos > 0.0)
-        color += diffuse_color / PI * u_sun_irradiance * sun_cos * sun_visibility(v_world, n_geometric) * u_env_scale;
+    float sun_lit = sun_cos > 0.0 ? sun_visibility(v_world, n_geometric) : 0.0;
+    color += diffuse_color / PI * u_sun_irradiance * sun_cos * sun_lit * u_env_scale;
 #endif
 #ifdef USE_SPECULAR
     vec3 r = reflect(-v, n);
@@ -207,6 +207,28 @@ void main() {
     // Specular occlusion: a heuristic, AO applied in proportion to roughness (a mirror's reflection
     // direction is mostly unoccluded where AO is low; a rough lobe sees the occluders as diffuse does).
     color += specular * (mix(1.0, v_ao, u_ao_amount * roughness) * u_env_scale * occlusion);
+#if defined(USE_SUN) && !defined(NO_SUN_SPECULAR)
+    // The sun's highlight [6, 7]: the reflections above are the probe's remainder, and the sun is a GGX
+    // light with its shadow. Its disk widens the lobe by about half its angular radius in half-vector
+    // space, and the spread of the normal across the pixel widens it too (geometric specular
+    // antialiasing, after Tokuyoshi & Kaplanyan 2019), so a mirror's small, bright sun is not missed
+    // between pixels.
+    if (sun_cos > 0.0) {
+        vec3 h = normalize(u_sun_direction + v);
+        float n_dot_h = max(dot(n, h), 0.0);
+        float v_dot_h = clamp(dot(v, h), 0.0, 1.0);  // pow of a negative rounding error is NaN
+        vec3 dn = fwidth(n);
+        float a = roughness * roughness;
+        float a2 = min(a * a + 0.25 * u_sun_tan_radius * u_sun_tan_radius + min(2.0 * dot(dn, dn), 0.18), 1.0);
+        float t = n_dot_h * n_dot_h * (a2 - 1.0) + 1.0;
+        float d_sun = a2 / (PI * t * t);
+        float vis = 0.5 / max(sun_cos * sqrt(n_dot_v * n_dot_v * (1.0 - a2) + a2)
+                              + n_dot_v * sqrt(sun_cos * sun_cos * (1.0 - a2) + a2), 1e-12);
+        vec3 fresnel = f0 + (1.0 - f0) * pow(1.0 - v_dot_h, 5.0);
+        color += d_sun * vis * fresnel * sun_cos * u_sun_irradiance * (sun_lit * u_env_scale)
+               * step(1e-6, max(f0.r, max(f0.g, f0.b)));
+    }
+#endif
 #endif
 #endif
 #if LIGHT_COUNT > 0
