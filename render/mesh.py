@@ -316,6 +316,10 @@ def _piece(loaded, path: Path, materials: bool, srgb_colors: bool) -> dict:
     uvs, colours, material."""
     vertices = np.asarray(loaded.vertices)
     faces = np.asarray(loaded.faces)
+    # found by the reliability run: a junk-damaged OBJ whose "v" lines trimesh reads as 2D points
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or not np.issubdtype(vertices.dtype, np.number):
+        raise RenderError(f"--mesh {path}: its vertices are not 3D points (shape {vertices.shape}); "
+                          "the file is damaged")
     # found by the reliability run: a damaged face line reaches trimesh's normals as an IndexError
     # (an index past the vertices) or a ValueError (a face that is not a triangle)
     if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
