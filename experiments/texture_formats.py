@@ -68,7 +68,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
     material = Material((0.9, 0.9, 0.9), 0.04, 0.25, metallic=1.0)
     directions = camera.ray_directions(size)
     edge = _face_edge_texels(directions, cube) <= 1.0
-    rows, figure_rows = [], {}
+    rows = []
     ctx = gl_context_or_skip()
     try:
         gl = ctx.info.get("GL_RENDERER", "?")
@@ -107,7 +107,6 @@ def run(out: Path, *, quick: bool = False) -> Result:
                 codes = np.abs(frame.image.astype(int) - ref.image.astype(int)).max(axis=-1)
                 rows.append((label, fmt, memory / 2 ** 20, load_s, ms, float(sky.mean()), float(sky.max()),
                              float(obj.mean()), float(obj.max()), seam, float((codes > 0).mean()), int(codes.max())))
-                figure_rows.setdefault(fmt, []).append((label, float(obj.mean()), float(sky.mean())))
     finally:
         ctx.release()
 

@@ -529,7 +529,7 @@ class Compositor(Releasable):
         # the SH the object is drawn with: with the local ground (render.ground) it depends on the plane
         obj = self.with_object.objects[0]
         irradiance = self.with_object.object_lighting(obj, settings)[1][: (settings.sh_order + 1) ** 2]
-        key = ("bounce", settings.sh_order, settings.env_scale, self.scene.material, irradiance.tobytes())
+        key = ("bounce", settings.sh_order, settings.env_scale, obj.parts, irradiance.tobytes())
         cached = getattr(self, "_bounce_cache", None)
         if cached is not None and cached[0] == key:
             return cached[1]

@@ -95,21 +95,21 @@ class Mesh:
         ``--albedo`` and friends draw: the file's look overridden)."""
         return dataclasses.replace(self, parts=(), colors=None, tangents=None)
 
-    def vertex_base_color(self, material: Material | None = None) -> np.ndarray:
+    def vertex_base_color(self, parts=None) -> np.ndarray:
         """(V, 3) the base colour at each vertex: each part's factor × its base-colour texture (nearest
-        texel at the vertex's uv) × the vertex colour; ``material`` replaces every part's (the object's
-        own, where the file gave none). For CPU terms that need the object's colour, e.g. its bounce."""
-        fallback = material if material is not None else Material()
+        texel at the vertex's uv) × the vertex colour. ``parts``: ``(first_face, face_count, Material)``
+        as an object draws them (:attr:`render.SceneObject.parts`); default the mesh's own, ``Material()``
+        where a part has none. For CPU terms that need the object's colour, e.g. its bounce."""
+        if parts is None:
+            parts = [(p.first_face, p.face_count, p.material if p.material is not None else Material())
+                     for p in self.parts] or [(0, int(self.faces.shape[0]), Material())]
         out = np.empty((self.vertex_count, 3))
-        parts = self.parts or (MeshPart(0, int(self.faces.shape[0]), None),)
-        out[:] = np.asarray(fallback.albedo, np.float64)
-        for part in parts:
-            m = part.material if (part.material is not None and material is None) else fallback
-            used = np.unique(self.faces[part.first_face: part.first_face + part.face_count])
+        out[:] = np.asarray(parts[0][2].albedo, np.float64)  # a vertex no face uses
+        for first, count, m in parts:
+            used = np.unique(self.faces[first: first + count])
             c = np.broadcast_to(np.asarray(m.albedo, np.float64), (used.size, 3)).copy()
             if m.base_color_texture is not None and self.uvs is not None:
-                texel = m.base_color_texture.sample(self.uvs[used])
-                c *= texel[:, :3] if texel.shape[1] >= 3 else texel[:, :1]
+                c *= m.base_color_texture.sample(self.uvs[used])[:, :3]  # textures hold >= 3 channels
             out[used] = c
         if self.colors is not None:
             out *= self.colors
@@ -208,8 +208,6 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
             geometries = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
         else:
             geometries = [loaded] if isinstance(loaded, trimesh.Trimesh) and len(loaded.faces) else []
-    except RenderError:
-        raise
     except Exception as exc:  # trimesh raises many types for unreadable files
         raise RenderError(f"--mesh {path}: trimesh cannot read it ({exc}); give an OBJ, PLY or glTF mesh") from None
     if not geometries:
@@ -385,15 +383,7 @@ def material_from_trimesh(m, path: Path, *, has_uvs: bool) -> Material | None:
         return MaterialTexture.from_image(image, srgb=srgb, name=f"{where} {what}")
 
     def unit(value, default, what):
-        if value is None:
-            return default
-        try:
-            v = float(np.asarray(value, np.float64).ravel()[0])
-        except (TypeError, ValueError, IndexError):
-            raise RenderError(f"{where}: {what} {value!r} is not a number; the file is damaged") from None
-        if not math.isfinite(v):
-            raise RenderError(f"{where}: {what} is {v}; the file is damaged")
-        return min(max(v, 0.0), 1.0)
+        return min(max(_finite_number(value, default, where, what), 0.0), 1.0)
 
     def rgb(value, default):
         if value is None:
@@ -426,19 +416,20 @@ def material_from_trimesh(m, path: Path, *, has_uvs: bool) -> Material | None:
     ks = getattr(m, "specular", None)
     specular = 0.08 * float(np.mean(rgb(ks, (0.5, 0.5, 0.5))))  # Blender: Ks -> specular, F0 = 0.08 specular
     ns = kwargs.get("ns", getattr(m, "glossiness", None))
-    roughness = 1.0 - math.sqrt(min(max(unit_free(ns, 250.0, where, "Ns"), 0.0), 1000.0) / 1000.0)
+    roughness = 1.0 - math.sqrt(min(max(_finite_number(ns, 250.0, where, "Ns"), 0.0), 1000.0) / 1000.0)
     if "pr" in kwargs:
         roughness = unit(kwargs["pr"], roughness, "Pr")
     metallic = unit(kwargs.get("pm"), 0.0, "Pm")
     emissive = (0.0, 0.0, 0.0)
     if "ke" in kwargs:
-        emissive = rgb([unit_free(v, 0.0, where, "Ke") for v in np.ravel(kwargs["ke"])[:3]], (0.0, 0.0, 0.0))
+        emissive = rgb([_finite_number(v, 0.0, where, "Ke") for v in np.ravel(kwargs["ke"])[:3]], (0.0, 0.0, 0.0))
     return Material(albedo=diffuse, specular=specular, roughness=roughness, metallic=metallic, emissive=emissive,
                     base_color_texture=texture(getattr(m, "image", None), True, "map_Kd"), name=name)
 
 
-def unit_free(value, default: float, where: str, what: str) -> float:
-    """A finite float from an MTL value (a string, a list of strings or a number); ``default`` for None."""
+def _finite_number(value, default: float, where: str, what: str) -> float:
+    """A finite float from a material value (a number, a string or a list of them, as trimesh keeps
+    glTF factors and MTL fields); ``default`` for None; a clear error naming the file otherwise."""
     if value is None:
         return default
     try:

@@ -161,7 +161,6 @@ class SceneObject(Releasable):
         self.parts = tuple((p.first_face, p.face_count, p.material if p.material is not None else fallback)
                            for p in parts) or ((0, int(mesh.faces.shape[0]), fallback),)
         self.material = self.parts[0][2]
-        self._override = material
         self.model = np.eye(4) if model is None else np.asarray(model, np.float64)
         self.visible = True
         self._res = ResourceList()
@@ -213,7 +212,7 @@ class SceneObject(Releasable):
         """(V, 3) the diffuse reflectance ``c (1 − m)(1 − specular)`` at each vertex, base-colour textures
         sampled at the vertices (nearest texel): the object's colour in the CPU bounce terms."""
         mesh = self.mesh
-        base = mesh.vertex_base_color(self._override)
+        base = mesh.vertex_base_color(self.parts)
         out = np.empty((mesh.vertex_count, 3))
         for first, count, m in self.parts:
             used = np.unique(mesh.faces[first: first + count])

@@ -400,3 +400,12 @@ def test_rough_metal_in_the_white_furnace_reflects_the_ggx_albedo(gl_context, ro
     hdr = _render(gl_context, _quad(m))
     expected = _ggx_albedo_at_normal_incidence(roughness ** 2)
     np.testing.assert_allclose(hdr[_at_uv(0.5, 0.5)][:3], expected, rtol=0.01)
+
+
+def test_the_objects_cpu_colour_follows_an_edited_material(gl_context):
+    # the bounce terms read SceneObject.vertex_diffuse_color: after set_material (the panel) it is the new one's
+    with Environment.uniform(gl_context, (1.0, 1.0, 1.0)) as env, Renderer(gl_context, env, timer=None) as r:
+        obj = r.add_object(_quad(), Material.diffuse(0.5))
+        np.testing.assert_allclose(obj.vertex_diffuse_color(), 0.5)
+        obj.set_material(Material((0.2, 0.4, 0.8), 0.04, 0.5))
+        np.testing.assert_allclose(obj.vertex_diffuse_color(), np.tile([0.2, 0.4, 0.8], (4, 1)) * 0.96)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -142,15 +143,21 @@ def _sphere_shadow(camera, size, sun):
     return g, miss, along * math.tan(sun.angular_radius) + 0.05
 
 
-def test_shadow_of_a_floating_sphere_matches_the_projection(gl_context):
+@contextlib.contextmanager
+def _floating_sphere_scene(ctx):
+    """The synthetic sun probe with the floating sphere over a plane of albedo RHO: (environment, renderer)."""
     img, _ = _sun_probe()
-    size = (160, 160)
-    with Environment.from_probe(gl_context, img, "equirect", cube_size=32) as env, \
-            Renderer(gl_context, env, timer=None) as r:
-        sun = env.sun
-        assert sun is not None
+    with Environment.from_probe(ctx, img, "equirect", cube_size=32) as env, Renderer(ctx, env, timer=None) as r:
         r.add_object(sphere_mesh(SPHERE_R, centre=tuple(SPHERE_C)), Material.diffuse(0.5))
         r.set_plane(4.0, RHO)
+        yield env, r
+
+
+def test_shadow_of_a_floating_sphere_matches_the_projection(gl_context):
+    size = (160, 160)
+    with _floating_sphere_scene(gl_context) as (env, r):
+        sun = env.sun
+        assert sun is not None
         cam = OrbitCamera(azimuth=0.0, elevation=89.0, distance=5.0, fov=50.0, target=(0.0, 0.0, 0.0))
         hdr = r.render_hdr(cam, size, RenderSettings(ao=False), objects=True)
         cpu_check = r.sun_visibility(np.array([[0.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]), RenderSettings())
@@ -176,12 +183,8 @@ def test_shadow_of_a_floating_sphere_matches_the_projection(gl_context):
 
 
 def test_cpu_visibility_matches_the_shader(gl_context):
-    img, _ = _sun_probe()
     size = (96, 96)
-    with Environment.from_probe(gl_context, img, "equirect", cube_size=32) as env, \
-            Renderer(gl_context, env, timer=None) as r:
-        r.add_object(sphere_mesh(SPHERE_R, centre=tuple(SPHERE_C)), Material.diffuse(0.5))
-        r.set_plane(4.0, RHO)
+    with _floating_sphere_scene(gl_context) as (env, r):
         cam = OrbitCamera(azimuth=0.0, elevation=89.0, distance=5.0, fov=50.0, target=(0.0, 0.0, 0.0))
         hdr = r.render_hdr(cam, size, RenderSettings(ao=False))
         g = _ground_points(cam, size)
@@ -255,12 +258,8 @@ def test_plane_sun_mask_equals_the_per_pixel_shadow_but_in_the_penumbra(gl_conte
     # the baked mask (ShadowMap.plane_mask: the visibility at each shadow texel's plane point, read
     # bilinearly) against the blocker search and PCF at every pixel: the same in the lit and umbra
     # regions, within a few PCF steps in the penumbra, which is a small share of the plane
-    img, _ = _sun_probe()
     size = (160, 160)
-    with Environment.from_probe(gl_context, img, "equirect", cube_size=32) as env, \
-            Renderer(gl_context, env, timer=None) as r:
-        r.add_object(sphere_mesh(SPHERE_R, centre=tuple(SPHERE_C)), Material.diffuse(0.5))
-        r.set_plane(4.0, RHO)
+    with _floating_sphere_scene(gl_context) as (env, r):
         cam = OrbitCamera(azimuth=0.0, elevation=60.0, distance=5.0, fov=50.0, target=(0.0, 0.0, 0.0))
         per_pixel = r.render_hdr(cam, size, RenderSettings(ao=False, plane_sun_mask=False))
         masked = r.render_hdr(cam, size, RenderSettings(ao=False))
