@@ -20,9 +20,13 @@ stone, the photographer's shadow), so two robust variants are offered:
 
 * ``robust="huber"``: minimise Σ H_δ(r) with Huber's loss (Huber 1964;
   δ = 1.345 σ̂, σ̂ = 1.4826 · MAD of the ordinary residuals, 95 % efficiency at
-  the Gaussian) as a nonlinear least squares of the pseudo-residuals
-  ψ(r) = r for |r| ≤ δ, sign(r) √(2δ|r| − δ²) beyond (ψ² = 2 H_δ, C¹ at δ),
-  solved by Levenberg–Marquardt (optimistix) from the ordinary solution;
+  the Gaussian), solved exactly: the optimality condition
+  g(ρ) = Σ a · clip(p − ρa, −δ, δ) = 0 is non-increasing and piecewise linear in
+  ρ with breakpoints (p ± δ)/a, so a binary search over the sorted breakpoints
+  finds the piece holding the root and one linear solve in it gives ρ
+  (:func:`_huber_estimate`). No iteration tolerance decides where it ends, so
+  the answer is the Huber estimate to float64 rounding on every machine (#15:
+  Levenberg–Marquardt's end depended on the input's last bits);
 * ``robust="trimmed"``: least trimmed squares by concentration steps
   (Rousseeuw & Van Driessen 2006): refit on the ``1 − trim`` fraction of
   pixels with the smallest residuals, a fixed number of times.
@@ -43,7 +47,6 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
-import optimistix as optx
 
 from irradiance import InputError
 from irradiance._errors import check_finite
@@ -112,29 +115,40 @@ def _solve_trimmed(a, p, w, keep):
     return rho, ok, (rank < keep) & (w > 0)
 
 
-#: Levenberg–Marquardt's tolerances for the Huber fit, on the problem scaled so the plate's mean is 1.
-#: Its trust-region test compares the actual and the predicted decrease of Σψ², which for a step
-#: |Δρ|/ρ ≲ 1e-8 are both at float64 rounding: tighter tolerances (the old 1e-10 / 1e-12) left the
-#: end of every solve to rounding, from 13 to 36 steps under 1e-15 relative changes of the input, and
-#: now and then a run of rejected steps into the 200-step budget ("did not converge", #15). At 1e-7 it
-#: stops before that regime: the same step count and the same bytes under such changes, 4e-9 from
-#: the tight answer (tests/test_plane_albedo.py).
-HUBER_RTOL = 1e-7
-HUBER_ATOL = 1e-7
-HUBER_MAX_STEPS = 200
+def _huber_estimate(a: np.ndarray, p: np.ndarray, delta: float) -> float:
+    """ρ = argmin_ρ Σ_i H_δ(p_i − ρ a_i), exactly (float64, NumPy).
 
+    The derivative of the objective is −g(ρ), g(ρ) = Σ a_i clip(p_i − ρ a_i, −δ, δ): for a_i > 0 it
+    is continuous, non-increasing and linear between the breakpoints ρ = (p_i ± δ)/a_i, positive
+    (δ Σa) below the smallest and negative above the largest. A binary search over the sorted
+    breakpoints finds the two neighbours with g ≥ 0 ≥ g; between them the inliers I (|r| < δ) and the
+    outliers' signs s are fixed and g = 0 gives
 
-@jax.jit
-def _solve_huber(a, p, w, rho0, delta):
-    def residual(rho, args):
-        r = (p - rho[0] * a) * jnp.sqrt(w)
-        mag = jnp.abs(r)
-        outer = jnp.sign(r) * jnp.sqrt(jnp.maximum(2.0 * delta * mag - delta * delta, 0.0))
-        return jnp.where(mag <= delta, r, outer)
+        ρ = (Σ_I a p + δ Σ_O s a) / Σ_I a².
 
-    solver = optx.LevenbergMarquardt(rtol=HUBER_RTOL, atol=HUBER_ATOL)
-    sol = optx.least_squares(residual, solver, rho0[None], max_steps=HUBER_MAX_STEPS, throw=False)
-    return sol.value[0], sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+    O(n log n) for n pixels; pixels with a = 0 (no light, the padding) add nothing to g.
+    """
+    keep = a > 0
+    a, p = a[keep], p[keep]
+
+    def g(rho: float) -> float:
+        return float(np.sum(a * np.clip(p - rho * a, -delta, delta)))
+
+    breaks = np.sort(np.concatenate([(p - delta) / a, (p + delta) / a]))
+    lo, hi = 0, breaks.size - 1  # g(breaks[0]) = δΣa > 0, g(breaks[-1]) = −δΣa < 0
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if g(breaks[mid]) > 0.0:
+            lo = mid
+        else:
+            hi = mid
+    left, right = float(breaks[lo]), float(breaks[hi])
+    if g(right) == 0.0:
+        return right
+    r = p - 0.5 * (left + right) * a
+    inlier = np.abs(r) < delta
+    rho = (np.sum(a[inlier] * p[inlier]) + delta * np.sum(np.sign(r[~inlier]) * a[~inlier])) / np.sum(a[inlier] ** 2)
+    return float(np.clip(rho, left, right))  # rounding must not leave the piece
 
 
 def fit_plane_albedo(plate, irradiance, mask, *, visibility=None, robust: str = "huber",
@@ -217,18 +231,8 @@ def fit_plane_albedo(plate, irradiance, mask, *, visibility=None, robust: str = 
             mad = np.median(np.abs(r - np.median(r, axis=0)), axis=0)
             scale = np.maximum(1.4826 * mad, 1e-9 * np.maximum(np.abs(p).mean(0), 1e-30))
             delta = 1.345 * scale
-            # scaled so the plate's mean is 1 (ρ is unchanged): the tolerances are relative (HUBER_RTOL)
-            unit = np.maximum(np.abs(p).mean(axis=0), 1e-300)
-            rho_h = []
-            for c in range(3):  # one δ per channel: the channels are independent problems
-                sol, ok_c, steps_c = _solve_huber(A[:, c] / unit[c], P[:, c] / unit[c], W[:, c], rho[c],
-                                                  jnp.asarray(delta[c] / unit[c]))
-                if not bool(ok_c):
-                    raise PlaneFitError(f"the Huber plane-albedo fit did not converge in {int(steps_c)} steps "
-                                        "(optimistix Levenberg-Marquardt); try robust='trimmed' or give "
-                                        "--plane-albedo")
-                rho_h.append(sol)
-            rho = jnp.stack(rho_h)
+            # one δ per channel: the channels are independent problems
+            rho = jnp.asarray([_huber_estimate(a[:, c], p[:, c], float(delta[c])) for c in range(3)])
         elif robust == "trimmed":
             keep = max(1, int(round((1.0 - trim) * n)))
             rho, ok, kept = _solve_trimmed(A, P, W, keep)

@@ -306,16 +306,11 @@ def _huber_minimiser(a, p, delta):
 
 
 def test_huber_plane_albedo_fit_ends_the_same_way_under_rounding_changes(rng):
-    # #15: a composite failed once in six runs with "the Huber plane-albedo fit did not converge". With
-    # tolerances below float64 rounding, where Levenberg–Marquardt ended (13 to 36 steps, at times the whole
-    # 200-step budget of rejected steps) depended on the last bits of the input. Now 1e-15 relative changes of
-    # the plate end the solve after the same number of steps, the albedo the renderer gets (float32) keeps
-    # its bytes, and the answer is the exact Huber estimate.
-    import jax
-    import jax.numpy as jnp
-
-    from fitting import _plane_albedo
-
+    # #15: a composite failed once in six runs with "the Huber plane-albedo fit did not converge", and a
+    # later CI machine ended Levenberg–Marquardt's solve at another step (7e-9 relative apart) for a 1e-15
+    # relative change of the plate. The fit is now the exact root of the piecewise-linear optimality
+    # condition: no tolerance decides where it ends, so 1e-15 changes of the plate move the answer by
+    # rounding only, the albedo the renderer gets (float32) keeps its bytes, and it is the Huber estimate.
     e = np.array([5.0, 4.0, 3.0])
     truth = np.array([0.8, 0.65, 0.5])
     plate = np.broadcast_to(truth / np.pi * e, (96, 128, 3)) * (1 + 0.05 * rng.normal(size=(96, 128, 3)))
@@ -323,28 +318,29 @@ def test_huber_plane_albedo_fit_ends_the_same_way_under_rounding_changes(rng):
     mask = np.ones((96, 128), bool)
     base = fit_plane_albedo(plate, e, mask, robust="huber").albedo
     jitter = np.random.default_rng(5)
-    nudged = [plate * (1 + jitter.normal(0, 1e-15, plate.shape)) for _ in range(8)]
-    for q in nudged:
-        albedo = fit_plane_albedo(q, e, mask, robust="huber").albedo
+    for _ in range(8):
+        albedo = fit_plane_albedo(plate * (1 + jitter.normal(0, 1e-15, plate.shape)), e, mask, robust="huber").albedo
         assert albedo.astype(np.float32).tobytes() == base.astype(np.float32).tobytes()
         np.testing.assert_allclose(albedo, base, rtol=1e-13)
     a = np.broadcast_to(e / np.pi, plate.shape).reshape(-1, 3)
     for c in range(3):
-        steps = set()
-        for q in [plate, *nudged]:
-            p = q.reshape(-1, 3)[:, c]
-            rho0 = np.sum(a[:, c] * p) / np.sum(a[:, c] ** 2)
-            r = p - rho0 * a[:, c]
-            delta = 1.345 * 1.4826 * np.median(np.abs(r - np.median(r)))
-            unit = np.abs(p).mean()
-            with jax.enable_x64(True):
-                _, ok, k = _plane_albedo._solve_huber(jnp.asarray(a[:, c] / unit), jnp.asarray(p / unit),
-                                                      jnp.ones(p.size), jnp.asarray(rho0), jnp.asarray(delta / unit))
-            assert bool(ok)
-            steps.add(int(k))
-        assert len(steps) == 1, steps
-        exact = _huber_minimiser(a[:, c], plate.reshape(-1, 3)[:, c], delta)
-        assert abs(base[c] - exact) <= 10 * _plane_albedo.HUBER_RTOL * exact
+        p = plate.reshape(-1, 3)[:, c]
+        r = p - np.sum(a[:, c] * p) / np.sum(a[:, c] ** 2) * a[:, c]
+        delta = 1.345 * 1.4826 * np.median(np.abs(r - np.median(r)))
+        np.testing.assert_allclose(base[c], _huber_minimiser(a[:, c], p, delta), rtol=1e-12)
+    # the bright patch pulls the mean up 10 %; the Huber estimate stays within 1.5 % of the truth
+    assert np.all(np.abs(base / truth - 1) < 0.015), base / truth
+
+
+def test_huber_estimate_with_unlit_pixels_and_a_tie():
+    from fitting._plane_albedo import _huber_estimate
+
+    a = np.array([0.0, 1.0, 1.0, 1.0, 2.0, 0.0])
+    p = np.array([9.0, 1.0, 2.0, 30.0, 4.0, -5.0])
+    for delta in (0.1, 0.5, 3.0, 100.0):
+        np.testing.assert_allclose(_huber_estimate(a, p, delta), _huber_minimiser(a[1:5], p[1:5], delta), rtol=1e-12)
+    # δ large: every pixel an inlier, the ordinary least-squares answer Σap/Σa²
+    np.testing.assert_allclose(_huber_estimate(a, p, 1e6), (1 + 2 + 30 + 8) / 7, rtol=1e-14)
 
 
 def test_plane_albedo_fit_errors():
