@@ -29,6 +29,7 @@ EXPERIMENTS: dict[str, str] = {
     "self_consistency": "Memorial self-consistency: weighting × code range → residual; its noise floor",
     "lighting": "SH lighting: order 1–16 × probe → irradiance error vs brute force, ringing, windows, lights",
     "lighting_models": "diffuse lighting families (SH 1/2, ZH3, ambient cube, lights + SH) × probe → error, cost",
+    "lighting_prior": "the learned lighting prior, leave-one-probe-out: upper hemisphere, 90° view, masked nadir",
     "ao": "ambient occlusion: samples and bake method → error vs high-sample reference, bake time",
     "render_targets": "renderer: fps and per-stage time against render-target size",
     "texture_formats": "environment in RGBA32F/16F, R11G11B10F, RGBE8, RGBM8, LogLuv: memory, frame time, error",

@@ -303,6 +303,38 @@ def _sh_project(order):
     return fn
 
 
+def _lighting_prior(case):
+    """The learned lighting prior at the extremes: exposure, a one-pixel view, a dark view."""
+    def fn():
+        import fitting
+
+        image = irradiance.read_hdr(irradiance.sample_data("lighting_probes", "venice_sunset.hdr"))
+        h, w = image.shape[:2]
+        masks = fitting.observation_masks(irradiance.probe.directions(h, w, "equirect"))
+        upper = masks["upper"]
+        if case == "black":
+            dark = image.copy()
+            dark[upper] = 0.0
+            fitting.complete_probe(dark, upper, "default")
+            return "accepted", None
+        if case == "one pixel":
+            mask = np.zeros((h, w), bool)
+            mask[h // 4, w // 2] = True
+            done = fitting.complete_probe(image, mask, "default")
+            _finite("completion", done.image)
+            return f"completed from 1 pixel; mean radiance {float(done.image.mean()):.3g}", float(done.image.mean())
+        base = fitting.complete_probe(image, upper, "default").image
+        worst = 0.0
+        for scale in (1e-30, 1e30):
+            scaled = fitting.complete_probe((scale * image).astype(np.float32), upper, "default").image / scale
+            _finite("completion", scaled)
+            worst = max(worst, float(np.max(np.abs(scaled - base) / np.maximum(base, 1e-3 * base.mean()))))
+        if worst > 1e-3:
+            raise Fail(f"the completion at exposure 1e±30 is {worst:.2g} (relative) from the one at 1")
+        return f"1e-30 and 1e30 × the probe: completion scales, {worst:.1g} relative", worst
+    return fn
+
+
 def _sh_bad_order(order):
     def fn():
         from fitting import sh as fsh
@@ -465,6 +497,12 @@ def cases() -> list[Case]:
                  _sh_project(order), q, "SH order"))
     for order in (-1, 2.5):
         add(Case(f"project_sh, order {order}", "clear error", "error", _sh_bad_order(order), True, "SH order"))
+    add(Case("lighting prior, probe × 1e-30 and × 1e30", "the completion scales with the probe (to 1e-3)", "ok",
+             _lighting_prior("exposure"), False, "lighting prior"))
+    add(Case("lighting prior, one observed pixel", "finite completion (the prior's mean lighting)", "ok",
+             _lighting_prior("one pixel"), True, "lighting prior"))
+    add(Case("lighting prior, the observed half black", "clear error (no light to infer from)", "error",
+             _lighting_prior("black"), True, "lighting prior"))
     for kind, q in (("recover", True), ("fit_sh", True), ("merge", False), ("lighting", False)):
         add(Case(f"{kind}: float32 vs float64 caller", "same answer (to 1e-4 of the largest value)", "ok", _x64(kind),
                  q, "precision"))

@@ -38,6 +38,10 @@ from .lighting import (
     load_lighting as load_lighting,
     normal_grid as normal_grid,
 )
+# --- the lighting prior and fits from part of the sphere (_lighting_prior.py) -
+from ._lighting_prior import LightingPrior as LightingPrior, learn_lighting_prior as learn_lighting_prior
+from ._lighting_prior import ProbeCompletion as ProbeCompletion, complete_probe as complete_probe
+from ._lighting_prior import observation_masks as observation_masks
 # --- compositing fits (_plane_albedo.py) ------------------------------------
 from ._plane_albedo import fit_plane_albedo as fit_plane_albedo, PlaneAlbedoFit as PlaneAlbedoFit
 from ._plane_albedo import PlaneFitError as PlaneFitError

@@ -2,7 +2,9 @@
 
 Writes ``--out sh.json`` and a PNG beside it (same stem): the probe, the SH
 reconstruction of its radiance and the diffuse irradiance ``E/π``, as lat-longs
-side by side, tone-mapped with one exposure.
+side by side, tone-mapped with one exposure. With ``--observed`` and ``--prior``
+the probe shown is the completed one, and ``sh.json`` holds the posterior
+uncertainty of the coefficients and of the irradiance.
 """
 
 from __future__ import annotations
@@ -53,6 +55,12 @@ def add_fit_options(p) -> None:
     p.add_argument("--window", default="none", choices=["hann", "lanczos", "dering", "none"],
                    help="SH window against ringing (dering keeps the irradiance non-negative)")
     p.add_argument("--lights", default="0", help="directional lights: a count K or 'auto' (default 0)")
+    p.add_argument("--observed", default=None, choices=["upper", "view90", "photographer"],
+                   help="only part of the sphere was seen: the upper hemisphere (a sky capture), a 90-degree "
+                        "view facing -Z, or all but a 30-degree cone at the nadir (the photographer masked)")
+    p.add_argument("--prior", default=None, metavar="default|NPZ",
+                   help="fill what was not --observed from a lighting prior (the bundled 'default', or a .npz "
+                        "from learn-lighting-prior) and report the fit's posterior uncertainty")
 
 
 def _parse_count(name: str, text: str, allow_auto: bool = True):
@@ -124,9 +132,15 @@ def fit_options(args: argparse.Namespace) -> dict:
         raise InputError(f"--tolerance {args.tolerance} must be a positive number (0.01 = 1 %)")
     if args.distance is not None and args.mapping != "mirrorball":
         raise InputError("--distance applies to --mapping mirrorball only")
+    prior = getattr(args, "prior", None)
+    if prior is not None:
+        from ._lighting_prior import resolve_lighting_prior
+
+        resolve_lighting_prior(prior)  # a missing or damaged prior fails before any fit
     return {"mapping": args.mapping, "distance": args.distance,
             "mask_rect": None if args.mask_rect is None else list(args.mask_rect), "order": order,
-            "max_order": args.max_order, "tolerance": args.tolerance, "window": args.window, "lights": lights}
+            "max_order": args.max_order, "tolerance": args.tolerance, "window": args.window, "lights": lights,
+            "observed": getattr(args, "observed", None), "prior": None if prior is None else str(prior)}
 
 
 def read_probe(path: Path, options: dict):
@@ -148,13 +162,18 @@ def fit_probe(path: Path, image, mapping: str, options: dict, timings: dict | No
     """Fit the probe: ``(document, preview, fit)``; ``document`` is what ``sh.json`` holds."""
     from .lighting import fit_lighting
 
+    from ._lighting_prior import observation_masks
+
     mask = None
+    h, w = image.shape[:2]
     if options["mask_rect"] is not None:
-        h, w = image.shape[:2]
         mask = probe.valid_mask(h, w, mapping, distance=options["distance"], mask_rect=options["mask_rect"])
+    if options.get("observed") is not None:
+        seen = observation_masks(probe.directions(h, w, mapping, distance=options["distance"]))[options["observed"]]
+        mask = seen if mask is None else mask & seen
     fit = fit_lighting(image, mapping, order=options["order"], tolerance=options["tolerance"],
                        window=options["window"], lights=options["lights"], max_order=options["max_order"],
-                       distance=options["distance"], mask=mask, timings=timings)
+                       distance=options["distance"], mask=mask, timings=timings, prior=options.get("prior"))
     document = {
         "format": "sonda SH lighting v1",
         "source": str(path),
@@ -185,14 +204,37 @@ def fit_probe(path: Path, image, mapping: str, options: dict, timings: dict | No
             "definition": "Rec.709 luminance of the model irradiance vs brute-force sum over the probe's "
                           "pixels, |dE|/mean(E) on a 32x16 lat-long grid of normals: mean and max",
         },
+        "observed": {"mask": options.get("observed"), "fraction": fit.observed_fraction,
+                     "prior": options.get("prior")},
         "candidates": [
             {"order": c.order, "lights": c.lights, "parameters": c.parameters, "mean": c.error["mean"],
              "max": c.error["max"], "meets_tolerance": c.meets_tolerance, "refined": c.refined}
             for c in fit.candidates
         ],
     }
-    preview = _preview(image, mapping, fit, options["distance"], mask)
+    if fit.covariance is not None:
+        std = np.sqrt(np.maximum(np.diag(fit.covariance), 0.0)).reshape(-1, 3)
+        document["error"]["reference"] = "the probe completed by the prior (what was not observed is the prior's)"
+        document["uncertainty"] = {
+            "radiance_std": np.round(std, 9).tolist(),
+            "irradiance_std": np.round(fit.irradiance_sigma(normal_grid_for_json()), 9).tolist(),
+            "meaning": "posterior standard deviations from the lighting prior: radiance_std per SH coefficient "
+                       "(shape of coefficients.radiance); irradiance_std of E(n) at the 32x16 lat-long grid "
+                       "of normals (row-major, see 'frame'), RGB",
+        }
+    shown = image
+    if options.get("prior") is not None:  # show the probe the fit saw: observed pixels, the rest completed
+        from ._lighting_prior import complete_probe
+
+        shown = complete_probe(image, mask, options["prior"], mapping, distance=options["distance"]).image
+    preview = _preview(shown, mapping, fit, options["distance"], None if options.get("prior") else mask)
     return document, preview, fit
+
+
+def normal_grid_for_json() -> np.ndarray:
+    from .lighting import normal_grid
+
+    return normal_grid()
 
 
 def write_outputs(json_path: Path, png_path: Path, document: dict, preview: np.ndarray, *, overwrite: bool) -> None:

@@ -64,6 +64,8 @@ import numpy as np
 
 from irradiance import InputError, Response
 
+from ._model_file import json_default, load_model, save_model
+
 __all__ = ["ResponsePrior", "learn_response_prior", "resolve_prior", "GRID", "FLOOR"]
 
 #: Samples of normalised brightness b ∈ [0, 1] on which a prior is defined (DoRF's own resolution).
@@ -352,7 +354,7 @@ class ResponsePrior:
         object.__setattr__(self, "noise", psi)
         object.__setattr__(self, "hyperparameters",
                            {"log_strength": ls, "smoothness": lam, "posterior_scale": kappa})
-        object.__setattr__(self, "info", json.loads(json.dumps(self.info, default=_json_default)))
+        object.__setattr__(self, "info", json.loads(json.dumps(self.info, default=json_default)))
 
     # -- what it says ------------------------------------------------------------
     @property
@@ -413,18 +415,10 @@ class ResponsePrior:
     # -- files ---------------------------------------------------------------------
     def save(self, path, *, overwrite: bool = False) -> Path:
         """Write the prior as ``.npz`` (``allow_pickle=False``), atomically; never overwrites unless asked."""
-        from irradiance._atomic import atomic_output
-
-        path = Path(path)
-        if path.suffix != ".npz":
-            raise InputError(f"{path}: a response prior is saved as .npz; give a path ending in .npz")
         header = {"format": FORMAT, "version": FORMAT_VERSION, "grid": GRID, "floor": FLOOR,
                   "hyperparameters": self.hyperparameters, "info": self.info}
-        with atomic_output(path, overwrite=overwrite) as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, mean=self.mean, loadings=self.loadings, noise=self.noise,
-                         header=np.frombuffer(json.dumps(header, sort_keys=True).encode(), np.uint8))
-        return path
+        return save_model(path, {"mean": self.mean, "loadings": self.loadings, "noise": self.noise}, header,
+                          what="response prior", overwrite=overwrite)
 
     @classmethod
     def load(cls, path) -> "ResponsePrior":
@@ -440,31 +434,9 @@ class ResponsePrior:
         return _load(str(BUNDLED))
 
 
-def _json_default(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    raise TypeError(f"{type(value).__name__} is not JSON")
-
-
 @functools.lru_cache(maxsize=8)
 def _load(path: str) -> ResponsePrior:
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            arrays = {k: npz[k] for k in ("mean", "loadings", "noise", "header")}
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such response prior file") from None
-    except KeyError as exc:
-        raise InputError(f"{path}: not a sonda response prior (no {exc.args[0]!r} array)") from None
-    except Exception as exc:   # zipfile/pickle refusals, truncation
-        raise InputError(f"{path}: cannot read the response prior ({type(exc).__name__}: {exc})") from None
-    try:
-        header = json.loads(arrays["header"].tobytes().decode())
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        raise InputError(f"{path}: the response prior's header is damaged") from None
-    if not isinstance(header, dict) or header.get("format") != FORMAT:
-        raise InputError(f"{path}: not a sonda response prior (format {header.get('format') if isinstance(header, dict) else None!r})")
+    arrays, header = load_model(path, ("mean", "loadings", "noise"), fmt=FORMAT, what="response prior")
     if header.get("version") != FORMAT_VERSION or header.get("grid") != GRID:
         raise InputError(f"{path}: response prior version {header.get('version')} / grid {header.get('grid')} "
                          f"is not this sonda's ({FORMAT_VERSION} / {GRID}); relearn it")

@@ -16,6 +16,7 @@ _SUBCOMMAND_MODULES: list[str] = [
     "fitting._cli_response",
     "fitting._cli_light",
     "fitting._cli_prior",
+    "fitting._cli_lighting_prior",
     "fitting._cli_batch",
 ]
 

@@ -278,6 +278,26 @@ class LightingFit:
     candidates: tuple
     tolerance: float | None
     parameters: int
+    #: with a prior (:func:`fit_lighting` ``prior=``): the covariance ``(3K, 3K)`` (coefficient-major,
+    #: index ``3k + channel``) of the completed probe's radiance SH to ``order``, and the solid angle
+    #: observed over the whole sphere's; without one, None and 1
+    covariance: np.ndarray | None = None
+    observed_fraction: float = 1.0
+
+    def irradiance_sigma(self, normals) -> np.ndarray:
+        """Posterior standard deviation of ``E(n)`` ``(M, C)`` (zeros without a prior): the completed
+        probe's uncertainty, carried to the irradiance by ``E_lm = Â_l L_lm``."""
+        normals = np.asarray(normals, np.float64)
+        channels = self.coefficients.shape[1]
+        if self.covariance is None:
+            return np.zeros((normals.shape[0], channels))
+        a = clamped_cosine_coefficients(self.order)[band_of_index(self.order)]
+        basis = np.asarray(sh_basis(normals.astype(np.float32), self.order), np.float64) * a[None, :]
+        sigma = np.empty((normals.shape[0], channels))
+        for c in range(channels):
+            block = self.covariance[c::channels, c::channels]
+            sigma[:, c] = np.sqrt(np.maximum(np.einsum("mk,kj,mj->m", basis, block, basis), 0.0))
+        return sigma
 
     def irradiance_at(self, normals) -> np.ndarray:
         """Model irradiance ``E(n)`` ``(M, C)``: SH part plus the lights."""
@@ -652,7 +672,7 @@ def extract_lights(envmap, count: int, mapping: str = "equirect", *, remainder_o
 # --------------------------------------------------------------------------- model selection
 def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: float = 0.01, window: str = "none",
                  lights=0, max_order: int = 16, max_lights: int = 3, distance=None, mask=None,
-                 normals=None, timings: dict | None = None) -> LightingFit:
+                 normals=None, timings: dict | None = None, prior=None) -> LightingFit:
     """Choose and fit the lighting model of a probe; every choice reports its error.
 
     ``order``: an int, or ``"auto"``: the smallest order (0, 1, 2, 4, 6, …,
@@ -671,10 +691,24 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     (default :func:`normal_grid`, 32 × 16). ``timings``: a dict that receives the
     seconds spent on the reference irradiance (``reference_s``: the error
     evaluation's brute-force sums) and on the model search (``models_s``).
+
+    ``mask``: ``(H, W)`` bool, the pixels to use (True). Without a prior the others are
+    left out (as if black). With ``prior`` (``"default"``, a :class:`fitting.LightingPrior` or
+    the path of one) ``mask`` is what was *observed* — a sky-only capture, a photograph's
+    field of view, a probe with the photographer masked — and the rest of the sphere is
+    filled from the prior's posterior (:func:`fitting.complete_probe`); the model search then
+    runs on the completed probe (its errors are against it), and the fit carries the
+    posterior ``covariance`` of its SH and :meth:`LightingFit.irradiance_sigma`.
     """
     import time
 
     started = time.perf_counter()
+    completion = None
+    if prior is not None:
+        from ._lighting_prior import complete_probe
+
+        completion = complete_probe(envmap, mask, prior, mapping, distance=distance)
+        envmap, mask = completion.image, None
     if window not in WINDOWS:
         raise InputError(f"unknown window {window!r}; use one of {', '.join(WINDOWS)}")
     if not (isinstance(tolerance, (int, float)) and tolerance > 0):
@@ -771,21 +805,27 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     if timings is not None:
         timings["reference_s"] = reference_done - started
         timings["models_s"] = time.perf_counter() - reference_done
+    covariance, observed = None, 1.0
+    if completion is not None:
+        error["reference"] = "the probe completed by the prior"
+        covariance, observed = completion.coefficient_covariance(cand.order), completion.observed_fraction
     return LightingFit(order=cand.order, coefficients=np.asarray(c), irradiance=np.asarray(e), lights=ls,
                        window=window, error=error, candidates=tuple(candidates), tolerance=tolerance,
-                       parameters=cand.parameters)
+                       parameters=cand.parameters, covariance=covariance, observed_fraction=observed)
 
 
 # --------------------------------------------------------------------------- inverse lighting
 @dataclasses.dataclass(frozen=True)
 class InverseLighting:
     """Radiance SH ``coefficients ((L+1)², C)`` (bands with ``Â_l = 0`` are 0: a
-    diffuse object does not see them), the ``albedo`` used or found (C,), and the
-    RMS residual of the fit in pixel units."""
+    diffuse object does not see them, unless a prior fills them), the ``albedo`` used or
+    found (C,), and the RMS residual of the fit in pixel units."""
 
     coefficients: np.ndarray
     albedo: np.ndarray
     residual_rms: float
+    #: with a prior: the posterior covariance ``(3K, 3K)`` of ``coefficients`` (coefficient-major)
+    covariance: np.ndarray | None = None
 
 
 def inverse_lighting_jax(normals, pixel_values, visibility=None, *, order: int, albedo=1.0,
@@ -841,7 +881,8 @@ def _inverse_lighting_jit(normals, values, visibility, albedo, order, unknown, r
 
 
 def inverse_lighting(normals, pixel_values, order: int, *, visibility=None, albedo_scale: str = "known",
-                     albedo=1.0, regularization: float = 0.0, laplacian_power: float = 0.0) -> InverseLighting:
+                     albedo=1.0, regularization: float = 0.0, laplacian_power: float = 0.0,
+                     prior=None) -> InverseLighting:
     """SH lighting from a photograph of a diffuse object with known normals.
 
     ``normals (N, 3)`` unit world normals of the pixels, ``pixel_values (N, C)``
@@ -853,6 +894,11 @@ def inverse_lighting(normals, pixel_values, order: int, *, visibility=None, albe
     the albedo found being returned. Solved in float64 inside
     ``jax.enable_x64(True)``; see :func:`inverse_lighting_jax` for the model and
     gradients. Bands with ``Â_l = 0`` (odd ``l > 1``) are unobservable and 0.
+
+    ``prior`` (``"default"``, a :class:`fitting.LightingPrior` or a path): the MAP lighting under
+    the learned prior instead (:func:`fitting._lighting_prior.inverse_lighting_with_prior`: a
+    nonlinear least squares, Levenberg–Marquardt), for a photo that sees only part of the
+    normals; every band is filled, and ``covariance`` holds the posterior.
     """
     order = _check_order(order)
     n = np.asarray(normals, np.float64)
@@ -876,6 +922,23 @@ def inverse_lighting(normals, pixel_values, order: int, *, visibility=None, albe
     albedo_arr = np.broadcast_to(np.asarray(albedo, np.float64), (v.shape[1],))
     if albedo_scale == "known" and np.any(albedo_arr <= 0):
         raise InputError("albedo must be > 0")
+    if prior is not None:
+        from ._lighting_prior import inverse_lighting_with_prior
+
+        if regularization or laplacian_power:
+            raise InputError("inverse_lighting: give a prior or a regularization, not both")
+        rho = np.ones(v.shape[1]) if albedo_scale == "unknown" else albedo_arr
+        coeffs, cov, _, _ = inverse_lighting_with_prior(n, v, order, prior, visibility=vis, albedo=rho)
+        if albedo_scale == "unknown":  # the same gauge as without a prior: mean radiance 1 per channel
+            rho = coeffs[0] / math.sqrt(4 * math.pi)
+            coeffs = coeffs / rho[None, :]
+            inv = np.tile(1.0 / rho, coeffs.shape[0])
+            cov = cov * np.outer(inv, inv)
+        a_l = clamped_cosine_coefficients(order)[band_of_index(order)]
+        basis = np.asarray(sh_basis(n.astype(np.float32), order), np.float64) * a_l[None, :] / math.pi
+        model = (basis @ coeffs) * rho[None, :] * (1.0 if vis is None else vis[:, None])
+        return InverseLighting(coefficients=coeffs, albedo=np.asarray(rho, np.float64),
+                               residual_rms=float(np.sqrt(np.mean((model - v) ** 2))), covariance=cov)
     with jax.enable_x64(True):
         coeffs, alb, ok, model = _inverse_lighting_jit(
             jnp.asarray(n), jnp.asarray(v), None if vis is None else jnp.asarray(vis), jnp.asarray(albedo_arr),

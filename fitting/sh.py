@@ -461,7 +461,7 @@ def window_sh(coeffs, kind: str = "hann", *, target: str = "radiance", check_dir
 
 # --------------------------------------------------------------------------- least squares
 def fit_sh(directions, values, order: int, *, weights=None, regularization: float = 0.0,
-           laplacian_power: float = 0.0) -> np.ndarray:
+           laplacian_power: float = 0.0, prior=None, return_covariance: bool = False):
     """Least-squares SH fit to scattered samples: ``((order+1)², C)`` float64.
 
     Minimises ``Σ_i w_i ‖Σ_k c_k Y_k(ω_i) − v_i‖² + λ Σ_k (l_k(l_k+1))^p c_k²``
@@ -476,6 +476,13 @@ def fit_sh(directions, values, order: int, *, weights=None, regularization: floa
     normal equations square the condition number, so the function refuses a
     system whose condition number exceeds 1e12 (too few samples, a hemisphere
     at high order without regularisation) with what to change.
+
+    With ``prior`` (``"default"``, a :class:`fitting.LightingPrior` or a ``.npz`` path) the
+    samples are RGB radiance and ``weights`` their solid angles (sr, required): the fit is
+    the SH of the samples completed by the prior's posterior where they do not reach
+    (:func:`fitting._lighting_prior.fit_sh_with_prior`), a MAP fit from partial data.
+    ``return_covariance=True`` (with a prior) also returns its posterior covariance
+    ``(3K, 3K)`` (coefficient-major): ``(coefficients, covariance)``.
     """
     order = _check_order(order)
     d = np.asarray(directions, np.float64)
@@ -497,6 +504,18 @@ def fit_sh(directions, values, order: int, *, weights=None, regularization: floa
         raise InputError(f"weights must be {d.shape[0]} finite non-negative numbers")
     if regularization < 0 or laplacian_power < 0:
         raise InputError("regularization and laplacian_power must be >= 0")
+    if prior is not None:
+        from ._lighting_prior import fit_sh_with_prior
+
+        if weights is None:
+            raise InputError("fit_sh with a prior needs weights: the samples' solid angles in steradians")
+        if regularization or laplacian_power:
+            raise InputError("fit_sh: give a prior or a regularization, not both (the prior is the regulariser)")
+        if squeeze:
+            raise InputError("fit_sh with the lighting prior needs RGB values (N, 3)")
+        return fit_sh_with_prior(d, v, w, order, prior, return_covariance=return_covariance)
+    if return_covariance:
+        raise InputError("fit_sh: return_covariance needs a prior (a least-squares fit without one has no posterior)")
     bands = band_of_index(order).astype(np.float64)
     penalty = float(regularization) * (bands * (bands + 1)) ** float(laplacian_power)
     if laplacian_power == 0:

@@ -115,7 +115,7 @@ def test_runner_rejects_an_unknown_experiment(capsys):
 
 
 def test_every_registered_experiment_is_listed():
-    assert list(runner.EXPERIMENTS) == ["response", "merge", "self_consistency", "lighting", "lighting_models", "ao",
+    assert list(runner.EXPERIMENTS) == ["response", "merge", "self_consistency", "lighting", "lighting_models", "lighting_prior", "ao",
                                         "render_targets", "texture_formats", "stability", "ground_truth",
                                         "materials", "response_prior",
                                         "learned_response", "reliability"]

@@ -1,0 +1,178 @@
+"""Lighting from part of the sphere, with and without the learned prior, leave-one-probe-out.
+
+Probes: the 21 lat-longs of ``data/lighting_probes`` (128 × 64; the sample probes and 11 Poly
+Haven HDRIs, ``data/README.md``). For each probe, a prior is learned from the other 20 alone
+(:func:`fitting.learn_lighting_prior` with its own leave-one-probe-out choice of components and
+data weight: the held-out probe is in neither the prior nor its tuning). Observations
+(:func:`fitting.observation_masks`): the upper hemisphere (a sky-only capture), a 90° view facing
+−Z (a photograph; also averaged over four headings), and the sphere without a 30° cone around the
+nadir (the photographer masked out). Error: the mean full-sphere irradiance error relative to the
+mean (:func:`fitting.irradiance_error`, 32 × 16 normals) against the brute-force irradiance of the
+whole probe, of
+
+* **prior, completed**: the probe completed by the posterior median
+  (:func:`fitting.complete_probe`), brute-force irradiance;
+* **prior, SH 2**: ``fit_lighting(..., mask, prior, order=2)``, the order-2 SH a renderer uploads;
+* **no prior**: order-2 SH fitted to the observed pixels by :func:`fitting.fit_sh`, the best of three
+  Laplacian strengths (``λ = 1e-3, 1e-2, 1e-1``, ``p = 1``), chosen per probe with the truth (an
+  oracle: the best today's tools can do).
+
+Calibration: the share of normals whose true irradiance (luminance) lies within the 95 % band
+(±1.96 σ) of ``fit_lighting``'s posterior (``LightingFit.irradiance_sigma``), over the probes.
+
+Inverse lighting: a photo of a white box's corner (its +X, +Y and +Z faces, 1 % noise) under each
+held-out probe, order-2 lighting by :func:`fitting.inverse_lighting` with the held-out prior (its
+data weight tuned on the other probes' simulated photos) and without (the best of
+``λ = 1e-4, 1e-2, 1``, chosen with the truth).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+import irradiance
+from irradiance import probe
+
+from ._common import Result, log_progress, markdown_table, new_figure, save_figure, write_report
+
+NAME = "lighting_prior"
+TASKS = (("upper", 0.0), ("view90", 0.0), ("view90", 0.25), ("view90", 0.5), ("view90", 0.75), ("photographer", 0.0))
+STRENGTHS = (1e-3, 1e-2, 1e-1)
+TARGETS = {"upper": (0.10, 0.20), "view90": (0.35, None)}
+
+
+def _probes():
+    folder = Path(irradiance.sample_data("lighting_probes"))
+    return [(p.stem, irradiance.read_hdr(p)) for p in sorted(folder.glob("*.hdr"))]
+
+
+def _no_prior_error(image, observed, truth, normals):
+    from fitting import fit_sh, irradiance_error, irradiance_sh
+    from fitting.sh import eval_sh
+
+    h, w = image.shape[:2]
+    dirs = probe.directions(h, w, "equirect")[observed]
+    omega = probe.solid_angle(h, w, "equirect")[observed]
+    best = np.inf
+    for lam in STRENGTHS:
+        c = fit_sh(dirs, image[observed], 2, weights=omega, regularization=lam, laplacian_power=1.0)
+        model = eval_sh(irradiance_sh(c), normals.astype(np.float32))
+        best = min(best, irradiance_error(model, truth)["mean"])
+    return best
+
+
+def _box_corner(image, prior, normals):
+    """Order-2 irradiance error of inverse lighting from a white box corner's photo, with and without the prior."""
+    from fitting import eval_sh, inverse_lighting, irradiance_error, irradiance_sh
+
+    h, w = image.shape[:2]
+    dirs = probe.directions(h, w, "equirect").reshape(-1, 3)
+    omega = probe.solid_angle(h, w, "equirect").reshape(-1)
+    radiance = image.reshape(-1, 3).astype(np.float64)
+    faces = np.eye(3)
+    photo = (np.maximum(faces @ dirs.T, 0.0) * omega) @ radiance / np.pi
+    photo = photo * (1.0 + 0.01 * np.random.default_rng(1).standard_normal(photo.shape))
+    truth = (np.maximum(normals @ dirs.T, 0.0) * omega) @ radiance
+
+    def error(fit):
+        return irradiance_error(eval_sh(irradiance_sh(fit.coefficients), normals.astype(np.float32)), truth)["mean"]
+
+    with_prior = error(inverse_lighting(faces, photo, 2, prior=prior))
+    without = min(error(inverse_lighting(faces, photo, 2, regularization=lam)) for lam in (1e-4, 1e-2, 1.0))
+    return with_prior, without
+
+
+def run(out: Path, *, quick: bool = False) -> Result:
+    from fitting import (brute_force_irradiance, complete_probe, fit_lighting, irradiance_error,
+                         learn_lighting_prior, normal_grid, observation_masks)
+    from fitting.lighting import LUMINANCE_WEIGHTS
+
+    start = time.perf_counter()
+    probes = _probes()
+    if quick:
+        probes = probes[::3]
+    names = [n for n, _ in probes]
+    normals = normal_grid()
+    rows = []      # probe, task, heading, completed, sh2, no prior, coverage
+    chosen = []
+    inverse_rows = []   # probe, with prior, without (oracle λ)
+    for name, image in probes:
+        others = [img for n, img in probes if n != name]
+        prior = learn_lighting_prior(others, names=[n for n in names if n != name],
+                                     components=8 if quick else "auto", beta=100.0 if quick else "auto",
+                                     inverse_beta=1e4 if quick else "auto")
+        chosen.append((name, prior.components, prior.beta, prior.posterior_scale, prior.info["inverse_beta"]))
+        h, w = image.shape[:2]
+        masks = observation_masks(probe.directions(h, w, "equirect"))
+        for task, heading in TASKS:
+            view = np.roll(image, int(round(heading * w)), axis=1)
+            truth = brute_force_irradiance(view, normals)
+            observed = masks[task]
+            completion = complete_probe(view, observed, prior)
+            completed = irradiance_error(brute_force_irradiance(completion.image, normals), truth)["mean"]
+            fit = fit_lighting(view, order=2, mask=observed, prior=prior)
+            sh2 = irradiance_error(fit.irradiance_at(normals), truth)["mean"]
+            sigma = fit.irradiance_sigma(normals) @ LUMINANCE_WEIGHTS
+            miss = np.abs(fit.irradiance_at(normals) @ LUMINANCE_WEIGHTS - truth @ LUMINANCE_WEIGHTS)
+            coverage = float(np.mean(miss <= 1.96 * sigma))
+            rows.append((name, task, heading, completed, sh2, _no_prior_error(view, observed, truth, normals),
+                         coverage))
+        inverse_rows.append((name, *_box_corner(image, prior, normals)))
+        log_progress(NAME, f"{name}: prior of {prior.components} components, beta {prior.beta:g}")
+
+    def pick(task, col, heading=None):
+        return np.array([r[col] for r in rows if r[1] == task and (heading is None or r[2] == heading)])
+
+    summary = []
+    for task, heading, label in (("upper", 0.0, "upper hemisphere"), ("view90", 0.0, "90° view facing −Z"),
+                                 ("view90", None, "90° view, 4 headings"), ("photographer", 0.0,
+                                                                           "all but a 30° nadir cone")):
+        summary.append((label, float(np.median(pick(task, 3, heading))), float(np.max(pick(task, 3, heading))),
+                        float(np.median(pick(task, 4, heading))), float(np.max(pick(task, 4, heading))),
+                        float(np.median(pick(task, 5, heading))), float(np.max(pick(task, 5, heading))),
+                        float(np.median(pick(task, 6, heading)))))
+    up, v0 = summary[0], summary[1]
+    inv_prior = np.array([r[1] for r in inverse_rows])
+    inv_plain = np.array([r[2] for r in inverse_rows])
+    findings = (f"Leave-one-probe-out over {len(probes)} probes, the prior learned from the other "
+                f"{len(probes) - 1}. Upper hemisphere: median {up[1]:.3f}, worst {up[2]:.3f} of the mean irradiance "
+                f"with the prior (completed probe; order-2 SH {up[3]:.3f} / {up[4]:.3f}) against {up[5]:.3f} / "
+                f"{up[6]:.3f} without (oracle-tuned Laplacian); targets ≤ 0.10 / ≤ 0.20. A 90° view facing −Z: "
+                f"median {v0[1]:.3f} (SH 2 {v0[3]:.3f}) against {v0[5]:.3f} without; target ≤ 0.35. The 95 % "
+                f"band of the posterior covers the true irradiance at a median {100 * up[7]:.0f} % of the normals "
+                f"(upper) and {100 * v0[7]:.0f} % (90° view). Inverse lighting from a photo of a box corner: "
+                f"median {np.median(inv_prior):.3f} with the prior against {np.median(inv_plain):.3f} without "
+                f"(better on {int(np.sum(inv_prior < inv_plain))}/{len(inverse_rows)} probes).")
+    sections = [
+        ("Median and worst over probes", markdown_table(
+            ["observed", "prior: completed, median", "worst", "prior: SH 2, median", "worst",
+             "no prior (oracle λ), median", "worst", "95 % band coverage (median)"], summary)),
+        ("Hyperparameters chosen per held-out probe (from the other probes only)", markdown_table(
+            ["held out", "components", "beta", "posterior scale", "inverse beta"], chosen)),
+        ("Inverse lighting from a photo of a box corner (order 2)", markdown_table(
+            ["held out", "with the prior", "without (oracle λ)"], inverse_rows)),
+        ("Every probe × observation", markdown_table(
+            ["probe", "observed", "heading (turns)", "prior: completed", "prior: SH 2", "no prior", "coverage"],
+            rows)),
+    ]
+    fig, axes = new_figure(1, 2, (12, 4))
+    for ax, (task, heading, title) in zip(axes[0], (("upper", 0.0, "upper hemisphere"),
+                                                     ("view90", 0.0, "90° view facing −Z"))):
+        x = np.arange(len(probes))
+        ax.bar(x - 0.2, pick(task, 3, heading), width=0.4, label="prior (completed)")
+        ax.bar(x + 0.2, pick(task, 5, heading), width=0.4, label="no prior (oracle λ)")
+        target = TARGETS[task][0]
+        ax.axhline(target, color="k", lw=0.8, ls="--", label=f"median target {target}")
+        ax.set_yscale("log")
+        ax.set_xticks(x, names if not quick else names, rotation=60, ha="right", fontsize=7)
+        ax.set_title(title)
+        ax.set_ylabel("mean irradiance error")
+        ax.legend(fontsize=7)
+    plot = save_figure(fig, out, NAME)
+    path = write_report(out, NAME, title="Lighting from part of the sphere: the learned prior, leave-one-probe-out",
+                        setup=__doc__.split("\n\n", 1)[1], sections=sections, findings=findings, quick=quick,
+                        elapsed_s=time.perf_counter() - start)
+    return Result(NAME, path, plot, findings, rows)
