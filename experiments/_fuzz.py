@@ -294,6 +294,19 @@ def prior(p: Path) -> None:
     assert np.all(np.isfinite(fitting.ResponsePrior.load(p).mean))
 
 
+def lighting_prior(p: Path) -> None:
+    import fitting
+
+    prior = fitting.LightingPrior.load(p)
+    assert np.all(np.isfinite(prior.mean)) and np.all(np.isfinite(prior.precision))
+
+
+def _bundled_lighting_prior() -> Path:
+    import fitting
+
+    return Path(fitting._lighting_prior.BUNDLED)
+
+
 class Reader:
     """A reader under test: its seeds (real files, or ``(name, make)`` derived from real files)."""
 
@@ -343,4 +356,6 @@ READERS: dict[str, Reader] = {
     "gltf": Reader(".gltf", mesh, DATA / "meshes" / "gltf" / "BoxTextured.gltf", (),
                    ("render/mesh.py", "render/material.py")),
     "prior_npz": Reader(".npz", prior, _bundled_prior, (), ("fitting/_prior.py",)),
+    "lighting_prior_npz": Reader(".npz", lighting_prior, _bundled_lighting_prior, (),
+                                 ("fitting/_lighting_prior.py", "fitting/_model_file.py")),
 }

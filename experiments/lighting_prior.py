@@ -20,10 +20,11 @@ whole probe, of
 Calibration: the share of normals whose true irradiance (luminance) lies within the 95 % band
 (±1.96 σ) of ``fit_lighting``'s posterior (``LightingFit.irradiance_sigma``), over the probes.
 
-Inverse lighting: a photo of a white box's corner (its +X, +Y and +Z faces, 1 % noise) under each
-held-out probe, order-2 lighting by :func:`fitting.inverse_lighting` with the held-out prior (its
-data weight tuned on the other probes' simulated photos) and without (the best of
-``λ = 1e-4, 1e-2, 1``, chosen with the truth).
+Inverse lighting: a photo of a white object under each held-out probe (1 % noise), order-2
+lighting by :func:`fitting.inverse_lighting` with the held-out prior (its data weight tuned on the
+other probes' simulated photos) and without (the best of ``λ = 1e-4, 1e-2, 1``, chosen with the
+truth). Objects: a box's corner (its +X, +Y and +Z faces: three normals) and the Stanford bunny
+seen from +Z (its front-facing vertex normals stand for the pixels; no self-shadowing).
 """
 
 from __future__ import annotations
@@ -64,24 +65,35 @@ def _no_prior_error(image, observed, truth, normals):
     return best
 
 
-def _box_corner(image, prior, normals):
-    """Order-2 irradiance error of inverse lighting from a white box corner's photo, with and without the prior."""
+def _bunny_normals() -> np.ndarray:
+    """The unit normals a camera on +Z sees on the Stanford bunny: its front-facing vertex normals."""
+    from render.mesh import load_mesh
+
+    mesh = load_mesh(irradiance.sample_data("meshes", "bunny.obj"), materials=False)
+    n = np.asarray(mesh.normals, np.float64)
+    n = n / np.linalg.norm(n, axis=1, keepdims=True)
+    return n[n[:, 2] > 0.05]
+
+
+def _inverse(image, prior, normals, pixel_normals):
+    """Order-2 irradiance error of inverse lighting from a white object's photo (``pixel_normals``, 1 % noise),
+    with the prior and without it (the best of three Laplacian strengths, picked with the truth)."""
     from fitting import eval_sh, inverse_lighting, irradiance_error, irradiance_sh
 
     h, w = image.shape[:2]
     dirs = probe.directions(h, w, "equirect").reshape(-1, 3)
     omega = probe.solid_angle(h, w, "equirect").reshape(-1)
     radiance = image.reshape(-1, 3).astype(np.float64)
-    faces = np.eye(3)
-    photo = (np.maximum(faces @ dirs.T, 0.0) * omega) @ radiance / np.pi
+    photo = (np.maximum(pixel_normals @ dirs.T, 0.0) * omega) @ radiance / np.pi
     photo = photo * (1.0 + 0.01 * np.random.default_rng(1).standard_normal(photo.shape))
     truth = (np.maximum(normals @ dirs.T, 0.0) * omega) @ radiance
 
     def error(fit):
         return irradiance_error(eval_sh(irradiance_sh(fit.coefficients), normals.astype(np.float32)), truth)["mean"]
 
-    with_prior = error(inverse_lighting(faces, photo, 2, prior=prior))
-    without = min(error(inverse_lighting(faces, photo, 2, regularization=lam)) for lam in (1e-4, 1e-2, 1.0))
+    with_prior = error(inverse_lighting(pixel_normals, photo, 2, prior=prior))
+    without = min(error(inverse_lighting(pixel_normals, photo, 2, regularization=lam))
+                  for lam in (1e-4, 1e-2, 1.0))
     return with_prior, without
 
 
@@ -98,7 +110,8 @@ def run(out: Path, *, quick: bool = False) -> Result:
     normals = normal_grid()
     rows = []      # probe, task, heading, completed, sh2, no prior, coverage
     chosen = []
-    inverse_rows = []   # probe, with prior, without (oracle λ)
+    inverse_rows = []   # probe, box corner with prior, without (oracle λ), bunny with, without
+    bunny = _bunny_normals()
     for name, image in probes:
         others = [img for n, img in probes if n != name]
         prior = learn_lighting_prior(others, names=[n for n in names if n != name],
@@ -120,7 +133,8 @@ def run(out: Path, *, quick: bool = False) -> Result:
             coverage = float(np.mean(miss <= 1.96 * sigma))
             rows.append((name, task, heading, completed, sh2, _no_prior_error(view, observed, truth, normals),
                          coverage))
-        inverse_rows.append((name, *_box_corner(image, prior, normals)))
+        inverse_rows.append((name, *_inverse(image, prior, normals, np.eye(3)),
+                             *_inverse(image, prior, normals, bunny)))
         log_progress(NAME, f"{name}: prior of {prior.components} components, beta {prior.beta:g}")
 
     def pick(task, col, heading=None):
@@ -137,6 +151,8 @@ def run(out: Path, *, quick: bool = False) -> Result:
     up, v0 = summary[0], summary[1]
     inv_prior = np.array([r[1] for r in inverse_rows])
     inv_plain = np.array([r[2] for r in inverse_rows])
+    bun_prior = np.array([r[3] for r in inverse_rows])
+    bun_plain = np.array([r[4] for r in inverse_rows])
     findings = (f"Leave-one-probe-out over {len(probes)} probes, the prior learned from the other "
                 f"{len(probes) - 1}. Upper hemisphere: median {up[1]:.3f}, worst {up[2]:.3f} of the mean irradiance "
                 f"with the prior (completed probe; order-2 SH {up[3]:.3f} / {up[4]:.3f}) against {up[5]:.3f} / "
@@ -145,15 +161,18 @@ def run(out: Path, *, quick: bool = False) -> Result:
                 f"band of the posterior covers the true irradiance at a median {100 * up[7]:.0f} % of the normals "
                 f"(upper) and {100 * v0[7]:.0f} % (90° view). Inverse lighting from a photo of a box corner: "
                 f"median {np.median(inv_prior):.3f} with the prior against {np.median(inv_plain):.3f} without "
-                f"(better on {int(np.sum(inv_prior < inv_plain))}/{len(inverse_rows)} probes).")
+                f"(better on {int(np.sum(inv_prior < inv_plain))}/{len(inverse_rows)} probes); of the bunny's "
+                f"{len(bunny)} front-facing normals: {np.median(bun_prior):.3f} with, {np.median(bun_plain):.3f} "
+                f"without (target: halved).")
     sections = [
         ("Median and worst over probes", markdown_table(
             ["observed", "prior: completed, median", "worst", "prior: SH 2, median", "worst",
              "no prior (oracle λ), median", "worst", "95 % band coverage (median)"], summary)),
         ("Hyperparameters chosen per held-out probe (from the other probes only)", markdown_table(
             ["held out", "components", "beta", "posterior scale", "inverse beta"], chosen)),
-        ("Inverse lighting from a photo of a box corner (order 2)", markdown_table(
-            ["held out", "with the prior", "without (oracle λ)"], inverse_rows)),
+        ("Inverse lighting from a photo of a white object (order 2)", markdown_table(
+            ["held out", "box corner: with the prior", "without (oracle λ)", "bunny: with the prior",
+             "without (oracle λ)"], inverse_rows)),
         ("Every probe × observation", markdown_table(
             ["probe", "observed", "heading (turns)", "prior: completed", "prior: SH 2", "no prior", "coverage"],
             rows)),

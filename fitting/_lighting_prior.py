@@ -785,11 +785,11 @@ INVERSE_GRID = (16, 32)
 INVERSE_BETA_GRID = tuple(float(b) for b in 10.0 ** np.arange(2.0, 5.01, 1.0))
 #: the relative noise of the simulated photographs the inverse data weight is tuned on
 INVERSE_NOISE = 0.01
-#: Levenberg–Marquardt's tolerances on the log field (log units: 1e-6 is far below what the photo determines)
+#: BFGS's tolerances on the log field (log units: 1e-6 is far below what the photo determines)
 INVERSE_RTOL = 1e-6
 INVERSE_ATOL = 1e-8
-#: a photo of a few normals leaves a long flat valley to the prior: some fits take 300+ steps
-INVERSE_MAX_STEPS = 1024
+#: BFGS takes 1000–1500 cheap steps along the prior's flat valley (0.1 s); the budget leaves room
+INVERSE_MAX_STEPS = 8192
 
 
 def _inverse_residual(a, data):
@@ -801,12 +801,19 @@ def _inverse_residual(a, data):
     return jnp.concatenate([data_part, root @ (a - mean)])
 
 
+def _inverse_objective(a, data):
+    r = _inverse_residual(a, data)
+    return 0.5 * jnp.sum(r * r)
+
+
 @jax.jit
 def _inverse_solve(a0, data):
     import optimistix as optx
 
-    sol = optx.least_squares(_inverse_residual, optx.LevenbergMarquardt(rtol=INVERSE_RTOL, atol=INVERSE_ATOL), a0,
-                             data, max_steps=INVERSE_MAX_STEPS, throw=False)
+    # BFGS on ½‖r‖²: a photo of a few normals leaves a long, nearly flat valley to the prior, where
+    # Levenberg–Marquardt took 300–1000 steps (up to 80 s) and BFGS takes 0.2–2 s to the same optimum
+    sol = optx.minimise(_inverse_objective, optx.BFGS(rtol=INVERSE_RTOL, atol=INVERSE_ATOL), a0, data,
+                        max_steps=INVERSE_MAX_STEPS, throw=False)
     jac = jax.jacfwd(_inverse_residual)(sol.value, data)
     return sol.value, sol.result == optx.RESULTS.successful, jac
 
@@ -834,8 +841,8 @@ def inverse_lighting_with_prior(normals, pixel_values, order: int, prior, *, vis
     Model: ``B_i = ρ/π · V_i · Σ_k Â_l Y_k(n_i) L_k(a)`` with the radiance SH
     ``L_k(a) = Σ_j Ω_j Y_k(ω_j) exp(Y(ω_j)ᵀ a)`` of the log field over a 64 × 32 grid, and
     ``−2 ln p = β Σ_i w_i ((model_i − B_i)/B̄)² + (a − μ)ᵀ P (a − μ)`` (``w_i = 1/N``, ``B̄`` the mean
-    pixel value: relative errors, independent of the pixel count). Nonlinear in ``a``: Levenberg–Marquardt
-    (optimistix) from the prior mean at the photo's exposure. ``β`` defaults to the prior's
+    pixel value: relative errors, independent of the pixel count). Nonlinear in ``a``: BFGS on the
+    objective (optimistix) from the prior mean at the photo's exposure. ``β`` defaults to the prior's
     ``inverse_beta`` (tuned on simulated photos of the training probes). The posterior is the Laplace
     approximation ``(JᵀJ)⁻¹`` at the optimum, carried to ``L`` by its Jacobian.
 
@@ -873,7 +880,7 @@ def inverse_lighting_with_prior(normals, pixel_values, order: int, prior, *, vis
         a, ok, jac = _inverse_solve(jnp.asarray(a0), data)
         a, ok, jac = np.asarray(a), bool(ok), np.asarray(jac)
     if not ok or not np.all(np.isfinite(a)):
-        raise InputError("inverse lighting with the prior did not converge (optimistix Levenberg-Marquardt): "
+        raise InputError("inverse lighting with the prior did not converge (optimistix BFGS): "
                          "check the normals and pixel values, or fit without the prior")
     cov_a = np.linalg.pinv(jac.T @ jac, hermitian=True)
     radiance = np.exp(field @ a.reshape(-1, CHANNELS))                          # (G, 3)

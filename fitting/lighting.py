@@ -401,8 +401,13 @@ def load_lighting(path) -> LightingFit:
     if tolerance is not None:
         tolerance = float(_file_array(path, tolerance, "error.tolerance", ()))
     window = doc.get("window", "none")
+    observed = doc.get("observed", {}).get("fraction", 1.0) if isinstance(doc.get("observed"), dict) else 1.0
+    observed = float(_file_array(path, observed, "observed.fraction", (), nonnegative=True))
+    if observed > 1.0:
+        raise InputError(f"{path}: observed.fraction {observed} must be in [0, 1]")
     return LightingFit(order, coefficients, irradiance, tuple(lights), str(window), err, tuple(candidates),
-                       tolerance, _sh_parameters(order, channels) + len(lights) * (2 + channels))
+                       tolerance, _sh_parameters(order, channels) + len(lights) * (2 + channels),
+                       observed_fraction=observed)
 
 
 def _sh_parameters(order: int, channels: int) -> int:
@@ -897,7 +902,7 @@ def inverse_lighting(normals, pixel_values, order: int, *, visibility=None, albe
 
     ``prior`` (``"default"``, a :class:`fitting.LightingPrior` or a path): the MAP lighting under
     the learned prior instead (:func:`fitting._lighting_prior.inverse_lighting_with_prior`: a
-    nonlinear least squares, Levenberg–Marquardt), for a photo that sees only part of the
+    nonlinear least squares, BFGS), for a photo that sees only part of the
     normals; every band is filled, and ``covariance`` holds the posterior.
     """
     order = _check_order(order)

@@ -29,7 +29,7 @@ atexit.register(shutil.rmtree, WORK, ignore_errors=True)
 #: name → (the reader's first seed: its real sample file, or sonda's output for a crop of one; suffix; reader)
 READERS = {name: (lambda r=r: r.seeds(WORK)[0], r.suffix, r.call) for name, r in _fuzz.READERS.items()}
 # slow decoders get fewer examples in the suite (RAW: rawpy's demosaic of a 4 MB DNG, ~0.3 s each)
-SHARE = {"dng": 0.2, "jpeg_exif": 0.5, "ply": 0.5, "prior_npz": 0.5}
+SHARE = {"dng": 0.2, "jpeg_exif": 0.5, "ply": 0.5, "prior_npz": 0.5, "lighting_prior_npz": 0.5}
 
 
 def _hold(reader, data: bytes, suffix: str) -> None:
@@ -93,7 +93,7 @@ def _options(parser, command):
 _VALUES = ["", "-1", "0", "nan", "inf", "1e400", "abc", "3x", "1,2", "999999999", "0.5,0.5,0.5",
            "/nonexistent/in.hdr", "/nonexistent/out", "dorf", "none", "auto", "emor", "64x48"]
 # commands that only ever run on inputs that exist: with the paths above none of them can start a long job
-CLI_COMMANDS = [("fitting", c) for c in ("calibrate", "merge", "light", "learn-prior")] + \
+CLI_COMMANDS = [("fitting", c) for c in ("calibrate", "merge", "light", "learn-prior", "learn-lighting-prior")] + \
                [("render", c) for c in ("still", "composite")]
 
 

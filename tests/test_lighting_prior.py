@@ -315,6 +315,7 @@ def test_cli_learns_a_prior_and_light_uses_it(tmp_path):
     std = np.array(doc["uncertainty"]["radiance_std"])
     assert std.shape == (9, 3) and np.all(std > 0)
     assert np.array(doc["uncertainty"]["irradiance_std"]).shape == (512, 3)
+    assert fitting.load_lighting(tmp_path / "sky.json").observed_fraction == pytest.approx(0.5)
     missing = _cli("light", PROBES / f"{HELD_OUT}.hdr", "--mapping", "equirect", "--prior", tmp_path / "no.npz",
                    "--out", tmp_path / "x.json")
     assert missing.returncode == 2 and "no such lighting prior" in missing.stderr
