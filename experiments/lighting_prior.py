@@ -20,6 +20,13 @@ whole probe, of
 Calibration: the share of normals whose true irradiance (luminance) lies within the 95 % band
 (±1.96 σ) of ``fit_lighting``'s posterior (``LightingFit.irradiance_sigma``), over the probes.
 
+What is and is not held out: every number the prior learns (its mean, covariance, components,
+data weights and posterior scale) comes from the other 20 probes. The model's design was not: the
+log field, its order 6 and the geometric-mean cross-validation score were chosen while looking at
+leave-one-out figures on these same 21 probes (a radiance-SH prior, order 4 and an arithmetic score
+were tried and read worse), and no probe outside them has tested the choice. Read the figures as
+cross-validated, not as a fresh test set's.
+
 Inverse lighting: a photo of a white object under each held-out probe (1 % noise), order-2
 lighting by :func:`fitting.inverse_lighting` with the held-out prior (its data weight tuned on the
 other probes' simulated photos) and without (the best of ``λ = 1e-4, 1e-2, 1``, chosen with the

@@ -171,9 +171,14 @@ def fit_probe(path: Path, image, mapping: str, options: dict, timings: dict | No
     if options.get("observed") is not None:
         seen = observation_masks(probe.directions(h, w, mapping, distance=options["distance"]))[options["observed"]]
         mask = seen if mask is None else mask & seen
+    prior = options.get("prior")
+    if prior is not None:  # completed once: the fit uses it and the preview shows it
+        from ._lighting_prior import complete_probe
+
+        prior = complete_probe(image, mask, prior, mapping, distance=options["distance"])
     fit = fit_lighting(image, mapping, order=options["order"], tolerance=options["tolerance"],
                        window=options["window"], lights=options["lights"], max_order=options["max_order"],
-                       distance=options["distance"], mask=mask, timings=timings, prior=options.get("prior"))
+                       distance=options["distance"], mask=mask, timings=timings, prior=prior)
     document = {
         "format": "sonda SH lighting v1",
         "source": str(path),
@@ -222,12 +227,9 @@ def fit_probe(path: Path, image, mapping: str, options: dict, timings: dict | No
                        "(shape of coefficients.radiance); irradiance_std of E(n) at the 32x16 lat-long grid "
                        "of normals (row-major, see 'frame'), RGB",
         }
-    shown = image
-    if options.get("prior") is not None:  # show the probe the fit saw: observed pixels, the rest completed
-        from ._lighting_prior import complete_probe
-
-        shown = complete_probe(image, mask, options["prior"], mapping, distance=options["distance"]).image
-    preview = _preview(shown, mapping, fit, options["distance"], None if options.get("prior") else mask)
+    # with a prior, show the probe the fit saw: the observed pixels, the rest completed
+    shown = image if prior is None else prior.image
+    preview = _preview(shown, mapping, fit, options["distance"], None if prior is not None else mask)
     return document, preview, fit
 
 

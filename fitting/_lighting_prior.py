@@ -74,12 +74,13 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
+import optimistix as optx
 
 from irradiance import InputError, probe
 from irradiance._errors import check_finite
 
 from ._model_file import json_default, load_model, save_model
-from .sh import _check_order, band_of_index, clamped_cosine_coefficients, project_weighted, sh_basis
+from .sh import _check_order, band_of_index, clamped_cosine_coefficients, project_weighted, sh_basis, sh_order
 
 FORMAT = "sonda.lighting_prior"
 FORMAT_VERSION = 1
@@ -319,13 +320,6 @@ def posterior_field(directions, values, weights, prior: LightingPrior, *, beta: 
     return a.reshape(k, CHANNELS), 0.5 * (cov + cov.T), floor_value
 
 
-def sh_order_of(k: int) -> int:
-    order = int(round(math.sqrt(k))) - 1
-    if (order + 1) ** 2 != k:
-        raise InputError(f"{k} coefficients are not a full SH order")
-    return order
-
-
 def _propagate(jac: list[np.ndarray], log_covariance: np.ndarray) -> np.ndarray:
     """Covariance ``(3T, 3T)`` (target-major) of targets with per-channel Jacobians ``J_c (T, K)``."""
     t, k = jac[0].shape
@@ -371,7 +365,7 @@ class ProbeCompletion:
     def _jacobians(self, targets) -> list[np.ndarray]:
         """Per channel ``J_c = Σ_hidden Ω exp f_c(ω) t(ω) Y(ω)ᵀ`` for target rows ``t(d) (N, T)``."""
         dirs, omega = self._hidden()
-        order = sh_order_of(self.log_coefficients.shape[0])
+        order = sh_order(self.log_coefficients.shape[0])
         out = [0.0] * CHANNELS
         for sl, basis in _basis_blocks(dirs, order):
             radiance = np.exp(basis @ self.log_coefficients)
@@ -402,7 +396,7 @@ class ProbeCompletion:
         h, w = self.observed.shape
         dirs = probe.directions(h, w, self.mapping, distance=self.distance).reshape(-1, 3)
         out = np.zeros((dirs.shape[0], CHANNELS))
-        for sl, basis in _basis_blocks(dirs, sh_order_of(self.log_coefficients.shape[0])):
+        for sl, basis in _basis_blocks(dirs, sh_order(self.log_coefficients.shape[0])):
             for c in range(CHANNELS):
                 block = self.log_covariance[c::CHANNELS, c::CHANNELS]
                 out[sl, c] = np.sqrt(np.maximum(np.einsum("nk,kj,nj->n", basis, block, basis), 0.0))
@@ -686,8 +680,6 @@ def _posterior_scale(data: list[_ProbeData], order: int, components: int, beta: 
             hidden = ~observed
             grow = np.exp(basis[hidden] @ a.reshape(k, CHANNELS))                  # (N_h, 3)
             fill = np.maximum(grow - held.floors[t], 0.0)
-            filled = radiance.copy()
-            filled[hidden] = fill
             c_hidden = cosine[rows][:, hidden]
             miss = np.abs((c_hidden @ fill - c_hidden @ radiance[hidden]) @ LUMINANCE)
             # luminance Jacobian: Σ_c ℓ_c J_c, J_c = Σ_hidden cosine exp f_c Y
@@ -808,8 +800,6 @@ def _inverse_objective(a, data):
 
 @jax.jit
 def _inverse_solve(a0, data):
-    import optimistix as optx
-
     # BFGS on ½‖r‖²: a photo of a few normals leaves a long, nearly flat valley to the prior, where
     # Levenberg–Marquardt took 300–1000 steps (up to 80 s) and BFGS takes 0.2–2 s to the same optimum
     sol = optx.minimise(_inverse_objective, optx.BFGS(rtol=INVERSE_RTOL, atol=INVERSE_ATOL), a0, data,
@@ -885,7 +875,6 @@ def inverse_lighting_with_prior(normals, pixel_values, order: int, prior, *, vis
     cov_a = np.linalg.pinv(jac.T @ jac, hermitian=True)
     radiance = np.exp(field @ a.reshape(-1, CHANNELS))                          # (G, 3)
     coeffs = quadrature @ radiance
-    k_out = quadrature.shape[0]
     jl = [(quadrature * radiance[:, c][None, :]) @ field for c in range(CHANNELS)]  # (K_out, K) per channel
     cov = _propagate(jl, cov_a)
     return coeffs, cov, a.reshape(-1, CHANNELS), ok

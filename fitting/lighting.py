@@ -698,8 +698,8 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     evaluation's brute-force sums) and on the model search (``models_s``).
 
     ``mask``: ``(H, W)`` bool, the pixels to use (True). Without a prior the others are
-    left out (as if black). With ``prior`` (``"default"``, a :class:`fitting.LightingPrior` or
-    the path of one) ``mask`` is what was *observed* — a sky-only capture, a photograph's
+    left out (as if black). With ``prior`` (``"default"``, a :class:`fitting.LightingPrior`, the
+    path of one, or a :class:`fitting.ProbeCompletion` of this probe already made) ``mask`` is what was *observed* — a sky-only capture, a photograph's
     field of view, a probe with the photographer masked — and the rest of the sphere is
     filled from the prior's posterior (:func:`fitting.complete_probe`); the model search then
     runs on the completed probe (its errors are against it), and the fit carries the
@@ -710,9 +710,15 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     started = time.perf_counter()
     completion = None
     if prior is not None:
-        from ._lighting_prior import complete_probe
+        from ._lighting_prior import ProbeCompletion, complete_probe
 
-        completion = complete_probe(envmap, mask, prior, mapping, distance=distance)
+        if isinstance(prior, ProbeCompletion):  # made already (the light CLI shows it): use it as it is
+            if prior.image.shape[:2] != np.shape(envmap)[:2] or prior.mapping != mapping:
+                raise InputError(f"the completion given as prior is of a {prior.image.shape[:2]} {prior.mapping} "
+                                 f"probe, not of this {np.shape(envmap)[:2]} {mapping} one")
+            completion = prior
+        else:
+            completion = complete_probe(envmap, mask, prior, mapping, distance=distance)
         envmap, mask = completion.image, None
     if window not in WINDOWS:
         raise InputError(f"unknown window {window!r}; use one of {', '.join(WINDOWS)}")
