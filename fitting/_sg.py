@@ -83,25 +83,63 @@ def _table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return cos_knots, log_knots, values
 
 
-def lobe_irradiance(cos_alpha, sharpness):
+def _lookup(cos_alpha, sharpness, values):
+    """The bilinear lookup of :func:`lobe_irradiance` in ``values`` (:func:`_table`'s third array) and its two
+    partial derivatives ``(E, ∂E/∂cos α, ∂E/∂λ)`` (zero where an argument is clipped to the table). The
+    knots are computed, not read: ``cos α_i = 1 − 2 (i / (A − 1))²``, ``ln λ_j`` uniform."""
+    c = jnp.clip(cos_alpha, -1.0, 1.0)
+    s = jnp.sqrt(jnp.maximum((1.0 - c) * 0.5, 0.0))
+    i = jnp.clip(jnp.floor(s * (TABLE_ANGLES - 1)).astype(jnp.int32), 0, TABLE_ANGLES - 2)
+    s0, s1 = i / (TABLE_ANGLES - 1), (i + 1) / (TABLE_ANGLES - 1)
+    c0, c1 = 1.0 - 2.0 * s0 * s0, 1.0 - 2.0 * s1 * s1
+    wa = (c - c0) / (c1 - c0)
+    lam = jnp.clip(sharpness, MIN_SHARPNESS, MAX_SHARPNESS)
+    log_first = math.log(MIN_SHARPNESS)
+    step = (math.log(MAX_SHARPNESS) - log_first) / (TABLE_SHARPNESS - 1)
+    u = (jnp.log(lam) - log_first) / step
+    j = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, TABLE_SHARPNESS - 2)
+    wl = u - j
+    v = values
+    v00, v01, v10, v11 = v[j, i], v[j, i + 1], v[j + 1, i], v[j + 1, i + 1]
+    top = v00 + (v01 - v00) * wa
+    bottom = v10 + (v11 - v10) * wa
+    value = top + (bottom - top) * wl
+    d_cos = ((v01 - v00) + ((v11 - v10) - (v01 - v00)) * wl) / (c1 - c0)
+    d_cos = jnp.where(jnp.abs(cos_alpha) <= 1.0, d_cos, 0.0)
+    d_lam = jnp.where((sharpness >= MIN_SHARPNESS) & (sharpness <= MAX_SHARPNESS), (bottom - top) / (step * lam), 0.0)
+    return value, d_cos, d_lam
+
+
+@jax.custom_jvp
+def _lobe_irradiance(cos_alpha, sharpness, values):
+    return _lookup(cos_alpha, sharpness, values)[0]
+
+
+@_lobe_irradiance.defjvp
+def _lobe_irradiance_jvp(primals, tangents):
+    # The derivative from the same four table entries as the value: without this rule forward mode
+    # batches the gathers once per tangent (a Jacobian of 32 parameters: 2.9 ms on 512 normals × 8 lobes,
+    # 2.4 ms with it). The table is data, not differentiated.
+    value, d_cos, d_lam = _lookup(*primals)
+    return value, d_cos * tangents[0] + d_lam * tangents[1]
+
+
+def table_values() -> np.ndarray:
+    """The table :func:`lobe_irradiance` reads, ``(TABLE_SHARPNESS, TABLE_ANGLES)`` float64: pass it into a
+    jitted function as an argument (as a constant, 660 kB of it slows XLA's compilation by seconds)."""
+    return _table()[2]
+
+
+def lobe_irradiance(cos_alpha, sharpness, values=None):
     """``E(α; λ)/a`` for arrays that broadcast: bilinear in (cos α, ln λ) on :func:`_table` (JAX, differentiable).
 
-    The cell is found from ``s = sin(α/2)``, under ``stop_gradient``; within it the weights are linear in
-    ``cos α`` itself, so the derivative is finite where a normal meets the axis.
+    The cell is found from ``s = sin(α/2)``; within it the weights are linear in ``cos α`` itself, so the
+    derivative is finite where a normal meets the axis. The derivatives are the bilinear interpolant's
+    own (a custom JVP that reuses the value's table reads).
     """
-    cos_knots, log_knots, values = _table()
-    c = jnp.clip(cos_alpha, -1.0, 1.0)
-    s = jax.lax.stop_gradient(jnp.sqrt(jnp.maximum((1.0 - c) * 0.5, 0.0)))
-    i = jnp.clip(jnp.floor(s * (TABLE_ANGLES - 1)).astype(jnp.int32), 0, TABLE_ANGLES - 2)
-    c0, c1 = jnp.asarray(cos_knots)[i], jnp.asarray(cos_knots)[i + 1]
-    wa = (c - c0) / (c1 - c0)
-    u = (jnp.log(jnp.clip(sharpness, MIN_SHARPNESS, MAX_SHARPNESS)) - log_knots[0]) / (log_knots[1] - log_knots[0])
-    j = jnp.clip(jnp.floor(jax.lax.stop_gradient(u)).astype(jnp.int32), 0, TABLE_SHARPNESS - 2)
-    wl = u - j
-    v = jnp.asarray(values)
-    top = v[j, i] * (1 - wa) + v[j, i + 1] * wa
-    bottom = v[j + 1, i] * (1 - wa) + v[j + 1, i + 1] * wa
-    return top * (1 - wl) + bottom * wl
+    cos_alpha, sharpness = jnp.broadcast_arrays(jnp.asarray(cos_alpha, float), jnp.asarray(sharpness, float))
+    values = jnp.asarray(table_values() if values is None else values, cos_alpha.dtype)
+    return _lobe_irradiance(cos_alpha, sharpness, values)
 
 
 def _unpack(params):
@@ -111,9 +149,10 @@ def _unpack(params):
     return axes, sharpness
 
 
-def design(normals, axes, sharpness):
-    """``(M, K)``: column k is lobe k's irradiance per unit amplitude at each normal."""
-    return lobe_irradiance(normals @ axes.T, jnp.broadcast_to(sharpness, (normals.shape[0], axes.shape[0])))
+def design(normals, axes, sharpness, values=None):
+    """``(M, K)``: column k is lobe k's irradiance per unit amplitude at each normal (``values``: the table,
+    :func:`table_values`, read when None)."""
+    return lobe_irradiance(normals @ axes.T, jnp.broadcast_to(sharpness, (normals.shape[0], axes.shape[0])), values)
 
 
 def _projected_amplitudes(a, target, active):
@@ -132,9 +171,9 @@ def _residual(params, data):
     """Variable projection (Golub & Pereyra 1973): the amplitudes are linear, so for given axes and
     sharpness they are solved exactly, and Levenberg–Marquardt sees ``(I − A A⁺) b`` over the 4 K
     nonlinear numbers alone."""
-    normals, target, active = data
+    normals, target, active, values = data
     axes, sharpness = _unpack(params)
-    a = design(normals, axes, sharpness)
+    a = design(normals, axes, sharpness, values)
     # a trial step through a zero axis makes the design non-finite: that step is given a huge residual,
     # which Levenberg–Marquardt rejects, and the solve below never sees a NaN
     finite = jnp.all(jnp.isfinite(a))
@@ -144,11 +183,11 @@ def _residual(params, data):
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _refine(residual, params0, normals, target, active):
+def _refine(residual, params0, normals, target, active, values):
     """Levenberg–Marquardt on ``residual`` (:func:`_residual` or :func:`_joint_residual`); the lobes are
     padded to ``max_lobes`` and masked by ``active`` so that one compilation serves every K."""
     sol = optx.least_squares(residual, optx.LevenbergMarquardt(rtol=REFINE_RTOL, atol=REFINE_ATOL), params0,
-                             args=(normals, target, active), max_steps=REFINE_MAX_STEPS, throw=False)
+                             args=(normals, target, active, values), max_steps=REFINE_MAX_STEPS, throw=False)
     return sol.value, sol.result, sol.stats["num_steps"]
 
 
@@ -157,10 +196,10 @@ def _joint_residual(params, data):
     family, where projecting out least-squares amplitudes could make them negative). Squares rather than
     a softplus: an amplitude that wants to be 0 reaches it at a finite parameter instead of drifting
     towards −∞ (on pedestrian_overpass: 4 lobes and 2 s against 7 lobes, 4.6 s and no convergence)."""
-    normals, target, active = data
+    normals, target, active, values = data
     axes_raw, sharpness_logit, amplitudes_raw = params
     axes, sharpness = _unpack((axes_raw, sharpness_logit))
-    return design(normals, axes, sharpness) @ (jnp.square(amplitudes_raw) * active[:, None]) - target
+    return design(normals, axes, sharpness, values) @ (jnp.square(amplitudes_raw) * active[:, None]) - target
 
 
 def _sharpness_parameter(lam: float) -> float:
@@ -177,6 +216,44 @@ def _amplitudes(a: np.ndarray, b: np.ndarray, nonnegative: bool) -> np.ndarray:
     return np.linalg.lstsq(a, b, rcond=None)[0]
 
 
+#: the lobe counts the refinement is compiled for: K lobes are padded to the next of these (masked),
+#: so that at most three compilations serve K = 1..8 and a small K does not pay for eight lobes
+#: (padding every K to 8 made each Levenberg–Marquardt step about twice as slow at K = 2–3)
+LOBE_BUCKETS = (2, 4, 8)
+
+
+def _bucket(k: int) -> int:
+    return next((b for b in LOBE_BUCKETS if b >= k), k)
+
+
+def design_numpy(normals, axes, sharpness) -> np.ndarray:
+    """:func:`design` in NumPy (the same formula; outside a traced function, so that no eager JAX
+    operation compiles for each new lobe count)."""
+    normals, axes = np.asarray(normals, np.float64), np.asarray(axes, np.float64).reshape(-1, 3)
+    c = np.clip(normals @ axes.T, -1.0, 1.0)
+    s = np.sqrt(np.maximum((1.0 - c) * 0.5, 0.0))
+    i = np.clip(np.floor(s * (TABLE_ANGLES - 1)).astype(np.int64), 0, TABLE_ANGLES - 2)
+    s0, s1 = i / (TABLE_ANGLES - 1), (i + 1) / (TABLE_ANGLES - 1)
+    c0, c1 = 1.0 - 2.0 * s0 * s0, 1.0 - 2.0 * s1 * s1
+    wa = (c - c0) / (c1 - c0)
+    lam = np.clip(np.broadcast_to(np.asarray(sharpness, np.float64), c.shape), MIN_SHARPNESS, MAX_SHARPNESS)
+    log_first = math.log(MIN_SHARPNESS)
+    step = (math.log(MAX_SHARPNESS) - log_first) / (TABLE_SHARPNESS - 1)
+    u = (np.log(lam) - log_first) / step
+    j = np.clip(np.floor(u).astype(np.int64), 0, TABLE_SHARPNESS - 2)
+    wl = u - j
+    v = table_values()
+    top = v[j, i] + (v[j, i + 1] - v[j, i]) * wa
+    bottom = v[j + 1, i] + (v[j + 1, i + 1] - v[j + 1, i]) * wa
+    return top + (bottom - top) * wl
+
+
+def _unpack_numpy(axes, sharpness_logit):
+    axes = np.asarray(axes, np.float64)
+    axes = axes / np.linalg.norm(axes, axis=-1, keepdims=True)
+    return axes, MIN_SHARPNESS + (MAX_SHARPNESS - MIN_SHARPNESS) / (1.0 + np.exp(-np.asarray(sharpness_logit)))
+
+
 def fit_lobes(normals: np.ndarray, target: np.ndarray, max_lobes: int, *, nonnegative: bool = False,
               enough=None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, bool, int]]:
     """Greedy SG fits of 1, 2, … lobes to ``target (M, C)`` irradiance at ``normals (M, 3)`` (module doc).
@@ -190,38 +267,39 @@ def fit_lobes(normals: np.ndarray, target: np.ndarray, max_lobes: int, *, nonneg
     """
     scale = float(np.mean(np.abs(target))) or 1.0
     b = np.asarray(target, np.float64) / scale
+    normals = np.asarray(normals, np.float64)
     fits = []
     axes, sharp = np.zeros((0, 3)), np.zeros(0)
     amps = np.zeros((0, b.shape[1]))
-    pad = max_lobes
     with jax.enable_x64(True):
-        n = jnp.asarray(normals, jnp.float64)
+        n, b_jax = jnp.asarray(normals), jnp.asarray(b)
+        table = jnp.asarray(table_values())
         for k in range(1, max_lobes + 1):
-            under = _luminance(b) - _luminance(np.asarray(design(n, jnp.asarray(axes), jnp.asarray(sharp))) @ amps)
+            under = _luminance(b) - _luminance(design_numpy(normals, axes, sharp) @ amps)
             axes = np.vstack([axes, normals[int(np.argmax(under))]])
             sharp = np.append(sharp, INITIAL_SHARPNESS)
-            # padded to max_lobes (inactive lobes: +y, λ = INITIAL, masked out) for one compilation
+            # padded to a bucket of lobes (inactive ones: +y, λ = INITIAL, masked out): few compilations
+            pad = _bucket(k)
             axes_p = np.vstack([axes, np.tile([0.0, 1.0, 0.0], (pad - k, 1))])
             sharp_p = np.append(sharp, np.full(pad - k, INITIAL_SHARPNESS))
-            active = np.arange(pad) < k
             params0 = (jnp.asarray(axes_p), jnp.asarray([_sharpness_parameter(float(l)) for l in sharp_p]))
-            mask = jnp.asarray(active, jnp.float64)
+            mask = jnp.asarray(np.arange(pad) < k, jnp.float64)
             if nonnegative:
-                start = _amplitudes(np.asarray(design(n, jnp.asarray(axes), jnp.asarray(sharp))), b, True)
+                start = _amplitudes(design_numpy(normals, axes, sharp), b, True)
                 start = np.vstack([start, np.zeros((pad - k, b.shape[1]))])
                 # square roots, kept off zero so that the refinement can move them
                 params0 += (jnp.asarray(np.sqrt(np.maximum(start, 1e-3))),)
-                value, result, steps = _refine(_joint_residual, params0, n, jnp.asarray(b), mask)
+                value, result, steps = _refine(_joint_residual, params0, n, b_jax, mask, table)
             else:
-                value, result, steps = _refine(_residual, params0, n, jnp.asarray(b), mask)
-            refined = [np.asarray(v)[:k] for v in _unpack(value[:2])]
+                value, result, steps = _refine(_residual, params0, n, b_jax, mask, table)
+            refined = [v[:k] for v in _unpack_numpy(*value[:2])]
             ok = bool(result == optx.RESULTS.successful) and all(np.all(np.isfinite(v)) for v in refined)
             if ok:  # a failed refinement keeps the greedy start for the next lobe
                 axes, sharp = refined
             if nonnegative and ok:
                 amps = np.square(np.asarray(value[2]))[:k]
             else:
-                amps = _amplitudes(np.asarray(design(n, jnp.asarray(axes), jnp.asarray(sharp))), b, nonnegative)
+                amps = _amplitudes(design_numpy(normals, axes, sharp), b, nonnegative)
             fits.append((axes.copy(), sharp.copy(), amps * scale, ok, int(steps)))
             if enough is not None and enough(fits[-1]):
                 break
@@ -230,6 +308,4 @@ def fit_lobes(normals: np.ndarray, target: np.ndarray, max_lobes: int, *, nonneg
 
 def evaluate(normals, axes, sharpness, amplitudes) -> np.ndarray:
     """The lobes' irradiance at ``normals (M, 3)``: ``(M, C)`` float64."""
-    with jax.enable_x64(True):
-        a = np.asarray(design(jnp.asarray(normals, jnp.float64), jnp.asarray(axes), jnp.asarray(sharpness)))
-    return a @ np.asarray(amplitudes)
+    return design_numpy(normals, axes, sharpness) @ np.asarray(amplitudes)

@@ -137,8 +137,7 @@ def design(family: str, normals: np.ndarray, axis=None) -> np.ndarray:
         from . import _sg
 
         lobes = np.asarray(axis, np.float64).reshape(-1, 4)
-        with jax.enable_x64(True):
-            return np.asarray(_sg.design(jnp.asarray(normals), jnp.asarray(lobes[:, :3]), jnp.asarray(lobes[:, 3])))
+        return _sg.design_numpy(normals, lobes[:, :3], lobes[:, 3])
     if family == "ambient_cube":
         columns = []
         for c in (x, y, z):
