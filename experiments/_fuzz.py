@@ -235,6 +235,21 @@ def _light_json(path: Path) -> None:
     path.write_text(json.dumps(document, indent=2) + "\n")
 
 
+def _light_json_family(path: Path) -> None:
+    """The same with ``--family auto``: a spherical-Gaussian model block to damage."""
+    import json
+
+    import irradiance
+    from fitting._cli_light import fit_probe
+
+    probe = DATA / "probes" / "grace.hdr"
+    options = {"mask_rect": None, "order": "auto", "tolerance": 0.01, "window": "none", "lights": 0,
+               "max_order": 16, "distance": None, "family": "auto"}
+    image = irradiance.read_hdr(probe)[::4, ::4].copy()
+    document, _, _ = fit_probe(probe, image, "equirect", options)
+    path.write_text(json.dumps(document, indent=2) + "\n")
+
+
 def _bundled_prior() -> Path:
     import fitting
 
@@ -346,7 +361,8 @@ READERS: dict[str, Reader] = {
     "dng": Reader(".dng", load_one, DATA / "raw" / "colorchart.dng", [("crop.dng", _dng_crop)],
                   (IRR + "loading.py",)),
     "response_json": Reader(".json", response, None, [("response.json", _response_json)], (IRR + "response.py",)),
-    "lighting_json": Reader(".json", lighting, None, [("light.json", _light_json)], ("fitting/lighting.py",)),
+    "lighting_json": Reader(".json", lighting, None, [("light.json", _light_json), ("light_family.json", _light_json_family)],
+                             ("fitting/lighting.py", "fitting/lighting_models.py")),
     "times_csv": Reader(".csv", times, DATA / "memorial" / "exposures.csv", (), (IRR + "loading.py",)),
     "times_txt": Reader(".txt", times, DATA / "memorial" / "shutter_times.txt", (), (IRR + "loading.py",)),
     "obj": Reader(".obj", mesh, DATA / "meshes" / "teapot.obj", [("part.obj", _obj_part)], ("render/mesh.py",)),

@@ -5,7 +5,11 @@ the 1k files; 128 × 64 with ``--quick``) and the Debevec probes of ``data/probe
 Beach as an angular map). Families (:mod:`fitting.lighting_models`): SH order 1 and 2, ZH3 and
 the ambient cube, each fitted by linear least squares to the brute-force irradiance on the
 64 × 32 normal grid; and :func:`fitting.fit_lighting` with ``order="auto"`` (SH only) and with
-``lights="auto"`` (directional lights + an SH remainder), tolerance 1 %. Errors: mean and max
+``lights="auto"`` (directional lights + an SH remainder), tolerance 1 %; and ``family="auto"``
+(the choice across families, ``lights="auto"``: SH, SH + lights, ZH3, ambient cube, SG), with
+``prefer="parameters"`` (the fewest stored numbers, then the shader cost) and ``prefer="shader"``
+(the shader cost first), each against its oracle: the cheapest by the same rule of every other row of
+the probe within 1 % (non-negative SG included, which auto does not try). Errors: mean and max
 luminance irradiance error relative to the mean (:func:`fitting.irradiance_error`) on the
 32 × 16 grid. Fit time: the solve alone for the families (the reference irradiance, which every
 family shares, is timed on its own), the whole call for ``fit_lighting``; warm, median of 3 (SG: one
@@ -56,6 +60,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
 
     start = time.perf_counter()
     rows = []   # probe, model, parameters, mean, max, fit ms, alu, texture reads
+    auto_rows = []  # probe, prefer, choice, parameters, cost, error, ms, oracle, its parameters, its cost, as good
     winners = {}
     for name, image, mapping in _probes(quick):
         ref_s, refs = time_call(lambda: lm.references(image, mapping), repeats=3)
@@ -73,6 +78,19 @@ def run(out: Path, *, quick: bool = False) -> Result:
                          lm.sh_shader_alu(fit.order) + lm.LIGHT_SHADER_ALU * len(fit.lights), 0))
         meeting = [r for r in rows if r[0] == name and r[3] <= 0.01]
         winners[name] = min(meeting, key=lambda r: (lm.shader_cost(r[6], r[7]), r[2])) if meeting else None
+        for prefer in ("parameters", "shader"):
+            fit_s, fit = time_call(lambda: fit_lighting(image, mapping, family="auto", lights="auto", tolerance=0.01,
+                                                        prefer=prefer), repeats=1 if quick else 2)
+            alu, reads = _shader(fit, lm)
+            rows.append((name, f"auto ({prefer}): {_describe(fit)}", fit.parameters, fit.error["mean"],
+                         fit.error["max"], 1000 * fit_s, alu, reads))
+            key = (lambda r: (r[2], lm.shader_cost(r[6], r[7]))) if prefer == "parameters" else \
+                (lambda r: (lm.shader_cost(r[6], r[7]), r[2]))
+            oracle = min(meeting, key=key) if meeting else None
+            auto_rows.append((name, prefer, _describe(fit), fit.parameters, lm.shader_cost(alu, reads),
+                              fit.error["mean"], 1000 * fit_s, oracle[1] if oracle else "none within 1 %",
+                              oracle[2] if oracle else None, lm.shader_cost(oracle[6], oracle[7]) if oracle else None,
+                              bool(oracle) and key(rows[-1]) <= key(oracle)))
         rows.append((name, "(reference irradiance, shared)", None, None, None, 1000 * ref_s, None, None))
         log_progress(NAME, f"{name} done")
 
@@ -96,7 +114,19 @@ def run(out: Path, *, quick: bool = False) -> Result:
                 f"/{len(winners)}. The cheapest model within 1 % (the lowest shader cost, ALU + "
                 f"{lm.TEXTURE_READ_ALU} per texture read, then the fewest parameters) is in the first table: "
                 + ", ".join(f"{m} {c}" for m, c in _win_counts(winners).items()) + ".")
+    params_auto = [r for r in auto_rows if r[1] == "parameters"]
+    sh_choice = {r[0]: r[2] for r in rows if r[1].startswith("lights auto + SH")}
+    findings += (f" fit_lighting(family=\"auto\") meets 1 % on {sum(r[5] <= 0.01 for r in params_auto)}/"
+                 f"{len(params_auto)} probes; by parameters it is as cheap as its oracle on "
+                 f"{sum(r[10] for r in params_auto)}/{len(params_auto)} and stores fewer numbers than the SH-only "
+                 f"choice (lights auto) on {sum(r[3] < sh_choice[r[0]] for r in params_auto)}/{len(params_auto)} "
+                 f"(median {np.median([r[3] for r in params_auto]):.0f} against "
+                 f"{np.median([sh_choice[r[0]] for r in params_auto]):.0f}); its median time "
+                 f"{np.median([r[6] for r in params_auto]):.0f} ms.")
     sections = [
+        ("The choice across families against its oracle", markdown_table(
+            ["probe", "prefer", "auto's choice", "parameters", "cost", "mean error", "fit ms", "oracle",
+             "oracle parameters", "oracle cost", "as cheap as the oracle"], auto_rows)),
         ("Cheapest model within 1 % per probe", markdown_table(
             ["probe", "model", "parameters", "shader ALU", "texture reads", "cost", "mean error"], win_rows)),
         ("Families over all probes", markdown_table(
@@ -118,6 +148,18 @@ def run(out: Path, *, quick: bool = False) -> Result:
                         setup=__doc__.split("\n\n", 1)[1], sections=sections, findings=findings, quick=quick,
                         elapsed_s=time.perf_counter() - start)
     return Result(NAME, path, plot, findings, rows)
+
+
+def _describe(fit) -> str:
+    if fit.model is not None:
+        return fit.family + (f" ({fit.model.axis.shape[0]} lobes)" if fit.family.startswith("sg") else "")
+    return f"SH order {fit.order}" + (f" + {len(fit.lights)} light(s)" if fit.lights else "")
+
+
+def _shader(fit, lm) -> tuple[int, int]:
+    if fit.model is not None:
+        return fit.model.shader["alu"], fit.model.shader["texture_reads"]
+    return lm.sh_shader_alu(fit.order) + lm.LIGHT_SHADER_ALU * len(fit.lights), 0
 
 
 def _err(rows, probe, model):

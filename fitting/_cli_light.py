@@ -55,6 +55,13 @@ def add_fit_options(p) -> None:
     p.add_argument("--window", default="none", choices=["hann", "lanczos", "dering", "none"],
                    help="SH window against ringing (dering keeps the irradiance non-negative)")
     p.add_argument("--lights", default="0", help="directional lights: a count K or 'auto' (default 0)")
+    p.add_argument("--family", default="sh", choices=["sh", "auto", "zh3", "ambient_cube", "sg", "sg_nonnegative"],
+                   help="lighting model family: sh (SH of --order plus --lights, default), auto (the cheapest "
+                        "model within --tolerance across SH, SH + lights, ZH3, ambient cube and spherical "
+                        "Gaussians), or one family alone")
+    p.add_argument("--prefer", default="parameters", choices=["parameters", "shader"],
+                   help="what 'cheapest' means for --family auto: fewest stored numbers (default) or the lowest "
+                        "shader cost (ALU + 4 per texture read)")
     p.add_argument("--observed", default=None, choices=["upper", "view90", "photographer"],
                    help="only part of the sphere was seen: the upper hemisphere (a sky capture), a 90-degree "
                         "view facing -Z, or all but a 30-degree cone at the nadir (the photographer masked)")
@@ -140,7 +147,8 @@ def fit_options(args: argparse.Namespace) -> dict:
     return {"mapping": args.mapping, "distance": args.distance,
             "mask_rect": None if args.mask_rect is None else list(args.mask_rect), "order": order,
             "max_order": args.max_order, "tolerance": args.tolerance, "window": args.window, "lights": lights,
-            "observed": getattr(args, "observed", None), "prior": None if prior is None else str(prior)}
+            "observed": getattr(args, "observed", None), "prior": None if prior is None else str(prior),
+            "family": getattr(args, "family", "sh"), "prefer": getattr(args, "prefer", "parameters")}
 
 
 def read_probe(path: Path, options: dict):
@@ -178,7 +186,8 @@ def fit_probe(path: Path, image, mapping: str, options: dict, timings: dict | No
         prior = complete_probe(image, mask, prior, mapping, distance=options["distance"])
     fit = fit_lighting(image, mapping, order=options["order"], tolerance=options["tolerance"],
                        window=options["window"], lights=options["lights"], max_order=options["max_order"],
-                       distance=options["distance"], mask=mask, timings=timings, prior=prior)
+                       distance=options["distance"], mask=mask, timings=timings, prior=prior,
+                       family=options.get("family", "sh"), prefer=options.get("prefer", "parameters"))
     document = {
         "format": "sonda SH lighting v1",
         "source": str(path),
@@ -202,6 +211,7 @@ def fit_probe(path: Path, image, mapping: str, options: dict, timings: dict | No
                         "(adds irradiance * max(0, n.direction))"}
             for light in fit.lights
         ],
+        "family": fit.family,
         "parameters": fit.parameters,
         "error": {
             "mean": fit.error["mean"], "max": fit.error["max"],
@@ -212,11 +222,19 @@ def fit_probe(path: Path, image, mapping: str, options: dict, timings: dict | No
         "observed": {"mask": options.get("observed"), "fraction": fit.observed_fraction,
                      "prior": options.get("prior")},
         "candidates": [
-            {"order": c.order, "lights": c.lights, "parameters": c.parameters, "mean": c.error["mean"],
-             "max": c.error["max"], "meets_tolerance": c.meets_tolerance, "refined": c.refined}
+            {"family": c.family, "order": c.order, "lights": c.lights, "parameters": c.parameters,
+             "mean": c.error["mean"], "max": c.error["max"], "meets_tolerance": c.meets_tolerance,
+             "refined": c.refined, "converged": c.converged, "shader_alu": c.shader_alu,
+             "texture_reads": c.texture_reads}
             for c in fit.candidates
         ],
     }
+    if fit.model is not None:
+        from .lighting_models import model_document
+
+        document["model"] = model_document(fit.model)
+        document["coefficients"]["units"] += ("; with a 'model' (family other than sh) the lighting is the model "
+                                              "and these are the probe's SH of order 2, for readers of SH alone")
     if fit.covariance is not None:
         std = np.sqrt(np.maximum(np.diag(fit.covariance), 0.0)).reshape(-1, 3)
         document["error"]["reference"] = "the probe completed by the prior (what was not observed is the prior's)"
@@ -266,6 +284,7 @@ def run(args: argparse.Namespace) -> int:
     matplotlib.use("Agg")
     write_outputs(out, png, document, preview, overwrite=args.force)
     lights_text = f" + {len(fit.lights)} light(s)" if fit.lights else ""
-    print(f"order {fit.order}{lights_text}: irradiance error mean {fit.error['mean']:.4f}, max {fit.error['max']:.4f} "
+    what = f"order {fit.order}{lights_text}" if fit.model is None else fit.family
+    print(f"{what}: irradiance error mean {fit.error['mean']:.4f}, max {fit.error['max']:.4f} "
           f"({fit.parameters} parameters); wrote {out} and {png}")
     return 0

@@ -225,7 +225,7 @@ def _light_item(item: Item, options: dict, staging: Path, row: dict) -> None:
     t3 = time.perf_counter()
     row.update(
         width=int(image.shape[1]), height=int(image.shape[0]),
-        model="sh+lights" if fit.lights else "sh", order=int(fit.order), lights=len(fit.lights),
+        model=fit.family if fit.family != "sh" else ("sh+lights" if fit.lights else "sh"), order=int(fit.order), lights=len(fit.lights),
         error_mean=float(fit.error["mean"]), error_max=float(fit.error["max"]),
         meets_tolerance=bool(fit.error["meets_tolerance"]), parameters=int(fit.parameters),
         light_directions=[float(v) for light in document["lights"] for v in light["direction"]],

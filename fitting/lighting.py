@@ -248,14 +248,21 @@ class DirectionalLight:
 
 @dataclasses.dataclass(frozen=True)
 class LightingCandidate:
-    """One model tried: ``order`` of the SH part, ``lights`` count, parameters, errors."""
+    """One model tried: its ``family`` (``"sh"``: SH of ``order`` plus ``lights`` directional lights; or a
+    family of :mod:`fitting.lighting_models`, ``order`` None), parameters, errors, and its cost in a
+    shader (``shader_alu`` vector instructions, ``texture_reads`` per pixel: :data:`fitting.lighting_models.SHADER_COST`);
+    ``converged``: False where an iterative fit (SG) stopped before converging: recorded, never chosen."""
 
-    order: int
+    order: int | None
     lights: int
     parameters: int
     error: dict
     meets_tolerance: bool
     refined: bool = False  # light directions refined by Levenberg–Marquardt
+    family: str = "sh"
+    shader_alu: int = 0
+    texture_reads: int = 0
+    converged: bool = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -283,6 +290,11 @@ class LightingFit:
     #: observed over the whole sphere's; without one, None and 1
     covariance: np.ndarray | None = None
     observed_fraction: float = 1.0
+    #: ``"sh"`` (the SH of ``order`` plus ``lights``) or the family of ``model`` (``fit_lighting(family=...)``):
+    #: then ``model`` (a :class:`fitting.lighting_models.FamilyFit`) is the lighting, and ``order``,
+    #: ``coefficients`` and ``irradiance`` are the probe's SH of order 2, kept for readers of SH alone
+    family: str = "sh"
+    model: object = None
 
     def irradiance_sigma(self, normals) -> np.ndarray:
         """Posterior standard deviation of ``E(n)`` ``(M, C)`` (zeros without a prior): the completed
@@ -300,8 +312,10 @@ class LightingFit:
         return sigma
 
     def irradiance_at(self, normals) -> np.ndarray:
-        """Model irradiance ``E(n)`` ``(M, C)``: SH part plus the lights."""
+        """Model irradiance ``E(n)`` ``(M, C)``: SH part plus the lights, or the family model's."""
         normals = np.asarray(normals, np.float64)
+        if self.model is not None:
+            return self.model.irradiance_at(normals)
         e = eval_sh(self.irradiance, normals.astype(np.float32)).astype(np.float64)
         for light in self.lights:
             e = e + light.evaluate(normals)
@@ -392,11 +406,25 @@ def load_lighting(path) -> LightingFit:
     candidates = []
     for i, c in enumerate(doc.get("candidates", []) if isinstance(doc.get("candidates", []), list) else []):
         try:
-            candidates.append(LightingCandidate(int(c["order"]), int(c["lights"]), int(c["parameters"]),
-                                                {"mean": float(c["mean"]), "max": float(c["max"])},
-                                                bool(c["meets_tolerance"]), bool(c.get("refined", False))))
+            candidates.append(LightingCandidate(
+                None if c["order"] is None else int(c["order"]), int(c["lights"]), int(c["parameters"]),
+                {"mean": float(c["mean"]), "max": float(c["max"])}, bool(c["meets_tolerance"]),
+                bool(c.get("refined", False)), family=str(c.get("family", "sh")),
+                shader_alu=int(c.get("shader_alu", 0)), texture_reads=int(c.get("texture_reads", 0)),
+                converged=bool(c.get("converged", True))))
         except (KeyError, TypeError, ValueError, OverflowError):
             raise InputError(f"{path}: candidates[{i}] is damaged; fit the probe again") from None
+    family, model = doc.get("family", "sh"), None
+    if family != "sh":
+        from .lighting_models import model_from_document
+
+        if "model" not in doc:
+            raise InputError(f"{path}: family {family!r} needs its 'model' block; fit the probe again")
+        model = model_from_document(doc["model"], f"{path}: model")
+        if model.family != family:
+            raise InputError(f"{path}: family {family!r} but model.family {model.family!r}")
+        if model.coefficients.shape[1] != channels:
+            raise InputError(f"{path}: the model has {model.coefficients.shape[1]} channel(s), the SH {channels}")
     tolerance = error.get("tolerance")
     if tolerance is not None:
         tolerance = float(_file_array(path, tolerance, "error.tolerance", ()))
@@ -405,9 +433,9 @@ def load_lighting(path) -> LightingFit:
     observed = float(_file_array(path, observed, "observed.fraction", (), nonnegative=True))
     if observed > 1.0:
         raise InputError(f"{path}: observed.fraction {observed} must be in [0, 1]")
+    parameters = _sh_parameters(order, channels) + len(lights) * (2 + channels) if model is None else model.parameters
     return LightingFit(order, coefficients, irradiance, tuple(lights), str(window), err, tuple(candidates),
-                       tolerance, _sh_parameters(order, channels) + len(lights) * (2 + channels),
-                       observed_fraction=observed)
+                       tolerance, parameters, observed_fraction=observed, family=str(family), model=model)
 
 
 def _sh_parameters(order: int, channels: int) -> int:
@@ -677,8 +705,21 @@ def extract_lights(envmap, count: int, mapping: str = "equirect", *, remainder_o
 # --------------------------------------------------------------------------- model selection
 def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: float = 0.01, window: str = "none",
                  lights=0, max_order: int = 16, max_lights: int = 3, distance=None, mask=None,
-                 normals=None, timings: dict | None = None, prior=None) -> LightingFit:
+                 normals=None, timings: dict | None = None, prior=None, family: str = "sh",
+                 prefer: str = "parameters") -> LightingFit:
     """Choose and fit the lighting model of a probe; every choice reports its error.
+
+    ``family``: ``"sh"`` (default): SH, with the ``order`` and ``lights`` search below; one family of
+    :mod:`fitting.lighting_models` (``"zh3"``, ``"ambient_cube"``, ``"sg"``, ``"sg_nonnegative"``,
+    ``"sh1"``, ``"sh2"``: least squares on the irradiance), fitted alone; or ``"auto"``: the SH search and
+    :data:`AUTO_FAMILIES` are all candidates, and the choice is the cheapest model within ``tolerance``:
+    with ``prefer="parameters"`` the fewest numbers stored, then the lowest shader cost
+    (:func:`fitting.lighting_models.shader_cost`: ALU + 4 per texture read), then the smaller error;
+    with ``prefer="shader"`` the shader cost first, then the parameters. A candidate that did not
+    converge (an SG refinement that ran out of steps) is recorded and never chosen; SG is given at
+    most the lobes that could still beat the best SH candidate under ``prefer="parameters"``. The
+    chosen family's model is ``LightingFit.model``; every candidate's row, with its shader cost, is in
+    ``LightingFit.candidates``.
 
     ``order``: an int, or ``"auto"``: the smallest order (0, 1, 2, 4, 6, …,
     ``max_order``; odd orders above 1 add nothing to irradiance) whose irradiance
@@ -708,6 +749,12 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     import time
 
     started = time.perf_counter()
+    from . import lighting_models as lm
+
+    if family not in ("sh", "auto") + lm.FAMILIES:
+        raise InputError(f"unknown lighting family {family!r}; use sh, auto or one of {', '.join(lm.FAMILIES)}")
+    if prefer not in ("parameters", "shader"):
+        raise InputError(f"prefer={prefer!r} must be 'parameters' or 'shader'")
     completion = None
     if prior is not None:
         from ._lighting_prior import ProbeCompletion, complete_probe
@@ -741,7 +788,8 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     fit_normals = normal_grid(64, 32)
     separable = mapping == "equirect" and mask is None
     reference, fit_reference = _reference_irradiance(envmap, mapping, mask, (dirs, omega, radiance),
-                                                     None if default_normals else normals, max(counts) > 0)
+                                                     None if default_normals else normals,
+                                                     max(counts) > 0 or family != "sh")
     reference_done = time.perf_counter()
     top = max_order if auto_order else order
     image_shape = np.shape(envmap)[:2] + (channels,)
@@ -769,12 +817,16 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
         err = irradiance_error(model, reference)
         ok = err["mean"] <= tolerance
         cand = LightingCandidate(order=o, lights=k, parameters=_sh_parameters(o, channels) + 5 * k,
-                                 error=err, meets_tolerance=ok, refined=refined)
+                                 error=err, meets_tolerance=ok, refined=refined,
+                                 shader_alu=lm.sh_shader_alu(o) + lm.LIGHT_SHADER_ALU * k)
         candidates.append(cand)
         models.append([cand, c, e, tuple(ls)])
         return ok
 
-    if max(counts) > 0:
+    sh_search = family in ("sh", "auto")
+    if not sh_search:
+        counts = []
+    if counts and max(counts) > 0:
         extracted, removals = _extract_sequence(dirs, omega, radiance, max(counts), 4.0)
         fit_target = (fit_normals, fit_reference)
         # Every (light count, remainder order) of the search in one batched solve (one Gram matrix).
@@ -792,12 +844,38 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
                 c = window_sh(c, window, target="irradiance")
             if record(o, k, c, ls) and auto_order:
                 break
-    meeting = [m for m in models if m[0].meets_tolerance]
+    if family != "sh":
+        refs = (fit_normals, fit_reference, normals, reference)
+        sh_params = [m[0].parameters for m in models if m[0].meets_tolerance]
+        for name in (lm.AUTO_FAMILIES if family == "auto" else (family,)):
+            max_lobes = lm.MAX_SG_LOBES
+            if name.startswith("sg") and family == "auto" and prefer == "parameters" and sh_params:
+                max_lobes = min(max_lobes, (min(sh_params) - 1) // (3 + channels))
+                if max_lobes < 1:
+                    continue  # no SG model could store fewer numbers than an SH one that meets the tolerance
+            fam = lm.fit_family(name, refs, max_lobes=max_lobes)
+            cand = LightingCandidate(order=None, lights=0, parameters=fam.parameters, error=fam.error,
+                                     meets_tolerance=fam.error["mean"] <= tolerance, family=name,
+                                     shader_alu=fam.shader["alu"], texture_reads=fam.shader["texture_reads"],
+                                     converged=fam.converged)
+            candidates.append(cand)
+            models.append([cand, None, None, fam])
+
+    def rank(m):
+        cost = lm.shader_cost(m[0].shader_alu, m[0].texture_reads)
+        first = (m[0].parameters, cost) if prefer == "parameters" else (cost, m[0].parameters)
+        return first + (m[0].error["mean"],)
+
+    usable = [m for m in models if m[0].converged] or models
+    meeting = [m for m in usable if m[0].meets_tolerance]
     if meeting:
-        best = min(meeting, key=lambda m: (m[0].parameters, m[0].error["mean"]))
+        best = min(meeting, key=rank) if family != "sh" else min(meeting, key=lambda m: (m[0].parameters, m[0].error["mean"]))
     else:
-        best = min(models, key=lambda m: m[0].error["mean"])
+        best = min(usable, key=lambda m: m[0].error["mean"])
     cand, c, e, ls = best
+    if cand.family != "sh":
+        return _family_result(cand, ls, full if top >= 2 else project(radiance, 2), tolerance, normals, completion,
+                              timings, started, reference_done, candidates)
     if cand.lights > 0:  # refine the chosen model's directions (LM) and re-measure it
         rest_full = _rest_coefficients(full, dirs, omega, removals[: cand.lights], cand.order)
         ls, c = _remainder_model(extracted[: cand.lights], rest_full, fit_target, cand.order, refine=True, top=top,
@@ -823,6 +901,26 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     return LightingFit(order=cand.order, coefficients=np.asarray(c), irradiance=np.asarray(e), lights=ls,
                        window=window, error=error, candidates=tuple(candidates), tolerance=tolerance,
                        parameters=cand.parameters, covariance=covariance, observed_fraction=observed)
+
+
+def _family_result(cand, model, full, tolerance, normals, completion, timings, started, reference_done, candidates):
+    """The :class:`LightingFit` of a chosen non-SH family: ``model`` is the lighting; the SH fields hold the
+    probe's radiance SH of order 2 (and its irradiance) for readers of SH alone."""
+    import time
+
+    c = np.asarray(full[:9])
+    error = dict(cand.error, meets_tolerance=cand.meets_tolerance, tolerance=tolerance,
+                 normals=f"{len(normals)} lat-long grid normals")
+    if timings is not None:
+        timings["reference_s"] = reference_done - started
+        timings["models_s"] = time.perf_counter() - reference_done
+    covariance, observed = None, 1.0
+    if completion is not None:
+        error["reference"] = "the probe completed by the prior"
+        covariance, observed = completion.coefficient_covariance(2), completion.observed_fraction
+    return LightingFit(order=2, coefficients=c, irradiance=np.asarray(irradiance_sh(c)), lights=(), window="none",
+                       error=error, candidates=tuple(candidates), tolerance=tolerance, parameters=cand.parameters,
+                       covariance=covariance, observed_fraction=observed, family=cand.family, model=model)
 
 
 # --------------------------------------------------------------------------- inverse lighting

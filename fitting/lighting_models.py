@@ -42,11 +42,14 @@ from irradiance import InputError
 from .lighting import _reference_irradiance, irradiance_error, normal_grid
 from .sh import _basis_jit, _probe_samples
 
-__all__ = ["FAMILIES", "LINEAR_FAMILIES", "SHADER_COST", "LIGHT_SHADER_ALU", "TEXTURE_READ_ALU", "shader_cost", "FamilyFit", "fit_family", "compare_families", "sh_shader_alu"]
+__all__ = ["FAMILIES", "LINEAR_FAMILIES", "AUTO_FAMILIES", "SHADER_COST", "LIGHT_SHADER_ALU", "TEXTURE_READ_ALU", "shader_cost", "FamilyFit", "fit_family", "compare_families", "sh_shader_alu"]
 
 FAMILIES = ("sh1", "sh2", "zh3", "ambient_cube", "sg", "sg_nonnegative")
 #: the families that are one linear solve (the default of :func:`compare_families`; SG fits refine)
 LINEAR_FAMILIES = ("sh1", "sh2", "zh3", "ambient_cube")
+#: what ``fit_lighting(family="auto")`` tries beside its SH search (SH orders 1 and 2 are in that search
+#: already, as projections; non-negative SG costs seconds where free SG costs a tenth of that)
+AUTO_FAMILIES = ("zh3", "ambient_cube", "sg")
 #: the most spherical-Gaussian lobes a fit may use, and the error (on the fit grid) that stops adding them
 MAX_SG_LOBES = 8
 SG_TOLERANCE = 0.01
@@ -181,8 +184,9 @@ def _every_other(values: np.ndarray, count: int) -> np.ndarray:
     return values.reshape(height, 2 * height, -1)[::2, ::2].reshape(-1, values.shape[-1])
 
 
-def fit_family(family: str, references) -> FamilyFit:
-    """Fit ``family`` to precomputed ``references = (fit_normals, fit_target, error_normals, error_target)``."""
+def fit_family(family: str, references, *, max_lobes: int = MAX_SG_LOBES) -> FamilyFit:
+    """Fit ``family`` to precomputed ``references = (fit_normals, fit_target, error_normals, error_target)``
+    (SG: at most ``max_lobes`` lobes)."""
     fit_normals, fit_target, error_normals, error_target = references
     t0 = time.perf_counter()
     channels = fit_target.shape[1]
@@ -198,10 +202,10 @@ def fit_family(family: str, references) -> FamilyFit:
         # the lobes are refined on every other row and column of the fit grid (32 × 16 normals): the
         # irradiance is smooth, and each Levenberg–Marquardt step costs in proportion to the normals
         sub_normals, sub_target = (_every_other(a, fit_normals.shape[0]) for a in (fit_normals, fit_target))
-        fits = _sg.fit_lobes(sub_normals, sub_target, MAX_SG_LOBES, nonnegative=family == "sg_nonnegative",
+        fits = _sg.fit_lobes(sub_normals, sub_target, max_lobes, nonnegative=family == "sg_nonnegative",
                              enough=enough)
         axes, sharpness, coefficients = fits[-1][:3]
-        converged = all(f[3] for f in fits)
+        converged = fits[-1][3]  # the model kept; earlier K are starting points
         refine_steps = tuple(f[4] for f in fits)
         axis = np.column_stack([axes, sharpness])
         k = axes.shape[0]
@@ -215,6 +219,78 @@ def fit_family(family: str, references) -> FamilyFit:
     return FamilyFit(family=family, coefficients=coefficients, axis=axis, parameters=parameters,
                      error=irradiance_error(model, error_target), fit_s=fit_s, shader=shader, converged=converged,
                      refine_steps=refine_steps)
+
+
+#: what each family's ``axis`` holds in a lighting file (``model_document``)
+_AXIS_MEANING = {
+    "zh3": "the zonal axis (unit 3-vector, world frame)",
+    "sg": "one row per lobe: unit axis x, y, z and sharpness lambda; G(w) = amplitude * exp(lambda (axis.w - 1))",
+}
+_AXIS_MEANING["sg_nonnegative"] = _AXIS_MEANING["sg"]
+_BASIS_MEANING = {
+    "sh1": "E(n) = sum_k c_k Y_k(n), the real SH of order 1 (the file's 'basis')",
+    "sh2": "E(n) = sum_k c_k Y_k(n), the real SH of order 2 (the file's 'basis')",
+    "zh3": "E(n) = c_0 Y_00 + c_1 Y_1,-1(n) + c_2 Y_10(n) + c_3 Y_11(n) + c_4 (3 (axis.n)^2 - 1) / 2",
+    "ambient_cube": "E(n) = n_x^2 C(+-x) + n_y^2 C(+-y) + n_z^2 C(+-z), rows +x, -x, +y, -y, +z, -z, the sign "
+                    "of each component of n choosing the row",
+    "sg": "E(n) = sum_k c_k E_SG(axis_k.n; lambda_k), E_SG the exact irradiance of a unit-amplitude lobe "
+          "(fitting._sg.exact_irradiance); c_k the lobe's RGB amplitude (radiance units)",
+}
+_BASIS_MEANING["sg_nonnegative"] = _BASIS_MEANING["sg"]
+
+
+def model_document(fit: FamilyFit) -> dict:
+    """The JSON block of a family model in a lighting file (what :func:`model_from_document` reads)."""
+    doc = {"family": fit.family, "coefficients": np.round(fit.coefficients, 9).tolist(),
+           "meaning": _BASIS_MEANING[fit.family] + "; irradiance not divided by pi",
+           "shader": dict(fit.shader), "error": dict(fit.error)}
+    if fit.axis is not None:
+        doc["axis"] = np.round(np.asarray(fit.axis, np.float64), 9).tolist()
+        doc["axis_meaning"] = _AXIS_MEANING[fit.family]
+    return doc
+
+
+def model_from_document(doc, where: str = "model") -> FamilyFit:
+    """A :class:`FamilyFit` from :func:`model_document`'s block, every field checked: :class:`InputError`
+    naming ``where`` and what is wrong."""
+    if not isinstance(doc, dict):
+        raise InputError(f"{where} must be an object with family and coefficients")
+    family = doc.get("family")
+    if family not in FAMILIES:
+        raise InputError(f"{where}.family {family!r} is not one of {', '.join(FAMILIES)}")
+    try:
+        coefficients = np.asarray(doc["coefficients"], np.float64)
+        axis = None if doc.get("axis") is None else np.asarray(doc["axis"], np.float64)
+    except (KeyError, TypeError, ValueError):
+        raise InputError(f"{where}: coefficients (and axis) must be arrays of numbers") from None
+    if coefficients.ndim != 2 or coefficients.shape[1] not in (1, 3) or coefficients.shape[0] > 3 * MAX_SG_LOBES:
+        raise InputError(f"{where}.coefficients must be rows of 1 or 3 numbers, not shape {coefficients.shape}")
+    if not np.all(np.isfinite(coefficients)) or (axis is not None and not np.all(np.isfinite(axis))):
+        raise InputError(f"{where}: coefficients and axis must be finite numbers")
+    rows = coefficients.shape[0]
+    if family.startswith("sg"):
+        if axis is None or axis.shape != (rows, 4):
+            raise InputError(f"{where}.axis must be {rows} rows of (x, y, z, sharpness), one per lobe")
+        if not np.allclose(np.linalg.norm(axis[:, :3], axis=1), 1.0, atol=1e-3) or np.any(axis[:, 3] <= 0):
+            raise InputError(f"{where}.axis: each lobe needs a unit axis and a positive sharpness")
+        axis = np.column_stack([axis[:, :3] / np.linalg.norm(axis[:, :3], axis=1, keepdims=True), axis[:, 3]])
+        shader = {key: rows * v for key, v in SG_LOBE_COST.items()}
+    else:
+        expected = _NUMBERS_PER_CHANNEL[family]
+        if rows != expected:
+            raise InputError(f"{where}.coefficients of {family} must have {expected} rows, not {rows}")
+        if family == "zh3":
+            if axis is None or axis.shape != (3,) or abs(float(np.linalg.norm(axis)) - 1.0) > 1e-3:
+                raise InputError(f"{where}.axis of zh3 must be a unit 3-vector")
+            axis = axis / np.linalg.norm(axis)
+        else:
+            axis = None
+        shader = dict(SHADER_COST[family])
+    parameters = rows * (coefficients.shape[1] + (3 if family.startswith("sg") else 0))
+    error = doc.get("error") if isinstance(doc.get("error"), dict) else {}
+    error = {k: float(v) for k, v in error.items() if k in ("mean", "max") and isinstance(v, (int, float))}
+    return FamilyFit(family=family, coefficients=coefficients, axis=axis, parameters=parameters, error=error,
+                     fit_s=0.0, shader=shader)
 
 
 def references(envmap, mapping: str = "equirect", *, distance=None, mask=None):

@@ -137,3 +137,142 @@ def test_sg_fit_separates_a_sun_from_a_sky():
         np.testing.assert_allclose(fit.coefficients[order][0], (5.0, 4.5, 4.0), rtol=0.15)
         if family == "sg_nonnegative":
             assert np.all(fit.coefficients >= 0)
+
+
+def test_sg_table_derivatives_are_the_interpolants_own():
+    """The custom JVP of the table lookup: forward and reverse mode agree with central differences of
+    the bilinear interpolant inside a cell, and the NumPy evaluation is the JAX one."""
+    import jax
+    import jax.numpy as jnp
+
+    from fitting import _sg
+
+    rng = np.random.default_rng(3)
+    c = rng.uniform(-0.95, 0.99, 50)
+    lam = np.exp(rng.uniform(np.log(0.1), np.log(300.0), 50))
+    with jax.enable_x64(True):
+        f = lambda c_, l_: _sg.lobe_irradiance(c_, l_)  # noqa: E731
+        value, tangent = jax.jvp(f, (jnp.asarray(c), jnp.asarray(lam)), (jnp.ones(50), jnp.zeros(50)))
+        _, tangent_l = jax.jvp(f, (jnp.asarray(c), jnp.asarray(lam)), (jnp.zeros(50), jnp.ones(50)))
+        grad_c = jax.grad(lambda c_: jnp.sum(f(c_, jnp.asarray(lam))))(jnp.asarray(c))
+        h = 1e-7
+        fd_c = (np.asarray(f(c + h, lam)) - np.asarray(f(c - h, lam))) / (2 * h)
+        fd_l = (np.asarray(f(c, lam * (1 + h))) - np.asarray(f(c, lam * (1 - h)))) / (2 * h * lam)
+    np.testing.assert_allclose(np.asarray(tangent), fd_c, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(grad_c), fd_c, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(tangent_l), fd_l, rtol=1e-4, atol=1e-7)
+    normals = normal_grid()
+    axes = rng.normal(size=(3, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    with jax.enable_x64(True):
+        jax_design = np.asarray(_sg.design(jnp.asarray(normals), jnp.asarray(axes), jnp.asarray([0.3, 5.0, 90.0])))
+    np.testing.assert_allclose(_sg.design_numpy(normals, axes, [0.3, 5.0, 90.0]), jax_design, rtol=1e-12, atol=1e-14)
+    # normals at cos α = c from the +y axis, each with its own λ
+    at_c = np.column_stack([np.sqrt(1 - c * c), c, np.zeros_like(c)])
+    np.testing.assert_allclose(_sg.design_numpy(at_c, [[0.0, 1.0, 0.0]], lam[:, None])[:, 0], np.asarray(value),
+                               rtol=1e-12)
+
+
+# --------------------------------------------------------------------------- the choice across families
+def test_auto_family_chooses_one_lobe_for_a_one_lobe_probe():
+    """A probe of one spherical Gaussian: fit_lighting(family="auto") keeps the SG model (6 numbers, where
+    SH needs 27 or more), every family has its row with its shader cost, and the choice is the stated
+    rule: the fewest parameters among the candidates within the tolerance, then the shader cost."""
+    import fitting
+
+    axis = np.array([0.2, 0.9, -0.4])
+    axis /= np.linalg.norm(axis)
+    image = _lobe_probe(axis, 12.0, (4.0, 3.0, 2.0), height=64)
+    fit = fitting.fit_lighting(image, family="auto", lights="auto", max_lights=1)
+    assert fit.family == "sg" and fit.parameters == 6 and fit.model is not None
+    assert fit.error["mean"] <= 0.01 and fit.error["meets_tolerance"]
+    families = {c.family for c in fit.candidates}
+    assert families == {"sh", "zh3", "ambient_cube", "sg"}
+    sg = next(c for c in fit.candidates if c.family == "sg")
+    assert (sg.shader_alu, sg.texture_reads, sg.order) == (3, 1, None)
+    sh2 = next(c for c in fit.candidates if c.family == "sh" and c.order == 2 and c.lights == 0)
+    assert sh2.shader_alu == 13 and sh2.texture_reads == 0
+    meeting = [c for c in fit.candidates if c.meets_tolerance and c.converged]
+    best = min(meeting, key=lambda c: (c.parameters, lm.shader_cost(c.shader_alu, c.texture_reads)))
+    assert (best.family, best.parameters) == (fit.family, fit.parameters)
+    # The model is the lighting: its irradiance is the brute force's, within the tolerance.
+    reference = brute_force_irradiance(image)
+    from fitting.lighting import irradiance_error
+
+    assert irradiance_error(fit.irradiance_at(normal_grid()), reference)["mean"] == pytest.approx(fit.error["mean"],
+                                                                                                  abs=1e-6)
+    # The SH fields stay the probe's SH of order 2, for readers of SH alone.
+    assert fit.order == 2 and fit.coefficients.shape == (9, 3)
+    np.testing.assert_allclose(fit.coefficients, fitting.project_sh(image, 2), rtol=1e-5, atol=1e-6)
+    # family="sh" (the default) is today's choice, whatever the other families would do.
+    plain = fitting.fit_lighting(image, lights="auto", max_lights=1)
+    assert plain.family == "sh" and plain.model is None and plain.parameters > 6
+    assert {c.family for c in plain.candidates} == {"sh"}
+
+
+def test_a_candidate_that_did_not_converge_is_recorded_and_never_chosen(monkeypatch):
+    """The rule's worst candidate: an SG fit that ran out of steps, however good its numbers look."""
+    import fitting
+
+    real = lm.fit_family
+
+    def unconverged(family, refs, **kwargs):
+        fit = real(family, refs, **kwargs)
+        return dataclasses.replace(fit, converged=False, parameters=1) if family == "sg" else fit
+
+    import dataclasses
+
+    monkeypatch.setattr(lm, "fit_family", unconverged)
+    image = _lobe_probe(np.array([0.0, 1.0, 0.0]), 12.0, (1.0, 1.0, 1.0), height=64)
+    fit = fitting.fit_lighting(image, family="auto")
+    sg = next(c for c in fit.candidates if c.family == "sg")
+    assert not sg.converged and sg.parameters == 1
+    assert fit.family != "sg" and fit.error["meets_tolerance"]
+
+
+def test_one_family_alone_and_the_errors_of_the_choice():
+    import fitting
+
+    image = _lobe_probe(np.array([0.0, 0.6, 0.8]), 3.0, (1.0, 1.0, 1.0), height=32)
+    cube = fitting.fit_lighting(image, family="ambient_cube")
+    assert cube.family == "ambient_cube" and cube.parameters == 18 and len(cube.candidates) == 1
+    np.testing.assert_allclose(cube.irradiance_at(normal_grid()), cube.model.irradiance_at(normal_grid()))
+    with pytest.raises(InputError, match="unknown lighting family 'sg2'"):
+        fitting.fit_lighting(image, family="sg2")
+    with pytest.raises(InputError, match="prefer='speed' must be 'parameters' or 'shader'"):
+        fitting.fit_lighting(image, family="auto", prefer="speed")
+
+
+def test_light_cli_writes_the_chosen_family_and_load_lighting_reads_it(tmp_path, data_dir):
+    """``light --family auto``: the model block in light.json is read back as the same lighting; a damaged
+    block is refused with what is wrong."""
+    import json
+
+    import fitting
+    from fitting.cli import main
+
+    image = irradiance.read_hdr(data_dir / "equirect" / "royal_esplanade_1k.hdr")[::8, ::8].copy()
+    probe = tmp_path / "royal.hdr"
+    irradiance.write_hdr(probe, image)
+    out = tmp_path / "light.json"
+    assert main(["light", str(probe), "--mapping", "equirect", "--family", "auto", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["family"] == doc["model"]["family"] != "sh"
+    assert {c["family"] for c in doc["candidates"]} >= {"sh", "zh3", "ambient_cube"}
+    back = fitting.load_lighting(out)
+    fit = fitting.fit_lighting(irradiance.read_hdr(probe), family="auto")
+    assert back.family == fit.family and back.parameters == fit.parameters
+    np.testing.assert_allclose(back.irradiance_at(normal_grid()), fit.irradiance_at(normal_grid()), rtol=1e-6,
+                               atol=1e-6 * float(np.abs(fit.irradiance_at(normal_grid())).max()))
+    for damage, message in (
+        (lambda d: d["model"].update(family="sg7"), "model.family 'sg7' is not one of"),
+        (lambda d: d["model"].update(coefficients="x"), "must be arrays of numbers"),
+        (lambda d: d["model"].update(coefficients=[[1.0, 2.0]]), "rows of 1 or 3 numbers"),
+        (lambda d: d.pop("model"), "needs its 'model' block"),
+    ):
+        broken = json.loads(out.read_text())
+        damage(broken)
+        bad = tmp_path / "bad.json"
+        bad.write_text(json.dumps(broken))
+        with pytest.raises(InputError, match=message):
+            fitting.load_lighting(bad)
