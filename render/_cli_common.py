@@ -75,6 +75,10 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
                    help="look SH irradiance up along the surface normal instead of the AO bake's bent normal "
                         "(the model before bent normals became the default)")
     g.add_argument("--sh-order", type=int, default=2, help="SH order of the diffuse lighting (0..8)")
+    g.add_argument("--lighting", type=Path, default=None, metavar="LIGHT_JSON",
+                   help="a light.json from 'python -m fitting light' (any --family): its model lights the diffuse "
+                        "terms instead of the probe's own SH (the probe still gives the sky and the reflections; "
+                        "the model holds the sun, so no sun shadow map, local ground, PRT or plane bounce)")
     g.add_argument("--no-plane", action="store_true", help="no ground plane")
     g.add_argument("--plane-albedo", default="0.5", help="ground plane albedo (one value or R,G,B)")
     g.add_argument("--no-local-ground", action="store_true",
@@ -198,6 +202,13 @@ def build_scene(ctx, args, *, progress=None):
         raise InputError("--prt needs visibility samples: give --ao N with N > 0")
     material = material_from_args(args)
     settings_from_args(args)  # validate before the slow steps
+    lighting = None
+    if getattr(args, "lighting", None) is not None:
+        from fitting import load_lighting
+
+        lighting = load_lighting(args.lighting)
+        if args.prt:
+            raise InputError("--prt needs the probe's SH radiance; it does not combine with --lighting")
     say(f"reading probe {args.probe}")
     image = read_hdr(args.probe)[..., :3]
     mesh = load_meshes(args.mesh, materials=material is None) if args.mesh else sphere_mesh(0.5)
@@ -214,11 +225,20 @@ def build_scene(ctx, args, *, progress=None):
     env = Environment.from_probe(ctx, image, args.mapping, cube_size=args.cube_size,
                                  env_format=getattr(args, "env_format", "rgba16f"))
     renderer = Renderer(ctx, env)
+    if lighting is not None:
+        say(f"diffuse lighting: {lighting.family} from {args.lighting}")
+        try:
+            renderer.set_diffuse_lighting(lighting)
+        except Exception:
+            renderer.release()
+            env.release()
+            raise
     bake = None
     if args.ao > 0:
         say(f"baking AO from {args.ao} directions")
         cache = args.cache_dir if args.cache_dir else True
-        ground = ground_occludes(plane=not args.no_plane, local_ground=not args.no_local_ground)
+        # a fitted model has no ground-aware SH: the bake then has the ground occluding, as without local ground
+        ground = ground_occludes(plane=not args.no_plane, local_ground=not args.no_local_ground and lighting is None)
         bake = bake_ao(ctx, mesh, AOSettings(directions=args.ao, ground=ground), cache=cache)
     renderer.add_object(mesh, material, ao=bake)
     if not args.no_plane:

@@ -361,6 +361,7 @@ class Renderer(Releasable):
         self._shadow = None  # render.shadow.ShadowMap, made on first use
         self._ground_sh: dict[int, tuple] = {}  # id(object) -> (key, L' radiance, E' irradiance)
         self._bounce: tuple | None = None  # (key, L̄(x) grid (R, R, 3) float32, AO + L̄ texture): plane_bounce
+        self._diffuse: DiffuseModel | None = None  # a fitted lighting model in place of the probe's SH
         self._skybox = load_program(ctx, "skybox")
         self._skybox_vao = self._res.add(ctx.vertex_array(self._skybox, []))
 
@@ -381,6 +382,22 @@ class Renderer(Releasable):
             self.plane = GroundPlane(self.ctx, half_size, albedo)
             self.plane.set_ao(ao)
         return self.plane
+
+    def set_diffuse_lighting(self, fit) -> None:
+        """Light the diffuse terms with a fitted model (:class:`fitting.LightingFit`, e.g.
+        ``fitting.load_lighting("light.json")``) instead of the probe's own SH; None restores the probe.
+
+        Every family :func:`fitting.fit_lighting` returns is drawn by its own shader code
+        (``shaders/_model.glsl``): SH of order ≤ 8 with up to 4 directional lights, ZH3, the ambient cube
+        and spherical Gaussians, ``E(n)`` at the (bent) normal times the AO, as the probe's SH is. The model
+        is the whole diffuse lighting: it holds the probe's sun, so the sun is not drawn again as a
+        shadowed light (no ``sun_shadows``), and the ground-aware SH, PRT and the plane bounce, which need
+        the probe's radiance, are off; the plane gets the model's ``E(+Y)``. The sky and the reflections
+        stay the environment's.
+        """
+        if self._diffuse is not None:
+            self._diffuse.release()
+        self._diffuse = None if fit is None else DiffuseModel(self.ctx, fit)
 
     # -- targets ---------------------------------------------------------------------------
 
@@ -438,7 +455,7 @@ class Renderer(Releasable):
         if plane and self.plane is not None and self.plane.visible:
             p = self.plane
             defines = {"LIGHT_COUNT": len(lights)}
-            if settings.prt and p.ao is not None and settings.ibl:
+            if settings.prt and p.ao is not None and settings.ibl and self._diffuse is None:
                 defines["USE_PRT"] = 1
             if sun is not None:
                 defines.update(USE_SUN=1, **shadow_defines())
@@ -460,7 +477,12 @@ class Renderer(Releasable):
             # with the bounce, its texture holds the AO in r (the same values) and L̄(x) in gba: one fetch
             (bounce if bounce is not None else p.ao_texture).use(1)
             self._set(prog, "u_ao", 1)
-            sky = env.irradiance_at((0.0, 1.0, 0.0), sh_order, without_sun=sun is not None) if settings.ibl else np.zeros(3)
+            if not settings.ibl:
+                sky = np.zeros(3)
+            elif self._diffuse is not None:
+                sky = self._diffuse.irradiance_up
+            else:
+                sky = env.irradiance_at((0.0, 1.0, 0.0), sh_order, without_sun=sun is not None)
             self._set(prog, "u_sky_irradiance", tuple(float(v) for v in sky))
             if sun is not None:
                 self._shadow.set_uniforms(prog, 5, sun)
@@ -500,9 +522,10 @@ class Renderer(Releasable):
         """Faces first … first + count − 1 of ``obj`` with material ``m`` (one draw call)."""
         ctx, env, sh_order = self.ctx, self.environment, settings.sh_order
         defines = {"LIGHT_COUNT": len(lights)}
+        model = self._diffuse if settings.ibl else None
         if settings.ibl:
             defines["USE_IBL"] = 1
-            defines.update(_sh_defines(sh_order))
+            defines.update(_sh_defines(sh_order) if model is None else model.defines)
             if m.has_specular:
                 defines["USE_SPECULAR"] = 1
                 dynamic = obj.dynamic_cube is not None and settings.dynamic_env
@@ -511,7 +534,7 @@ class Renderer(Releasable):
                 if dynamic:
                     defines["NO_SUN_SPECULAR"] = 1  # the dynamic cube's sky has the sun in it
             if obj.ao is not None:
-                if settings.prt:
+                if settings.prt and model is None:
                     defines["USE_PRT"] = 1
                 elif settings.bent_normals:
                     defines["USE_BENT_NORMALS"] = 1
@@ -538,7 +561,9 @@ class Renderer(Releasable):
         self._set(prog, "u_ao_amount", 1.0 if settings.ao and obj.ao is not None else 0.0)
         self._set(prog, "u_env_scale", settings.env_scale)
         self._set(prog, "u_shininess", float(m.shininess))
-        if "u_sh" in prog or "u_sh_radiance" in prog:
+        if model is not None:
+            model.set_uniforms(prog, self._set, _MATERIAL_TEXTURE_UNIT - 1)
+        elif "u_sh" in prog or "u_sh_radiance" in prog:
             radiance, irradiance = self.object_lighting(obj, settings)
             if "u_sh" in prog:
                 prog["u_sh"].write(irradiance[: (sh_order + 1) ** 2].astype("f4").tobytes())
@@ -568,14 +593,17 @@ class Renderer(Releasable):
     def uses_local_ground(self, obj: SceneObject, settings: RenderSettings) -> bool:
         """Whether ``obj`` is lit by the ground-aware SH under ``settings`` (see :class:`RenderSettings`)."""
         p = self.plane
-        if not (settings.local_ground and settings.ibl and p is not None and p.visible):
+        if not (settings.local_ground and settings.ibl and p is not None and p.visible) or self._diffuse is not None:
             return False
         if obj.ao is not None and obj.ao.settings.ground and (settings.ao or settings.prt):
             return False  # its bake already has the ground occluding: the old model, consistently
         return bool(obj.centre[1] > 0.0)
 
     def active_sun(self, settings: RenderSettings):
-        """The environment's sun (:class:`render.sun.Sun`) when ``settings`` draw it as a shadowed light, else None."""
+        """The environment's sun (:class:`render.sun.Sun`) when ``settings`` draw it as a shadowed light, else None
+        (and None under a fitted diffuse model, which holds the sun: :meth:`set_diffuse_lighting`)."""
+        if self._diffuse is not None:
+            return None
         sun = getattr(self.environment, "sun", None)
         return sun if (settings.sun_shadows and settings.ibl and sun is not None) else None
 
@@ -705,6 +733,8 @@ class Renderer(Releasable):
         shadowed sun ρ(1 − F0)/π · E_sun max(n·l, 0) V where the sun is a light. Analytic lights and the
         specular lobe are left out. Computed on the CPU when the object, its lighting or the light change
         (cached, as the ground-aware SH), never per frame."""
+        if self._diffuse is not None:
+            return None  # the bounce is the probe's SH lit object's: off under a fitted model
         p = self.plane
         if not (settings.plane_bounce and settings.ao and settings.ibl and p is not None and p.ao is not None):
             return None
@@ -945,7 +975,83 @@ class Renderer(Releasable):
         if self._bounce is not None:
             self._bounce[2].release()
             self._bounce = None
+        if self._diffuse is not None:
+            self._diffuse.release()
+            self._diffuse = None
         self._res.release()
+
+
+#: the most directional lights a fitted SH model may bring (``fitting.fit_lighting``'s ``max_lights`` is 3)
+MAX_MODEL_LIGHTS = 4
+
+
+class DiffuseModel(Releasable):
+    """A fitted lighting model (:class:`fitting.LightingFit`) as the scene shader's defines, uniforms and (SG)
+    table texture: :meth:`Renderer.set_diffuse_lighting`."""
+
+    def __init__(self, ctx: moderngl.Context, fit):
+        from fitting import _sg
+
+        self._table = None
+        family = getattr(fit, "family", None)
+        model = getattr(fit, "model", None)
+        if family is None or not hasattr(fit, "irradiance_at"):
+            raise RenderError(f"a diffuse lighting model must be a fitting.LightingFit, not {type(fit).__name__}")
+        if np.shape(fit.irradiance)[-1] != 3:
+            raise RenderError("the lighting model must be RGB (3 channels)")
+        self.family = family
+        self.irradiance_up = np.asarray(fit.irradiance_at(np.array([[0.0, 1.0, 0.0]])), np.float64)[0]
+        self.uniforms: dict[str, bytes] = {}
+        lights = tuple(fit.lights) if model is None else ()
+        if len(lights) > MAX_MODEL_LIGHTS:
+            raise RenderError(f"the lighting model has {len(lights)} lights; the renderer draws at most "
+                              f"{MAX_MODEL_LIGHTS}")
+        self.defines: dict = {"MODEL_LIGHTS": len(lights)}
+        if model is None or model.family in ("sh1", "sh2"):
+            coefficients = fit.irradiance if model is None else model.coefficients
+            order = int(round(math.sqrt(len(coefficients)))) - 1
+            if order > MAX_SH_ORDER:
+                raise RenderError(f"the lighting model is SH of order {order}; the renderer draws orders up to "
+                                  f"{MAX_SH_ORDER} (fit it with --max-order {MAX_SH_ORDER})")
+            self.defines.update(_sh_defines(order), DIFFUSE_MODEL=0)
+            self.uniforms["u_sh"] = np.asarray(coefficients, "f4").tobytes()
+        elif model.family == "zh3":
+            self.defines["DIFFUSE_MODEL"] = 1
+            self.uniforms["u_lighting"] = np.asarray(model.coefficients, "f4").tobytes()
+            self.uniforms["u_model_axis"] = np.asarray(model.axis, "f4").tobytes()
+        elif model.family == "ambient_cube":
+            self.defines["DIFFUSE_MODEL"] = 2
+            self.uniforms["u_lighting"] = np.asarray(model.coefficients, "f4").tobytes()
+        elif model.family in ("sg", "sg_nonnegative"):
+            lobes = np.asarray(model.axis, np.float64).reshape(-1, 4)
+            log_lam = np.log(np.clip(lobes[:, 3], _sg.MIN_SHARPNESS, _sg.MAX_SHARPNESS))
+            step = (math.log(_sg.MAX_SHARPNESS) - math.log(_sg.MIN_SHARPNESS)) / (_sg.TABLE_SHARPNESS - 1)
+            row = ((log_lam - math.log(_sg.MIN_SHARPNESS)) / step + 0.5) / _sg.TABLE_SHARPNESS
+            self.defines.update(DIFFUSE_MODEL=3, MODEL_LOBES=len(lobes), SG_TABLE_ANGLES=_sg.TABLE_ANGLES)
+            self.uniforms["u_lighting"] = np.asarray(model.coefficients, "f4").tobytes()
+            self.uniforms["u_model_lobe"] = np.column_stack([lobes[:, :3], row]).astype("f4").tobytes()
+            table = np.ascontiguousarray(_sg.table_values(), "f4")  # (ln λ rows, s columns)
+            self._table = ctx.texture((table.shape[1], table.shape[0]), 1, table.tobytes(), dtype="f4")
+            self._table.filter = (moderngl.LINEAR, moderngl.LINEAR)
+            self._table.repeat_x = self._table.repeat_y = False
+        else:
+            raise RenderError(f"the renderer has no shader for the lighting family {model.family!r}")
+        if lights:
+            self.uniforms["u_model_light_direction"] = np.array([l.direction for l in lights], "f4").tobytes()
+            self.uniforms["u_model_light_irradiance"] = np.array([l.irradiance for l in lights], "f4").tobytes()
+
+    def set_uniforms(self, prog, set_value, table_unit: int) -> None:
+        for name, data in self.uniforms.items():
+            if name in prog:
+                prog[name].write(data)
+        if self._table is not None and "u_sg_table" in prog:
+            self._table.use(table_unit)
+            set_value(prog, "u_sg_table", table_unit)
+
+    def release(self) -> None:
+        if self._table is not None:
+            self._table.release()
+            self._table = None
 
 
 def _mean_downward_exit_radiance(obj: SceneObject, irradiance: np.ndarray, order: int, sun=None) -> np.ndarray:

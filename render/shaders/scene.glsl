@@ -14,7 +14,8 @@
 //      (g), tangent-space normals (B = w N x T), occlusion (r: the image-based terms only), emissive.
 // Defines: SH_ORDER (0..8), SH_NORMS, USE_BENT_NORMALS, USE_PRT, USE_SPECULAR, USE_IBL, USE_SUN,
 //          USE_BASE_COLOR_MAP, USE_METALLIC_ROUGHNESS_MAP, USE_NORMAL_MAP, USE_OCCLUSION_MAP,
-//          USE_EMISSIVE_MAP, LIGHT_COUNT (0..8), OUTPUT_NORMAL (an AOV: world normal instead of radiance).
+//          USE_EMISSIVE_MAP, LIGHT_COUNT (0..8), OUTPUT_NORMAL (an AOV: world normal instead of radiance),
+//          DIFFUSE_MODEL, MODEL_LOBES, MODEL_LIGHTS, SG_TABLE_ANGLES (a fitted lighting model: _model.glsl).
 #if defined VERTEX_SHADER
 in vec3 in_position;
 in vec3 in_normal;
@@ -95,6 +96,9 @@ uniform float u_env_scale;
 #ifdef SH_ORDER
 uniform vec3 u_sh[SH_COUNT];   // irradiance coefficients E_k [1]
 #endif
+#ifdef DIFFUSE_MODEL
+#include "_model.glsl"
+#endif
 #ifdef USE_PRT
 uniform vec3 u_sh_radiance[9]; // radiance coefficients L_k, order 2 [4]
 #endif
@@ -168,14 +172,18 @@ void main() {
     vec3 unshadowed = vec3(0.0);
 #endif
     color += mix(unshadowed, diffuse_color * max(shadowed, vec3(0.0)), u_ao_amount) * (u_env_scale * occlusion);
-#elif defined(SH_ORDER)
+#elif defined(SH_ORDER) || defined(DIFFUSE_MODEL)
 #ifdef USE_BENT_NORMALS
     // the bake's bent normal moves the (mapped) normal as it moves the surface's
     vec3 n_diffuse = normalize(n + u_ao_amount * (normalize(v_bent) - n_geometric));
 #else
     vec3 n_diffuse = n;
 #endif
+#ifdef DIFFUSE_MODEL
+    vec3 irradiance = max(model_irradiance(n_diffuse), vec3(0.0));
+#else
     vec3 irradiance = max(sh_eval(u_sh, n_diffuse), vec3(0.0));
+#endif
     float ao = mix(1.0, v_ao, u_ao_amount);
     color += diffuse_color / PI * irradiance * (ao * u_env_scale * occlusion);
 #endif
