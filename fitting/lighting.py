@@ -488,13 +488,13 @@ def _even_bands_mask(order: int) -> np.ndarray:
     return clamped_cosine_coefficients(order)[band_of_index(order)] != 0
 
 
-def _light_design(angles, normals, order):
-    """Columns of the irradiance model: K clamped cosines, then the SH bands with Â_l ≠ 0."""
+def _light_design(angles, normals, even_basis):
+    """Columns of the irradiance model: K clamped cosines, then the SH bands with Â_l ≠ 0 (``even_basis``,
+    :func:`_even_basis`: they do not depend on the lights, so they are data, not recomputed each step)."""
     theta, phi = angles[:, 0], angles[:, 1]
     dirs = jnp.stack([jnp.sin(theta) * jnp.sin(phi), jnp.cos(theta), -jnp.sin(theta) * jnp.cos(phi)], -1)
     cosines = jnp.maximum(normals @ dirs.T, 0.0)  # (M, K)
-    basis = _basis(normals, order)[:, np.nonzero(_even_bands_mask(order))[0]]
-    return jnp.concatenate([cosines, basis], axis=1)
+    return jnp.concatenate([cosines, even_basis], axis=1)
 
 
 @functools.lru_cache(maxsize=8)
@@ -548,23 +548,25 @@ def _light_model_solve(angles, normals, even_basis, target, n_lights, n_even):
     return jax.vmap(solve_one)(n_lights, n_even)
 
 
-def _light_model_residual_static(params, data, *, order):
+def _light_model_residual(params, data):
     """Residual of the full model (angles, light colours, SH irradiance) for Levenberg–Marquardt."""
-    normals, target = data
+    normals, even_basis, target = data
     angles, linear = params
-    return _light_design(angles, normals, order) @ linear - target
+    return _light_design(angles, normals, even_basis) @ linear - target
 
 
-@functools.partial(jax.jit, static_argnums=(3,))
-def _refine_directions(params0, normals, target, order):
-    """Levenberg–Marquardt on every parameter of the light model, jitted once per (order, shapes).
+@jax.jit
+def _refine_directions(params0, normals, even_basis, target):
+    """Levenberg–Marquardt on every parameter of the light model, jitted once per shapes.
 
     Calling ``optx.least_squares`` with a fresh ``functools.partial`` each time recompiled the
-    solve on every call (3.3 s of a 5.3 s ``fit_lighting`` on a 1k probe).
+    solve on every call (3.3 s of a 5.3 s ``fit_lighting`` on a 1k probe). The stopping rule, a
+    relative change of 1e-6 in the parameters (angles in radians, colours and bands over the mean
+    irradiance), moves the irradiance error by less than 1e-6 of the mean (on quarry: 6 steps where
+    1e-8 took 10, the same directions to 1e-8 rad).
     """
-    residual = functools.partial(_light_model_residual_static, order=order)
-    sol = optx.least_squares(residual, optx.LevenbergMarquardt(rtol=1e-8, atol=1e-10), params0,
-                             args=(normals, target), max_steps=100, throw=False)
+    sol = optx.least_squares(_light_model_residual, optx.LevenbergMarquardt(rtol=1e-6, atol=1e-8), params0,
+                             args=(normals, even_basis, target), max_steps=100, throw=False)
     return sol.value, sol.result
 
 
@@ -616,7 +618,8 @@ def _remainder_model(lights, rest_coeffs_full, angles_target, order, refine, top
         angles = jnp.asarray(angles0)
         if refine:
             params0 = (angles, jnp.concatenate([colours, even], 0))
-            (angles, linear), result = _refine_directions(params0, n, t, order)
+            even_basis = jnp.asarray(_even_basis(normals, order))
+            (angles, linear), result = _refine_directions(params0, n, even_basis, t)
             if result not in (optx.RESULTS.successful, optx.RESULTS.nonlinear_max_steps_reached):
                 raise RuntimeError(f"extract_lights: direction refinement failed ({result})")
             colours, even = linear[: len(lights)], linear[len(lights):]

@@ -234,10 +234,26 @@ def project_weighted(directions: np.ndarray, weighted: np.ndarray, order: int) -
     return np.asarray(out, np.float64)
 
 
+@functools.lru_cache(maxsize=4)
+def _probe_geometry(h: int, w: int, mapping: str, distance) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """``(valid (H, W), directions (N, 3), solid angles (N,), every pixel valid)`` of a probe shape with no
+    user mask, read-only: they depend on the shape alone, and computing them was a third of a 1k fit."""
+    valid = probe.valid_mask(h, w, mapping, distance=distance)
+    dirs = probe.directions(h, w, mapping, distance=distance)[valid]
+    omega = probe.solid_angle(h, w, mapping, distance=distance)[valid]
+    for a in (valid, dirs, omega):
+        a.setflags(write=False)
+    return valid, dirs, omega, bool(valid.all())
+
+
 def _probe_samples(envmap, mapping, distance=None, mask=None):
     """Directions (N, 3), solid angles (N,), radiance (N, C) of a probe's valid pixels."""
     envmap = np.asarray(envmap)
     h, w = probe.check_image(envmap, mapping)
+    if mask is None:
+        valid, dirs, omega, every = _probe_geometry(int(h), int(w), mapping, None if distance is None else float(distance))
+        flat = envmap.reshape(-1, envmap.shape[-1]) if every else envmap[valid]
+        return dirs, omega, flat.astype(np.float64)
     valid = probe.valid_mask(h, w, mapping, distance=distance, mask=mask)
     dirs = probe.directions(h, w, mapping, distance=distance)[valid]
     omega = probe.solid_angle(h, w, mapping, distance=distance)[valid]
