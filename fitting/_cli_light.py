@@ -258,13 +258,15 @@ def normal_grid_for_json() -> np.ndarray:
 
 
 def write_outputs(json_path: Path, png_path: Path, document: dict, preview: np.ndarray, *, overwrite: bool) -> None:
-    """``sh.json`` and its PNG preview, each written whole (:func:`irradiance.atomic_output`)."""
-    from matplotlib import image as mpimg
+    """``sh.json`` and its PNG preview, each written whole (:func:`irradiance.atomic_output`). The PNG is
+    encoded by imagecodecs (already the TIFF codecs' dependency): importing matplotlib to save it was
+    0.4 s of a cold ``light`` call."""
+    import imagecodecs
 
     with irradiance.atomic_output(json_path, overwrite=overwrite) as tmp_json, \
             irradiance.atomic_output(png_path, overwrite=overwrite) as tmp_png:
         tmp_json.write_text(json.dumps(document, indent=2) + "\n")
-        mpimg.imsave(tmp_png, (preview * 255 + 0.5).astype(np.uint8), format="png")
+        tmp_png.write_bytes(imagecodecs.png_encode(np.ascontiguousarray((preview * 255 + 0.5).astype(np.uint8))))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -279,9 +281,6 @@ def run(args: argparse.Namespace) -> int:
     image, mapping = read_probe(path, options)
     document, preview, fit = fit_probe(path, image, mapping, options)
 
-    import matplotlib
-
-    matplotlib.use("Agg")
     write_outputs(out, png, document, preview, overwrite=args.force)
     lights_text = f" + {len(fit.lights)} light(s)" if fit.lights else ""
     what = f"order {fit.order}{lights_text}" if fit.model is None else fit.family

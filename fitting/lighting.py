@@ -501,7 +501,7 @@ def _light_design(angles, normals, even_basis):
 def _even_basis_cached(normals_bytes: bytes, top: int) -> np.ndarray:
     normals = np.frombuffer(normals_bytes, np.float64).reshape(-1, 3)
     with jax.enable_x64(True):
-        basis = np.asarray(_basis(jnp.asarray(normals), top))[:, np.nonzero(_even_bands_mask(top))[0]]
+        basis = np.asarray(_basis_jit(jnp.asarray(normals), top))[:, np.nonzero(_even_bands_mask(top))[0]]
     basis.setflags(write=False)
     return basis
 

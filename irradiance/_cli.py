@@ -42,9 +42,13 @@ def enable_compilation_cache() -> None:
 
     JAX's persistent compilation cache, in ``$JAX_COMPILATION_CACHE_DIR`` if set,
     else ``$SONDA_CACHE/jax`` or ``~/.cache/sonda/jax``. The cache is keyed by the
-    program and the JAX version, so it never changes a result; only programs
-    that took over 0.2 s to compile are kept. Measured on ``python -m fitting
-    light`` (grace, order auto, 2 cores): 6.2 s cold, 4.5 s warm.
+    program and the JAX version, so it never changes a result. Every program is
+    kept, however quick its compilation: a ``light`` call compiles some forty
+    small ones (the SH basis per set of normals, array staging per shape), tens
+    of milliseconds each, which the 0.2 s threshold of old left to every run.
+    Measured on ``python -m fitting light`` (quarry 1k, ``--order auto --lights
+    auto``, 2 cores): 7.4 s with an empty cache, 4.3 s with a warm one (5.2 s at
+    the 0.2 s threshold).
     """
     import os
     from pathlib import Path
@@ -60,7 +64,7 @@ def enable_compilation_cache() -> None:
     except OSError:
         return  # a read-only home: run without the cache rather than fail
     jax.config.update("jax_compilation_cache_dir", folder)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 #: Seconds an interrupted command has to unwind (its ``finally`` blocks remove temporary outputs)
