@@ -207,8 +207,11 @@ def fit_probe(path: Path, image, mapping: str, options: dict, timings: dict | No
             {"direction": [round(float(v), 9) for v in light.direction],
              "irradiance": [round(float(v), 9) for v in light.irradiance],
              "solid_angle": light.solid_angle,
+             "angular_radius": round(float(light.angular_radius), 9),
              "meaning": "distant light towards 'direction'; 'irradiance' is RGB E at normal incidence "
-                        "(adds irradiance * max(0, n.direction))"}
+                        "(adds irradiance * max(0, n.direction)); 'angular_radius' (rad) the uniform disk of "
+                        "its luminance-weighted spread, for soft shadows; 'solid_angle' (sr) the pixels it "
+                        "was taken from"}
             for light in fit.lights
         ],
         "family": fit.family,

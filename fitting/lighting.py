@@ -235,11 +235,15 @@ def irradiance_error(model, reference) -> dict:
 class DirectionalLight:
     """A distant light: unit ``direction`` (towards the light, world frame) and
     ``irradiance`` (RGB, W m⁻²: what it delivers to a surface facing it), plus the
-    ``solid_angle`` (sr) of the probe pixels it was extracted from."""
+    ``solid_angle`` (sr) of the probe pixels it was extracted from and its ``angular_radius``
+    (rad): that of the uniform disk with the same luminance-weighted spread about ``direction``,
+    ``a = sqrt(2 ⟨θ²⟩)`` (a disk of radius a has ⟨θ²⟩ = a²/2), at least half a pixel (0: unknown).
+    Its irradiance is a directional light's; its size is what a renderer's soft shadow needs."""
 
     direction: np.ndarray
     irradiance: np.ndarray
     solid_angle: float = 0.0
+    angular_radius: float = 0.0
 
     def evaluate(self, normals: np.ndarray) -> np.ndarray:
         """``E(n) = irradiance · max(0, n·direction)``, ``(M, C)``."""
@@ -399,7 +403,11 @@ def load_lighting(path) -> LightingFit:
             raise InputError(f"{path}: lights[{i}].direction has length {norm:.6g}; it must be a unit vector")
         e = _file_array(path, light.get("irradiance"), f"lights[{i}].irradiance", (channels,), nonnegative=True)
         solid = _file_array(path, light.get("solid_angle", 0.0), f"lights[{i}].solid_angle", (), nonnegative=True)
-        lights.append(DirectionalLight(direction / norm, e, float(solid)))
+        radius = _file_array(path, light.get("angular_radius", 0.0), f"lights[{i}].angular_radius", (),
+                             nonnegative=True)
+        if radius > math.pi / 2:
+            raise InputError(f"{path}: lights[{i}].angular_radius {float(radius):.6g} rad is more than a hemisphere")
+        lights.append(DirectionalLight(direction / norm, e, float(solid), float(radius)))
     if not isinstance(error, dict):
         raise InputError(f"{path}: error must be an object")
     err = {k: float(_file_array(path, error[k], f"error.{k}", ())) for k in ("mean", "max") if k in error}
@@ -480,7 +488,11 @@ def _extract_one(dirs, omega, radiance, lum, radius_deg):
     after = np.minimum(before, background)
     radiance[core_index] = after
     lum[core_index] = _luminance(after)
-    light = DirectionalLight(direction=direction, irradiance=power, solid_angle=float(omega[core_index].sum()))
+    theta2 = np.arccos(np.clip(dirs[core_index] @ direction, -1.0, 1.0)) ** 2
+    spread = float((theta2 * weight).sum() / weight.sum()) if weight.sum() > 0 else 0.0
+    half_pixel = 0.5 * math.sqrt(float(omega[core_index].mean())) if len(core_index) else 0.0
+    light = DirectionalLight(direction=direction, irradiance=power, solid_angle=float(omega[core_index].sum()),
+                             angular_radius=max(math.sqrt(2.0 * spread), half_pixel))
     return light, _Removal(core_index, before, after)
 
 
@@ -628,7 +640,8 @@ def _remainder_model(lights, rest_coeffs_full, angles_target, order, refine, top
     refined = []
     for light, (theta, phi), colour in zip(lights, angles, colours):
         d = np.array([math.sin(theta) * math.sin(phi), math.cos(theta), -math.sin(theta) * math.cos(phi)])
-        refined.append(DirectionalLight(direction=d, irradiance=colour, solid_angle=light.solid_angle))
+        refined.append(DirectionalLight(direction=d, irradiance=colour, solid_angle=light.solid_angle,
+                                        angular_radius=light.angular_radius))
     # Radiance coefficients of the remainder: irradiance bands divided by Â_l; the
     # odd bands l > 1 (invisible to irradiance) keep their projected values.
     a = clamped_cosine_coefficients(order)[band_of_index(order)]

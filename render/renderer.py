@@ -390,10 +390,13 @@ class Renderer(Releasable):
         Every family :func:`fitting.fit_lighting` returns is drawn by its own shader code
         (``shaders/_model.glsl``): SH of order ≤ 8 with up to 4 directional lights, ZH3, the ambient cube
         and spherical Gaussians, ``E(n)`` at the (bent) normal times the AO, as the probe's SH is. The model
-        is the whole diffuse lighting: it holds the probe's sun, so the sun is not drawn again as a
-        shadowed light (no ``sun_shadows``), and the ground-aware SH, PRT and the plane bounce, which need
-        the probe's radiance, are off; the plane gets the model's ``E(+Y)``. The sky and the reflections
-        stay the environment's.
+        is the whole diffuse lighting: it holds the probe's sun, so the environment's sun is not drawn
+        again; the model's own lights (an SH model with ``lights``, up to 4) are, with ``sun_shadows``
+        (default on), each a disk light of the solid angle it was extracted from with its own soft shadow
+        map on the objects and the plane (the sun's PCSS, :mod:`render.shadow`), and without it part of
+        the irradiance under the AO. The ground-aware SH, PRT and the plane bounce, which need the probe's
+        radiance, are off; the plane gets the model's ``E(+Y)``. The sky and the reflections stay the
+        environment's.
         """
         if self._diffuse is not None:
             self._diffuse.release()
@@ -438,6 +441,10 @@ class Renderer(Releasable):
                 env.specular_remainder  # noqa: B018 -- made on first use, by its own passes: before the target is bound
             if plane and settings.plane_sun_mask and self._shadow.has_casters and self.plane is not None:
                 sun_mask = self._shadow.plane_mask(sun)  # the plane's sun visibility, baked once per content
+        model = self._diffuse if (settings.ibl and aov is None) else None
+        shadowed = model is not None and bool(model.lights) and settings.sun_shadows
+        if shadowed:  # each light's depth pass, before the target is bound
+            model.update_shadows(self._casters(objects, exclude), settings.shadow_resolution)
         fbo.use()
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         ctx.disable(moderngl.BLEND | moderngl.CULL_FACE)
@@ -463,6 +470,8 @@ class Renderer(Releasable):
                     defines["USE_SUN_MASK"] = 1
             if bounce is not None:
                 defines["USE_BOUNCE"] = 1
+            if shadowed:
+                defines.update(SHADOWED_LIGHTS=len(model.lights), **shadow_defines())
             if aov:
                 defines["OUTPUT_NORMAL"] = 1
             prog = load_program(ctx, "plane", defines)
@@ -480,7 +489,7 @@ class Renderer(Releasable):
             if not settings.ibl:
                 sky = np.zeros(3)
             elif self._diffuse is not None:
-                sky = self._diffuse.irradiance_up
+                sky = self._diffuse.irradiance_up(shadowed)
             else:
                 sky = env.irradiance_at((0.0, 1.0, 0.0), sh_order, without_sun=sun is not None)
             self._set(prog, "u_sky_irradiance", tuple(float(v) for v in sky))
@@ -494,6 +503,8 @@ class Renderer(Releasable):
                 for i, t in enumerate(p.transfer_textures):
                     t.use(2 + i)
                     self._set(prog, f"u_transfer{i}", 2 + i)
+            if shadowed:
+                model.set_uniforms(prog, self._set, _MATERIAL_TEXTURE_UNIT - 1, shadowed=True)
             if lights:
                 self._write_lights(prog, lights)
             p.vertex_array(prog).render(moderngl.TRIANGLE_STRIP)
@@ -523,9 +534,10 @@ class Renderer(Releasable):
         ctx, env, sh_order = self.ctx, self.environment, settings.sh_order
         defines = {"LIGHT_COUNT": len(lights)}
         model = self._diffuse if settings.ibl else None
+        shadowed = model is not None and bool(model.lights) and settings.sun_shadows and not aov
         if settings.ibl:
             defines["USE_IBL"] = 1
-            defines.update(_sh_defines(sh_order) if model is None else model.defines)
+            defines.update(_sh_defines(sh_order) if model is None else model.defines_for(shadowed))
             if m.has_specular:
                 defines["USE_SPECULAR"] = 1
                 dynamic = obj.dynamic_cube is not None and settings.dynamic_env
@@ -562,7 +574,7 @@ class Renderer(Releasable):
         self._set(prog, "u_env_scale", settings.env_scale)
         self._set(prog, "u_shininess", float(m.shininess))
         if model is not None:
-            model.set_uniforms(prog, self._set, _MATERIAL_TEXTURE_UNIT - 1)
+            model.set_uniforms(prog, self._set, _MATERIAL_TEXTURE_UNIT - 1, shadowed)
         elif "u_sh" in prog or "u_sh_radiance" in prog:
             radiance, irradiance = self.object_lighting(obj, settings)
             if "u_sh" in prog:
@@ -983,6 +995,10 @@ class Renderer(Releasable):
 
 #: the most directional lights a fitted SH model may bring (``fitting.fit_lighting``'s ``max_lights`` is 3)
 MAX_MODEL_LIGHTS = 4
+#: the smallest angular radius a model's light is drawn with (a light extracted from one pixel is a point)
+MIN_LIGHT_RADIUS = math.radians(0.25)
+#: texture units of the model lights' shadow maps (0–2 environment, 5–6 the sun, 7 the SG table, 8–12 materials)
+LIGHT_SHADOW_UNITS = (3, 4, 13, 14)
 
 
 class DiffuseModel(Releasable):
@@ -999,13 +1015,24 @@ class DiffuseModel(Releasable):
             raise RenderError(f"a diffuse lighting model must be a fitting.LightingFit, not {type(fit).__name__}")
         if np.shape(fit.irradiance)[-1] != 3:
             raise RenderError("the lighting model must be RGB (3 channels)")
+        self.ctx = ctx
         self.family = family
-        self.irradiance_up = np.asarray(fit.irradiance_at(np.array([[0.0, 1.0, 0.0]])), np.float64)[0]
+        up = np.array([[0.0, 1.0, 0.0]])
+        self._irradiance_up = np.asarray(fit.irradiance_at(up), np.float64)[0]
         self.uniforms: dict[str, bytes] = {}
         lights = tuple(fit.lights) if model is None else ()
         if len(lights) > MAX_MODEL_LIGHTS:
             raise RenderError(f"the lighting model has {len(lights)} lights; the renderer draws at most "
                               f"{MAX_MODEL_LIGHTS}")
+        #: (direction, RGB irradiance, angular radius (rad)) of each light: its measured angular radius
+        #: (``DirectionalLight.angular_radius``), or for a file without one the disk of the solid angle it
+        #: was extracted from, Ω = 2π (1 − cos a); at least MIN_LIGHT_RADIUS
+        self.lights = tuple((np.asarray(l.direction, np.float64), np.asarray(l.irradiance, np.float64),
+                             max(MIN_LIGHT_RADIUS, float(getattr(l, "angular_radius", 0.0))
+                                 or math.acos(max(-1.0, 1.0 - float(l.solid_angle) / (2 * math.pi)))))
+                            for l in lights)
+        self._lights_up = sum((e * max(float(d[1]), 0.0) for d, e, _ in self.lights), np.zeros(3))
+        self.shadows: list = []  # render.shadow.ShadowMap per light, made on first use
         self.defines: dict = {"MODEL_LIGHTS": len(lights)}
         if model is None or model.family in ("sh1", "sh2"):
             coefficients = fit.irradiance if model is None else model.coefficients
@@ -1040,18 +1067,60 @@ class DiffuseModel(Releasable):
             self.uniforms["u_model_light_direction"] = np.array([l.direction for l in lights], "f4").tobytes()
             self.uniforms["u_model_light_irradiance"] = np.array([l.irradiance for l in lights], "f4").tobytes()
 
-    def set_uniforms(self, prog, set_value, table_unit: int) -> None:
+    def defines_for(self, shadowed: bool) -> dict:
+        """The scene shader's defines: the lights in the irradiance (unshadowed, under AO like the rest of
+        the model), or with ``shadowed`` each as a disk light with its own shadow map."""
+        if not (shadowed and self.lights):
+            return self.defines
+        return dict(self.defines, MODEL_LIGHTS=0, SHADOWED_LIGHTS=len(self.lights), **shadow_defines())
+
+    def irradiance_up(self, shadowed: bool) -> np.ndarray:
+        """E(+Y) of the model, for the plane: without its lights when they are drawn shadowed."""
+        return self._irradiance_up - (self._lights_up if shadowed and self.lights else 0.0)
+
+    def update_shadows(self, casters, resolution: int) -> None:
+        """Each light's depth map of ``casters`` (redrawn only when they or the light move)."""
+        from .shadow import ShadowMap
+
+        casters = list(casters)
+        for i, (direction, _, _) in enumerate(self.lights):
+            if i < len(self.shadows) and self.shadows[i].resolution != resolution:
+                self.shadows[i].release()
+                self.shadows[i] = ShadowMap(self.ctx, resolution)
+            elif i >= len(self.shadows):
+                self.shadows.append(ShadowMap(self.ctx, resolution))
+            self.shadows[i].update(casters, direction)
+
+    def set_uniforms(self, prog, set_value, table_unit: int, shadowed: bool = False) -> None:
         for name, data in self.uniforms.items():
             if name in prog:
                 prog[name].write(data)
         if self._table is not None and "u_sg_table" in prog:
             self._table.use(table_unit)
             set_value(prog, "u_sg_table", table_unit)
+        if shadowed and self.lights and "u_light_disk" in prog:
+            maps = self.shadows
+            prog["u_light_shadow_matrix"].write(b"".join(mat_bytes(m.matrix) for m in maps))
+            prog["u_light_shadow"].write(np.array([[1.0 if m.has_casters else 0.0, m.texel, m.range, m.resolution]
+                                                   for m in maps], "f4").tobytes())
+            prog["u_light_disk"].write(np.array([np.append(d, math.tan(a)) for d, _, a in self.lights], "f4").tobytes())
+            prog["u_light_irradiance"].write(np.array([e for _, e, _ in self.lights], "f4").tobytes())
+            for i, (m, unit) in enumerate(zip(maps, LIGHT_SHADOW_UNITS)):
+                m.depth.use(unit)
+                set_value(prog, f"u_light_shadow_map{i}", unit)
+
+    def visibility(self, i: int, points, normals) -> np.ndarray:
+        """Light ``i``'s lit fraction at world ``points`` (the CPU twin of the shaders' lookup)."""
+        direction, _, radius = self.lights[i]
+        return self.shadows[i].visibility(points, normals, radius, direction)
 
     def release(self) -> None:
         if self._table is not None:
             self._table.release()
             self._table = None
+        for m in self.shadows:
+            m.release()
+        self.shadows = []
 
 
 def _mean_downward_exit_radiance(obj: SceneObject, irradiance: np.ndarray, order: int, sun=None) -> np.ndarray:

@@ -140,6 +140,35 @@ def test_directional_light_is_found_and_preferred_for_a_sunny_sky():
     assert fit.parameters == 27 + 5
 
 
+@pytest.mark.parametrize("radius_deg", [2.0, 4.0])
+def test_an_extracted_light_measures_its_angular_radius(radius_deg):
+    """A uniform disk sun of known radius on a 512 × 256 sky (0.7° pixels): the light's angular radius is
+    the disk's, a = sqrt(2 ⟨θ²⟩), within a pixel's pixelisation."""
+    d = probe.directions(256, 512)
+    s = np.array([0.3, 0.6, -0.74])
+    s /= np.linalg.norm(s)
+    image = np.tile(np.array([0.4, 0.5, 0.7], np.float32), (256, 512, 1))
+    image[d @ s > math.cos(math.radians(radius_deg))] = 300.0
+    lights, _ = fitting.extract_lights(image, 1, remainder_order=2, radius_deg=2 * radius_deg, refine=False)
+    assert math.degrees(lights[0].angular_radius) == pytest.approx(radius_deg, abs=0.2)
+
+
+def test_light_json_keeps_each_lights_angular_radius(tmp_path):
+    import json
+
+    from fitting._cli_light import fit_probe
+
+    image, _ = sun_probe()
+    options = {"mask_rect": None, "order": 2, "tolerance": 0.01, "window": "none", "lights": 1,
+               "max_order": 16, "distance": None}
+    document, _, fit = fit_probe(tmp_path / "sun.hdr", image, "equirect", options)
+    (tmp_path / "light.json").write_text(json.dumps(document))
+    back = fitting.load_lighting(tmp_path / "light.json")
+    assert len(back.lights) == 1
+    assert back.lights[0].angular_radius == pytest.approx(fit.lights[0].angular_radius, abs=1e-9)
+    assert math.degrees(fit.lights[0].angular_radius) == pytest.approx(1.5, abs=1.0)  # a 1.5° disc, 2.8° pixels
+
+
 def test_extract_lights_api():
     image, s = sun_probe()
     lights, remainder = fitting.extract_lights(image, 1, remainder_order=2, refine=False)
@@ -271,6 +300,8 @@ def test_light_json_reads_back_as_the_same_model(tmp_path, data_dir):
     normals = fitting.normal_grid()
     np.testing.assert_allclose(back.irradiance_at(normals), fit.irradiance_at(normals), rtol=1e-6, atol=1e-7)
     assert back.order == fit.order and len(back.lights) == len(fit.lights) >= 1
+    for a, b in zip(back.lights, fit.lights):
+        assert 0 < a.angular_radius == pytest.approx(b.angular_radius, abs=1e-9)
     assert back.parameters == fit.parameters and back.error["mean"] == pytest.approx(fit.error["mean"])
     assert [c.order for c in back.candidates] == [c.order for c in fit.candidates]
 
@@ -282,6 +313,8 @@ def test_light_json_reads_back_as_the_same_model(tmp_path, data_dir):
     (lambda d: d["coefficients"]["irradiance"][0].__setitem__(0, float("nan")), "NaN or Inf"),
     (lambda d: d["lights"].append({"direction": [0, 0, 2], "irradiance": [1, 1, 1]}), "unit vector"),
     (lambda d: d["lights"].append({"direction": [0, 0, 1], "irradiance": [1, -1, 1]}), "negative"),
+    (lambda d: d["lights"].append({"direction": [0, 0, 1], "irradiance": [1, 1, 1], "angular_radius": 2.0}),
+     "more than a hemisphere"),
     (lambda d: d.pop("coefficients"), "lacks"),
 ])
 def test_a_damaged_light_json_is_refused_with_what_is_wrong(tmp_path, damage, message):

@@ -84,7 +84,8 @@ def test_each_pixel_is_the_models_irradiance(gl_context, sphere, quarry_fits, fa
             Renderer(gl_context, env, timer=None) as r:
         r.add_object(mesh, Material.diffuse(ALBEDO))
         r.set_diffuse_lighting(fit)
-        settings = RenderSettings(ao=False)
+        # the lights unshadowed (in the irradiance): their shadows are the next tests'
+        settings = RenderSettings(ao=False, sun_shadows=False)
         hdr = r.render_hdr(CAMERA, SIZE, settings)
         normals = r.render_hdr(CAMERA, SIZE, settings, aov="normal")
     inside = hdr[..., 3] == 1.0
@@ -162,3 +163,86 @@ def test_still_refuses_a_bad_lighting_file_before_any_work(tmp_path, uniform_pro
     assert main(common + ["--lighting", str(tmp_path / "none.json")]) == 2
     assert "none.json" in capsys.readouterr().err
     assert not (tmp_path / "f.png").exists()
+
+
+# --------------------------------------------------------------------------- the model's lights, shadowed
+def _plane_points(camera, size):
+    """World points where each pixel's ray meets the plane y = 0 (H, W, 3), NaN where it does not."""
+    w, h = size
+    inv = np.linalg.inv(camera.projection(w / h) @ camera.view())
+    cols, rows = np.meshgrid((np.arange(w) + 0.5) / w * 2 - 1, 1 - (np.arange(h) + 0.5) / h * 2)
+    def unproject(z):
+        p = np.stack([cols, rows, np.full_like(cols, z), np.ones_like(cols)], -1) @ inv.T
+        return p[..., :3] / p[..., 3:]
+    near, far = unproject(-1.0), unproject(1.0)
+    t = near[..., 1] / (near[..., 1] - far[..., 1])
+    points = near + t[..., None] * (far - near)
+    points[~((t > 0) & (t < 1))] = np.nan
+    return points
+
+
+def test_each_light_of_the_model_casts_its_own_shadow(gl_context, sphere, quarry_fits):
+    """SH + 2 lights fitted to quarry: on a white plane, every pixel is ρ/π (E_rest(+Y) + Σ E_i l_i,y V_i(x)),
+    V_i from each light's own shadow map (the CPU twin of the shader's lookup); without shadows the
+    plane is uniform, the model's E(+Y)."""
+    mesh, _ = sphere
+    image, fits = quarry_fits
+    fit = fits["sh+lights"]
+    assert len(fit.lights) == 2
+    camera = OrbitCamera(azimuth=200.0, elevation=35.0, distance=4.0, fov=50.0, target=(0.0, 0.3, 0.0))
+    size = (96, 72)
+    with Environment.from_probe(gl_context, image, "equirect", cube_size=16) as env, \
+            Renderer(gl_context, env, timer=None) as r:
+        r.add_object(mesh, Material.diffuse(ALBEDO))
+        r.set_plane(3.0, 1.0)
+        r.set_diffuse_lighting(fit)
+        shadowed = r.render_hdr(camera, size, RenderSettings(ao=False, shadow_resolution=512))
+        plain = r.render_hdr(camera, size, RenderSettings(ao=False, sun_shadows=False))
+        points = _plane_points(camera, size)
+        on_plane = (shadowed[..., 3] == 0.0) & np.isfinite(points[..., 0]) \
+            & (np.abs(points[..., 0]) < 2.9) & (np.abs(points[..., 2]) < 2.9)
+        p = points[on_plane]
+        up = np.tile([0.0, 1.0, 0.0], (len(p), 1))
+        model = r._diffuse
+        expected = np.tile(model.irradiance_up(True), (len(p), 1))
+        seen_shadow = []
+        for i, (direction, e, _) in enumerate(model.lights):
+            v = model.visibility(i, p, up)
+            expected += v[:, None] * e[None, :] * max(float(direction[1]), 0.0)
+            seen_shadow.append(float(np.mean(v < 0.5)))
+    expected /= np.pi
+    got = shadowed[..., :3][on_plane]
+    assert on_plane.sum() > 2000
+    # each light above the horizon darkens part of the plane: the test sees both shadows
+    assert all(s > 0.005 for s, (d, _, _) in zip(seen_shadow, model.lights) if d[1] > 0.05), seen_shadow
+    err = np.abs(got - expected).max(axis=1) / expected.max()
+    assert np.median(err) < 2e-3 and np.quantile(err, 0.98) < 0.03, (np.median(err), np.quantile(err, 0.98))
+    # unshadowed, the plane is the model's E(+Y)/π, everywhere
+    up_all = fit.irradiance_at(np.array([[0.0, 1.0, 0.0]]))[0] / np.pi
+    np.testing.assert_allclose(plain[..., :3][on_plane], np.broadcast_to(up_all, got.shape), rtol=3e-3)
+
+
+def test_shadowed_lights_change_a_convex_object_only_at_its_terminator(gl_context, sphere, quarry_fits):
+    """With no plane, a sphere's only shadow from a light is its own unlit side (n·l ≤ 0), which the cosine
+    already removes: shadowed and unshadowed lights render the same sphere, but where a light grazes it
+    (the soft shadow's kernel, as wide as the light's disk, reaches over the curved surface: a PCSS
+    artefact, the sun's as well), and shadows only ever remove light."""
+    mesh, _ = sphere
+    image, fits = quarry_fits
+    with Environment.from_probe(gl_context, image, "equirect", cube_size=16) as env, \
+            Renderer(gl_context, env, timer=None) as r:
+        r.add_object(mesh, Material.diffuse(ALBEDO))
+        r.set_diffuse_lighting(fits["sh+lights"])
+        a = r.render_hdr(CAMERA, SIZE, RenderSettings(ao=False))
+        b = r.render_hdr(CAMERA, SIZE, RenderSettings(ao=False, sun_shadows=False))
+        normals = r.render_hdr(CAMERA, SIZE, RenderSettings(ao=False), aov="normal")[..., :3]
+        lights = r._diffuse.lights
+    inside = (a[..., 3] == 1.0) & (b[..., 3] == 1.0)
+    n = normals[inside] / np.linalg.norm(normals[inside], axis=1, keepdims=True)
+    cosines = np.stack([n @ d for d, _, _ in lights], 1)
+    scale = float(b[..., :3][inside].max())
+    diff = (a[..., :3] - b[..., :3])[inside] / scale
+    assert diff.max() < 2e-3                                       # never brighter
+    facing_or_away = np.all((cosines > 0.5) | (cosines < 0.0), axis=1)
+    assert facing_or_away.sum() > 100
+    assert np.abs(diff[facing_or_away]).max() < 2e-3              # the same sphere away from the terminator

@@ -25,32 +25,38 @@ vec2 vogel_disk(int i, int n) {
     return r * vec2(cos(t), sin(t));
 }
 
-float shadow_depth_at(vec2 uv) { return texture(u_shadow_map, uv).r; }
-
-// Lit fraction of the sun's disk at world point p with normal n [3].
-float sun_visibility(vec3 p, vec3 n) {
-    if (u_shadow_enabled == 0.0) return 1.0;
-    float tilt = 1.0 - abs(dot(n, u_sun_direction));
-    vec3 q = p + n * (NORMAL_OFFSET_TEXELS * u_shadow_texel * tilt);
-    vec3 s = (u_shadow_matrix * vec4(q, 1.0)).xyz;
+// Lit fraction of a disk light's disk at world point p with normal n [3], from its depth map (the sun's
+// below, the fitted model's lights in _model_shadows.glsl): m world -> (u, v, z), texel, range and
+// resolution of the map, tan_radius of the disk, l towards the light.
+float disk_light_visibility(sampler2D map, mat4 m, float enabled, float texel, float range, float resolution,
+                            float tan_radius, vec3 l, vec3 p, vec3 n) {
+    if (enabled == 0.0) return 1.0;
+    float tilt = 1.0 - abs(dot(n, l));
+    vec3 q = p + n * (NORMAL_OFFSET_TEXELS * texel * tilt);
+    vec3 s = (m * vec4(q, 1.0)).xyz;
     if (any(lessThan(s.xy, vec2(0.0))) || any(greaterThan(s.xy, vec2(1.0)))) return 1.0;
-    float z = s.z - DEPTH_BIAS_TEXELS * u_shadow_texel / u_shadow_range;
-    float to_texels = u_shadow_range * u_sun_tan_radius / u_shadow_texel;
-    float search = clamp(s.z * to_texels, 1.0, MAX_KERNEL_TEXELS) / u_shadow_resolution;
+    float z = s.z - DEPTH_BIAS_TEXELS * texel / range;
+    float to_texels = range * tan_radius / texel;
+    float search = clamp(s.z * to_texels, 1.0, MAX_KERNEL_TEXELS) / resolution;
     float sum = 0.0;
     int count = 0;
     for (int i = 0; i < SEARCH_TAPS; ++i) {
-        float d = shadow_depth_at(s.xy + vogel_disk(i, SEARCH_TAPS) * search);
+        float d = texture(map, s.xy + vogel_disk(i, SEARCH_TAPS) * search).r;
         if (d < z && d < 1.0) { sum += d; ++count; }
     }
     if (count == 0) return 1.0;
     float blocker = sum / float(count);
-    float radius = clamp((z - blocker) * to_texels, 1.0, MAX_KERNEL_TEXELS) / u_shadow_resolution;
+    float radius = clamp((z - blocker) * to_texels, 1.0, MAX_KERNEL_TEXELS) / resolution;
     float lit = 0.0;
     for (int i = 0; i < PCF_TAPS; ++i) {
-        float d = shadow_depth_at(s.xy + vogel_disk(i, PCF_TAPS) * radius);
+        float d = texture(map, s.xy + vogel_disk(i, PCF_TAPS) * radius).r;
         lit += (d >= z || d >= 1.0) ? 1.0 : 0.0;
     }
     return lit / float(PCF_TAPS);
+}
+
+float sun_visibility(vec3 p, vec3 n) {
+    return disk_light_visibility(u_shadow_map, u_shadow_matrix, u_shadow_enabled, u_shadow_texel, u_shadow_range,
+                                 u_shadow_resolution, u_sun_tan_radius, u_sun_direction, p, n);
 }
 #endif

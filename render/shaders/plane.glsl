@@ -2,7 +2,8 @@
 // irradiance of the up direction (one value for the whole plane: E(+Y) = sum_k E_k Y_k(+Y), evaluated
 // once on the CPU at the frame's SH order), times the contact-shadow AO texture baked from the object (render.ao),
 // or with shadowed SH transfer (Sloan 2002) from three transfer textures when USE_PRT is defined.
-// USE_SUN: the probe's sun as a disk light with its soft shadow (_shadow.glsl); the SH irradiance and
+// SHADOWED_LIGHTS: a fitted lighting model's lights, each a disk light with its own shadow map
+// (_model_shadows.glsl). USE_SUN: the probe's sun as a disk light with its soft shadow (_shadow.glsl); the SH irradiance and
 // radiance are then those of the probe's remainder without the sun.
 // USE_BOUNCE: the light the object casting the contact shadow bounces onto the plane, albedo (1 - A) Lbar(x)
 // ("AO with bleeding": the object hides the fraction 1 - A of the cosine-weighted hemisphere and sends
@@ -19,8 +20,13 @@ void main() {
 }
 #elif defined FRAGMENT_SHADER
 #include "_common.glsl"
-#ifdef USE_SUN
+#if defined(USE_SUN) || defined(SHADOWED_LIGHTS)
 #include "_shadow.glsl"
+#endif
+#ifdef SHADOWED_LIGHTS
+#include "_model_shadows.glsl"
+#endif
+#ifdef USE_SUN
 #ifdef USE_SUN_MASK
 uniform sampler2D u_sun_mask;   // the plane's sun visibility in the shadow map's texels (sun_mask.glsl)
 #endif
@@ -76,6 +82,10 @@ void main() {
     float lit = sun_visibility(v_world, vec3(0.0, 1.0, 0.0));
 #endif
     color += u_albedo / PI * u_sun_irradiance * max(u_sun_direction.y, 0.0) * lit;
+#endif
+#ifdef SHADOWED_LIGHTS
+    // the fitted model's lights, each with its own soft shadow (u_sky_irradiance is the rest of the model)
+    color += u_albedo / PI * model_lights(v_world, vec3(0.0, 1.0, 0.0), vec3(0.0, 1.0, 0.0));
 #endif
     color *= u_env_scale;
 #if LIGHT_COUNT > 0

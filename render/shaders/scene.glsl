@@ -15,7 +15,8 @@
 // Defines: SH_ORDER (0..8), SH_NORMS, USE_BENT_NORMALS, USE_PRT, USE_SPECULAR, USE_IBL, USE_SUN,
 //          USE_BASE_COLOR_MAP, USE_METALLIC_ROUGHNESS_MAP, USE_NORMAL_MAP, USE_OCCLUSION_MAP,
 //          USE_EMISSIVE_MAP, LIGHT_COUNT (0..8), OUTPUT_NORMAL (an AOV: world normal instead of radiance),
-//          DIFFUSE_MODEL, MODEL_LOBES, MODEL_LIGHTS, SG_TABLE_ANGLES (a fitted lighting model: _model.glsl).
+//          DIFFUSE_MODEL, MODEL_LOBES, MODEL_LIGHTS, SG_TABLE_ANGLES (a fitted lighting model: _model.glsl),
+//          SHADOWED_LIGHTS (its lights with their own shadows: _model_shadows.glsl).
 #if defined VERTEX_SHADER
 in vec3 in_position;
 in vec3 in_normal;
@@ -54,8 +55,11 @@ void main() {
 }
 #elif defined FRAGMENT_SHADER
 #include "_common.glsl"
-#ifdef USE_SUN
+#if defined(USE_SUN) || defined(SHADOWED_LIGHTS)
 #include "_shadow.glsl"
+#endif
+#ifdef SHADOWED_LIGHTS
+#include "_model_shadows.glsl"
 #endif
 in vec3 v_world;
 in vec3 v_normal;
@@ -186,6 +190,10 @@ void main() {
 #endif
     float ao = mix(1.0, v_ao, u_ao_amount);
     color += diffuse_color / PI * irradiance * (ao * u_env_scale * occlusion);
+#endif
+#ifdef SHADOWED_LIGHTS
+    // the fitted model's lights: Lambert with their own shadows instead of AO, as the sun [6]
+    color += diffuse_color / PI * model_lights(v_world, n, n_geometric) * u_env_scale;
 #endif
 #ifdef USE_SUN
     // the sun [6]: Lambert with its shadow instead of AO (the AO is the remainder's occlusion)
