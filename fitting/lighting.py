@@ -845,8 +845,13 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     if counts and max(counts) > 0:
         extracted, removals = _extract_sequence(dirs, omega, radiance, max(counts), 4.0)
         fit_target = (fit_normals, fit_reference)
-        # Every (light count, remainder order) of the search in one batched solve (one Gram matrix).
-        linear = _linear_light_models(extracted, fit_target, [(k, o) for k in counts if k > 0 for o in orders], top)
+        # Every (light count, remainder order ≤ 4) of the search in one batched solve (one Gram matrix) on
+        # the SH columns to order 4: a remainder of higher order is rare beside lights, and solving every
+        # model at the full top order (16: 159 columns, 81 Cholesky factorisations) was half a 1k fit.
+        # Higher orders, if the search reaches them, in a second batch at the top order.
+        first = [o for o in orders if o <= 4] or orders
+        linear = _linear_light_models(extracted, fit_target, [(k, o) for k in counts if k > 0 for o in first],
+                                      max(first))
     for k in counts:
         rest_full = full if k == 0 else _rest_coefficients(full, dirs, omega, removals[:k], top)
         for o in orders:
@@ -854,6 +859,9 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
                 c = full[: (o + 1) ** 2]
                 ls = ()
             else:
+                if (k, o) not in linear:
+                    later = [(kk, oo) for kk in counts if kk > 0 for oo in orders if oo not in first]
+                    linear.update(_linear_light_models(extracted, fit_target, later, top))
                 ls, c = _remainder_model(extracted[:k], rest_full, fit_target, o, refine=False, top=top,
                                          max_lights=max(counts), linear=linear[(k, o)])
             if window != "none":
