@@ -913,26 +913,24 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
             cand, c, e, ls = refined
         else:
             candidates.pop()
-    error = dict(cand.error, meets_tolerance=cand.meets_tolerance, tolerance=tolerance,
-                 normals=f"{len(normals)} lat-long grid normals")
-    if timings is not None:
-        timings["reference_s"] = reference_done - started
-        timings["models_s"] = time.perf_counter() - reference_done
-    covariance, observed = None, 1.0
-    if completion is not None:
-        error["reference"] = "the probe completed by the prior"
-        covariance, observed = completion.coefficient_covariance(cand.order), completion.observed_fraction
-    return LightingFit(order=cand.order, coefficients=np.asarray(c), irradiance=np.asarray(e), lights=ls,
-                       window=window, error=error, candidates=tuple(candidates), tolerance=tolerance,
-                       parameters=cand.parameters, covariance=covariance, observed_fraction=observed)
+    return _result(cand, cand.order, c, e, ls, window, None, tolerance, normals, completion, timings, started,
+                   reference_done, candidates)
 
 
 def _family_result(cand, model, full, tolerance, normals, completion, timings, started, reference_done, candidates):
     """The :class:`LightingFit` of a chosen non-SH family: ``model`` is the lighting; the SH fields hold the
     probe's radiance SH of order 2 (and its irradiance) for readers of SH alone."""
+    c = np.asarray(full[:9])
+    return _result(cand, 2, c, irradiance_sh(c), (), "none", model, tolerance, normals, completion, timings, started,
+                   reference_done, candidates)
+
+
+def _result(cand, order, coefficients, irradiance, lights, window, model, tolerance, normals, completion, timings,
+            started, reference_done, candidates) -> LightingFit:
+    """The :class:`LightingFit` of the chosen candidate, with its error's context, the timings and, after a
+    prior's completion, the posterior covariance of the SH to ``order``."""
     import time
 
-    c = np.asarray(full[:9])
     error = dict(cand.error, meets_tolerance=cand.meets_tolerance, tolerance=tolerance,
                  normals=f"{len(normals)} lat-long grid normals")
     if timings is not None:
@@ -941,10 +939,11 @@ def _family_result(cand, model, full, tolerance, normals, completion, timings, s
     covariance, observed = None, 1.0
     if completion is not None:
         error["reference"] = "the probe completed by the prior"
-        covariance, observed = completion.coefficient_covariance(2), completion.observed_fraction
-    return LightingFit(order=2, coefficients=c, irradiance=np.asarray(irradiance_sh(c)), lights=(), window="none",
-                       error=error, candidates=tuple(candidates), tolerance=tolerance, parameters=cand.parameters,
-                       covariance=covariance, observed_fraction=observed, family=cand.family, model=model)
+        covariance, observed = completion.coefficient_covariance(order), completion.observed_fraction
+    return LightingFit(order=order, coefficients=np.asarray(coefficients), irradiance=np.asarray(irradiance),
+                       lights=lights, window=window, error=error, candidates=tuple(candidates), tolerance=tolerance,
+                       parameters=cand.parameters, covariance=covariance, observed_fraction=observed,
+                       family=cand.family, model=model)
 
 
 # --------------------------------------------------------------------------- inverse lighting

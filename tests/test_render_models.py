@@ -22,9 +22,8 @@ from render.renderer import RenderError
 
 pytestmark = pytest.mark.gl
 
-ALBEDO = 0.5
-SIZE = (64, 64)
-CAMERA = OrbitCamera(azimuth=25.0, elevation=20.0, distance=3.0, fov=40.0, target=(0.0, 0.5, 0.0))
+from test_white_furnace import ALBEDO, CAMERA, SIZE  # noqa: E402  (the furnace's scene, the same sphere view)
+
 FAMILIES = ("sh", "sh2", "zh3", "ambient_cube", "sg", "sg_nonnegative")
 
 
