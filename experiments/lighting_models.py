@@ -152,13 +152,14 @@ def run(out: Path, *, quick: bool = False) -> Result:
 
 def _describe(fit) -> str:
     if fit.model is not None:
-        return fit.family + (f" ({fit.model.axis.shape[0]} lobes)" if fit.family.startswith("sg") else "")
+        lobes = f" ({fit.model.axis.shape[0]} lobes)" if fit.family.startswith("sg") else ""
+        return fit.family + lobes + (f" + {len(fit.lights)} light(s)" if fit.lights else "")
     return f"SH order {fit.order}" + (f" + {len(fit.lights)} light(s)" if fit.lights else "")
 
 
 def _shader(fit, lm) -> tuple[int, int]:
     if fit.model is not None:
-        return fit.model.shader["alu"], fit.model.shader["texture_reads"]
+        return fit.model.shader["alu"] + lm.LIGHT_SHADER_ALU * len(fit.lights), fit.model.shader["texture_reads"]
     return lm.sh_shader_alu(fit.order) + lm.LIGHT_SHADER_ALU * len(fit.lights), 0
 
 

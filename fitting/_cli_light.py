@@ -58,7 +58,8 @@ def add_fit_options(p) -> None:
     p.add_argument("--family", default="sh", choices=["sh", "auto", "zh3", "ambient_cube", "sg", "sg_nonnegative"],
                    help="lighting model family: sh (SH of --order plus --lights, default), auto (the cheapest "
                         "model within --tolerance across SH, SH + lights, ZH3, ambient cube and spherical "
-                        "Gaussians), or one family alone")
+                        "Gaussians, a sun beside SG lobes), or one family alone (with --lights K: the remainder "
+                        "of K lights)")
     p.add_argument("--prefer", default="parameters", choices=["parameters", "shader"],
                    help="what 'cheapest' means for --family auto: fewest stored numbers (default) or the lowest "
                         "shader cost (ALU + 4 per texture read)")

@@ -295,8 +295,9 @@ class LightingFit:
     covariance: np.ndarray | None = None
     observed_fraction: float = 1.0
     #: ``"sh"`` (the SH of ``order`` plus ``lights``) or the family of ``model`` (``fit_lighting(family=...)``):
-    #: then ``model`` (a :class:`fitting.lighting_models.FamilyFit`) is the lighting, and ``order``,
-    #: ``coefficients`` and ``irradiance`` are the probe's SH of order 2, kept for readers of SH alone
+    #: then ``model`` (a :class:`fitting.lighting_models.FamilyFit`) plus ``lights`` (an SG remainder beside
+    #: extracted lights) is the lighting, and ``order``, ``coefficients`` and ``irradiance`` are the probe's
+    #: SH of order 2, kept for readers of SH alone
     family: str = "sh"
     model: object = None
 
@@ -319,7 +320,10 @@ class LightingFit:
         """Model irradiance ``E(n)`` ``(M, C)``: SH part plus the lights, or the family model's."""
         normals = np.asarray(normals, np.float64)
         if self.model is not None:
-            return self.model.irradiance_at(normals)
+            e = self.model.irradiance_at(normals)
+            for light in self.lights:
+                e = e + light.evaluate(normals)
+            return e
         e = eval_sh(self.irradiance, normals.astype(np.float32)).astype(np.float64)
         for light in self.lights:
             e = e + light.evaluate(normals)
@@ -441,7 +445,7 @@ def load_lighting(path) -> LightingFit:
     observed = float(_file_array(path, observed, "observed.fraction", (), nonnegative=True))
     if observed > 1.0:
         raise InputError(f"{path}: observed.fraction {observed} must be in [0, 1]")
-    parameters = _sh_parameters(order, channels) + len(lights) * (2 + channels) if model is None else model.parameters
+    parameters = (_sh_parameters(order, channels) if model is None else model.parameters) + len(lights) * (2 + channels)
     return LightingFit(order, coefficients, irradiance, tuple(lights), str(window), err, tuple(candidates),
                        tolerance, parameters, observed_fraction=observed, family=str(family), model=model)
 
@@ -727,8 +731,10 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
 
     ``family``: ``"sh"`` (default): SH, with the ``order`` and ``lights`` search below; one family of
     :mod:`fitting.lighting_models` (``"zh3"``, ``"ambient_cube"``, ``"sg"``, ``"sg_nonnegative"``,
-    ``"sh1"``, ``"sh2"``: least squares on the irradiance), fitted alone; or ``"auto"``: the SH search and
-    :data:`AUTO_FAMILIES` are all candidates, and the choice is the cheapest model within ``tolerance``:
+    ``"sh1"``, ``"sh2"``: least squares on the irradiance), fitted alone, or with ``lights=K`` as the
+    remainder of K extracted lights (their measured power first, the family fitted to what they leave);
+    or ``"auto"``: the SH search, :data:`AUTO_FAMILIES` and, with ``lights`` not 0, the brightest light
+    beside an SG remainder are all candidates, and the choice is the cheapest model within ``tolerance``:
     with ``prefer="parameters"`` the fewest numbers stored, then the lowest shader cost
     (:func:`fitting.lighting_models.shader_cost`: ALU + 4 per texture read), then the smaller error;
     with ``prefer="shader"`` the shader cost first, then the parameters. A candidate that did not
@@ -771,6 +777,9 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
         raise InputError(f"unknown lighting family {family!r}; use sh, auto or one of {', '.join(lm.FAMILIES)}")
     if prefer not in ("parameters", "shader"):
         raise InputError(f"prefer={prefer!r} must be 'parameters' or 'shader'")
+    if family not in ("sh", "auto") and lights == "auto":
+        raise InputError(f"lights='auto' is a choice among models; with family={family!r} give a count of lights "
+                         f"(their remainder is then {family}), or use family='auto'")
     completion = None
     if prior is not None:
         from ._lighting_prior import ProbeCompletion, complete_probe
@@ -842,6 +851,8 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     sh_search = family in ("sh", "auto")
     if not sh_search:
         counts = []
+        if lights > 0:  # one family as the remainder of extracted lights
+            extracted, _ = _extract_sequence(dirs, omega, radiance, lights, 4.0)
     if counts and max(counts) > 0:
         extracted, removals = _extract_sequence(dirs, omega, radiance, max(counts), 4.0)
         fit_target = (fit_normals, fit_reference)
@@ -871,19 +882,40 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     if family != "sh":
         refs = (fit_normals, fit_reference, normals, reference)
         sh_params = [m[0].parameters for m in models if m[0].meets_tolerance]
+
+        def family_candidate(name, lights_k, max_lobes=lm.MAX_SG_LOBES):
+            """``name`` as the remainder of ``lights_k`` (their measured power, fitted first), recorded."""
+            fixed = None
+            if lights_k:
+                fixed = (sum(light.evaluate(fit_normals) for light in lights_k),
+                         sum(light.evaluate(normals) for light in lights_k))
+            fam = lm.fit_family(name, refs, max_lobes=max_lobes, fixed=fixed, tolerance=tolerance)
+            k = len(lights_k)
+            cand = LightingCandidate(order=None, lights=k, parameters=fam.parameters + (2 + channels) * k,
+                                     error=fam.error, meets_tolerance=fam.error["mean"] <= tolerance, family=name,
+                                     shader_alu=fam.shader["alu"] + lm.LIGHT_SHADER_ALU * k,
+                                     texture_reads=fam.shader["texture_reads"], converged=fam.converged)
+            candidates.append(cand)
+            models.append([cand, None, None, (fam, tuple(lights_k))])
+
         for name in (lm.AUTO_FAMILIES if family == "auto" else (family,)):
             max_lobes = lm.MAX_SG_LOBES
             if name.startswith("sg") and family == "auto" and prefer == "parameters" and sh_params:
                 max_lobes = min(max_lobes, (min(sh_params) - 1) // (3 + channels))
                 if max_lobes < 1:
                     continue  # no SG model could store fewer numbers than an SH one that meets the tolerance
-            fam = lm.fit_family(name, refs, max_lobes=max_lobes)
-            cand = LightingCandidate(order=None, lights=0, parameters=fam.parameters, error=fam.error,
-                                     meets_tolerance=fam.error["mean"] <= tolerance, family=name,
-                                     shader_alu=fam.shader["alu"], texture_reads=fam.shader["texture_reads"],
-                                     converged=fam.converged)
-            candidates.append(cand)
-            models.append([cand, None, None, fam])
+            family_candidate(name, () if family == "auto" else tuple(extracted[:lights]) if lights else (), max_lobes)
+        if family == "auto" and counts and max(counts) > 0:
+            # the brightest extracted light (its measured power) with an SG remainder: a sun casts its
+            # shadow and a few lobes hold the sky (the light fitted first, the lobes to what it leaves).
+            # One light only: each SG fit refines for tens to hundreds of milliseconds, and one per light
+            # count tripled the search; more lights beside SG: fit_lighting(family="sg", lights=K)
+            k = 1
+            max_lobes = lm.MAX_SG_LOBES
+            if prefer == "parameters" and sh_params:
+                max_lobes = min(max_lobes, (min(sh_params) - 1 - (2 + channels) * k) // (3 + channels))
+            if max_lobes >= 1:
+                family_candidate("sg", tuple(extracted[:k]), max_lobes)
 
     def rank(m):
         cost = lm.shader_cost(m[0].shader_alu, m[0].texture_reads)
@@ -898,8 +930,9 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
         best = min(usable, key=lambda m: m[0].error["mean"])
     cand, c, e, ls = best
     if cand.family != "sh":
-        return _family_result(cand, ls, full if top >= 2 else project(radiance, 2), tolerance, normals, completion,
-                              timings, started, reference_done, candidates)
+        model, model_lights = ls
+        return _family_result(cand, model, model_lights, full if top >= 2 else project(radiance, 2), tolerance,
+                              normals, completion, timings, started, reference_done, candidates)
     if cand.lights > 0:  # refine the chosen model's directions (LM) and re-measure it
         rest_full = _rest_coefficients(full, dirs, omega, removals[: cand.lights], cand.order)
         ls, c = _remainder_model(extracted[: cand.lights], rest_full, fit_target, cand.order, refine=True, top=top,
@@ -917,11 +950,12 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
                    reference_done, candidates)
 
 
-def _family_result(cand, model, full, tolerance, normals, completion, timings, started, reference_done, candidates):
-    """The :class:`LightingFit` of a chosen non-SH family: ``model`` is the lighting; the SH fields hold the
-    probe's radiance SH of order 2 (and its irradiance) for readers of SH alone."""
+def _family_result(cand, model, lights, full, tolerance, normals, completion, timings, started, reference_done,
+                   candidates):
+    """The :class:`LightingFit` of a chosen non-SH family: ``model`` plus ``lights`` is the lighting; the SH
+    fields hold the probe's radiance SH of order 2 (and its irradiance) for readers of SH alone."""
     c = np.asarray(full[:9])
-    return _result(cand, 2, c, irradiance_sh(c), (), "none", model, tolerance, normals, completion, timings, started,
+    return _result(cand, 2, c, irradiance_sh(c), tuple(lights), "none", model, tolerance, normals, completion, timings, started,
                    reference_done, candidates)
 
 

@@ -184,10 +184,19 @@ def _every_other(values: np.ndarray, count: int) -> np.ndarray:
     return values.reshape(height, 2 * height, -1)[::2, ::2].reshape(-1, values.shape[-1])
 
 
-def fit_family(family: str, references, *, max_lobes: int = MAX_SG_LOBES) -> FamilyFit:
+def fit_family(family: str, references, *, max_lobes: int = MAX_SG_LOBES, fixed=None,
+               tolerance: float = SG_TOLERANCE) -> FamilyFit:
     """Fit ``family`` to precomputed ``references = (fit_normals, fit_target, error_normals, error_target)``
-    (SG: at most ``max_lobes`` lobes)."""
+    (SG: at most ``max_lobes`` lobes, as few as meet ``tolerance``).
+
+    ``fixed = (at fit normals, at error normals)``: irradiance the model is added to (directional lights
+    fitted before it): the family fits the remainder ``target − fixed``, and its error (and SG's stopping
+    rule) is that of ``fixed + model`` against the whole target. ``parameters`` counts the family's
+    numbers alone."""
     fit_normals, fit_target, error_normals, error_target = references
+    fit_fixed, error_fixed = (0.0, 0.0) if fixed is None else fixed
+    whole_fit_target = fit_target
+    fit_target = fit_target - fit_fixed
     t0 = time.perf_counter()
     channels = fit_target.shape[1]
     converged, refine_steps = True, ()
@@ -196,8 +205,8 @@ def fit_family(family: str, references, *, max_lobes: int = MAX_SG_LOBES) -> Fam
 
         def enough(fit):
             axes_k, sharp_k, amps_k = fit[:3]
-            return irradiance_error(_sg.evaluate(fit_normals, axes_k, sharp_k, amps_k), fit_target)["mean"] \
-                <= SG_TOLERANCE
+            model = _sg.evaluate(fit_normals, axes_k, sharp_k, amps_k) + fit_fixed
+            return irradiance_error(model, whole_fit_target)["mean"] <= tolerance
 
         # the lobes are refined on every other row and column of the fit grid (32 × 16 normals): the
         # irradiance is smooth, and each Levenberg–Marquardt step costs in proportion to the normals
@@ -215,7 +224,7 @@ def fit_family(family: str, references, *, max_lobes: int = MAX_SG_LOBES) -> Fam
         coefficients = _solve(design(family, fit_normals, axis), fit_target)
         parameters, shader = _NUMBERS_PER_CHANNEL[family] * channels, dict(SHADER_COST[family])
     fit_s = time.perf_counter() - t0
-    model = design(family, error_normals, axis) @ coefficients
+    model = design(family, error_normals, axis) @ coefficients + error_fixed
     return FamilyFit(family=family, coefficients=coefficients, axis=axis, parameters=parameters,
                      error=irradiance_error(model, error_target), fit_s=fit_s, shader=shader, converged=converged,
                      refine_steps=refine_steps)

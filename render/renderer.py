@@ -1020,7 +1020,7 @@ class DiffuseModel(Releasable):
         up = np.array([[0.0, 1.0, 0.0]])
         self._irradiance_up = np.asarray(fit.irradiance_at(up), np.float64)[0]
         self.uniforms: dict[str, bytes] = {}
-        lights = tuple(fit.lights) if model is None else ()
+        lights = tuple(fit.lights)
         if len(lights) > MAX_MODEL_LIGHTS:
             raise RenderError(f"the lighting model has {len(lights)} lights; the renderer draws at most "
                               f"{MAX_MODEL_LIGHTS}")

@@ -276,3 +276,71 @@ def test_light_cli_writes_the_chosen_family_and_load_lighting_reads_it(tmp_path,
         bad.write_text(json.dumps(broken))
         with pytest.raises(InputError, match=message):
             fitting.load_lighting(bad)
+
+
+# --------------------------------------------------------------------------- lights with a family remainder
+def _sun_and_sky(height=64):
+    """A disk sun (1.5°, 1500 × the sky) on a sky that is one broad lobe: what a sun + SG model holds."""
+    from irradiance import probe
+
+    sky_axis = np.array([0.1, 0.95, 0.2]) / np.linalg.norm([0.1, 0.95, 0.2])
+    sun = np.array([0.5, 0.45, -0.74]) / np.linalg.norm([0.5, 0.45, -0.74])
+    image = _lobe_probe(sky_axis, 1.5, (0.5, 0.6, 0.9), height=height)
+    d = probe.directions(height, 2 * height, "equirect")
+    image[d @ sun > math.cos(math.radians(1.5))] += np.array([1500.0, 1400.0, 1200.0], np.float32)
+    return image, sun
+
+
+def test_a_family_fits_what_the_lights_leave():
+    """fit_family(..., fixed=lights): one lobe recovers the sky beside a known light, and the error is that
+    of light + lobe against the whole target."""
+    axis = np.array([0.0, 0.8, 0.6])
+    normals, error_normals = normal_grid(64, 32), normal_grid()
+    from fitting import _sg
+
+    def lobe(n):
+        return _sg.exact_irradiance(n @ axis, 2.0)[:, None] * np.array([1.0, 1.5, 2.0])
+
+    from fitting.lighting import DirectionalLight
+
+    light = DirectionalLight(np.array([0.6, 0.64, -0.48]), np.array([8.0, 7.0, 6.0]))
+    refs = (normals, lobe(normals) + light.evaluate(normals), error_normals,
+            lobe(error_normals) + light.evaluate(error_normals))
+    fit = lm.fit_family("sg", refs, fixed=(light.evaluate(normals), light.evaluate(error_normals)))
+    assert fit.axis.shape == (1, 4) and fit.parameters == 6
+    assert math.degrees(math.acos(min(1.0, float(fit.axis[0, :3] @ axis)))) < 1.0
+    np.testing.assert_allclose(fit.coefficients[0], (1.0, 1.5, 2.0), rtol=0.03)
+    assert fit.error["mean"] < 1e-3
+    np.testing.assert_allclose(fit.irradiance_at(error_normals) + light.evaluate(error_normals), refs[3],
+                               rtol=0, atol=0.01 * refs[3].mean())
+
+
+def test_a_sun_with_an_sg_sky_fits_renders_and_reads_back(tmp_path):
+    """family="sg", lights=1: the sun extracted, one lobe for the sky (11 numbers); the lighting is lobe +
+    sun, light.json keeps both, and lights="auto" with one family is refused."""
+    import json
+
+    import fitting
+    from fitting._cli_light import fit_probe
+    from fitting.lighting import irradiance_error
+
+    image, sun = _sun_and_sky()
+    fit = fitting.fit_lighting(image, family="sg", lights=1)
+    assert fit.family == "sg" and len(fit.lights) == 1 and fit.model.axis.shape[0] <= 2
+    assert fit.parameters == fit.model.parameters + 5 and fit.error["meets_tolerance"]
+    assert math.degrees(math.acos(min(1.0, float(fit.lights[0].direction @ sun)))) < 2.8   # within a pixel
+    reference = brute_force_irradiance(image)
+    assert irradiance_error(fit.irradiance_at(normal_grid()), reference)["mean"] == pytest.approx(
+        fit.error["mean"], abs=1e-6)
+    # without the sun the lobes alone miss it
+    assert irradiance_error(fit.model.irradiance_at(normal_grid()), reference)["mean"] > 0.1
+    options = {"mask_rect": None, "order": "auto", "tolerance": 0.01, "window": "none", "lights": 1,
+               "max_order": 16, "distance": None, "family": "sg"}
+    document, _, _ = fit_probe(tmp_path / "sun.hdr", image, "equirect", options)
+    (tmp_path / "light.json").write_text(json.dumps(document))
+    back = fitting.load_lighting(tmp_path / "light.json")
+    assert back.family == "sg" and len(back.lights) == 1 and back.parameters == fit.parameters
+    np.testing.assert_allclose(back.irradiance_at(normal_grid()), fit.irradiance_at(normal_grid()), rtol=1e-6,
+                               atol=1e-6 * float(reference.max()))
+    with pytest.raises(InputError, match="lights='auto' is a choice among models; with family='zh3'"):
+        fitting.fit_lighting(image, family="zh3", lights="auto")

@@ -40,6 +40,7 @@ def quarry_fits(data_dir_module):
     image = irradiance.read_hdr(data_dir_module / "equirect" / "quarry_01_1k.hdr")[::8, ::8].copy()
     fits = {f: fitting.fit_lighting(image, family=f) for f in FAMILIES}
     fits["sh+lights"] = fitting.fit_lighting(image, lights=2, order=2)
+    fits["sg+lights"] = fitting.fit_lighting(image, family="sg", lights=1)
     return image, fits
 
 
@@ -73,7 +74,7 @@ def test_white_furnace_under_every_model(gl_context, sphere, family):
     assert not failures, "\n".join(failures)
 
 
-@pytest.mark.parametrize("family", FAMILIES + ("sh+lights",))
+@pytest.mark.parametrize("family", FAMILIES + ("sh+lights", "sg+lights"))
 def test_each_pixel_is_the_models_irradiance(gl_context, sphere, quarry_fits, family):
     """Quarry (a low sun): the rendered sphere, AO off, against ρ/π E(n) of the model at each pixel's normal."""
     mesh, _ = sphere
@@ -180,14 +181,15 @@ def _plane_points(camera, size):
     return points
 
 
-def test_each_light_of_the_model_casts_its_own_shadow(gl_context, sphere, quarry_fits):
-    """SH + 2 lights fitted to quarry: on a white plane, every pixel is ρ/π (E_rest(+Y) + Σ E_i l_i,y V_i(x)),
+@pytest.mark.parametrize("model", ["sh+lights", "sg+lights"])
+def test_each_light_of_the_model_casts_its_own_shadow(gl_context, sphere, quarry_fits, model):
+    """SH + 2 lights, or a sun beside SG lobes, fitted to quarry: on a white plane, every pixel is ρ/π (E_rest(+Y) + Σ E_i l_i,y V_i(x)),
     V_i from each light's own shadow map (the CPU twin of the shader's lookup); without shadows the
     plane is uniform, the model's E(+Y)."""
     mesh, _ = sphere
     image, fits = quarry_fits
-    fit = fits["sh+lights"]
-    assert len(fit.lights) == 2
+    fit = fits[model]
+    assert len(fit.lights) == (2 if model == "sh+lights" else 1)
     camera = OrbitCamera(azimuth=200.0, elevation=35.0, distance=4.0, fov=50.0, target=(0.0, 0.3, 0.0))
     size = (96, 72)
     with Environment.from_probe(gl_context, image, "equirect", cube_size=16) as env, \
