@@ -14,6 +14,7 @@ import dataclasses
 import hashlib
 import math
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -186,8 +187,11 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
     Materials, one :class:`MeshPart` per material: an OBJ's MTL (``Kd`` and ``map_Kd`` the base colour,
     ``Ks`` → specular ``0.08·mean(Ks)`` and ``Ns`` → roughness ``1 − √(Ns/1000)`` as Blender's importer
     maps them, ``Pr``/``Pm``/``Ke`` of the PBR extension where present), a glTF's metallic-roughness
-    material (factors and the five textures; ``normalTexture.scale``, ``occlusionTexture.strength``,
-    ``texCoord`` > 0 and KHR_texture_transform are not kept by trimesh: 1, 1, set 0, none), and vertex
+    material (factors and the five textures; what trimesh does not keep is read from the file's JSON,
+    :func:`gltf_texture_info`: ``normalTexture.scale``, ``occlusionTexture.strength`` and a
+    KHR_texture_transform that all of a material's textures share, applied to its texture coordinates;
+    a ``texCoord`` > 0, or transforms that differ between textures, are drawn with set 0 untransformed
+    and said so in a warning), and vertex
     colours (PLY/OFF/OBJ 8-bit colours decoded from sRGB, glTF's COLOR_0 taken as linear, as its
     specification says). Tangents for normal maps are computed (:func:`vertex_tangents`).
     """
@@ -215,7 +219,8 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
     if materials and path.suffix.lower() == ".obj":
         _check_obj_textures(path)
     srgb_colors = path.suffix.lower() not in (".gltf", ".glb")
-    pieces = [_piece(g, path, materials, srgb_colors) for g in geometries]
+    gltf_info = gltf_texture_info(path) if materials and not srgb_colors else {}
+    pieces = [_piece(g, path, materials, srgb_colors, gltf_info) for g in geometries]
     offsets = np.cumsum([0] + [len(pc["positions"]) for pc in pieces])
     face_offsets = np.cumsum([0] + [len(pc["faces"]) for pc in pieces])
     faces = np.concatenate([pc["faces"] + offsets[i] for i, pc in enumerate(pieces)])
@@ -309,7 +314,107 @@ def _merge_parts(parts: tuple[MeshPart, ...]) -> tuple[MeshPart, ...]:
     return tuple(merged)
 
 
-def _piece(loaded, path: Path, materials: bool, srgb_colors: bool) -> dict:
+def _gltf_json(path: Path) -> dict | None:
+    """The JSON document of a ``.gltf`` file or a ``.glb``'s first chunk; None where it cannot be read
+    (trimesh has read the file already: what it could not is then left at the defaults)."""
+    import json
+    import struct
+
+    try:
+        data = path.read_bytes()
+        if path.suffix.lower() == ".glb":
+            if len(data) < 20 or data[:4] != b"glTF":
+                return None
+            length, kind = struct.unpack_from("<I4s", data, 12)
+            if kind != b"JSON" or 20 + length > len(data):
+                return None
+            data = data[20:20 + length]
+        doc = json.loads(data.decode("utf-8"))
+    except (OSError, ValueError, UnicodeDecodeError, struct.error):
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
+_TEXTURE_SLOTS = (("pbrMetallicRoughness", "baseColorTexture"), ("pbrMetallicRoughness", "metallicRoughnessTexture"),
+                  (None, "normalTexture"), (None, "occlusionTexture"), (None, "emissiveTexture"))
+
+
+def _uv_transform(info: dict) -> np.ndarray | None:
+    """KHR_texture_transform of a textureInfo as a 3 × 3 matrix on glTF's (u, v, 1) (the extension's
+    ``T · R · S``, rotation counter-clockwise in radians), or None."""
+    extensions = info.get("extensions") if isinstance(info, dict) else None
+    ext = extensions.get("KHR_texture_transform") if isinstance(extensions, dict) else None
+    if not isinstance(ext, dict):
+        return None
+    offset = np.asarray(ext.get("offset", (0.0, 0.0)), np.float64).reshape(2)
+    rotation = float(ext.get("rotation", 0.0))
+    scale = np.asarray(ext.get("scale", (1.0, 1.0)), np.float64).reshape(2)
+    c, s = math.cos(rotation), math.sin(rotation)
+    t = np.array([[1.0, 0.0, offset[0]], [0.0, 1.0, offset[1]], [0.0, 0.0, 1.0]])
+    r = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    return t @ r @ np.diag([scale[0], scale[1], 1.0])
+
+
+def gltf_texture_info(path: Path) -> dict:
+    """What trimesh drops from a glTF's materials, by material name: ``{name: {"normal_scale",
+    "occlusion_strength", "uv_transform" (3 × 3 or None), "warnings" (list)}}``. Names that appear twice
+    with different values are left out (trimesh's materials are matched by name), with a warning."""
+    doc = _gltf_json(path)
+    if doc is None or not isinstance(doc.get("materials"), list):
+        return {}
+    out: dict = {}
+    clashes = set()
+    for i, m in enumerate(doc["materials"]):
+        if not isinstance(m, dict):
+            continue
+        name = str(m.get("name") or "material")
+        notes, transforms = [], []
+        try:
+            for group, slot in _TEXTURE_SLOTS:
+                holder = m.get(group) if group else m
+                info = holder.get(slot) if isinstance(holder, dict) else None
+                if not isinstance(info, dict):
+                    continue
+                if int(info.get("texCoord", 0)) != 0:
+                    notes.append(f"{slot} uses TEXCOORD_{int(info['texCoord'])}: drawn with TEXCOORD_0")
+                transforms.append(_uv_transform(info))
+            normal = m.get("normalTexture") if isinstance(m.get("normalTexture"), dict) else {}
+            occlusion = m.get("occlusionTexture") if isinstance(m.get("occlusionTexture"), dict) else {}
+            normal_scale = float(normal.get("scale", 1.0))
+            strength = float(occlusion.get("strength", 1.0))
+        except (TypeError, ValueError, OverflowError, AttributeError):
+            raise RenderError(f"--mesh {path}: material {name!r} has a texture field that is not a number; "
+                              "the file is damaged") from None
+        if not (math.isfinite(normal_scale) and math.isfinite(strength)) or any(
+                t is not None and not np.all(np.isfinite(t)) for t in transforms):
+            raise RenderError(f"--mesh {path}: material {name!r} has a non-finite texture scale, strength or "
+                              "transform; the file is damaged")
+        uv_transform = None
+        if any(t is not None for t in transforms):
+            first = transforms[0] if transforms[0] is not None else np.eye(3)
+            if all(np.allclose(first, np.eye(3) if t is None else t) for t in transforms):
+                uv_transform = first
+            else:
+                notes.append("its textures have different KHR_texture_transforms: drawn untransformed")
+        entry = {"normal_scale": max(normal_scale, 0.0), "occlusion_strength": min(max(strength, 0.0), 1.0),
+                 "uv_transform": uv_transform, "warnings": notes}
+        if name in out and not _same_info(out[name], entry):
+            clashes.add(name)
+        out[name] = entry
+    for name in clashes:
+        del out[name]
+        warnings.warn(f"{path}: two materials are named {name!r} with different texture settings; both are "
+                      "drawn with normal scale 1, occlusion strength 1 and no texture transform", stacklevel=3)
+    return out
+
+
+def _same_info(a: dict, b: dict) -> bool:
+    ta, tb = a["uv_transform"], b["uv_transform"]
+    return (a["normal_scale"] == b["normal_scale"] and a["occlusion_strength"] == b["occlusion_strength"]
+            and ((ta is None and tb is None) or (ta is not None and tb is not None and np.allclose(ta, tb))))
+
+
+def _piece(loaded, path: Path, materials: bool, srgb_colors: bool, gltf_info: dict | None = None) -> dict:
     """One trimesh geometry checked and reduced to the vertices its faces use: positions, normals, faces,
     uvs, colours, material."""
     vertices = np.asarray(loaded.vertices)
@@ -364,8 +469,19 @@ def _piece(loaded, path: Path, materials: bool, srgb_colors: bool) -> dict:
             if not np.all(np.isfinite(uv)):
                 raise RenderError(f"--mesh {path}: texture coordinates hold NaN/Inf; repair the mesh")
             piece["uvs"] = uv
-        piece["material"] = material_from_trimesh(getattr(visual, "material", None), path,
-                                                  has_uvs=piece["uvs"] is not None)
+        trimesh_material = getattr(visual, "material", None)
+        piece["material"] = material_from_trimesh(trimesh_material, path, has_uvs=piece["uvs"] is not None)
+        extra = (gltf_info or {}).get(str(getattr(trimesh_material, "name", None) or "material"))
+        if extra is not None and piece["material"] is not None:
+            piece["material"] = dataclasses.replace(piece["material"], normal_scale=extra["normal_scale"],
+                                                    occlusion_strength=extra["occlusion_strength"])
+            for note in extra["warnings"]:
+                warnings.warn(f"{path}: material {piece['material'].name!r}: {note}", stacklevel=3)
+            if extra["uv_transform"] is not None and piece["uvs"] is not None:
+                # trimesh flips v on import (OpenGL's origin): transform in glTF's (u, 1 − v) and flip back
+                uv = piece["uvs"]
+                gl = np.column_stack([uv[:, 0], 1.0 - uv[:, 1], np.ones(len(uv))]) @ extra["uv_transform"].T
+                piece["uvs"] = np.column_stack([gl[:, 0], 1.0 - gl[:, 1]])
     return piece
 
 

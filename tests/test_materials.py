@@ -331,6 +331,58 @@ def test_khronos_box_textured_draws_its_texture(gl_context):
     assert np.sum((rgb[:, 1] > 1.3 * rgb[:, 2]) & (rgb[:, 1] > 0.1)) > 200
 
 
+BOX_TEXTURED = Path(__file__).resolve().parents[1] / "data" / "meshes" / "gltf" / "BoxTextured.gltf"
+
+
+def _box_with(tmp_path, name="box.gltf", **material):
+    """BoxTextured with its material's fields replaced (the Cesium logo as every texture it names)."""
+    doc = json.loads(BOX_TEXTURED.read_text())
+    doc["materials"][0].update(material)
+    if "KHR_texture_transform" in json.dumps(material):
+        doc["extensionsUsed"] = ["KHR_texture_transform"]
+    path = tmp_path / name
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def test_gltf_normal_scale_occlusion_strength_and_texture_transform_are_read(tmp_path):
+    """What trimesh drops, read from the file's JSON: normalTexture.scale, occlusionTexture.strength and a
+    KHR_texture_transform shared by the material's textures, applied to the texture coordinates in
+    glTF's (u, v) (offset, rotation counter-clockwise, scale: the extension's T · R · S)."""
+    plain = load_mesh(BOX_TEXTURED)
+    transform = {"offset": [0.25, 0.5], "rotation": 0.3, "scale": [2.0, 0.5]}
+    texture = {"index": 0, "extensions": {"KHR_texture_transform": transform}}
+    path = _box_with(tmp_path, pbrMetallicRoughness={"baseColorTexture": texture, "metallicFactor": 0.0},
+                     normalTexture={"index": 0, "scale": 0.3, **{"extensions": texture["extensions"]}},
+                     occlusionTexture={"index": 0, "strength": 0.6, "extensions": texture["extensions"]})
+    mesh = load_mesh(path)
+    m = mesh.parts[0].material
+    assert m.normal_scale == pytest.approx(0.3) and m.occlusion_strength == pytest.approx(0.6)
+    assert m.normal_texture is not None and mesh.tangents is not None
+    u, v = plain.uvs[:, 0].astype(np.float64), 1.0 - plain.uvs[:, 1].astype(np.float64)   # glTF's v
+    c, s = np.cos(0.3), np.sin(0.3)
+    su, sv = 2.0 * u, 0.5 * v
+    expected_u, expected_v = c * su + s * sv + 0.25, -s * su + c * sv + 0.5
+    np.testing.assert_allclose(mesh.uvs[:, 0], expected_u, atol=1e-6)
+    np.testing.assert_allclose(1.0 - mesh.uvs[:, 1], expected_v, atol=1e-6)
+
+
+def test_gltf_texture_settings_it_cannot_draw_are_warned(tmp_path):
+    differing = _box_with(tmp_path, "differing.gltf", pbrMetallicRoughness={
+        "baseColorTexture": {"index": 0, "extensions": {"KHR_texture_transform": {"scale": [2.0, 2.0]}}}},
+        emissiveTexture={"index": 0})
+    plain = load_mesh(BOX_TEXTURED)
+    with pytest.warns(UserWarning, match="different KHR_texture_transforms: drawn untransformed"):
+        mesh = load_mesh(differing)
+    np.testing.assert_allclose(mesh.uvs, plain.uvs)
+    second_set = _box_with(tmp_path, "set1.gltf", occlusionTexture={"index": 0, "texCoord": 1})
+    with pytest.warns(UserWarning, match="occlusionTexture uses TEXCOORD_1: drawn with TEXCOORD_0"):
+        load_mesh(second_set)
+    damaged = _box_with(tmp_path, "bad.gltf", normalTexture={"index": 0, "scale": "big"})
+    with pytest.raises(RenderError, match="material 'Texture' has a texture field that is not a number"):
+        load_mesh(damaged)
+
+
 def test_explicit_material_overrides_the_files(gl_context, tmp_path):
     mesh = load_mesh(_write_textured_obj(tmp_path))
     with Environment.uniform(gl_context, (1.0, 1.0, 1.0)) as env, Renderer(gl_context, env, timer=None) as r:
