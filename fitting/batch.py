@@ -312,20 +312,33 @@ class _LocalEngine:
     """Worker processes on this machine (spawned: a fork of a process running JAX threads is unsafe)."""
 
     def __init__(self, workers: int):
+        import contextlib
+
+        from irradiance._worker import one_thread_environment
+
         self.workers = workers
         self.address = None
-        self._start()
+        # The one-thread environment stays set while the engine lives: a spawn pool starts its workers
+        # one at a time, when a task finds none idle (Python ≥ 3.9), so a worker started after the pool's
+        # first task would otherwise inherit the parent's threads (XLA's and OpenBLAS's, sized at import,
+        # before the initializer runs): two workers then ran 70 % slower per item than one, oversubscribed
+        self._environment = contextlib.ExitStack()
+        self._environment.enter_context(one_thread_environment())
+        try:
+            self._start()
+        except BaseException:
+            self._environment.close()
+            raise
 
     def _start(self):
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
-        from irradiance._worker import init_worker, one_thread_environment
+        from irradiance._worker import init_worker
 
-        with one_thread_environment():
-            self.pool = ProcessPoolExecutor(max_workers=self.workers,
-                                            mp_context=multiprocessing.get_context("spawn"), initializer=init_worker)
-            self.pool.submit(int).result()  # a spawn pool starts every worker at its first task: now
+        self.pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                        initializer=init_worker)
+        self.pool.submit(int).result()  # the first worker starts now (its imports and set-up before the clock)
 
     def submit(self, *args):
         return self.pool.submit(process_item, *args)
@@ -350,7 +363,10 @@ class _LocalEngine:
         self._start()
 
     def close(self, cancel: bool = False, wait: bool = True):
-        self.pool.shutdown(wait=wait, cancel_futures=cancel)
+        try:
+            self.pool.shutdown(wait=wait, cancel_futures=cancel)
+        finally:
+            self._environment.close()
 
 
 class _DaskEngine:

@@ -277,3 +277,38 @@ def test_user_mistakes(probes, tmp_path):
     assert proc.returncode == 2 and proc.stderr.strip() == "error: --scheduler applies to --engine dask only"
     proc = _cli(["light", str(probes), "--out", str(tmp_path / "o"), "--mapping", "equirect", "--workers", "0"])
     assert proc.returncode == 2 and "--workers" in proc.stderr and len(proc.stderr.splitlines()) == 1
+
+
+def _worker_threads(_):
+    """The environment a batch worker process *started* with (``/proc/self/environ``: what OpenBLAS read
+    when NumPy was imported, before the pool's initializer could set anything)."""
+    import os
+    import time
+
+    time.sleep(0.3)  # busy: the next task finds no idle worker, so the pool starts the second one
+    start = dict(item.split("=", 1) for item in Path("/proc/self/environ").read_text().split("\0") if "=" in item)
+    return os.getpid(), start.get("XLA_FLAGS"), start.get("OPENBLAS_NUM_THREADS")
+
+
+def test_every_local_worker_runs_one_thread():
+    """A spawn pool starts its workers one at a time, as tasks find none idle: each of them, not only the
+    first, must start under the one-thread environment (the second once inherited the parent's threads
+    and ran 70 % slower per item), and the parent's environment is restored after the engine."""
+    import os
+
+    from fitting.batch import _LocalEngine
+    from irradiance._worker import ONE_THREAD_ENV
+
+    before = os.environ.get("XLA_FLAGS")
+    engine = _LocalEngine(2)
+    seen: set = set()
+    try:
+        deadline = time.monotonic() + 60.0
+        # the second worker takes a second or two to start: until it has taken tasks too
+        while len({pid for pid, _, _ in seen}) < 2 and time.monotonic() < deadline:
+            seen |= {f.result() for f in [engine.pool.submit(_worker_threads, i) for i in range(4)]}
+    finally:
+        engine.close()
+    assert len({pid for pid, _, _ in seen}) == 2
+    assert {(flags, blas) for _, flags, blas in seen} == {(ONE_THREAD_ENV["XLA_FLAGS"], "1")}
+    assert os.environ.get("XLA_FLAGS") == before
