@@ -71,6 +71,17 @@ def exact_irradiance(cos_alpha, sharpness) -> np.ndarray:
     return integrand @ weights
 
 
+#: the table's ln λ axis: the first knot and the knot spacing (``TABLE_SHARPNESS`` knots from MIN to MAX)
+LOG_SHARPNESS_FIRST = math.log(MIN_SHARPNESS)
+LOG_SHARPNESS_STEP = (math.log(MAX_SHARPNESS) - LOG_SHARPNESS_FIRST) / (TABLE_SHARPNESS - 1)
+
+
+def sharpness_row(sharpness):
+    """The table row coordinate of λ (fractional, 0 at MIN_SHARPNESS), clipped to the table: NumPy or JAX."""
+    xp = jnp if isinstance(sharpness, jax.Array) else np
+    return (xp.log(xp.clip(sharpness, MIN_SHARPNESS, MAX_SHARPNESS)) - LOG_SHARPNESS_FIRST) / LOG_SHARPNESS_STEP
+
+
 @functools.lru_cache(maxsize=1)
 def _table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(cos α knots (A,), ln λ knots (S,), E (S, A))``: the exact irradiance on the interpolation grid."""
@@ -94,9 +105,7 @@ def _lookup(cos_alpha, sharpness, values):
     c0, c1 = 1.0 - 2.0 * s0 * s0, 1.0 - 2.0 * s1 * s1
     wa = (c - c0) / (c1 - c0)
     lam = jnp.clip(sharpness, MIN_SHARPNESS, MAX_SHARPNESS)
-    log_first = math.log(MIN_SHARPNESS)
-    step = (math.log(MAX_SHARPNESS) - log_first) / (TABLE_SHARPNESS - 1)
-    u = (jnp.log(lam) - log_first) / step
+    u = sharpness_row(lam)
     j = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, TABLE_SHARPNESS - 2)
     wl = u - j
     v = values
@@ -106,7 +115,8 @@ def _lookup(cos_alpha, sharpness, values):
     value = top + (bottom - top) * wl
     d_cos = ((v01 - v00) + ((v11 - v10) - (v01 - v00)) * wl) / (c1 - c0)
     d_cos = jnp.where(jnp.abs(cos_alpha) <= 1.0, d_cos, 0.0)
-    d_lam = jnp.where((sharpness >= MIN_SHARPNESS) & (sharpness <= MAX_SHARPNESS), (bottom - top) / (step * lam), 0.0)
+    d_lam = jnp.where((sharpness >= MIN_SHARPNESS) & (sharpness <= MAX_SHARPNESS),
+                      (bottom - top) / (LOG_SHARPNESS_STEP * lam), 0.0)
     return value, d_cos, d_lam
 
 
@@ -236,10 +246,7 @@ def design_numpy(normals, axes, sharpness) -> np.ndarray:
     s0, s1 = i / (TABLE_ANGLES - 1), (i + 1) / (TABLE_ANGLES - 1)
     c0, c1 = 1.0 - 2.0 * s0 * s0, 1.0 - 2.0 * s1 * s1
     wa = (c - c0) / (c1 - c0)
-    lam = np.clip(np.broadcast_to(np.asarray(sharpness, np.float64), c.shape), MIN_SHARPNESS, MAX_SHARPNESS)
-    log_first = math.log(MIN_SHARPNESS)
-    step = (math.log(MAX_SHARPNESS) - log_first) / (TABLE_SHARPNESS - 1)
-    u = (np.log(lam) - log_first) / step
+    u = sharpness_row(np.broadcast_to(np.asarray(sharpness, np.float64), c.shape))
     j = np.clip(np.floor(u).astype(np.int64), 0, TABLE_SHARPNESS - 2)
     wl = u - j
     v = table_values()

@@ -391,9 +391,8 @@ class Renderer(Releasable):
         (``shaders/_model.glsl``): SH of order ≤ 8 with up to 4 directional lights, ZH3, the ambient cube
         and spherical Gaussians, ``E(n)`` at the (bent) normal times the AO, as the probe's SH is. The model
         is the whole diffuse lighting: it holds the probe's sun, so the environment's sun is not drawn
-        again; the model's own lights (an SH model with ``lights``, up to 4) are, with ``sun_shadows``
-        (default on), each a disk light of the solid angle it was extracted from with its own soft shadow
-        map on the objects and the plane (the sun's PCSS, :mod:`render.shadow`), and without it part of
+        again; the model's own lights (up to 4) are, with ``sun_shadows`` (default on), each a disk light
+        of its measured angular radius with its own soft shadow map on the objects and the plane (the sun's PCSS, :mod:`render.shadow`), and without it part of
         the irradiance under the AO. The ground-aware SH, PRT and the plane bounce, which need the probe's
         radiance, are off; the plane gets the model's ``E(+Y)``. The sky and the reflections stay the
         environment's.
@@ -1016,7 +1015,6 @@ class DiffuseModel(Releasable):
         if np.shape(fit.irradiance)[-1] != 3:
             raise RenderError("the lighting model must be RGB (3 channels)")
         self.ctx = ctx
-        self.family = family
         up = np.array([[0.0, 1.0, 0.0]])
         self._irradiance_up = np.asarray(fit.irradiance_at(up), np.float64)[0]
         self.uniforms: dict[str, bytes] = {}
@@ -1051,9 +1049,7 @@ class DiffuseModel(Releasable):
             self.uniforms["u_lighting"] = np.asarray(model.coefficients, "f4").tobytes()
         elif model.family in ("sg", "sg_nonnegative"):
             lobes = np.asarray(model.axis, np.float64).reshape(-1, 4)
-            log_lam = np.log(np.clip(lobes[:, 3], _sg.MIN_SHARPNESS, _sg.MAX_SHARPNESS))
-            step = (math.log(_sg.MAX_SHARPNESS) - math.log(_sg.MIN_SHARPNESS)) / (_sg.TABLE_SHARPNESS - 1)
-            row = ((log_lam - math.log(_sg.MIN_SHARPNESS)) / step + 0.5) / _sg.TABLE_SHARPNESS
+            row = (_sg.sharpness_row(lobes[:, 3]) + 0.5) / _sg.TABLE_SHARPNESS  # the texel centre's coordinate
             self.defines.update(DIFFUSE_MODEL=3, MODEL_LOBES=len(lobes), SG_TABLE_ANGLES=_sg.TABLE_ANGLES)
             self.uniforms["u_lighting"] = np.asarray(model.coefficients, "f4").tobytes()
             self.uniforms["u_model_lobe"] = np.column_stack([lobes[:, :3], row]).astype("f4").tobytes()

@@ -212,6 +212,8 @@ def test_auto_family_chooses_one_lobe_for_a_one_lobe_probe():
 
 def test_a_candidate_that_did_not_converge_is_recorded_and_never_chosen(monkeypatch):
     """The rule's worst candidate: an SG fit that ran out of steps, however good its numbers look."""
+    import dataclasses
+
     import fitting
 
     real = lm.fit_family
@@ -219,8 +221,6 @@ def test_a_candidate_that_did_not_converge_is_recorded_and_never_chosen(monkeypa
     def unconverged(family, refs, **kwargs):
         fit = real(family, refs, **kwargs)
         return dataclasses.replace(fit, converged=False, parameters=1) if family == "sg" else fit
-
-    import dataclasses
 
     monkeypatch.setattr(lm, "fit_family", unconverged)
     image = _lobe_probe(np.array([0.0, 1.0, 0.0]), 12.0, (1.0, 1.0, 1.0), height=64)
