@@ -217,16 +217,24 @@ def brute_force_irradiance(envmap, normals=None, mapping: str = "equirect", *, d
     return _brute_force_samples(dirs, radiance * omega[:, None], normals)
 
 
-def irradiance_error(model, reference) -> dict:
-    """``{"mean", "max"}``: luminance errors relative to the mean reference luminance (module docstring)."""
-    model = np.asarray(model, np.float64)
+def _reference_scale(reference) -> tuple[np.ndarray, float]:
+    """The reference's luminance and its mean, which every error is relative to; a clear error where the
+    mean is not positive (a black probe), before any fit divides by it."""
     reference = np.asarray(reference, np.float64)
     weights = LUMINANCE_WEIGHTS if reference.shape[-1] == 3 else np.full(reference.shape[-1], 1 / reference.shape[-1])
-    ref_y, model_y = reference @ weights, model @ weights
+    ref_y = reference @ weights
     scale = float(np.mean(ref_y))
     if not scale > 0:
         raise InputError("the reference irradiance is not positive: is the probe black?")
-    diff = np.abs(model_y - ref_y)
+    return ref_y, scale
+
+
+def irradiance_error(model, reference) -> dict:
+    """``{"mean", "max"}``: luminance errors relative to the mean reference luminance (module docstring)."""
+    model = np.asarray(model, np.float64)
+    ref_y, scale = _reference_scale(reference)
+    weights = LUMINANCE_WEIGHTS if model.shape[-1] == 3 else np.full(model.shape[-1], 1 / model.shape[-1])
+    diff = np.abs(model @ weights - ref_y)
     return {"mean": float(np.mean(diff) / scale), "max": float(np.max(diff) / scale)}
 
 
@@ -815,6 +823,7 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     reference, fit_reference = _reference_irradiance(envmap, mapping, mask, (dirs, omega, radiance),
                                                      None if default_normals else normals,
                                                      max(counts) > 0 or family != "sh")
+    _reference_scale(reference)  # a black probe: said now, not as a failed light solve's RuntimeError
     reference_done = time.perf_counter()
     top = max_order if auto_order else order
     image_shape = np.shape(envmap)[:2] + (channels,)

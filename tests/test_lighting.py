@@ -280,6 +280,15 @@ def test_fit_lighting_errors():
         fitting.fit_lighting(image, order=2, lights=-2)
     with pytest.raises(InputError, match="mapping"):
         fitting.fit_lighting(image, "fisheye", order=2)
+    # a black probe is a clear error under every model search (with lights it was a failed solve's
+    # RuntimeError after a division by zero)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for kwargs in ({}, {"lights": "auto"}, {"family": "auto", "lights": "auto"}, {"family": "sg", "lights": 1}):
+            with pytest.raises(InputError, match="is the probe black"):
+                fitting.fit_lighting(np.zeros_like(image), **kwargs)
 
 
 # --------------------------------------------------------------------------- the lighting file read back
