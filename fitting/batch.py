@@ -278,8 +278,10 @@ def process_item(task: str, item: Item, options: dict, folder: str, hashes: tupl
 
     if not _WORKER_READY:  # once per worker process: compiled programs shared through the disk cache
         from irradiance._cli import enable_compilation_cache
+        from irradiance._worker import tune_allocator
 
         enable_compilation_cache()
+        tune_allocator()
         _WORKER_READY.append(True)
     started = time.perf_counter()
     base = {"input": item.input, "hash": hashes[0], "options_hash": hashes[1], "worker": _worker_name()}

@@ -48,3 +48,29 @@ def init_worker(ignore_interrupt: bool = True) -> None:
         os.environ[key] = value
     if ignore_interrupt:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+#: glibc's ``mallopt`` parameters (``<malloc.h>``).
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+
+
+def tune_allocator(mmap_threshold: int = 32 << 20, trim_threshold: int = 64 << 20) -> bool:
+    """Keep freed memory for reuse in a worker that allocates the same large arrays item after item.
+
+    Dask's nanny starts its workers with ``MALLOC_TRIM_THRESHOLD_=65536``
+    (``distributed.nanny.pre-spawn-environ``). A fixed threshold turns off glibc's dynamic one,
+    so every temporary of 128 KiB or more (a 1k probe's are megabytes) became a fresh ``mmap``,
+    page-faulted in and unmapped again: a lighting fit took 0.20 s in a Dask worker against 0.12 s
+    in a plain process (measured, one thread). Setting the thresholds to what the dynamic rule
+    settles at for such arrays (mmap above 32 MiB, trim above 64 MiB) gives back 0.11 s, in the
+    workers the batch starts and in ``dask worker`` processes on a cluster alike. True where the
+    C library has ``mallopt`` (glibc) and took both settings.
+    """
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc (musl, macOS, Windows): nothing to tune
+        return False
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    return bool(mallopt(_M_MMAP_THRESHOLD, mmap_threshold)) and bool(mallopt(_M_TRIM_THRESHOLD, trim_threshold))

@@ -312,3 +312,52 @@ def test_every_local_worker_runs_one_thread():
     assert len({pid for pid, _, _ in seen}) == 2
     assert {(flags, blas) for _, flags, blas in seen} == {(ONE_THREAD_ENV["XLA_FLAGS"], "1")}
     assert os.environ.get("XLA_FLAGS") == before
+
+
+_ALLOCATOR_CODE = """
+import ctypes, sys
+import numpy as np
+from irradiance._worker import tune_allocator
+
+class MallInfo2(ctypes.Structure):  # glibc >= 2.33, <malloc.h>
+    _fields_ = [(name, ctypes.c_size_t) for name in
+                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+libc = ctypes.CDLL(None)
+libc.mallinfo2.restype = MallInfo2
+tuned = tune_allocator() if sys.argv[1] == "tuned" else None
+np.ones(1 << 20).sum()  # 8 MiB, freed at once: a temporary of a 1k-probe fit
+held = np.ones(1 << 20)  # the next one: mapped afresh, or the freed memory reused?
+print(tuned, libc.mallinfo2().hblkhd >> 20)
+"""
+
+
+def test_tune_allocator_reuses_freed_arrays_under_dasks_trim_threshold():
+    """Dask's nanny starts workers with ``MALLOC_TRIM_THRESHOLD_=65536``, which turns glibc's dynamic mmap
+    threshold off: every large temporary is then a fresh ``mmap``, faulted in page by page and unmapped
+    again (a fit took 0.20 s instead of 0.12 s). After :func:`tune_allocator` a second 8 MiB array
+    reuses the heap memory the first one freed instead of a new mapping (``mallinfo2().hblkhd``: the
+    bytes held in mmapped blocks)."""
+    env = dict(os.environ, MALLOC_TRIM_THRESHOLD_="65536")
+    mapped = {}
+    for mode in ("plain", "tuned"):
+        proc = subprocess.run([sys.executable, "-c", _ALLOCATOR_CODE, mode], capture_output=True, text=True, env=env)
+        assert proc.returncode == 0, proc.stderr
+        tuned, mapped[mode] = proc.stdout.split()
+        assert tuned == ("True" if mode == "tuned" else "None")
+    assert (int(mapped["plain"]), int(mapped["tuned"])) == (8, 0)
+
+
+def test_the_batch_parent_process_imports_no_jax():
+    """``fitting`` imports its submodules on first use: a batch's parent process (hashing, scheduling,
+    the table) and ``python -m fitting --help`` start without JAX, while every public name still resolves."""
+    code = ("import sys, fitting, fitting.batch; assert 'jax' not in sys.modules, 'jax imported'; "
+            "names = [getattr(fitting, n) for n in fitting.__all__]; assert set(fitting.__all__) <= set(dir(fitting)); "
+            "print(len(names), fitting.lighting.__name__, fitting.fit_lighting.__module__)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    count, module, defined_in = proc.stdout.split()
+    assert int(count) == len(__import__("fitting").__all__) > 30
+    assert (module, defined_in) == ("fitting.lighting", "fitting.lighting")
+    with pytest.raises(AttributeError, match="has no attribute 'nonesuch'"):
+        __import__("fitting").nonesuch
