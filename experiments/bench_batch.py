@@ -145,14 +145,19 @@ def main() -> None:
                     command = py + ["calibrate", str(item), "--out", str(root / f"single{k}")]
                 w, c = timed(command)
                 wall, cpu = wall + w, cpu + c
-            rows.append((task, "one CLI call per item", 1, len(singles), len(singles) / wall, cpu / len(singles), "–"))
+            rows.append((task, "one CLI call per item", 1, len(singles), len(singles) / wall, cpu / len(singles), "–",
+                         None, None))
             reference = None
             for label, extra, workers in [("local engine", ["--workers", "1"], 1),
                                           ("local engine", ["--workers", "2"], 2),
+                                          ("Dask LocalCluster", ["--engine", "dask", "--workers", "1"], 1),
                                           ("Dask LocalCluster", ["--engine", "dask", "--workers", "2"], 2)]:
                 out = root / f"out-{task}-{label.split()[0]}-{workers}"
                 command = py + ["batch", task, str(inputs), "--out", str(out), *options, *extra, "--no-progress"]
+                began = time.time()
                 w, c = timed(command)
+                finished = sorted(os.path.getmtime(f / "row.json") for f in (out / "items").iterdir())
+                ramp = (finished[0] - began, began + w - finished[-1])
                 table = pq.read_table(out / "results.parquet")
                 same = "–"
                 results = table.select(batch.RESULT_COLUMNS[task])
@@ -166,24 +171,29 @@ def main() -> None:
                 else:
                     same = "yes" if results.equals(reference) else "NO: " + ", ".join(
                         name for name in results.column_names if not results[name].equals(reference[name]))
-                rows.append((task, label, workers, count, count / w, c / count, same))
+                rows.append((task, label, workers, count, count / w, c / count, same, *ramp))
                 shutil.rmtree(out)
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
-    lines = ["| task | how | workers | items | items/s | CPU s per item | cores busy | result columns = 1-worker run |",
-             "|---|---|---|---|---|---|---|---|"]
-    lines += [f"| {t} | {how} | {w} | {n} | {rate:.2f} | {cpu:.2f} | {rate * cpu:.2f} | {same} |"
-              for t, how, w, n, rate, cpu, same in rows]
+    def seconds(value):
+        return "–" if value is None else f"{value:.1f}"
+
+    lines = ["| task | how | workers | items | items/s | CPU s per item | cores busy | s to the first item | "
+             "s after the last | result columns = 1-worker run |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {t} | {how} | {w} | {n} | {rate:.2f} | {cpu:.2f} | {rate * cpu:.2f} | {seconds(first)} | "
+              f"{seconds(last)} | {same} |" for t, how, w, n, rate, cpu, same, first, last in rows]
     scaling = []
     for task in tasks:
-        by = {(how, w): rate for t, how, w, _, rate, _, _ in rows if t == task}
+        by = {(how, w): rate for t, how, w, _, rate, *_ in rows if t == task}
         one, two = by.get(("local engine", 1)), by.get(("local engine", 2))
-        dask = by.get(("Dask LocalCluster", 2))
-        if one and two:
-            scaling.append(f"- {task}: 2 local workers {two / one:.2f}× the throughput of 1"
-                           + (f"; Dask with 2 workers {dask / one:.2f}×" if dask else ""))
-    lines += ["", "Scaling from 1 to 2 workers:", *scaling, "",
+        dask_one, dask_two = by.get(("Dask LocalCluster", 1)), by.get(("Dask LocalCluster", 2))
+        if one and two and dask_one and dask_two:
+            scaling.append(f"- {task}: local engine {two / one:.2f}× (2 workers against 1); Dask {dask_two / dask_one:.2f}× "
+                           f"(2 workers against 1), and 2 Dask workers {dask_two / one:.2f}× the local engine's 1")
+    lines += ["", "Scaling from 1 to 2 workers (whole commands: the start-up and the wind-down, the columns "
+              "before last, are paid once whatever the number of workers):", *scaling, "",
               "Where the time goes (1-worker run, per item: median s, mean s; `reference_s` is the error "
               "evaluation's irradiance sums, part of `fit_s`):", "",
               "| task | stage | median s | mean s |", "|---|---|---|---|"]
