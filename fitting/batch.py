@@ -188,6 +188,11 @@ def content_hash(item: Item) -> str:
     return digest.hexdigest()
 
 
+def _unreadable_row(item: Item, opt_hash: str, exc: OSError) -> dict:
+    return {"input": item.input, "hash": None, "options_hash": opt_hash, "status": "failed",
+            "message": f"cannot read {item.input}: {exc.strerror or exc}"}
+
+
 def options_hash(task: str, options: dict) -> str:
     """SHA-256 of the task, its options and the sonda version (a prior file by its content)."""
     from importlib.metadata import PackageNotFoundError, version
@@ -270,6 +275,8 @@ def process_item(task: str, item: Item, options: dict, folder: str, hashes: tupl
     Never raises for a bad item: a user error (:class:`InputError`, an unreadable file) or a
     failure of the fit becomes ``status = "failed"`` with the message, and the folder then holds
     only ``row.json``. An interruption (KeyboardInterrupt, a kill) leaves the folder as it was.
+    ``hashes``: the item's content hash, or None for an item never fitted (hashed here, as the
+    file is read anyway), and the options' hash.
     """
     import matplotlib
 
@@ -284,7 +291,13 @@ def process_item(task: str, item: Item, options: dict, folder: str, hashes: tupl
         tune_allocator()
         _WORKER_READY.append(True)
     started = time.perf_counter()
-    base = {"input": item.input, "hash": hashes[0], "options_hash": hashes[1], "worker": _worker_name()}
+    digest = hashes[0]
+    if digest is None:
+        try:
+            digest = content_hash(item)
+        except OSError as exc:
+            return _unreadable_row(item, hashes[1], exc)  # as the parent records it: no folder
+    base = {"input": item.input, "hash": digest, "options_hash": hashes[1], "worker": _worker_name()}
     row = dict(base, status="ok", message=None)
     try:
         with atomic_directory(folder, overwrite=True, keep_others=False) as staging:
@@ -310,15 +323,21 @@ def process_item(task: str, item: Item, options: dict, folder: str, hashes: tupl
 DASK_WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
 
 
+#: The modules a worker imports as it starts (:func:`irradiance._worker.init_worker`), by task.
+WORKER_IMPORTS = {"light": ("fitting._cli_light", "fitting.lighting"),
+                  "calibrate": ("fitting._cli_response", "fitting.response")}
+
+
 class _LocalEngine:
     """Worker processes on this machine (spawned: a fork of a process running JAX threads is unsafe)."""
 
-    def __init__(self, workers: int):
+    def __init__(self, workers: int, task: str | None = None):
         import contextlib
 
         from irradiance._worker import one_thread_environment
 
         self.workers = workers
+        self.imports = WORKER_IMPORTS.get(task, ())
         self.address = None
         # The one-thread environment stays set while the engine lives: a spawn pool starts its workers
         # one at a time, when a task finds none idle (Python ≥ 3.9), so a worker started after the pool's
@@ -339,8 +358,11 @@ class _LocalEngine:
         from irradiance._worker import init_worker
 
         self.pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                        initializer=init_worker)
-        self.pool.submit(int).result()  # the first worker starts now (its imports and set-up before the clock)
+                                        initializer=init_worker, initargs=(True, self.imports))
+        # The pool starts a worker for each task that finds none idle: one no-op task per worker starts
+        # them all now, together, importing their modules while the caller hashes the inputs.
+        for _ in range(self.workers):
+            self.pool.submit(int)
 
     def submit(self, *args):
         return self.pool.submit(process_item, *args)
@@ -620,14 +642,18 @@ def run(task: str, inputs: Sequence[str] | str, out, options: dict | None = None
         todo = []
         for item in items:
             folder = out / "items" / item.folder_name()
+            previous = _read_row(folder)
+            if previous is None:
+                # never fitted: hashed by its worker, which reads the file anyway (a fresh run of
+                # 10,000 panoramas starts fitting at once instead of after reading them all here)
+                todo.append((item, str(folder), (None, opt_hash)))
+                continue
             try:
                 digest = content_hash(item)
             except OSError as exc:
-                rows[item.input] = {"input": item.input, "hash": None, "options_hash": opt_hash, "status": "failed",
-                                    "message": f"cannot read {item.input}: {exc.strerror or exc}"}
+                rows[item.input] = _unreadable_row(item, opt_hash, exc)
                 continue
-            previous = _read_row(folder)
-            if (previous is not None and previous.get("hash") == digest and previous.get("options_hash") == opt_hash
+            if (previous.get("hash") == digest and previous.get("options_hash") == opt_hash
                     and (previous["status"] == "ok" or not retry_failed)):
                 rows[item.input] = previous
             else:
@@ -638,7 +664,7 @@ def run(task: str, inputs: Sequence[str] | str, out, options: dict | None = None
         n_workers = workers or os.cpu_count() or 1
         if todo:
             n_workers = min(n_workers, len(todo)) if engine == "local" else n_workers
-            runner = _LocalEngine(n_workers) if engine == "local" else _DaskEngine(scheduler, workers)
+            runner = _LocalEngine(n_workers, task) if engine == "local" else _DaskEngine(scheduler, workers)
             if runner.address:
                 log(f"Dask dashboard: {runner.address}")
             interrupted = _drive(runner, task, options, todo, rows, counts, out, progress, skipped)
@@ -694,7 +720,13 @@ def _drive(runner, task, options, todo, rows, counts, out, progress, skipped) ->
 
     def failed_row(entry, message):
         item, _, hashes = entry
-        return {"input": item.input, "hash": hashes[0], "options_hash": hashes[1], "status": "failed",
+        digest = hashes[0]
+        if digest is None:  # its worker never got to hash it
+            try:
+                digest = content_hash(item)
+            except OSError:
+                pass
+        return {"input": item.input, "hash": digest, "options_hash": hashes[1], "status": "failed",
                 "message": message}
 
     last_checkpoint = time.monotonic()
@@ -746,7 +778,9 @@ def _drive(runner, task, options, todo, rows, counts, out, progress, skipped) ->
                     except Exception:  # noqa: BLE001 - stopped with the pool: redone next run
                         pass
             return True
-        runner.close()
+        # Every item is in: the workers exit in the background (0.4 s for two) while the table
+        # and the report are written; the interpreter joins them at exit.
+        runner.close(wait=False)
         return False
     except KeyboardInterrupt:  # the second Ctrl-C: stop now
         runner.close(cancel=True, wait=False)

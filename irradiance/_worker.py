@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+from typing import Sequence
 
 #: The environment of a one-core worker (also what ``tests/test_determinism.py`` runs under).
 ONE_THREAD_ENV = {
@@ -38,16 +39,25 @@ def one_thread_environment():
                 os.environ[key] = value
 
 
-def init_worker(ignore_interrupt: bool = True) -> None:
-    """``ProcessPoolExecutor`` initializer: one thread, and Ctrl-C left to the parent.
+def init_worker(ignore_interrupt: bool = True, imports: Sequence[str] = ()) -> None:
+    """``ProcessPoolExecutor`` initializer: one thread, Ctrl-C left to the parent, ``imports`` loaded.
 
     The terminal sends SIGINT to the whole process group; the parent stops handing out items
-    and lets the workers finish the ones in flight, so a worker ignores it.
+    and lets the workers finish the ones in flight, so a worker ignores it. ``imports``: the
+    modules its tasks need (JAX and the fits: about 2 s), imported while the parent is still
+    preparing the work (hashing the inputs) instead of after the first task arrives.
     """
+    import importlib
+
     for key, value in ONE_THREAD_ENV.items():
         os.environ[key] = value
     if ignore_interrupt:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for name in imports:
+        try:
+            importlib.import_module(name)
+        except Exception:  # noqa: BLE001 - the first task imports it again and reports the error as its own
+            pass
 
 
 #: glibc's ``mallopt`` parameters (``<malloc.h>``).

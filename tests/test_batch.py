@@ -79,6 +79,8 @@ def test_every_item_is_a_row_and_a_bad_one_is_a_failed_row(reference, probes):
         names = sorted(p.name for p in folder.iterdir())
         assert names == (["row.json", "sh.json", "sh.png"] if r["status"] == "ok" else ["row.json"])
         assert json.loads((folder / "row.json").read_text())["hash"] == r["hash"]
+        # hashed by the worker on a fresh run, the same SHA-256 a rerun compares in the parent
+        assert r["hash"] == batch.content_hash(batch.Item(r["input"], (r["input"],)))
     report = (out / "report.md").read_text()
     assert "13 items: 12 ok, 1 failed" in report and "truncated.hdr" in report
     assert cv2.imread(str(out / "report.png")) is not None
