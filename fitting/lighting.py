@@ -270,7 +270,7 @@ class LightingCandidate:
     parameters: int
     error: dict
     meets_tolerance: bool
-    refined: bool = False  # light directions refined by Levenberg–Marquardt
+    refined: bool = False  # light directions refined (Gauss–Newton by variable projection, else LM)
     family: str = "sh"
     shader_alu: int = 0
     texture_reads: int = 0
@@ -579,9 +579,47 @@ def _light_model_residual(params, data):
     return _light_design(angles, normals, even_basis) @ linear - target
 
 
+def _projected_linear(angles, normals, even_basis, target):
+    """The light colours and SH irradiance bands (rows, ``(K + E, C)``) that fit ``target`` best for
+    fixed light ``angles``: one lineax Cholesky solve of the normal equations per channel."""
+    design = _light_design(angles, normals, even_basis)
+    gram = design.T @ design
+    gram = gram + 1e-12 * jnp.trace(gram) * jnp.eye(gram.shape[0])  # keeps a light ≈ SH column PD
+    operator = lx.MatrixLinearOperator(gram, lx.positive_semidefinite_tag)
+    solve = lambda b: lx.linear_solve(operator, b, lx.Cholesky(), throw=False).value  # noqa: E731
+    return jax.vmap(solve, in_axes=1, out_axes=1)(design.T @ target)
+
+
+def _projected_residual(angles, data):
+    """Variable projection (Golub & Pereyra 1973): the light model's residual with its linear part
+    eliminated, ``r(θ) = D(θ) D(θ)⁺ t − t``, a function of the light directions alone."""
+    normals, even_basis, target = data
+    return _light_design(angles, normals, even_basis) @ _projected_linear(angles, normals, even_basis, target) - target
+
+
+@jax.jit
+def _refine_projected(angles0, normals, even_basis, target):
+    """Gauss–Newton on the light directions alone (:func:`_projected_residual`), then their linear part.
+
+    2K parameters instead of 2K + C(K + E): on royal_esplanade (2 lights, order 2) 6 steps in 4.6 ms
+    where Levenberg–Marquardt on every parameter took 10 steps in 56 ms, to the same directions
+    within 2e-9 rad and the same residual to 16 digits. Gauss–Newton takes full steps; the caller
+    checks that it converged and lowered the residual, and falls back to :func:`_refine_directions`.
+    Returns ``((angles, linear), result, cost before, cost after)``.
+    """
+    data = (normals, even_basis, target)
+    solver = optx.GaussNewton(rtol=1e-6, atol=1e-8, linear_solver=lx.Normal(lx.Cholesky()))
+    sol = optx.least_squares(_projected_residual, solver, angles0, args=data, max_steps=100, throw=False)
+    linear = _projected_linear(sol.value, normals, even_basis, target)
+    before = jnp.sum(_projected_residual(angles0, data) ** 2)
+    after = jnp.sum((_light_design(sol.value, normals, even_basis) @ linear - target) ** 2)
+    return (sol.value, linear), sol.result, before, after
+
+
 @jax.jit
 def _refine_directions(params0, normals, even_basis, target):
-    """Levenberg–Marquardt on every parameter of the light model, jitted once per shapes.
+    """Levenberg–Marquardt on every parameter of the light model, jitted once per shapes: the
+    fallback of :func:`_refine_projected`.
 
     Calling ``optx.least_squares`` with a fresh ``functools.partial`` each time recompiled the
     solve on every call (3.3 s of a 5.3 s ``fit_lighting`` on a 1k probe). The stopping rule, a
@@ -592,6 +630,15 @@ def _refine_directions(params0, normals, even_basis, target):
     sol = optx.least_squares(_light_model_residual, optx.LevenbergMarquardt(rtol=1e-6, atol=1e-8), params0,
                              args=(normals, even_basis, target), max_steps=100, throw=False)
     return sol.value, sol.result
+
+
+def _refine_lights(params0, normals, even_basis, target):
+    """The light model refined (directions and linear part): variable projection, else joint LM."""
+    (angles, linear), result, before, after = _refine_projected(params0[0], normals, even_basis, target)
+    if (result == optx.RESULTS.successful and bool(after <= before)
+            and bool(jnp.all(jnp.isfinite(angles)) & jnp.all(jnp.isfinite(linear)))):
+        return (angles, linear), result
+    return _refine_directions(params0, normals, even_basis, target)
 
 
 def _angles_of(direction):
@@ -622,7 +669,8 @@ def _linear_light_models(lights, angles_target, models, top):
 def _remainder_model(lights, rest_coeffs_full, angles_target, order, refine, top=None, max_lights=None,
                      linear=None):
     """Lights (extracted) + remainder SH of ``order``: colours and irradiance bands by
-    one linear solve on the brute-force irradiance, optionally directions by LM too.
+    one linear solve on the brute-force irradiance, optionally the directions refined too
+    (:func:`_refine_lights`).
     ``top`` (≥ order) and ``max_lights`` (≥ the light count), default the model's own:
     the SH order and light count the linear solve is compiled for (padding).
     ``linear``: that solve's result, when :func:`_linear_light_models` has it already."""
@@ -643,7 +691,7 @@ def _remainder_model(lights, rest_coeffs_full, angles_target, order, refine, top
         if refine:
             params0 = (angles, jnp.concatenate([colours, even], 0))
             even_basis = jnp.asarray(_even_basis(normals, order))
-            (angles, linear), result = _refine_directions(params0, n, even_basis, t)
+            (angles, linear), result = _refine_lights(params0, n, even_basis, t)
             if result not in (optx.RESULTS.successful, optx.RESULTS.nonlinear_max_steps_reached):
                 raise RuntimeError(f"extract_lights: direction refinement failed ({result})")
             colours, even = linear[: len(lights)], linear[len(lights):]
@@ -679,20 +727,31 @@ def _extract_sequence(dirs, omega, radiance, count, radius_deg):
     return lights, removals
 
 
-def _rest_coefficients(full, dirs, omega, removals, order):
+def _removal_changes(dirs, omega, removals, order):
+    """SH coefficients (to ``order``) of what each removal changed, ``(len(removals), (order+1)², C)``:
+    one basis evaluation over all their pixels (a few thousand), shared by every light count."""
+    index = np.concatenate([r.index for r in removals])
+    change = np.concatenate([(r.after - r.before) for r in removals]) * omega[index, None]
+    size = max(256, 1 << (len(index) - 1).bit_length())  # bucketed: few shapes, few compilations
+    points = np.zeros((size, 3), np.float32)
+    points[:, 2] = 1.0
+    points[: len(index)] = dirs[index]
+    basis = np.asarray(_basis_jit(jnp.asarray(points), order), np.float64)[: len(index)]
+    bounds = np.cumsum([0] + [len(r.index) for r in removals])
+    return np.stack([basis[a:b].T @ change[a:b] for a, b in zip(bounds[:-1], bounds[1:])])
+
+
+def _rest_coefficients(full, dirs, omega, removals, order, changes=None):
     """SH coefficients (to ``order``) of the radiance left after ``removals``: the projection is
     linear, so those of the whole probe (``full``, to ``order`` or more) plus each removal's change
-    (a few hundred pixels) instead of a new pass over the probe."""
-    coeffs = np.array(full[: (order + 1) ** 2], np.float64)
+    (a few hundred pixels) instead of a new pass over the probe. ``changes``: those of
+    :func:`_removal_changes` for these removals or more (to ``order`` or more), when known."""
+    n = (order + 1) ** 2
+    coeffs = np.array(full[:n], np.float64)
     if removals:
-        index = np.concatenate([r.index for r in removals])
-        change = np.concatenate([(r.after - r.before) for r in removals]) * omega[index, None]
-        size = max(256, 1 << (len(index) - 1).bit_length())  # bucketed: few shapes, few compilations
-        points = np.zeros((size, 3), np.float32)
-        points[:, 2] = 1.0
-        points[: len(index)] = dirs[index]
-        basis = np.asarray(_basis_jit(jnp.asarray(points), order), np.float64)[: len(index)]
-        coeffs = coeffs + basis.T @ change
+        if changes is None:
+            changes = _removal_changes(dirs, omega, removals, order)
+        coeffs = coeffs + changes[: len(removals), :n].sum(axis=0)
     return coeffs
 
 
@@ -712,9 +771,10 @@ def extract_lights(envmap, count: int, mapping: str = "equirect", *, remainder_o
     to ``remainder_order``) are solved by linear least squares (one lineax
     solve, float64) on the brute-force irradiance at ``fit_normals`` (default a
     64 × 32 grid, offset from the 32 × 16 error grid); with ``refine`` the
-    directions are refined jointly with them by Levenberg–Marquardt
-    (optimistix). The odd bands ``l > 1`` of the remainder (invisible to
-    irradiance) are its projection.
+    directions are refined with them: Gauss–Newton on the directions alone, the
+    linear part eliminated (variable projection, Golub & Pereyra 1973), falling back
+    to Levenberg–Marquardt on every parameter (optimistix). The odd bands
+    ``l > 1`` of the remainder (invisible to irradiance) are its projection.
 
     Returns ``(lights, remainder_radiance_coefficients)``.
     """
@@ -872,8 +932,15 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
         first = [o for o in orders if o <= 4] or orders
         linear = _linear_light_models(extracted, fit_target, [(k, o) for k in counts if k > 0 for o in first],
                                       max(first))
+    changes = {}  # the removals' SH changes, to the first batch's order and, if reached, to the top one
+
+    def rest_coefficients(k, o):
+        at = max(first) if o <= max(first) else top
+        if at not in changes:
+            changes[at] = _removal_changes(dirs, omega, removals, at)
+        return _rest_coefficients(full, dirs, omega, removals[:k], at, changes[at])
+
     for k in counts:
-        rest_full = full if k == 0 else _rest_coefficients(full, dirs, omega, removals[:k], top)
         for o in orders:
             if k == 0:
                 c = full[: (o + 1) ** 2]
@@ -882,6 +949,7 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
                 if (k, o) not in linear:
                     later = [(kk, oo) for kk in counts if kk > 0 for oo in orders if oo not in first]
                     linear.update(_linear_light_models(extracted, fit_target, later, top))
+                rest_full = rest_coefficients(k, o)
                 ls, c = _remainder_model(extracted[:k], rest_full, fit_target, o, refine=False, top=top,
                                          max_lights=max(counts), linear=linear[(k, o)])
             if window != "none":
@@ -942,8 +1010,8 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
         model, model_lights = ls
         return _family_result(cand, model, model_lights, full if top >= 2 else project(radiance, 2), tolerance,
                               normals, completion, timings, started, reference_done, candidates)
-    if cand.lights > 0:  # refine the chosen model's directions (LM) and re-measure it
-        rest_full = _rest_coefficients(full, dirs, omega, removals[: cand.lights], cand.order)
+    if cand.lights > 0:  # refine the chosen model's directions (_refine_lights) and re-measure it
+        rest_full = rest_coefficients(cand.lights, cand.order)
         ls, c = _remainder_model(extracted[: cand.lights], rest_full, fit_target, cand.order, refine=True, top=top,
                                  max_lights=max(counts))
         if window != "none":

@@ -338,3 +338,60 @@ def test_a_damaged_light_json_is_refused_with_what_is_wrong(tmp_path, damage, me
     with pytest.raises(irradiance.InputError, match=message) as info:
         fitting.load_lighting(path)
     assert "light.json" in str(info.value)
+
+
+def _light_problem(noise: float, seed: int = 0):
+    """Two directional lights and an order-2 SH remainder seen at the 64 × 32 fit grid, and a start
+    0.05 rad off the true directions: the light-direction refinement's inputs."""
+    from fitting import lighting
+
+    rng = np.random.default_rng(seed)
+    normals = lighting.normal_grid(64, 32)
+    even = lighting._even_basis(normals, 2)
+    truth = np.array([[0.6, 0.4], [1.2, -2.0]])
+    linear = np.concatenate([[[3.0, 2.5, 2.0], [1.0, 1.2, 1.5]], rng.normal(0.0, 0.3, (even.shape[1], 3))])
+    linear[2] += 2.0  # a positive ambient band
+    with jax.enable_x64(True):  # float64 arrays, as fit_lighting makes them
+        target = np.asarray(lighting._light_design(jnp.asarray(truth), jnp.asarray(normals), jnp.asarray(even))) @ linear
+        target = target + noise * rng.normal(size=target.shape) * target.mean()
+        start = (jnp.asarray(truth + 0.05), jnp.asarray(np.zeros_like(linear)))
+        return truth, start, (jnp.asarray(normals), jnp.asarray(even), jnp.asarray(target))
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.01])
+def test_light_refinement_by_variable_projection_matches_the_joint_solve(noise):
+    """Gauss–Newton on the directions alone, the colours and SH bands eliminated (Golub & Pereyra), reaches
+    the minimiser of Levenberg–Marquardt on every parameter: the same directions (the true ones without
+    noise) and the same residual."""
+    from fitting import lighting
+
+    truth, start, data = _light_problem(noise)
+    with jax.enable_x64(True):
+        (angles, linear), result, before, after = lighting._refine_projected(start[0], *data)
+        assert result == lighting.optx.RESULTS.successful and float(after) < float(before)
+        joint, joint_result = lighting._refine_directions((start[0], jnp.zeros_like(linear)), *data)
+        joint_cost = float(jnp.sum(lighting._light_model_residual(joint, data) ** 2))
+    np.testing.assert_allclose(np.asarray(angles), np.asarray(joint[0]), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(linear), np.asarray(joint[1]), rtol=1e-5, atol=1e-6)
+    # equal costs, to the normal equations' precision where the fit is exact (no noise: both ~0)
+    assert float(after) == pytest.approx(joint_cost, rel=1e-9, abs=1e-12 * float(np.sum(np.asarray(data[2]) ** 2)))
+    if noise == 0.0:
+        np.testing.assert_allclose(np.asarray(angles), truth, atol=1e-7)
+
+
+def test_light_refinement_falls_back_to_the_joint_solve(monkeypatch):
+    """Where Gauss–Newton fails (here made to: no convergence), the joint Levenberg–Marquardt answers."""
+    from fitting import lighting
+
+    truth, start, data = _light_problem(0.0)
+    real = lighting._refine_projected
+
+    def failing(*args):
+        (angles, linear), _, before, after = real(*args)
+        return (angles + 1.0, linear), lighting.optx.RESULTS.nonlinear_max_steps_reached, before, after
+
+    monkeypatch.setattr(lighting, "_refine_projected", failing)
+    with jax.enable_x64(True):
+        (angles, _), result = lighting._refine_lights(start, *data)
+    assert result == lighting.optx.RESULTS.successful
+    np.testing.assert_allclose(np.asarray(angles), truth, atol=1e-6)
