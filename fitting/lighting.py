@@ -54,6 +54,7 @@ from .sh import (
     project_sh,
     project_weighted,
     sh_basis,
+    to_device,
     window_sh,
     WINDOWS,
 )
@@ -102,8 +103,8 @@ def _brute_force_samples(dirs, weighted, normals):
     pad = blocks * _PIXEL_BLOCK - n
     d = np.concatenate([dirs, np.tile([[0.0, 0.0, 1.0]], (pad, 1))]).astype(np.float32)
     w = np.concatenate([weighted, np.zeros((pad, channels))]).astype(np.float32)
-    out = _brute_force(jnp.asarray(normals, jnp.float32), jnp.asarray(d.reshape(blocks, _PIXEL_BLOCK, 3)),
-                       jnp.asarray(w.reshape(blocks, _PIXEL_BLOCK, channels)))
+    out = _brute_force(to_device(normals, np.float32), to_device(d.reshape(blocks, _PIXEL_BLOCK, 3)),
+                       to_device(w.reshape(blocks, _PIXEL_BLOCK, channels)))
     return np.asarray(out, np.float64)
 
 
@@ -525,7 +526,7 @@ def _light_design(angles, normals, even_basis):
 def _even_basis_cached(normals_bytes: bytes, top: int) -> np.ndarray:
     normals = np.frombuffer(normals_bytes, np.float64).reshape(-1, 3)
     with jax.enable_x64(True):
-        basis = np.asarray(_basis_jit(jnp.asarray(normals), top))[:, np.nonzero(_even_bands_mask(top))[0]]
+        basis = np.asarray(_basis_jit(to_device(normals), top))[:, np.nonzero(_even_bands_mask(top))[0]]
     basis.setflags(write=False)
     return basis
 
@@ -581,13 +582,16 @@ def _light_model_residual(params, data):
 
 def _projected_linear(angles, normals, even_basis, target):
     """The light colours and SH irradiance bands (rows, ``(K + E, C)``) that fit ``target`` best for
-    fixed light ``angles``: one lineax Cholesky solve of the normal equations per channel."""
+    fixed light ``angles``: the normal equations by Cholesky.
+
+    ``jax.scipy.linalg.cho_solve``, not lineax, because Gauss–Newton differentiates this: lineax's
+    tangent solves always carry an error check (a host callback), and XLA programs with host
+    callbacks are never kept in the persistent compilation cache, so every process recompiled the
+    refinement (0.8 s a light count, in each batch worker and each CLI run)."""
     design = _light_design(angles, normals, even_basis)
     gram = design.T @ design
     gram = gram + 1e-12 * jnp.trace(gram) * jnp.eye(gram.shape[0])  # keeps a light ≈ SH column PD
-    operator = lx.MatrixLinearOperator(gram, lx.positive_semidefinite_tag)
-    solve = lambda b: lx.linear_solve(operator, b, lx.Cholesky(), throw=False).value  # noqa: E731
-    return jax.vmap(solve, in_axes=1, out_axes=1)(design.T @ target)
+    return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(gram), design.T @ target)
 
 
 def _projected_residual(angles, data):
@@ -605,7 +609,8 @@ def _refine_projected(angles0, normals, even_basis, target):
     where Levenberg–Marquardt on every parameter took 10 steps in 56 ms, to the same directions
     within 2e-9 rad and the same residual to 16 digits. Gauss–Newton takes full steps; the caller
     checks that it converged and lowered the residual, and falls back to :func:`_refine_directions`.
-    Returns ``((angles, linear), result, cost before, cost after)``.
+    Returns ``((angles, linear), converged, cost before, cost after)`` (the checks made here, traced:
+    comparing result codes outside would compile an eager operation for each).
     """
     data = (normals, even_basis, target)
     solver = optx.GaussNewton(rtol=1e-6, atol=1e-8, linear_solver=lx.Normal(lx.Cholesky()))
@@ -613,7 +618,9 @@ def _refine_projected(angles0, normals, even_basis, target):
     linear = _projected_linear(sol.value, normals, even_basis, target)
     before = jnp.sum(_projected_residual(angles0, data) ** 2)
     after = jnp.sum((_light_design(sol.value, normals, even_basis) @ linear - target) ** 2)
-    return (sol.value, linear), sol.result, before, after
+    converged = ((sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
+                 & jnp.all(jnp.isfinite(linear)))
+    return (sol.value, linear), converged, before, after
 
 
 @jax.jit
@@ -629,16 +636,18 @@ def _refine_directions(params0, normals, even_basis, target):
     """
     sol = optx.least_squares(_light_model_residual, optx.LevenbergMarquardt(rtol=1e-6, atol=1e-8), params0,
                              args=(normals, even_basis, target), max_steps=100, throw=False)
-    return sol.value, sol.result
+    usable = (sol.result == optx.RESULTS.successful) | (sol.result == optx.RESULTS.nonlinear_max_steps_reached)
+    return sol.value, usable
 
 
 def _refine_lights(params0, normals, even_basis, target):
-    """The light model refined (directions and linear part): variable projection, else joint LM."""
-    (angles, linear), result, before, after = _refine_projected(params0[0], normals, even_basis, target)
-    if (result == optx.RESULTS.successful and bool(after <= before)
-            and bool(jnp.all(jnp.isfinite(angles)) & jnp.all(jnp.isfinite(linear)))):
-        return (angles, linear), result
-    return _refine_directions(params0, normals, even_basis, target)
+    """The light model refined, ``((angles, linear) as NumPy, usable)``: variable projection where it
+    converges and lowers the residual, else the joint LM (usable: converged or out of steps)."""
+    (angles, linear), converged, before, after = _refine_projected(params0[0], normals, even_basis, target)
+    if bool(converged) and float(after) <= float(before):
+        return (np.asarray(angles), np.asarray(linear)), True
+    (angles, linear), usable = _refine_directions(params0, normals, even_basis, target)
+    return (np.asarray(angles), np.asarray(linear)), bool(usable)
 
 
 def _angles_of(direction):
@@ -657,9 +666,8 @@ def _linear_light_models(lights, angles_target, models, top):
     n_lights = np.array([k for k, _ in models])
     n_even = np.array([int(np.count_nonzero(_even_bands_mask(o))) for _, o in models])
     with jax.enable_x64(True):
-        colours, even, ok = _light_model_solve(jnp.asarray(angles), jnp.asarray(normals),
-                                               jnp.asarray(_even_basis(normals, top)), jnp.asarray(target / scale),
-                                               jnp.asarray(n_lights), jnp.asarray(n_even))
+        colours, even, ok = _light_model_solve(to_device(angles), to_device(normals), to_device(_even_basis(normals, top)),
+                                               to_device(target / scale), to_device(n_lights), to_device(n_even))
         colours, even, ok = np.asarray(colours), np.asarray(even), np.asarray(ok)
     if not np.all(ok):
         raise RuntimeError("extract_lights: the linear light/remainder solve failed")
@@ -685,15 +693,16 @@ def _remainder_model(lights, rest_coeffs_full, angles_target, order, refine, top
             (len(lights), order)]
     colours, even = linear[0] / scale, linear[1] / scale
     with jax.enable_x64(True):
-        t = jnp.asarray(target / scale)
-        n = jnp.asarray(normals)
-        angles = jnp.asarray(angles0)
+        t = to_device(target / scale)
+        n = to_device(normals)
+        angles = to_device(angles0)
         if refine:
-            params0 = (angles, jnp.concatenate([colours, even], 0))
-            even_basis = jnp.asarray(_even_basis(normals, order))
-            (angles, linear), result = _refine_lights(params0, n, even_basis, t)
-            if result not in (optx.RESULTS.successful, optx.RESULTS.nonlinear_max_steps_reached):
-                raise RuntimeError(f"extract_lights: direction refinement failed ({result})")
+            params0 = (angles, to_device(np.concatenate([colours, even], 0)))
+            even_basis = to_device(_even_basis(normals, order))
+            (angles, linear), usable = _refine_lights(params0, n, even_basis, t)
+            if not usable:
+                raise RuntimeError("extract_lights: direction refinement failed (neither Gauss–Newton nor "
+                                   "Levenberg–Marquardt converged)")
             colours, even = linear[: len(lights)], linear[len(lights):]
         angles = np.asarray(angles)
         colours, even = np.asarray(colours) * scale, np.asarray(even) * scale
@@ -736,7 +745,7 @@ def _removal_changes(dirs, omega, removals, order):
     points = np.zeros((size, 3), np.float32)
     points[:, 2] = 1.0
     points[: len(index)] = dirs[index]
-    basis = np.asarray(_basis_jit(jnp.asarray(points), order), np.float64)[: len(index)]
+    basis = np.asarray(_basis_jit(to_device(points), order), np.float64)[: len(index)]
     bounds = np.cumsum([0] + [len(r.index) for r in removals])
     return np.stack([basis[a:b].T @ change[a:b] for a, b in zip(bounds[:-1], bounds[1:])])
 

@@ -67,6 +67,19 @@ _BLOCK = 16384  # pixels per step of the projection scan (bucketed: no retracing
 
 
 # --------------------------------------------------------------------------- basis
+def to_device(array, dtype=None) -> jax.Array:
+    """A NumPy array (or anything ``np.asarray`` takes) as a JAX array, without compiling anything.
+
+    In JAX 0.10, ``jnp.asarray`` of a NumPy array compiles a ``jit(stage)`` program for each new shape
+    and dtype: 20 of the 46 compilations of a batch worker's first lighting fit, about 25 ms each of
+    tracing and lowering even when the persistent cache holds them. ``jax.device_put`` only copies
+    (float64 becomes float32 unless x64 is on, as with ``jnp.asarray``). A JAX array passes through.
+    """
+    if isinstance(array, jax.Array):
+        return array if dtype is None or array.dtype == dtype else array.astype(dtype)
+    return jax.device_put(np.asarray(array, dtype))
+
+
 def _check_order(order) -> int:
     if isinstance(order, bool) or int(order) != order or order < 0:
         raise InputError(f"SH order={order!r} must be a non-negative integer")
@@ -169,7 +182,7 @@ def sh_basis(directions, order: int) -> jax.Array:
     unit vectors (the polynomial form does not normalise them).
     """
     order = _check_order(order)
-    d = jnp.asarray(directions)
+    d = directions if isinstance(directions, jax.core.Tracer) else to_device(directions)
     if d.ndim != 2 or d.shape[-1] != 3:
         raise InputError(f"directions have shape {d.shape}; expected (N, 3)")
     if not jnp.issubdtype(d.dtype, jnp.floating):
@@ -199,7 +212,7 @@ def eval_sh(coeffs, directions) -> np.ndarray:
     if d.ndim != 2 or d.shape[-1] != 3:
         raise InputError(f"directions have shape {d.shape}; expected (N, 3)")
     check_finite("directions", d)
-    out = np.asarray(_eval(jnp.asarray(c), jnp.asarray(d)))
+    out = np.asarray(_eval(to_device(c), to_device(d)))
     return out[:, 0] if squeeze else out
 
 
@@ -229,8 +242,8 @@ def project_weighted(directions: np.ndarray, weighted: np.ndarray, order: int) -
     pad = blocks * _BLOCK - n
     d = np.concatenate([np.asarray(directions, np.float32), np.tile([[0, 0, 1]], (pad, 1)).astype(np.float32)])
     w = np.concatenate([np.asarray(weighted, np.float32), np.zeros((pad, channels), np.float32)])
-    out = _project_blocks(jnp.asarray(d.reshape(blocks, _BLOCK, 3)),
-                          jnp.asarray(w.reshape(blocks, _BLOCK, channels)), order)
+    out = _project_blocks(to_device(d.reshape(blocks, _BLOCK, 3)), to_device(w.reshape(blocks, _BLOCK, channels)),
+                          order)
     return np.asarray(out, np.float64)
 
 
@@ -290,7 +303,7 @@ def _latlong_tables(height: int, order: int):
     primed_rows = np.stack([np.sin(theta), np.zeros(height), np.cos(theta)], -1)  # y' = 0: cos = 1, sin = 0
     d, w = _rotation_nodes(order)
     with jax.enable_x64(True):
-        y = np.asarray(_basis_jit(jnp.asarray(np.concatenate([primed_rows, d, d @ _CYCLE.T])), order))
+        y = np.asarray(_basis_jit(to_device(np.concatenate([primed_rows, d, d @ _CYCLE.T])), order))
     rows, y_nodes, y_rot = y[:height], y[height:height + len(d)], y[height + len(d):]
     ls, ms, _, _ = _assembly_tables(order)
     return rows[:, ls * (ls + 1) + ms], (y_nodes * w[:, None]).T @ y_rot
@@ -328,8 +341,7 @@ def _project_latlong(image: np.ndarray, order: int) -> np.ndarray:
     cos_table = np.cos(np.outer(np.pi - phi, m))
     sin_table = np.sin(np.outer(np.pi - phi, m))
     row_factor, rotation = _latlong_tables(h, order)  # √2 P̄_l^|m| sin^|m| θ (or P̄_l^0), and M
-    # Cast in NumPy: jnp.asarray(float64 array, float32) would compile a conversion per shape.
-    f32 = lambda a: jnp.asarray(np.asarray(a, np.float32))  # noqa: E731
+    f32 = lambda a: to_device(a, np.float32)  # noqa: E731 - cast in NumPy: no conversion compiled per shape
     out = _project_latlong_jit(f32(image), f32(omega_rows), f32(cos_table), f32(sin_table), f32(row_factor),
                                f32(rotation), order)
     return np.asarray(out, np.float64)
@@ -537,8 +549,7 @@ def fit_sh(directions, values, order: int, *, weights=None, regularization: floa
     if laplacian_power == 0:
         penalty = np.full_like(bands, float(regularization))
     with jax.enable_x64(True):
-        coeffs, cond, result_ok = _solve_normal(jnp.asarray(d), jnp.asarray(v), jnp.asarray(w),
-                                                jnp.asarray(penalty), order)
+        coeffs, cond, result_ok = _solve_normal(to_device(d), to_device(v), to_device(w), to_device(penalty), order)
         coeffs, cond, result_ok = np.asarray(coeffs), float(cond), bool(result_ok)
     if not np.isfinite(cond) or cond > 1e12:
         raise InputError(

@@ -367,9 +367,10 @@ def test_light_refinement_by_variable_projection_matches_the_joint_solve(noise):
 
     truth, start, data = _light_problem(noise)
     with jax.enable_x64(True):
-        (angles, linear), result, before, after = lighting._refine_projected(start[0], *data)
-        assert result == lighting.optx.RESULTS.successful and float(after) < float(before)
-        joint, joint_result = lighting._refine_directions((start[0], jnp.zeros_like(linear)), *data)
+        (angles, linear), converged, before, after = lighting._refine_projected(start[0], *data)
+        assert bool(converged) and float(after) < float(before)
+        joint, usable = lighting._refine_directions((start[0], jnp.zeros_like(linear)), *data)
+        assert bool(usable)
         joint_cost = float(jnp.sum(lighting._light_model_residual(joint, data) ** 2))
     np.testing.assert_allclose(np.asarray(angles), np.asarray(joint[0]), atol=1e-6)
     np.testing.assert_allclose(np.asarray(linear), np.asarray(joint[1]), rtol=1e-5, atol=1e-6)
@@ -388,10 +389,61 @@ def test_light_refinement_falls_back_to_the_joint_solve(monkeypatch):
 
     def failing(*args):
         (angles, linear), _, before, after = real(*args)
-        return (angles + 1.0, linear), lighting.optx.RESULTS.nonlinear_max_steps_reached, before, after
+        return (angles + 1.0, linear), np.False_, before, after
 
     monkeypatch.setattr(lighting, "_refine_projected", failing)
     with jax.enable_x64(True):
-        (angles, _), result = lighting._refine_lights(start, *data)
-    assert result == lighting.optx.RESULTS.successful
+        (angles, _), usable = lighting._refine_lights(start, *data)
+    assert usable is True
     np.testing.assert_allclose(np.asarray(angles), truth, atol=1e-6)
+
+
+def test_the_light_refinement_is_a_cacheable_program():
+    """A compiled program that calls back into Python is never kept in JAX's persistent cache, so every
+    process (each batch worker, each CLI run) compiled it again: 0.8 s a light count. Lineax's tangent
+    solves carry such a callback (an error check), so the refinement, which Gauss–Newton differentiates,
+    solves its linear part without lineax; neither refinement may call back."""
+    from fitting import lighting
+
+    _, start, data = _light_problem(0.0)
+    with jax.enable_x64(True):
+        projected = lighting._refine_projected.lower(start[0], *data).as_text()
+        joint = lighting._refine_directions.lower(start, *data).as_text()
+    assert "lapack_dpotrf" in projected  # the Cholesky factorisation is there
+    assert "python_cpu_callback" not in projected and "python_cpu_callback" not in joint
+
+
+def test_to_device_stages_an_array_without_compiling():
+    """``jnp.asarray`` of a NumPy array compiles a ``jit(stage)`` program per new shape in JAX 0.10 (20 of a
+    worker's first fit's 46 compilations); :func:`fitting.sh.to_device` copies, compiling nothing, with
+    the same dtype rules, and passes a JAX array through."""
+    import logging
+
+    from fitting.sh import to_device
+
+    compiled = []
+
+    class Record(logging.Handler):
+        def emit(self, record):
+            if record.getMessage().startswith("Compiling"):
+                compiled.append(record.getMessage())
+
+    handler, logger = Record(), logging.getLogger("jax")
+    previous_level = logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.DEBUG)
+    try:
+        with jax.log_compiles(True):
+            a = to_device(np.ones((3, 5, 7)))
+            with jax.enable_x64(True):
+                b = to_device(np.ones((7, 5, 3)))
+            c = to_device(np.ones((2, 9)), np.float32)
+            assert compiled == []
+            jnp.asarray(np.ones((3, 1, 4, 1, 5, 9)))  # a shape nothing else stages
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(previous_level)
+    assert len(compiled) == 1 and "stage" in compiled[0]   # what to_device avoids
+    assert (a.dtype, b.dtype, c.dtype) == (jnp.float32, jnp.float64, jnp.float32)
+    assert to_device(a) is a
+    np.testing.assert_array_equal(np.asarray(a), np.ones((3, 5, 7)))
