@@ -271,7 +271,7 @@ class LightingCandidate:
     parameters: int
     error: dict
     meets_tolerance: bool
-    refined: bool = False  # light directions refined (Gauss–Newton by variable projection, else LM)
+    refined: bool = False  # light directions refined (LM by variable projection, else LM on every number)
     family: str = "sh"
     shader_alu: int = 0
     texture_reads: int = 0
@@ -580,44 +580,55 @@ def _light_model_residual(params, data):
     return _light_design(angles, normals, even_basis) @ linear - target
 
 
-def _projected_linear(angles, normals, even_basis, target):
-    """The light colours and SH irradiance bands (rows, ``(K + E, C)``) that fit ``target`` best for
-    fixed light ``angles``: the normal equations by Cholesky.
+def _projected_design(angles, active, normals, even_basis):
+    """:func:`_light_design` with the lights that ``active`` (K,) marks 0 (padding) zeroed."""
+    keep = jnp.concatenate([active, jnp.ones(even_basis.shape[1], active.dtype)])
+    return _light_design(angles, normals, even_basis) * keep, keep
 
-    ``jax.scipy.linalg.cho_solve``, not lineax, because Gauss–Newton differentiates this: lineax's
+
+def _projected_linear(angles, active, normals, even_basis, target):
+    """The light colours and SH irradiance bands (rows, ``(K + E, C)``) that fit ``target`` best for
+    fixed light ``angles``: the normal equations by Cholesky (a padded light's row: 0).
+
+    ``jax.scipy.linalg.cho_solve``, not lineax, because the refinement differentiates this: lineax's
     tangent solves always carry an error check (a host callback), and XLA programs with host
     callbacks are never kept in the persistent compilation cache, so every process recompiled the
     refinement (0.8 s a light count, in each batch worker and each CLI run)."""
-    design = _light_design(angles, normals, even_basis)
+    design, keep = _projected_design(angles, active, normals, even_basis)
     gram = design.T @ design
     gram = gram + 1e-12 * jnp.trace(gram) * jnp.eye(gram.shape[0])  # keeps a light ≈ SH column PD
+    gram = gram + jnp.diag(1.0 - keep)  # a padded light's unknown decouples (solution 0)
     return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(gram), design.T @ target)
 
 
 def _projected_residual(angles, data):
     """Variable projection (Golub & Pereyra 1973): the light model's residual with its linear part
     eliminated, ``r(θ) = D(θ) D(θ)⁺ t − t``, a function of the light directions alone."""
-    normals, even_basis, target = data
-    return _light_design(angles, normals, even_basis) @ _projected_linear(angles, normals, even_basis, target) - target
+    active, normals, even_basis, target = data
+    design, _ = _projected_design(angles, active, normals, even_basis)
+    return design @ _projected_linear(angles, active, normals, even_basis, target) - target
 
 
 @jax.jit
-def _refine_projected(angles0, normals, even_basis, target):
-    """Gauss–Newton on the light directions alone (:func:`_projected_residual`), then their linear part.
+def _refine_projected(angles0, active, normals, even_basis, target):
+    """Levenberg–Marquardt on the light directions alone (:func:`_projected_residual`), then their
+    linear part; the lights padded to a fixed count (``active`` marks the real ones), so that one
+    compilation serves every light count.
 
-    2K parameters instead of 2K + C(K + E): on royal_esplanade (2 lights, order 2) 6 steps in 4.6 ms
+    2K parameters instead of 2K + C(K + E): on royal_esplanade (2 lights, order 2) 9 steps in 9 ms
     where Levenberg–Marquardt on every parameter took 10 steps in 56 ms, to the same directions
-    within 2e-9 rad and the same residual to 16 digits. Gauss–Newton takes full steps; the caller
-    checks that it converged and lowered the residual, and falls back to :func:`_refine_directions`.
-    Returns ``((angles, linear), converged, cost before, cost after)`` (the checks made here, traced:
-    comparing result codes outside would compile an eager operation for each).
+    within 1e-9 rad and the same residual. (Undamped Gauss–Newton took 6 steps in 5 ms, but a padded
+    light's zero Jacobian columns make its normal equations singular: the damping handles them.) The
+    caller checks that it converged and lowered the residual, else falls back to
+    :func:`_refine_directions`. Returns ``((angles, linear), converged, cost before, cost after)``
+    (the checks made here, traced: comparing result codes outside compiles an eager operation each).
     """
-    data = (normals, even_basis, target)
-    solver = optx.GaussNewton(rtol=1e-6, atol=1e-8, linear_solver=lx.Normal(lx.Cholesky()))
-    sol = optx.least_squares(_projected_residual, solver, angles0, args=data, max_steps=100, throw=False)
-    linear = _projected_linear(sol.value, normals, even_basis, target)
+    data = (active, normals, even_basis, target)
+    sol = optx.least_squares(_projected_residual, optx.LevenbergMarquardt(rtol=1e-6, atol=1e-8), angles0,
+                             args=data, max_steps=100, throw=False)
+    linear = _projected_linear(sol.value, active, normals, even_basis, target)
     before = jnp.sum(_projected_residual(angles0, data) ** 2)
-    after = jnp.sum((_light_design(sol.value, normals, even_basis) @ linear - target) ** 2)
+    after = jnp.sum((_projected_design(sol.value, active, normals, even_basis)[0] @ linear - target) ** 2)
     converged = ((sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
                  & jnp.all(jnp.isfinite(linear)))
     return (sol.value, linear), converged, before, after
@@ -640,12 +651,20 @@ def _refine_directions(params0, normals, even_basis, target):
     return sol.value, usable
 
 
-def _refine_lights(params0, normals, even_basis, target):
-    """The light model refined, ``((angles, linear) as NumPy, usable)``: variable projection where it
-    converges and lowers the residual, else the joint LM (usable: converged or out of steps)."""
-    (angles, linear), converged, before, after = _refine_projected(params0[0], normals, even_basis, target)
+def _refine_lights(params0, normals, even_basis, target, slots: int | None = None):
+    """The light model refined, ``((angles (K, 2), linear (K + E, C)) as NumPy, usable)``: variable
+    projection, its lights padded to ``slots`` (≥ K; one compilation for every count up to it), where
+    it converges and lowers the residual; else the joint LM (usable: converged or out of steps)."""
+    angles0 = np.asarray(params0[0], np.float64)
+    k = len(angles0)
+    slots = k if slots is None else max(int(slots), k)
+    padded = np.concatenate([angles0, np.tile([[0.5, 0.5]], (slots - k, 1))])  # inert: zeroed columns
+    active = (np.arange(slots) < k).astype(np.float64)
+    (angles, linear), converged, before, after = _refine_projected(to_device(padded), to_device(active), normals,
+                                                                   even_basis, target)
     if bool(converged) and float(after) <= float(before):
-        return (np.asarray(angles), np.asarray(linear)), True
+        linear = np.asarray(linear)
+        return (np.asarray(angles)[:k], np.concatenate([linear[:k], linear[slots:]])), True
     (angles, linear), usable = _refine_directions(params0, normals, even_basis, target)
     return (np.asarray(angles), np.asarray(linear)), bool(usable)
 
@@ -699,10 +718,10 @@ def _remainder_model(lights, rest_coeffs_full, angles_target, order, refine, top
         if refine:
             params0 = (angles, to_device(np.concatenate([colours, even], 0)))
             even_basis = to_device(_even_basis(normals, order))
-            (angles, linear), usable = _refine_lights(params0, n, even_basis, t)
+            (angles, linear), usable = _refine_lights(params0, n, even_basis, t, slots)
             if not usable:
-                raise RuntimeError("extract_lights: direction refinement failed (neither Gauss–Newton nor "
-                                   "Levenberg–Marquardt converged)")
+                raise RuntimeError("extract_lights: direction refinement failed (Levenberg–Marquardt converged "
+                                   "neither on the directions alone nor on every parameter)")
             colours, even = linear[: len(lights)], linear[len(lights):]
         angles = np.asarray(angles)
         colours, even = np.asarray(colours) * scale, np.asarray(even) * scale
@@ -780,7 +799,7 @@ def extract_lights(envmap, count: int, mapping: str = "equirect", *, remainder_o
     to ``remainder_order``) are solved by linear least squares (one lineax
     solve, float64) on the brute-force irradiance at ``fit_normals`` (default a
     64 × 32 grid, offset from the 32 × 16 error grid); with ``refine`` the
-    directions are refined with them: Gauss–Newton on the directions alone, the
+    directions are refined with them: Levenberg–Marquardt on the directions alone, the
     linear part eliminated (variable projection, Golub & Pereyra 1973), falling back
     to Levenberg–Marquardt on every parameter (optimistix). The odd bands
     ``l > 1`` of the remainder (invisible to irradiance) are its projection.

@@ -360,14 +360,14 @@ def _light_problem(noise: float, seed: int = 0):
 
 @pytest.mark.parametrize("noise", [0.0, 0.01])
 def test_light_refinement_by_variable_projection_matches_the_joint_solve(noise):
-    """Gauss–Newton on the directions alone, the colours and SH bands eliminated (Golub & Pereyra), reaches
-    the minimiser of Levenberg–Marquardt on every parameter: the same directions (the true ones without
-    noise) and the same residual."""
+    """Levenberg–Marquardt on the directions alone, the colours and SH bands eliminated (Golub & Pereyra),
+    reaches the minimiser of Levenberg–Marquardt on every parameter: the same directions (the true ones
+    without noise) and the same residual."""
     from fitting import lighting
 
     truth, start, data = _light_problem(noise)
     with jax.enable_x64(True):
-        (angles, linear), converged, before, after = lighting._refine_projected(start[0], *data)
+        (angles, linear), converged, before, after = lighting._refine_projected(start[0], jnp.ones(2), *data)
         assert bool(converged) and float(after) < float(before)
         joint, usable = lighting._refine_directions((start[0], jnp.zeros_like(linear)), *data)
         assert bool(usable)
@@ -380,8 +380,25 @@ def test_light_refinement_by_variable_projection_matches_the_joint_solve(noise):
         np.testing.assert_allclose(np.asarray(angles), truth, atol=1e-7)
 
 
+def test_light_refinement_padded_to_more_lights_is_the_same_fit():
+    """Padded to 3 or 5 light slots (inert: their columns zeroed, their unknowns decoupled), the refinement
+    of 2 lights returns the same directions and linear part as unpadded, from one compilation per slot
+    count instead of one per light count."""
+    from fitting import lighting
+
+    truth, start, data = _light_problem(0.01)
+    with jax.enable_x64(True):
+        results = [lighting._refine_lights(start, *data, slots=slots) for slots in (None, 3, 5)]
+    for (angles, linear), usable in results:
+        assert usable and angles.shape == (2, 2) and linear.shape == results[0][0][1].shape
+        np.testing.assert_allclose(angles, results[0][0][0], atol=1e-8)
+        np.testing.assert_allclose(linear, results[0][0][1], rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(results[0][0][0], truth, atol=0.01)
+
+
 def test_light_refinement_falls_back_to_the_joint_solve(monkeypatch):
-    """Where Gauss–Newton fails (here made to: no convergence), the joint Levenberg–Marquardt answers."""
+    """Where the refinement by variable projection fails (here made to: no convergence), Levenberg–Marquardt
+    on every parameter answers."""
     from fitting import lighting
 
     truth, start, data = _light_problem(0.0)
@@ -401,13 +418,13 @@ def test_light_refinement_falls_back_to_the_joint_solve(monkeypatch):
 def test_the_light_refinement_is_a_cacheable_program():
     """A compiled program that calls back into Python is never kept in JAX's persistent cache, so every
     process (each batch worker, each CLI run) compiled it again: 0.8 s a light count. Lineax's tangent
-    solves carry such a callback (an error check), so the refinement, which Gauss–Newton differentiates,
+    solves carry such a callback (an error check), so the refinement, which Levenberg–Marquardt differentiates,
     solves its linear part without lineax; neither refinement may call back."""
     from fitting import lighting
 
     _, start, data = _light_problem(0.0)
     with jax.enable_x64(True):
-        projected = lighting._refine_projected.lower(start[0], *data).as_text()
+        projected = lighting._refine_projected.lower(start[0], jnp.ones(2), *data).as_text()
         joint = lighting._refine_directions.lower(start, *data).as_text()
     assert "lapack_dpotrf" in projected  # the Cholesky factorisation is there
     assert "python_cpu_callback" not in projected and "python_cpu_callback" not in joint
