@@ -360,7 +360,7 @@ class _LocalEngine:
         self.pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
                                         initializer=init_worker, initargs=(True, self.imports))
         # The pool starts a worker for each task that finds none idle: one no-op task per worker starts
-        # them all now, together, importing their modules while the caller hashes the inputs.
+        # them all now, together, each importing its task's modules before its first item.
         for _ in range(self.workers):
             self.pool.submit(int)
 

@@ -586,15 +586,15 @@ def _projected_design(angles, active, normals, even_basis):
     return _light_design(angles, normals, even_basis) * keep, keep
 
 
-def _projected_linear(angles, active, normals, even_basis, target):
-    """The light colours and SH irradiance bands (rows, ``(K + E, C)``) that fit ``target`` best for
-    fixed light ``angles``: the normal equations by Cholesky (a padded light's row: 0).
+def _projected_solve(design, keep, target):
+    """The light colours and SH irradiance bands (rows, ``(K + E, C)``) that fit ``target`` best with the
+    columns of ``design`` (:func:`_projected_design`): the normal equations by Cholesky (a padded
+    light's row: 0).
 
     ``jax.scipy.linalg.cho_solve``, not lineax, because the refinement differentiates this: lineax's
     tangent solves always carry an error check (a host callback), and XLA programs with host
     callbacks are never kept in the persistent compilation cache, so every process recompiled the
     refinement (0.8 s a light count, in each batch worker and each CLI run)."""
-    design, keep = _projected_design(angles, active, normals, even_basis)
     gram = design.T @ design
     gram = gram + 1e-12 * jnp.trace(gram) * jnp.eye(gram.shape[0])  # keeps a light ≈ SH column PD
     gram = gram + jnp.diag(1.0 - keep)  # a padded light's unknown decouples (solution 0)
@@ -605,8 +605,8 @@ def _projected_residual(angles, data):
     """Variable projection (Golub & Pereyra 1973): the light model's residual with its linear part
     eliminated, ``r(θ) = D(θ) D(θ)⁺ t − t``, a function of the light directions alone."""
     active, normals, even_basis, target = data
-    design, _ = _projected_design(angles, active, normals, even_basis)
-    return design @ _projected_linear(angles, active, normals, even_basis, target) - target
+    design, keep = _projected_design(angles, active, normals, even_basis)
+    return design @ _projected_solve(design, keep, target) - target
 
 
 @jax.jit
@@ -615,7 +615,7 @@ def _refine_projected(angles0, active, normals, even_basis, target):
     linear part; the lights padded to a fixed count (``active`` marks the real ones), so that one
     compilation serves every light count.
 
-    2K parameters instead of 2K + C(K + E): on royal_esplanade (2 lights, order 2) 9 steps in 9 ms
+    2K parameters instead of 2K + C(K + E): on royal_esplanade (2 lights, order 2) 9 steps in 11 ms
     where Levenberg–Marquardt on every parameter took 10 steps in 56 ms, to the same directions
     within 1e-9 rad and the same residual. (Undamped Gauss–Newton took 6 steps in 5 ms, but a padded
     light's zero Jacobian columns make its normal equations singular: the damping handles them.) The
@@ -626,9 +626,10 @@ def _refine_projected(angles0, active, normals, even_basis, target):
     data = (active, normals, even_basis, target)
     sol = optx.least_squares(_projected_residual, optx.LevenbergMarquardt(rtol=1e-6, atol=1e-8), angles0,
                              args=data, max_steps=100, throw=False)
-    linear = _projected_linear(sol.value, active, normals, even_basis, target)
+    design, keep = _projected_design(sol.value, active, normals, even_basis)
+    linear = _projected_solve(design, keep, target)
     before = jnp.sum(_projected_residual(angles0, data) ** 2)
-    after = jnp.sum((_projected_design(sol.value, active, normals, even_basis)[0] @ linear - target) ** 2)
+    after = jnp.sum((design @ linear - target) ** 2)
     converged = ((sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
                  & jnp.all(jnp.isfinite(linear)))
     return (sol.value, linear), converged, before, after

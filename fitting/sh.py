@@ -182,7 +182,7 @@ def sh_basis(directions, order: int) -> jax.Array:
     unit vectors (the polynomial form does not normalise them).
     """
     order = _check_order(order)
-    d = directions if isinstance(directions, jax.core.Tracer) else to_device(directions)
+    d = to_device(directions)  # a JAX array (a tracer too) passes through
     if d.ndim != 2 or d.shape[-1] != 3:
         raise InputError(f"directions have shape {d.shape}; expected (N, 3)")
     if not jnp.issubdtype(d.dtype, jnp.floating):

@@ -44,8 +44,8 @@ def init_worker(ignore_interrupt: bool = True, imports: Sequence[str] = ()) -> N
 
     The terminal sends SIGINT to the whole process group; the parent stops handing out items
     and lets the workers finish the ones in flight, so a worker ignores it. ``imports``: the
-    modules its tasks need (JAX and the fits: about 2 s), imported while the parent is still
-    preparing the work (hashing the inputs) instead of after the first task arrives.
+    modules its tasks need (JAX and the fits: about 2 s), imported as the worker starts, so that
+    the first item's timings are the fit's, not the imports'.
     """
     import importlib
 
