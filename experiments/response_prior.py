@@ -18,11 +18,14 @@ has not seen, as a test curve will be, and every even curve serves once.
    two of :data:`SCENES` and the noise between 0.5 and 2 codes from curve to
    curve, so that every combination has a quarter of the curves); the
    statistics ``(H/N, h/N)`` of each bracket's green channel are
-   assembled once; then ``θ = (b₀, b₁, b₂, b₃, ln λ)`` of
+   assembled once per candidate, with the data weights of the candidate's
+   fold prior (:meth:`fitting.ResponsePrior.weight_table`, the inverse of
+   each code's expected variance in ln units); then ``θ = (b₀, b₁, b₂, b₃, ln λ)`` of
    ``ln β = b₀ + b₁ ln s + b₂ ln J + b₃ ln σ̂`` (σ̂ the bracket's own residual
    level, :func:`fitting._prior.strength_features`) minimises the mean over brackets of the
    log curve error (gauge-free ln RMS over well-observed codes) of the MAP
-   curve, each bracket solved with its fold's prior. The gradient flows through the solve by implicit differentiation
+   curve, each bracket solved with its fold's prior. BFGS starts from
+   :data:`INITIAL` with the intercept ``b₀`` that a coarse search picks. The gradient flows through the solve by implicit differentiation
    (:func:`fitting._prior.map_curve_jax`, lineax), the minimiser is Optimistix
    BFGS (at most 30 steps). The mean of the *log* error weighs every bracket shape alike.
 3. **The number of factors**: the candidate with the lowest cross-validated loss.
@@ -63,13 +66,25 @@ QUICK_CURVES = _brackets.TRAIN[::25]
 #: Numbers of factors tried beside the log-likelihood choice (12 lost to 20 in every earlier run).
 FACTOR_CANDIDATES = (20,)
 NOISES = (0.5, 2.0)
-INITIAL = (math.log(3e-7), 1.5, 0.0, 0.0, math.log(1e-3))
+#: θ = (b₀, b₁, b₂, b₃, ln λ) where BFGS starts; b₀ is then set by a coarse search (:data:`INTERCEPTS`).
+#: b₃ = 2: with the slope weights a residual σ̂ measures the code noise, and the prior's weight relative
+#: to the data grows as its variance.
+INITIAL = (0.0, 0.0, 0.0, 2.0, math.log(1e-6))
+#: Intercepts b₀ tried before BFGS starts (the scale of β depends on how the equations are weighted).
+INTERCEPTS = tuple(range(-30, 11, 2))
+#: The data weights the bundled prior is tuned with (:meth:`fitting.ResponsePrior.weight_table`).
+DATA_WEIGHTS = "slope"
 
 
-def _training_set(curves, scenes, noises, configs, folds):
-    """Per bracket: ``(H/N, h/N, mask, truth g, log_times)`` of the green channel, and labels (module doc)."""
+def _training_set(curves, scenes, noises, configs, folds, candidates):
+    """Per bracket: the green channel's ``(H/N, h/N, σ̂)`` under each candidate's data weights, and labels.
+
+    ``candidates[k][fold]`` is the prior with ``k`` factors that the fold's brackets are solved with; its
+    slope weights (:meth:`fitting.ResponsePrior.weight_table`) depend on the prior, so each bracket is
+    assembled once per candidate (module doc).
+    """
     from fitting._prior import bracket_residual
-    from fitting.response import Prepared
+    from fitting.response import Prepared, prior_weights
 
     rows = []
     for ci, curve in enumerate(curves):
@@ -79,15 +94,24 @@ def _training_set(curves, scenes, noises, configs, folds):
                     seed = 1000 * curve + 10 * si + int(noise * 2)
                     stack, truth = _brackets.bracket(scene, curve, count, stops, noise, seed)
                     prep = Prepared(stack, "all", 0, None, None)
-                    eq = prep.code_statistics()[1]
-                    n = max(eq.count, 1.0)
-                    residual = bracket_residual(eq, prep.R, prep.anchor, prep.log_times)
-                    rows.append({"H": eq.H / n, "h": eq.h / n, "mask": _brackets.observed_codes(stack, 1, truth),
-                                 "truth": truth.log_exposure[:, 1], "log_times": prep.log_times, "residual": residual,
+                    stats = {}
+                    for k, fold_priors in candidates.items():
+                        weights = prior_weights(prep, fold_priors[folds[curve]])
+                        eq = prep.normal_equations(1, weights=weights)
+                        n = max(eq.count, 1.0)
+                        stats[k] = {"H": eq.H / n, "h": eq.h / n,
+                                    "residual": bracket_residual(eq, prep.R, prep.anchor, prep.log_times)}
+                    rows.append({"stats": stats, "mask": _brackets.observed_codes(stack, 1, truth),
+                                 "truth": truth.log_exposure[:, 1], "log_times": prep.log_times,
                                  "count": count, "stops": stops, "noise": noise, "curve": curve,
                                  "fold": folds[curve],
                                  "scene": scene, "R": prep.R, "anchor": prep.anchor})
     return rows
+
+
+def _select(rows, k):
+    """The rows with candidate ``k``'s statistics at the top level (``H``, ``h``, ``residual``)."""
+    return [{**{key: v for key, v in r.items() if key != "stats"}, **r["stats"][k]} for r in rows]
 
 
 def _features(rows):
@@ -134,7 +158,11 @@ def learn_hyperparameters(priors, rows, *, max_steps: int = 60):
         def loss(theta, _):
             return jnp.mean(jnp.log(errors(theta) + 1e-4))
 
-        theta0 = jnp.asarray(INITIAL)
+        starts = []
+        for b0 in INTERCEPTS:
+            t = jnp.asarray((float(b0),) + tuple(INITIAL[1:]))
+            starts.append((float(loss(t, None)), b0))
+        theta0 = jnp.asarray((float(min(starts)[1]),) + tuple(INITIAL[1:]))
         start = float(loss(theta0, None))
         solver = optx.BFGS(rtol=1e-4, atol=1e-5)
         sol = optx.minimise(loss, solver, theta0, max_steps=max_steps, throw=False)
@@ -142,7 +170,7 @@ def learn_hyperparameters(priors, rows, *, max_steps: int = 60):
         ok = sol.result == optx.RESULTS.successful
         final = float(loss(sol.value, None))
         if not np.isfinite(final) or final > start:
-            theta, final = np.asarray(INITIAL), start
+            theta, final = np.asarray(theta0), start
         errs = np.asarray(errors(jnp.asarray(theta)))
         errs0 = np.asarray(errors(theta0))
     return theta, {"start_loss": start, "final_loss": final, "converged": bool(ok),
@@ -185,7 +213,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
     curves = QUICK_CURVES if quick else _brackets.TRAIN
     n_folds = 2 if quick else FOLDS
     folds = {c: i % n_folds for i, c in enumerate(_brackets.TRAIN)}
-    fallback = fitting._prior.FALLBACK_HYPERPARAMETERS
+    fallback = dict(fitting._prior.FALLBACK_HYPERPARAMETERS, data_weights=DATA_WEIGHTS)
     log_progress(NAME, f"learning the candidate priors of {n_folds} folds of the even DoRF curves")
     candidates: dict = {}      # k → {fold: prior without that fold's curves}
     auto = None                # the log-likelihood choice of k, made on the first fold's training curves
@@ -201,16 +229,17 @@ def run(out: Path, *, quick: bool = False) -> Result:
                                                                 hyperparameters=fallback)
     scenes = SCENES
     log_progress(NAME, f"simulating {len(curves) * len(_brackets.CONFIGS)} training brackets")
-    rows = _training_set(curves, scenes, NOISES, _brackets.CONFIGS, folds)
+    rows_all = _training_set(curves, scenes, NOISES, _brackets.CONFIGS, folds, candidates)
     fits = {}
     for k, fold_priors in sorted(candidates.items()):
         log_progress(NAME, f"{k} factors: learning β and λ by BFGS through the solve")
-        fits[k] = learn_hyperparameters(fold_priors, rows, max_steps=30)
+        fits[k] = learn_hyperparameters(fold_priors, _select(rows_all, k), max_steps=30)
     best = min(fits, key=lambda k: fits[k][1]["final_loss"])
     theta, log = fits[best]
+    rows = _select(rows_all, best)
     kappa, ratios = calibrate_scale(candidates[best], rows, theta)
     hyper = {"log_strength": [float(v) for v in theta[:4]], "smoothness": float(math.exp(theta[4])),
-             "posterior_scale": kappa}
+             "posterior_scale": kappa, "data_weights": DATA_WEIGHTS}
     log_progress(NAME, f"the bundled prior: {best} factors on every even curve")
     final = fitting.learn_response_prior(mat, components=best, exclude=_brackets.TEST, hyperparameters=hyper)
     assert all(int(n.split("[")[1].rstrip("]")) % 2 == 0 for n in final.info["names"])

@@ -56,12 +56,16 @@ def _subset_rows(prep) -> np.ndarray | None:
     return _sampling.select_pixels(prep.codes, valid, prep.levels, REFINE_SAMPLES, seed=prep.seed)
 
 
-def joint_statistics(prep, ch: int, basis, rows=None) -> _debevec.NormalEquations:
-    """Homogeneous statistics over ``(c, t)`` (K + J unknowns) of one channel (module doc)."""
+def joint_statistics(prep, ch: int, basis, rows=None, weights: str | None = None) -> _debevec.NormalEquations:
+    """Homogeneous statistics over ``(c, t)`` (K + J unknowns) of one channel (module doc).
+
+    ``weights``: a weight table registered with ``prep.use_weights`` (default the hat).
+    """
     if rows is None:
         rows = _subset_rows(prep)
     z = prep.codes[:, :, ch] if rows is None else prep.codes[rows, :, ch]
-    om = prep.omega[:, :, ch] if rows is None else prep.omega[rows, :, ch]
+    om = prep.channel_weights(ch, weights)
+    om = om if rows is None else om[rows]
     idx, val = basis.entries(z)
     p, j, m = idx.shape
     t_idx = np.broadcast_to(basis.size + np.arange(j, dtype=np.int32)[None, :, None], (p, j, 1))

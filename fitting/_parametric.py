@@ -347,11 +347,18 @@ def fit(prep, model: str, *, timer, finish, degree=None, components=None, refine
     diagnostics: dict = {}
     t_nom = prep.log_times
     log_times = None
+    # with a prior, the equations carry the prior's data weights: its learned β is relative to them
+    weights = None
+    if prior is not None:
+        from .response import prior_weights
+
+        weights = prior_weights(prep, prior)
     with timer("assemble"):
         if refine_exposures:
-            stats = [_exposures.joint_statistics(prep, ch, basis) for ch in range(prep.channel_count)]
+            stats = [_exposures.joint_statistics(prep, ch, basis, weights=weights)
+                     for ch in range(prep.channel_count)]
         else:
-            stats = [prep.statistics(ch, basis) for ch in range(prep.channel_count)]
+            stats = [prep.statistics(ch, basis, weights=weights) for ch in range(prep.channel_count)]
     t_basis = _exposures.ratio_basis(t_nom) if refine_exposures else None
     deltas = []
     gaussian, betas = None, {}
@@ -366,7 +373,7 @@ def fit(prep, model: str, *, timer, finish, degree=None, components=None, refine
                 A, b = least_squares_form(eq.H, eq.h, eq.count)
             coef_prior = None
             if gaussian is not None:
-                deq = prep.normal_equations(ch)
+                deq = prep.normal_equations(ch, weights=weights)
                 beta = prior.strength(t_nom, bracket_residual(deq, prep.R, prep.anchor, t_nom))
                 betas[prep.channels[ch]] = beta
                 coef_prior = (math.sqrt(beta) * gaussian[0], gaussian[1])

@@ -31,7 +31,13 @@ the precision ``P_c = (W_c W_cᵀ + Ψ_c)⁻¹``. The MAP curve minimises::
 
     (1/N) Σ ω r²  +  λ cᵀRc  +  β (c − μ_c)ᵀ P_c (c − μ_c),     aᵀc = 0
 
-— still quadratic, so still one linear solve (:func:`map_solve`). ``β`` is the
+— still quadratic, so still one linear solve (:func:`map_solve`). The data
+weights ω are the prior's own (:meth:`ResponsePrior.weight_table`): the inverse
+of an equation's expected variance in ln units, ``1/E[g′(z)²]`` under the prior,
+since code noise becomes ``g′(z)·σ_z`` of ln E; Debevec & Malik's hat weight
+gives a dark code on a steep toe as much say as a bright code a hundred times
+more precise. (Priors saved before 2026-12-23 were tuned with the hat weights and
+keep them: ``data_weights="hat"``.) ``β`` is the
 prior's strength relative to the normalised data term, learned offline with
 ``λ`` on simulated brackets of validation curves that the prior was learned
 without (``python -m experiments response_prior``), as
@@ -75,6 +81,10 @@ FLOOR = 1e-5
 #: Least residual variance ψ(b) (ln² units): at b = ½ every anchored curve is 0, and a zero
 #: variance would make the precision infinite there.
 MIN_NOISE = 1e-6
+#: Data weightings of the MAP solve (:meth:`ResponsePrior.weight_table`).
+DATA_WEIGHTS = ("slope", "hat")
+#: Width of the slope weights' taper at each end of a channel's valid codes (share of the code range).
+WEIGHT_TAPER = 8 / 255
 #: Candidate numbers of factors for ``components="auto"``.
 COMPONENT_CANDIDATES = (2, 4, 6, 8, 10, 12, 16, 20)
 #: EM iterations of the factor analysis (it stops earlier when the log-likelihood settles).
@@ -347,13 +357,18 @@ class ResponsePrior:
                              "smoothness and posterior_scale") from None
         if len(ls) != 4 or not all(math.isfinite(v) for v in ls + [lam, kappa]) or lam < 0 or kappa <= 0:
             raise InputError(f"a response prior's hyperparameters are out of range: {hp}")
+        weights = hp.get("data_weights", "hat")     # priors saved before 2026-12-23 were tuned with the hat
+        if weights not in DATA_WEIGHTS:
+            raise InputError(f"a response prior's data_weights is {weights!r}; expected one of "
+                             f"{', '.join(DATA_WEIGHTS)}")
         for arr in (mean, W, psi):
             arr.setflags(write=False)
         object.__setattr__(self, "mean", mean)
         object.__setattr__(self, "loadings", W)
         object.__setattr__(self, "noise", psi)
         object.__setattr__(self, "hyperparameters",
-                           {"log_strength": ls, "smoothness": lam, "posterior_scale": kappa})
+                           {"log_strength": ls, "smoothness": lam, "posterior_scale": kappa,
+                            "data_weights": weights})
         object.__setattr__(self, "info", json.loads(json.dumps(self.info, default=json_default)))
 
     # -- what it says ------------------------------------------------------------
@@ -378,6 +393,51 @@ class ResponsePrior:
     @property
     def smoothness(self) -> float:
         return float(self.hyperparameters["smoothness"])
+
+    @property
+    def data_weights(self) -> str:
+        """How the MAP solve weighs its equations: ``"slope"`` (:meth:`weight_table`) or ``"hat"``."""
+        return str(self.hyperparameters["data_weights"])
+
+    def expected_slope(self, b: np.ndarray) -> np.ndarray:
+        """``E[(dg/db)²]`` under the prior at brightness ``b``: ``μ′(b)² + Σ_k W′_k(b)²`` (ln² per unit b)."""
+        grid = _grid()
+        d_mu = np.gradient(self.mean, grid)
+        d_w = np.gradient(self.loadings, grid, axis=0)
+        return np.interp(np.clip(b, 0.0, 1.0), grid, d_mu ** 2 + np.sum(d_w ** 2, axis=1))
+
+    def weight_table(self, lo, hi, levels: int) -> np.ndarray:
+        """``(C, levels)`` data weights of the MAP solve with ``data_weights="slope"``.
+
+        An equation ``g(Z) = ln E + ln Δt`` errs by the code noise σ_z (read noise and
+        rounding) times the curve's slope, so its variance in ln units is
+        ``g′(z)² σ_z²``: a dark code on a steep toe is worth far less than a bright
+        one, which Debevec & Malik's hat weight (1997, Eq. 4) does not know. With
+        the curve unknown, its expected slope under the prior stands in::
+
+            ω(z) = taper(z) / E[g′(z)²],   taper(z) = min(1, (z − lo)/T, (hi − z)/T),
+
+        ``T`` = :data:`WEIGHT_TAPER` of the code range (clipping biases the codes next to
+        the valid range's ends), normalised to a median of 1 over the valid codes,
+        0 outside ``lo < z < hi`` (the hat table's support). On the held-out DoRF
+        curves at half a code of noise, against the same prior tuned with the hat
+        weights, median (worst) curve error: 2 exposures 3 stops apart 0.0195
+        (0.054) → 0.0164 (0.041), 3 × 1 stop 0.0047 → 0.0028, 11 × 1 stop 0.0036 →
+        0.0028; 3 × 2 stops stays at 0.010 (``python -m experiments learned_response``).
+        """
+        lo = np.asarray(lo).reshape(-1)
+        hi = np.asarray(hi).reshape(-1)
+        z = np.arange(levels, dtype=np.float64)
+        inv = 1.0 / np.maximum(self.expected_slope(z / (levels - 1)), 1e-12)
+        width = WEIGHT_TAPER * (levels - 1)
+        rows = []
+        for a, b in zip(lo, hi):
+            inside = (z > a) & (z < b)
+            row = np.where(inside, np.clip(np.minimum(z - a, b - z) / width, 0.0, 1.0) * inv, 0.0)
+            if inside.any():
+                row = row / np.median(row[inside])
+            rows.append(row)
+        return np.array(rows)
 
     def sample(self, count: int, *, seed: int = 0) -> np.ndarray:
         """``(count, GRID)`` curves drawn from the prior (seeded)."""

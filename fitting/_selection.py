@@ -188,10 +188,17 @@ def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refi
             failure = None
             if model == "prior":
                 from ._prior import bracket_residual, map_solve
+                from .response import prior_weights
 
                 mu_c, P_c = prior.coefficient_prior(prep.basis)
+                weights = prior_weights(prep, prior)
+                # fitted under the prior's data weights, scored on held-out pixels like every candidate
+                if weights is None:
+                    prior_folds = [fold_stats[prep.basis, ch] for ch in channels]
+                else:
+                    prior_folds = prep.labelled_statistics(prep.basis, labels, len(split), weights)
                 for ch in channels:
-                    total = totals[prep.basis, ch]
+                    total = sum(prior_folds[ch][1:], prior_folds[ch][0])
                     n_t = max(total.count, 1.0)
                     beta = prior.strength(prep.log_times,
                                           bracket_residual(total, prep.R, prep.anchor, prep.log_times))
@@ -199,7 +206,7 @@ def select_model(prep, *, smoothness, folds: int, seed: int, timer, finish, refi
                                        prep.anchor)
                     dof.append(float(np.trace(inv @ (total.H / n_t))))
                     for f, held in enumerate(fold_stats[prep.basis, ch]):
-                        train = total - held
+                        train = total - prior_folds[ch][f]
                         n_f = max(train.count, 1.0)
                         try:
                             c, _ = map_solve(train.H / n_f, train.h / n_f, prep.R, order, beta, mu_c, P_c,

@@ -150,7 +150,8 @@ class Prepared:
         self._codes = None
         self._omega = None
         self._weights: dict = {}
-        self.weight_moments: dict = {}   # ch -> (Σ_i W_i, Σ_i W_i²), filled by the code-basis assembly
+        self._tables: dict = {}          # key -> (C, levels) weight table other than the hat (use_weights)
+        self.weight_moments: dict = {}   # ch -> (Σ_i W_i, Σ_i W_i²): the hat's, else the solve's weights
         self.basis = _knots.make_basis(levels, knots, interpolation)
         self.channels = stack.channels
         anchor_idx, anchor_val = self.basis.entries(np.array([levels // 2]))
@@ -184,13 +185,29 @@ class Prepared:
             self._channel_codes[ch] = np.ascontiguousarray(self.plane(ch).T)
         return self._channel_codes[ch]
 
-    def channel_weights(self, ch: int) -> np.ndarray:
+    def use_weights(self, key: str, table: np.ndarray) -> str:
+        """Register a ``(C, levels)`` per-code weight table under ``key`` for the statistics below.
+
+        It must be positive exactly where the hat table is (the pixels' runs of weighted exposures
+        were found from that support); ``None`` as a key always means the hat table.
+        """
+        table = np.asarray(table, np.float64)
+        if table.shape != self.weight_table.shape or not np.array_equal(table > 0, self.weight_table > 0):
+            raise ValueError("a weight table must have the hat table's shape and support")
+        if key not in self._tables:
+            self._tables[key] = table
+        return key
+
+    def table(self, weights: str | None = None) -> np.ndarray:
+        return self.weight_table if weights is None else self._tables[weights]
+
+    def channel_weights(self, ch: int, weights: str | None = None) -> np.ndarray:
         """(P, J) weights ω of channel ``ch`` (0 for unusable codes and pixels), cached."""
-        if ch not in self._weights:
-            om = self.weight_table[ch].take(self.channel_codes(ch).astype(np.intp))
+        if (ch, weights) not in self._weights:
+            om = self.table(weights)[ch].take(self.channel_codes(ch).astype(np.intp))
             om[~self.usable[:, ch]] = 0.0
-            self._weights[ch] = om
-        return self._weights[ch]
+            self._weights[ch, weights] = om
+        return self._weights[ch, weights]
 
     @property
     def codes(self) -> np.ndarray:
@@ -212,21 +229,28 @@ class Prepared:
         om = self.channel_weights(ch) if rows is None else self.channel_weights(ch)[rows]
         return idx.astype(np.int32), val.astype(np.float64), om
 
-    def normal_equations(self, ch: int, rows=None, log_times=None) -> "_debevec.NormalEquations":
-        return self.statistics(ch, None, rows, log_times)
+    def normal_equations(self, ch: int, rows=None, log_times=None, weights: str | None = None
+                         ) -> "_debevec.NormalEquations":
+        return self.statistics(ch, None, rows, log_times, weights)
 
-    def code_statistics(self, log_times=None) -> list:
-        """Per-code statistics of every channel (:func:`fitting._debevec.assemble_planes`, cached)."""
-        key = ("code-planes", None if log_times is None else np.asarray(log_times).tobytes())
+    def code_statistics(self, log_times=None, weights: str | None = None) -> list:
+        """Per-code statistics of every channel (:func:`fitting._debevec.assemble_planes`, cached).
+
+        ``weights``: a table registered with :meth:`use_weights` (default the hat weights).
+        """
+        key = ("code-planes", None if log_times is None else np.asarray(log_times).tobytes(), weights)
         if key not in self._stats:
             lt = self.log_times if log_times is None else log_times
-            per_channel = _debevec.assemble_planes(self._planes, self.weight_table, lt, self._runs)
+            per_channel = _debevec.assemble_planes(self._planes, self.table(weights), lt, self._runs)
             self._stats[key] = [eq for ((eq, _),) in per_channel]
-            for ch, ((_, moments),) in enumerate(per_channel):   # W_i does not depend on the times
-                self.weight_moments[ch] = moments
+            # W_i does not depend on the times; the hat's moments win where both weightings were assembled
+            for ch, ((_, moments),) in enumerate(per_channel):
+                if weights is None or ch not in self.weight_moments:
+                    self.weight_moments[ch] = moments
         return self._stats[key]
 
-    def labelled_statistics(self, basis, labels: np.ndarray, n_labels: int) -> list[list]:
+    def labelled_statistics(self, basis, labels: np.ndarray, n_labels: int, weights: str | None = None
+                            ) -> list[list]:
         """``[ch][label]`` statistics of the chosen pixels grouped by ``labels`` (P,) (folds)."""
         labels = np.asarray(labels)
         if basis.kind == "code" and basis.size == self.levels:
@@ -234,22 +258,25 @@ class Prepared:
                 full = np.zeros(self.total_pixels, np.int32)
                 full[self.pixels] = labels
                 labels = full
-            per_channel = _debevec.assemble_planes(self._planes, self.weight_table, self.log_times,
+            per_channel = _debevec.assemble_planes(self._planes, self.table(weights), self.log_times,
                                                    self._runs, labels=labels, n_labels=n_labels)
             return [[eq for eq, _ in per_label] for per_label in per_channel]
         rows = [np.flatnonzero(labels == lbl) for lbl in range(n_labels)]
-        return [[self.statistics(ch, basis, rows=r) for r in rows] for ch in range(self.channel_count)]
+        return [[self.statistics(ch, basis, rows=r, weights=weights) for r in rows]
+                for ch in range(self.channel_count)]
 
-    def statistics(self, ch: int, basis=None, rows=None, log_times=None) -> "_debevec.NormalEquations":
+    def statistics(self, ch: int, basis=None, rows=None, log_times=None, weights: str | None = None
+                   ) -> "_debevec.NormalEquations":
         """Eliminated statistics of channel ``ch`` over ``basis`` (default the solve's), cached."""
         basis = self.basis if basis is None else basis
         if rows is None and basis.kind == "code" and basis.size == self.levels:
-            return self.code_statistics(log_times)[ch]
+            return self.code_statistics(log_times, weights)[ch]
         key = (ch, basis, None if rows is None else hash(np.asarray(rows).tobytes()),
-               None if log_times is None else hash(np.asarray(log_times).tobytes()))
+               None if log_times is None else hash(np.asarray(log_times).tobytes()), weights)
         if key not in self._stats:
             z = self.channel_codes(ch) if rows is None else self.channel_codes(ch)[rows]
-            om = self.channel_weights(ch) if rows is None else self.channel_weights(ch)[rows]
+            om = self.channel_weights(ch, weights)
+            om = om if rows is None else om[rows]
             # one unknown per code: φ = e_Z, no (P, J) index/value arrays needed
             idx, val = (z[:, :, None], None) if basis.kind == "code" else basis.entries(z)
             lt = self.log_times if log_times is None else log_times
@@ -377,7 +404,9 @@ def recover_response(stack: Stack, *, model: str = "debevec", smoothness: float 
             of ``"auto"``): ``"dorf"`` (the bundled one, learned from the
             even-indexed DoRF curves), a :class:`fitting.ResponsePrior`, a
             ``.npz`` path, or None/``"none"``. The solve becomes the MAP curve
-            of :mod:`fitting._prior` (still one linear solve); its strength β
+            of :mod:`fitting._prior` (still one linear solve), its equations
+            weighted by the inverse of their expected variance under the prior
+            (:meth:`fitting.ResponsePrior.weight_table`); its strength β
             and λ are the prior's learned hyperparameters unless ``smoothness``
             is given. Every Debevec fit reports its posterior ``σ_g`` per code
             in ``diagnostics["posterior"]``. With ``"gamma"``, ``"polynomial"``
@@ -424,6 +453,16 @@ def recover_response(stack: Stack, *, model: str = "debevec", smoothness: float 
                        prior=prior)
 
 
+def prior_weights(prep: Prepared, prior) -> str | None:
+    """The key of ``prior``'s data weights in ``prep`` (:meth:`fitting.ResponsePrior.weight_table`).
+
+    None for a prior learned with the hat weights (``data_weights="hat"``, priors saved before 2026-12-23).
+    """
+    if prior.data_weights == "hat":
+        return None
+    return prep.use_weights(f"prior-{id(prior)}", prior.weight_table(prep.lo, prep.hi, prep.levels))
+
+
 def _prior_fit(prep: Prepared, lam: float, prior, timer: _Timer, log_times=None):
     """MAP coefficients, posterior covariances and condition numbers per channel (:mod:`fitting._prior`)."""
     from ._debevec import single_blas_thread
@@ -432,17 +471,21 @@ def _prior_fit(prep: Prepared, lam: float, prior, timer: _Timer, log_times=None)
     lt = prep.log_times if log_times is None else log_times
     with timer("prior"):
         mu, P = prior.coefficient_prior(prep.basis)
+        weights = prior_weights(prep, prior)
     if prep.basis.kind == "code" and prep.basis.size == prep.levels:
         with timer("assemble"):
-            prep.code_statistics(log_times)
+            prep.code_statistics(log_times, weights)
     coefs, covs, conds, betas = [], [], [], []
     for ch in range(prep.channel_count):
         with timer("assemble"):
-            eq = prep.normal_equations(ch, log_times=log_times)
+            eq = prep.normal_equations(ch, log_times=log_times, weights=weights)
         n = max(eq.count, 1.0)
         with timer("solve"):
             beta = prior.strength(lt, bracket_residual(eq, prep.R, prep.anchor, lt))
-            c, inv = map_solve(eq.H / n, eq.h / n, prep.R, lam, beta, mu, P, prep.anchor)
+            # no equations (exposures that do not overlap): the posterior is the prior, μ itself; the
+            # smoothness term regularises a data fit and would otherwise bend μ
+            c, inv = map_solve(eq.H / n, eq.h / n, prep.R, lam if eq.count > 0 else 0.0, beta, mu, P,
+                               prep.anchor)
         scale = prior.hyperparameters["posterior_scale"] * beta
         coefs.append(c)
         betas.append(beta)

@@ -11,7 +11,7 @@ import pytest
 
 import irradiance
 import fitting
-from fitting import _prior
+from fitting import _prior, _sampling
 from irradiance import InputError, camera
 
 
@@ -255,7 +255,11 @@ def test_parametric_models_take_the_prior_on_their_coefficients(sparse_bracket, 
         pinned = fitting.recover_response(stack, model=model, prior=strong, **kw)
         got = np.atleast_1d(pinned.parameters["channels"]["G"][key])
         np.testing.assert_allclose(got, m, atol=1e-3 * max(1.0, float(np.abs(m).max())))
-        plain = fitting.recover_response(stack, model=model, **kw)
+        # the same data term (the prior's data weights) with a vanishing penalty
+        weak = fitting.ResponsePrior(bundled.mean, bundled.loadings, bundled.noise,
+                                     {**bundled.hyperparameters, "log_strength": [-60.0, 0.0, 0.0, 0.0]},
+                                     bundled.info)
+        plain = fitting.recover_response(stack, model=model, prior=weak, **kw)
         learned = fitting.recover_response(stack, model=model, prior="dorf", **kw)
         assert learned.parameters["prior"]["strength"]["G"] > 0
         a = np.atleast_1d(plain.parameters["channels"]["G"][key])
@@ -344,3 +348,44 @@ def test_a_channel_without_overlapping_exposures_takes_the_prior_mean():
     mean = fitting.ResponsePrior.dorf().response(bit_depth=8).log_exposure[:, 1]
     d = fit.log_exposure[:, 1] - mean
     assert np.std(d[5:-5]) < 1e-3
+
+
+def test_slope_weights_follow_the_expected_variance_of_each_code(bundled):
+    """ω(z) ∝ taper / E[g′(z)²] (ResponsePrior.weight_table): a steep dark code weighs less than a bright one."""
+    assert bundled.data_weights == "slope"
+    table = bundled.weight_table([0, 3], [255, 250], 256)
+    assert table.shape == (2, 256)
+    hat = _sampling.weight_tables(np.array([0, 3]), np.array([255, 250]), 256)
+    np.testing.assert_array_equal(table > 0, hat > 0)          # the hat's support: the runs stay valid
+    for row, lo, hi in zip(table, (0, 3), (255, 250)):
+        inside = row > 0
+        assert np.median(row[inside]) == pytest.approx(1.0)
+        z = np.arange(256)
+        slope = bundled.expected_slope(z / 255.0)
+        mid = (z >= lo + 8) & (z <= hi - 8)                     # past the taper: exactly 1/E[g′²], rescaled
+        ratio = row[mid] * slope[mid]
+        np.testing.assert_allclose(ratio, ratio[0], rtol=1e-9)
+        assert row[lo + 1] == pytest.approx(row[lo + 8] * slope[lo + 8] / slope[lo + 1] / 8, rel=1e-9)
+    # where the cameras' curves are steep (the dark toe) an equation is worth less
+    assert table[0, 20] < table[0, 128] < table[0, 230]
+    # the same table at 12 bits: the weights live on normalised brightness, not codes
+    t12 = bundled.weight_table([0], [4095], 4096)
+    assert t12[0, 16 * 128] == pytest.approx(table[0, 128], rel=0.05)
+
+
+def test_priors_saved_with_the_hat_weights_keep_them(tmp_path, bundled):
+    """A prior file without ``data_weights`` (saved before the slope weights) was tuned with the hat."""
+    hp = {k: v for k, v in bundled.hyperparameters.items() if k != "data_weights"}
+    old = fitting.ResponsePrior(bundled.mean, bundled.loadings, bundled.noise, hp, bundled.info)
+    assert old.data_weights == "hat"
+    loaded = fitting.ResponsePrior.load(old.save(tmp_path / "old.npz"))
+    assert loaded.data_weights == "hat"
+    stack = camera.simulate_bracket(np.exp(np.linspace(-3, 3, 64 * 64)).reshape(64, 64, 1).repeat(3, 2),
+                                    [0.25, 1.0, 4.0], irradiance.load_dorf()[11], code_noise=0.5, seed=1)
+    a = fitting.recover_response(stack, prior=old)
+    b = fitting.recover_response(stack, prior=bundled)
+    assert np.all(np.isfinite(a.log_exposure)) and np.all(np.isfinite(b.log_exposure))
+    assert np.abs(a.log_exposure - b.log_exposure).max() > 1e-4   # the weights do change the solve
+    with pytest.raises(InputError, match="data_weights"):
+        fitting.ResponsePrior(bundled.mean, bundled.loadings, bundled.noise,
+                              dict(hp, data_weights="triangle"), bundled.info)
