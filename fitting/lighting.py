@@ -44,10 +44,10 @@ from irradiance._errors import check_finite
 
 from .sh import (
     _basis,
-    _basis_jit,
     _check_order,
     _probe_samples,
     band_of_index,
+    basis_array,
     clamped_cosine_coefficients,
     eval_sh,
     irradiance_sh,
@@ -525,8 +525,7 @@ def _light_design(angles, normals, even_basis):
 @functools.lru_cache(maxsize=8)
 def _even_basis_cached(normals_bytes: bytes, top: int) -> np.ndarray:
     normals = np.frombuffer(normals_bytes, np.float64).reshape(-1, 3)
-    with jax.enable_x64(True):
-        basis = np.asarray(_basis_jit(to_device(normals), top))[:, np.nonzero(_even_bands_mask(top))[0]]
+    basis = basis_array(normals, top)[:, np.nonzero(_even_bands_mask(top))[0]]
     basis.setflags(write=False)
     return basis
 
@@ -762,10 +761,10 @@ def _removal_changes(dirs, omega, removals, order):
     index = np.concatenate([r.index for r in removals])
     change = np.concatenate([(r.after - r.before) for r in removals]) * omega[index, None]
     size = max(256, 1 << (len(index) - 1).bit_length())  # bucketed: few shapes, few compilations
-    points = np.zeros((size, 3), np.float32)
+    points = np.zeros((size, 3), np.float64)
     points[:, 2] = 1.0
     points[: len(index)] = dirs[index]
-    basis = np.asarray(_basis_jit(to_device(points), order), np.float64)[: len(index)]
+    basis = basis_array(points, order)[: len(index)]
     bounds = np.cumsum([0] + [len(r.index) for r in removals])
     return np.stack([basis[a:b].T @ change[a:b] for a, b in zip(bounds[:-1], bounds[1:])])
 
@@ -927,7 +926,7 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     orders = [o for o in range(top + 1) if o <= 1 or o % 2 == 0] if auto_order else [order]
     # The SH basis at the error normals, once for the largest order (one compilation for every
     # candidate): a candidate's model is the first (o+1)² columns times its coefficients.
-    normals_basis = np.asarray(sh_basis(normals.astype(np.float32), top), np.float64)
+    normals_basis = basis_array(normals, top)
 
     candidates: list[LightingCandidate] = []
     models = []  # [candidate, radiance coeffs, irradiance coeffs, lights]

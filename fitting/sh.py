@@ -50,6 +50,7 @@ from irradiance._errors import check_finite
 
 __all__ = [
     "sh_basis",
+    "basis_array",
     "eval_sh",
     "project_sh",
     "fit_sh",
@@ -172,6 +173,38 @@ def _basis(d: jax.Array, order: int) -> jax.Array:
 
 
 _basis_jit = jax.jit(_basis, static_argnums=1)
+
+#: :func:`basis_array` evaluates every order up to this at this order: one compiled program per shape.
+BASIS_BUCKET_ORDER = 16
+#: ... for at most this many directions (above it the extra columns would cost more than a compilation).
+BASIS_BUCKET_POINTS = 8192
+
+
+def basis_array(directions, order: int) -> np.ndarray:
+    """:func:`sh_basis` in float64 as a NumPy array, one compilation for every order ≤ 16.
+
+    The real SH are ordered by band, so the basis of order L is the first ``(L+1)²`` columns of
+    any higher order's. A lighting fit evaluates a few small sets of directions (the error
+    normals, the removed lights' pixels) at several orders; each (shape, order) pair was a
+    program of its own, 0.2–0.37 s to compile (a sixth of a ``light`` call with an empty
+    compilation cache). Up to :data:`BASIS_BUCKET_POINTS` directions, the basis is evaluated at
+    :data:`BASIS_BUCKET_ORDER` at a row count padded to a power of two (at least 2048) and
+    sliced, so every order and size shares a program; the values are those of ``sh_basis`` at
+    ``order`` (the recurrence for band l never reads higher bands, nor row i another row).
+    """
+    order = _check_order(order)
+    d = np.asarray(directions, np.float64)
+    if d.ndim != 2 or d.shape[-1] != 3:
+        raise InputError(f"directions have shape {d.shape}; expected (N, 3)")
+    n = d.shape[0]
+    if n > BASIS_BUCKET_POINTS:
+        at, rows = order, n
+    else:  # rows padded (with +Z) to a power of two of at least 2048: one program for them all
+        at, rows = max(order, BASIS_BUCKET_ORDER), max(2048, 1 << max(n - 1, 0).bit_length())
+        d = np.concatenate([d, np.tile([[0.0, 0.0, 1.0]], (rows - n, 1))]) if rows > n else d
+    with jax.enable_x64(True):
+        full = np.asarray(_basis_jit(to_device(d), at), np.float64)
+    return full[:n, : (order + 1) ** 2]
 
 
 def sh_basis(directions, order: int) -> jax.Array:
@@ -302,8 +335,7 @@ def _latlong_tables(height: int, order: int):
     theta = np.pi * (np.arange(height) + 0.5) / height
     primed_rows = np.stack([np.sin(theta), np.zeros(height), np.cos(theta)], -1)  # y' = 0: cos = 1, sin = 0
     d, w = _rotation_nodes(order)
-    with jax.enable_x64(True):
-        y = np.asarray(_basis_jit(to_device(np.concatenate([primed_rows, d, d @ _CYCLE.T])), order))
+    y = basis_array(np.concatenate([primed_rows, d, d @ _CYCLE.T]), order)
     rows, y_nodes, y_rot = y[:height], y[height:height + len(d)], y[height + len(d):]
     ls, ms, _, _ = _assembly_tables(order)
     return rows[:, ls * (ls + 1) + ms], (y_nodes * w[:, None]).T @ y_rot

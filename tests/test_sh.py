@@ -217,3 +217,27 @@ def test_errors():
         fitting.fit_sh(np.tile([[0.0, 1, 0]], (4, 1)), np.array([[np.nan]] * 4), 0)
     with pytest.raises(InputError, match="width = 2"):
         fitting.project_sh(np.ones((8, 8, 3)), 2)
+
+
+def test_basis_array_is_the_basis_at_its_order_from_one_program_per_size_class():
+    """basis_array slices a bucketed evaluation (order 16, rows padded): the values of sh_basis at the
+    order asked for, and every order and size up to 2048 directions shares one compiled program."""
+    rng = np.random.default_rng(3)
+    sizes = (1, 100, 512, 1668, 2048, 9000)
+    dirs = {n: (lambda v: v / np.linalg.norm(v, axis=1, keepdims=True))(rng.normal(size=(n, 3))) for n in sizes}
+    for n in sizes[:5]:
+        for order in (0, 1, 2, 4, 16):
+            got = sh.basis_array(dirs[n], order)
+            with jax.enable_x64(True):
+                want = np.asarray(sh._basis_jit(jax.device_put(dirs[n]), order), np.float64)
+            assert got.shape == (n, (order + 1) ** 2) and got.dtype == np.float64
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    before = sh._basis_jit._cache_size()
+    for n in sizes[:5]:
+        for order in (3, 5, 6, 8):
+            sh.basis_array(dirs[n], order)
+    assert sh._basis_jit._cache_size() == before            # no new program for new orders or sizes
+    big = sh.basis_array(dirs[9000], 3)                      # above the bucket: evaluated as asked
+    assert big.shape == (9000, 16)
+    with pytest.raises(InputError, match="expected"):
+        sh.basis_array(np.zeros((4, 2)), 2)
