@@ -1,6 +1,6 @@
 """Throughput of ``fitting.batch``: items/s and CPU s per item, by engine and workers, and where the time goes.
 
-Run: ``python -m experiments.bench_batch [--probes 200] [--brackets 50] [--cli 4]`` (writes
+Run: ``python -m experiments.bench_batch [--probes 200] [--brackets 50] [--cli 4] [--rounds 3]`` (writes
 ``experiments/results/bench_batch.md``).
 
 Data, made in a temporary folder: ``--probes`` 1024 × 512 lat-longs from the four sample probes,
@@ -14,7 +14,10 @@ process each: its start-up, imports and compilation are paid every time; the com
 on disk is warm), the local engine with 1 and 2 workers, and Dask with a 2-worker
 ``LocalCluster``. Throughput is items / wall time of the whole command (start-up included); CPU
 per item is the CPU time of the process tree over the items. Each engine run starts from an
-empty output folder; every row's result columns are checked equal to the first run's.
+empty output folder; every row's result columns are checked equal to the first run's. The
+engine runs are repeated ``--rounds`` times, round-robin, and each row gives the median and the
+range: this shared host's speed drifts by a quarter within minutes (two single passes on
+2026-12-23 gave the 2-worker local light run 9.58 and 7.50 probes/s).
 """
 
 from __future__ import annotations
@@ -121,6 +124,8 @@ def main() -> None:
     ap.add_argument("--probes", type=int, default=200)
     ap.add_argument("--brackets", type=int, default=50)
     ap.add_argument("--cli", type=int, default=4, help="items timed as one-at-a-time CLI calls")
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="times each engine run is repeated, round-robin (this host's speed drifts)")
     args = ap.parse_args()
 
     root = Path(tempfile.mkdtemp(prefix="sonda-bench-batch-"))
@@ -146,54 +151,76 @@ def main() -> None:
                 w, c = timed(command)
                 wall, cpu = wall + w, cpu + c
             rows.append((task, "one CLI call per item", 1, len(singles), len(singles) / wall, cpu / len(singles), "–",
-                         None, None))
+                         None, None, None, None))
             reference = None
-            for label, extra, workers in [("local engine", ["--workers", "1"], 1),
-                                          ("local engine", ["--workers", "2"], 2),
-                                          ("Dask LocalCluster", ["--engine", "dask", "--workers", "1"], 1),
-                                          ("Dask LocalCluster", ["--engine", "dask", "--workers", "2"], 2)]:
-                out = root / f"out-{task}-{label.split()[0]}-{workers}"
-                command = py + ["batch", task, str(inputs), "--out", str(out), *options, *extra, "--no-progress"]
-                began = time.time()
-                w, c = timed(command)
-                finished = sorted(os.path.getmtime(f / "row.json") for f in (out / "items").iterdir())
-                ramp = (finished[0] - began, began + w - finished[-1])
-                table = pq.read_table(out / "results.parquet")
-                same = "–"
-                results = table.select(batch.RESULT_COLUMNS[task])
-                if reference is None:
-                    reference = results
-                    frame = table.to_pylist()
-                    for name in ("read_s", "fit_s", "reference_s", "write_s", "total_s"):
-                        values = [r[name] for r in frame if r.get(name) is not None]
-                        if values:
-                            breakdown.append((task, name, float(np.median(values)), float(np.sum(values)) / len(frame)))
-                else:
-                    same = "yes" if results.equals(reference) else "NO: " + ", ".join(
-                        name for name in results.column_names if not results[name].equals(reference[name]))
-                rows.append((task, label, workers, count, count / w, c / count, same, *ramp))
-                shutil.rmtree(out)
+            configs = [("local engine", ["--workers", "1"], 1), ("local engine", ["--workers", "2"], 2),
+                       ("Dask LocalCluster", ["--engine", "dask", "--workers", "1"], 1),
+                       ("Dask LocalCluster", ["--engine", "dask", "--workers", "2"], 2)]
+            runs = {(label, workers): [] for label, _, workers in configs}
+            # Round-robin: a slow spell of the host then hits every configuration alike, and each
+            # round's 2-worker run is compared with the 1-worker run next to it.
+            for _ in range(max(1, args.rounds)):
+                for label, extra, workers in configs:
+                    out = root / f"out-{task}-{label.split()[0]}-{workers}"
+                    command = py + ["batch", task, str(inputs), "--out", str(out), *options, *extra, "--no-progress"]
+                    began = time.time()
+                    w, c = timed(command)
+                    finished = sorted(os.path.getmtime(f / "row.json") for f in (out / "items").iterdir())
+                    ramp = (finished[0] - began, began + w - finished[-1])
+                    table = pq.read_table(out / "results.parquet")
+                    same = "–"
+                    results = table.select(batch.RESULT_COLUMNS[task])
+                    if reference is None:
+                        reference = results
+                        frame = table.to_pylist()
+                        for name in ("read_s", "fit_s", "reference_s", "write_s", "total_s"):
+                            values = [r[name] for r in frame if r.get(name) is not None]
+                            if values:
+                                breakdown.append((task, name, float(np.median(values)),
+                                                  float(np.sum(values)) / len(frame)))
+                    else:
+                        same = "yes" if results.equals(reference) else "NO: " + ", ".join(
+                            name for name in results.column_names if not results[name].equals(reference[name]))
+                    runs[label, workers].append((count / w, c / count, same, *ramp))
+                    shutil.rmtree(out)
+            for (label, workers), got in runs.items():
+                rates = [g[0] for g in got]
+                sames = {g[2] for g in got}
+                same = "–" if sames == {"–"} else ("yes" if sames <= {"–", "yes"} else
+                                                   "; ".join(x for x in sames if x.startswith("NO")))
+                rows.append((task, label, workers, count, float(np.median(rates)), float(np.median([g[1] for g in got])),
+                             same, float(np.median([g[3] for g in got])), float(np.median([g[4] for g in got])),
+                             (min(rates), max(rates)), rates))
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
     def seconds(value):
         return "–" if value is None else f"{value:.1f}"
 
-    lines = ["| task | how | workers | items | items/s | CPU s per item | cores busy | s to the first item | "
-             "s after the last | result columns = 1-worker run |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    lines += [f"| {t} | {how} | {w} | {n} | {rate:.2f} | {cpu:.2f} | {rate * cpu:.2f} | {seconds(first)} | "
-              f"{seconds(last)} | {same} |" for t, how, w, n, rate, cpu, same, first, last in rows]
+    def spread(value):
+        return "–" if value is None else f"{value[0]:.2f}–{value[1]:.2f}"
+
+    lines = ["| task | how | workers | items | items/s (median) | items/s (range over rounds) | CPU s per item | "
+             "cores busy | s to the first item | s after the last | result columns = 1-worker run |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {t} | {how} | {w} | {n} | {rate:.2f} | {spread(rng)} | {cpu:.2f} | {rate * cpu:.2f} | "
+              f"{seconds(first)} | {seconds(last)} | {same} |"
+              for t, how, w, n, rate, cpu, same, first, last, rng, _ in rows]
     scaling = []
     for task in tasks:
-        by = {(how, w): rate for t, how, w, _, rate, *_ in rows if t == task}
+        by = {(how, w): each for t, how, w, *_, each in rows if t == task and each}
         one, two = by.get(("local engine", 1)), by.get(("local engine", 2))
         dask_one, dask_two = by.get(("Dask LocalCluster", 1)), by.get(("Dask LocalCluster", 2))
         if one and two and dask_one and dask_two:
-            scaling.append(f"- {task}: local engine {two / one:.2f}× (2 workers against 1); Dask {dask_two / dask_one:.2f}× "
-                           f"(2 workers against 1), and 2 Dask workers {dask_two / one:.2f}× the local engine's 1")
-    lines += ["", "Scaling from 1 to 2 workers (whole commands: the start-up and the wind-down, the columns "
-              "before last, are paid once whatever the number of workers):", *scaling, "",
+            local = [b / a for a, b in zip(one, two)]
+            dask = [b / a for a, b in zip(dask_one, dask_two)]
+            scaling.append(f"- {task}: local engine {np.median(local):.2f}× (2 workers against 1; rounds "
+                           f"{', '.join(f'{r:.2f}' for r in local)}); Dask {np.median(dask):.2f}× (rounds "
+                           f"{', '.join(f'{r:.2f}' for r in dask)}); 2 Dask workers "
+                           f"{np.median(dask_two) / np.median(one):.2f}× the local engine's 1")
+    lines += ["", f"Scaling from 1 to 2 workers, the median over {max(1, args.rounds)} rounds of each round's "
+              "2-worker run against its 1-worker run (whole commands: the start-up and the wind-down, the "
+              "columns before last, are paid once whatever the number of workers):", *scaling, "",
               "Where the time goes (1-worker run, per item: median s, mean s; `reference_s` is the error "
               "evaluation's irradiance sums, part of `fit_s`):", "",
               "| task | stage | median s | mean s |", "|---|---|---|---|"]
@@ -204,7 +231,8 @@ def main() -> None:
     out = Path(__file__).resolve().parent / "results" / "bench_batch.md"
     load = os.getloadavg()[0]
     out.write_text(f"# bench_batch ({time.strftime('%Y-%m-%d %H:%M')}, {args.probes} probes of 1024×512, "
-                   f"{args.brackets} brackets of 3 × 128×64; load average {load:.1f} on {os.cpu_count()} cores)\n\n"
+                   f"{args.brackets} brackets of 3 × 128×64, {max(1, args.rounds)} rounds; load average {load:.1f} "
+                   f"on {os.cpu_count()} cores)\n\n"
                    + __doc__.split("\n\n", 2)[2] + "\n\n" + table + "\n")
 
 

@@ -48,7 +48,9 @@ def enable_compilation_cache() -> None:
     of milliseconds each, which the 0.2 s threshold of old left to every run.
     Measured on ``python -m fitting light`` (quarry 1k, ``--order auto --lights
     auto``, 2 cores): 7.4 s with an empty cache, 4.3 s with a warm one (5.2 s at
-    the 0.2 s threshold).
+    the 0.2 s threshold); on 2026-12-23, after ``fitting.sh.basis_array`` (nine
+    programs), 5.0–5.4 s empty and 2.9–3.3 s warm, where tracing and lowering
+    the programs, which the cache cannot skip, take about 1.8 s.
     """
     import os
     from pathlib import Path
