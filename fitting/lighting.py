@@ -42,6 +42,7 @@ import scipy.fft
 from irradiance import InputError, probe
 from irradiance._errors import check_finite
 
+from . import _traced
 from .sh import (
     _basis,
     _check_order,
@@ -660,8 +661,9 @@ def _refine_lights(params0, normals, even_basis, target, slots: int | None = Non
     slots = k if slots is None else max(int(slots), k)
     padded = np.concatenate([angles0, np.tile([[0.5, 0.5]], (slots - k, 1))])  # inert: zeroed columns
     active = (np.arange(slots) < k).astype(np.float64)
-    (angles, linear), converged, before, after = _refine_projected(to_device(padded), to_device(active), normals,
-                                                                   even_basis, target)
+    (angles, linear), converged, before, after = _traced.call(
+        _refine_projected, to_device(padded), to_device(active), to_device(normals), to_device(even_basis),
+        to_device(target))
     if bool(converged) and float(after) <= float(before):
         linear = np.asarray(linear)
         return (np.asarray(angles)[:k], np.concatenate([linear[:k], linear[slots:]])), True
@@ -685,8 +687,9 @@ def _linear_light_models(lights, angles_target, models, top):
     n_lights = np.array([k for k, _ in models])
     n_even = np.array([int(np.count_nonzero(_even_bands_mask(o))) for _, o in models])
     with jax.enable_x64(True):
-        colours, even, ok = _light_model_solve(to_device(angles), to_device(normals), to_device(_even_basis(normals, top)),
-                                               to_device(target / scale), to_device(n_lights), to_device(n_even))
+        colours, even, ok = _traced.call(_light_model_solve, to_device(angles), to_device(normals),
+                                         to_device(_even_basis(normals, top)), to_device(target / scale),
+                                         to_device(n_lights), to_device(n_even))
         colours, even, ok = np.asarray(colours), np.asarray(even), np.asarray(ok)
     if not np.all(ok):
         raise RuntimeError("extract_lights: the linear light/remainder solve failed")
