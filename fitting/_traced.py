@@ -74,7 +74,8 @@ def call(jitted, *args):
         return jitted(*args)
     import jax
 
-    key = (getattr(jitted, "__qualname__", repr(jitted)), bool(jax.config.jax_enable_x64),
+    name = f"{getattr(jitted, '__module__', '')}.{getattr(jitted, '__qualname__', repr(jitted))}"
+    key = (name, bool(jax.config.jax_enable_x64),
            tuple((tuple(a.shape), str(a.dtype)) for a in args))
     exported = _MEMORY.get(key)
     if exported is None:
@@ -90,7 +91,7 @@ def _load_or_export(jitted, key, args):
     from jax import export
 
     name = hashlib.sha256(repr((fingerprint(), key)).encode()).hexdigest()[:40]
-    path = _folder() / f"{key[0]}-{name}.bin"
+    path = _folder() / f"{key[0].rsplit('.', 1)[-1]}-{name}.bin"
     try:
         blob = path.read_bytes()
     except OSError:

@@ -763,11 +763,7 @@ def _removal_changes(dirs, omega, removals, order):
     one basis evaluation over all their pixels (a few thousand), shared by every light count."""
     index = np.concatenate([r.index for r in removals])
     change = np.concatenate([(r.after - r.before) for r in removals]) * omega[index, None]
-    size = max(256, 1 << (len(index) - 1).bit_length())  # bucketed: few shapes, few compilations
-    points = np.zeros((size, 3), np.float64)
-    points[:, 2] = 1.0
-    points[: len(index)] = dirs[index]
-    basis = basis_array(points, order)[: len(index)]
+    basis = basis_array(dirs[index], order)  # bucketed shapes: few compilations
     bounds = np.cumsum([0] + [len(r.index) for r in removals])
     return np.stack([basis[a:b].T @ change[a:b] for a, b in zip(bounds[:-1], bounds[1:])])
 

@@ -460,7 +460,10 @@ def prior_weights(prep: Prepared, prior) -> str | None:
     """
     if prior.data_weights == "hat":
         return None
-    return prep.use_weights(f"prior-{id(prior)}", prior.weight_table(prep.lo, prep.hi, prep.levels))
+    key = f"prior-{id(prior)}"
+    if key in prep._tables:
+        return key
+    return prep.use_weights(key, prior.weight_table(prep.lo, prep.hi, prep.levels))
 
 
 def _prior_fit(prep: Prepared, lam: float, prior, timer: _Timer, log_times=None):

@@ -188,20 +188,20 @@ def basis_array(directions, order: int) -> np.ndarray:
     normals, the removed lights' pixels) at several orders; each (shape, order) pair was a
     program of its own, 0.2–0.37 s to compile (a sixth of a ``light`` call with an empty
     compilation cache). Up to :data:`BASIS_BUCKET_POINTS` directions, the basis is evaluated at
-    :data:`BASIS_BUCKET_ORDER` at a row count padded to a power of two (at least 2048) and
-    sliced, so every order and size shares a program; the values are those of ``sh_basis`` at
-    ``order`` (the recurrence for band l never reads higher bands, nor row i another row).
+    :data:`BASIS_BUCKET_ORDER` and sliced, so every order shares a program; rows are always
+    padded to a power of two (at least 2048), so sizes share them too. The values are those of
+    ``sh_basis`` at ``order`` (the recurrence for band l never reads higher bands, nor row i
+    another row).
     """
     order = _check_order(order)
     d = np.asarray(directions, np.float64)
     if d.ndim != 2 or d.shape[-1] != 3:
         raise InputError(f"directions have shape {d.shape}; expected (N, 3)")
     n = d.shape[0]
-    if n > BASIS_BUCKET_POINTS:
-        at, rows = order, n
-    else:  # rows padded (with +Z) to a power of two of at least 2048: one program for them all
-        at, rows = max(order, BASIS_BUCKET_ORDER), max(2048, 1 << max(n - 1, 0).bit_length())
-        d = np.concatenate([d, np.tile([[0.0, 0.0, 1.0]], (rows - n, 1))]) if rows > n else d
+    # rows padded (with +Z) to a power of two, at least 2048: few shapes, few programs
+    rows = max(2048, 1 << max(n - 1, 0).bit_length())
+    at = max(order, BASIS_BUCKET_ORDER) if n <= BASIS_BUCKET_POINTS else order
+    d = np.concatenate([d, np.tile([[0.0, 0.0, 1.0]], (rows - n, 1))]) if rows > n else d
     with jax.enable_x64(True):
         full = np.asarray(_basis_jit(to_device(d), at), np.float64)
     return full[:n, : (order + 1) ** 2]
