@@ -114,6 +114,14 @@ def module_main(package: str) -> None:
     except KeyboardInterrupt:  # while the modules load, before the command's own handler
         print("error: interrupted", file=sys.stderr)
         code = 130
+    if code == 130:
+        # Reported and unwinding: a SIGINT re-delivered late (the garbage-collector path of
+        # _interrupt_handler) would meet the default handler that interpreter shutdown restores and
+        # kill the process by the signal instead of status 130 (seen once in test_interrupt under
+        # load). The watchdog still ends a shutdown that hangs.
+        import signal
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     sys.exit(code)
 
 
