@@ -30,6 +30,10 @@ from .context import RenderError
 
 #: glTF 2.0's reflectance of dielectrics at normal incidence (IOR 1.5)
 DIELECTRIC_F0 = 0.04
+#: a material's texture fields and the shader's sampler for each
+TEXTURE_FIELDS = {"base_color_texture": "u_base_color_map", "metallic_roughness_texture": "u_metallic_roughness_map",
+                  "normal_texture": "u_normal_map", "occlusion_texture": "u_occlusion_map",
+                  "emissive_texture": "u_emissive_map"}
 #: textures larger than this on a side are refused (GL_MAX_TEXTURE_SIZE of common drivers)
 MAX_TEXTURE_SIDE = 8192
 #: and larger than this in all (4096²: 256 MiB as float32 RGBA), checked from the header before decoding
@@ -150,6 +154,9 @@ class Material:
     occlusion_strength: float = 1.0
     emissive_texture: MaterialTexture | None = None
     name: str = "material"
+    #: the texture fields (``"occlusion_texture"``, …) read at the mesh's second set of texture coordinates
+    #: (glTF's ``texCoord: 1``, :attr:`render.Mesh.uvs1`); the others read the first set
+    second_uv_set: tuple[str, ...] = ()
 
     def __post_init__(self):
         a = np.asarray(self.albedo, dtype=np.float64)
@@ -173,6 +180,9 @@ class Material:
             t = getattr(self, field)
             if t is not None and not isinstance(t, MaterialTexture):
                 raise RenderError(f"{field} must be a MaterialTexture or None, got {type(t).__name__}")
+        if not isinstance(self.second_uv_set, tuple) or any(f not in TEXTURE_FIELDS for f in self.second_uv_set):
+            raise RenderError(f"second_uv_set must be a tuple of texture fields ({', '.join(TEXTURE_FIELDS)}), "
+                              f"got {self.second_uv_set!r}")
 
     @classmethod
     def diffuse(cls, albedo=(0.5, 0.5, 0.5)) -> "Material":
@@ -185,10 +195,15 @@ class Material:
     @property
     def textures(self) -> dict[str, MaterialTexture]:
         """The textures present, by the shader's name for them."""
-        names = {"base_color_texture": "u_base_color_map", "metallic_roughness_texture": "u_metallic_roughness_map",
-                 "normal_texture": "u_normal_map", "occlusion_texture": "u_occlusion_map",
-                 "emissive_texture": "u_emissive_map"}
-        return {u: getattr(self, f) for f, u in names.items() if getattr(self, f) is not None}
+        return {u: getattr(self, f) for f, u in TEXTURE_FIELDS.items() if getattr(self, f) is not None}
+
+    def uses_second_uv_set(self, field: str) -> bool:
+        """Whether texture ``field`` is present and read at the second set of texture coordinates."""
+        return getattr(self, field) is not None and field in self.second_uv_set
+
+    @property
+    def needs_second_uv_set(self) -> bool:
+        return any(self.uses_second_uv_set(f) for f in TEXTURE_FIELDS)
 
     @property
     def has_specular(self) -> bool:

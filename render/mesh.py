@@ -48,7 +48,8 @@ class Mesh:
     Optional per-vertex ``uvs`` (V,2) (OpenGL's convention: v = 0 at the bottom row of a texture),
     ``colors`` (V,3) linear RGB, ``tangents`` (V,4) (xyz unit, w = ±1 the bitangent's sign: glTF's
     convention, B = w (N × T)); ``parts``: the face ranges drawn with the file's materials (empty: one
-    part, the object's material)."""
+    part, the object's material); ``uvs1`` (V,2): a second set of texture coordinates (glTF's
+    TEXCOORD_1), read by the textures a material names in ``Material.second_uv_set``."""
 
     positions: np.ndarray
     normals: np.ndarray
@@ -59,6 +60,7 @@ class Mesh:
     colors: np.ndarray | None = None
     tangents: np.ndarray | None = None
     parts: tuple[MeshPart, ...] = ()
+    uvs1: np.ndarray | None = None
 
     @property
     def vertex_count(self) -> int:
@@ -109,8 +111,9 @@ class Mesh:
         for first, count, m in parts:
             used = np.unique(self.faces[first: first + count])
             c = np.broadcast_to(np.asarray(m.albedo, np.float64), (used.size, 3)).copy()
-            if m.base_color_texture is not None and self.uvs is not None:
-                c *= m.base_color_texture.sample(self.uvs[used])[:, :3]  # textures hold >= 3 channels
+            uvs = self.uvs1 if m.uses_second_uv_set("base_color_texture") else self.uvs
+            if m.base_color_texture is not None and uvs is not None:
+                c *= m.base_color_texture.sample(uvs[used])[:, :3]  # textures hold >= 3 channels
             out[used] = c
         if self.colors is not None:
             out *= self.colors
@@ -189,9 +192,10 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
     maps them, ``Pr``/``Pm``/``Ke`` of the PBR extension where present), a glTF's metallic-roughness
     material (factors and the five textures; what trimesh does not keep is read from the file's JSON,
     :func:`gltf_texture_info`: ``normalTexture.scale``, ``occlusionTexture.strength`` and a
-    KHR_texture_transform that all of a material's textures share, applied to its texture coordinates;
-    a ``texCoord`` > 0, or transforms that differ between textures, are drawn with set 0 untransformed
-    and said so in a warning), and vertex
+    KHR_texture_transform that the textures on each set of texture coordinates share, applied to that
+    set; textures with ``texCoord: 1`` read the second set, :attr:`Mesh.uvs1`, as the Khronos Sample Viewer
+    does; a ``texCoord`` > 1, or transforms that differ between the textures of a set, are drawn with set 0
+    or untransformed and said so in a warning), and vertex
     colours (PLY/OFF/OBJ 8-bit colours decoded from sRGB, glTF's COLOR_0 taken as linear, as its
     specification says). Tangents for normal maps are computed (:func:`vertex_tangents`).
     """
@@ -206,8 +210,19 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
             check_triangles(f"--mesh {path}", declared)
         except InputError as err:
             raise RenderError(str(err)) from None
+    gltf = path.suffix.lower() in (".gltf", ".glb")
+    gltf_info = gltf_texture_info(path) if materials and gltf else {}
+    # trimesh keeps one set of texture coordinates: a second one that a material reads is handed over
+    # under a custom name
+    second_set = _with_second_set(path) if any(e["second_set"] for e in gltf_info.values()) else None
     try:
-        loaded = trimesh.load(path, process=False)
+        if second_set is not None:
+            from trimesh.resolvers import FilePathResolver
+
+            loaded = trimesh.load(second_set[0], file_type=second_set[1], resolver=FilePathResolver(path),
+                                  process=False)
+        else:
+            loaded = trimesh.load(path, process=False)
         if isinstance(loaded, trimesh.Scene):  # glTF and friends: node transforms applied to each geometry
             geometries = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
         else:
@@ -218,8 +233,7 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
         raise RenderError(f"--mesh {path}: holds no triangles; give a triangle mesh")
     if materials and path.suffix.lower() == ".obj":
         _check_obj_textures(path)
-    srgb_colors = path.suffix.lower() not in (".gltf", ".glb")
-    gltf_info = gltf_texture_info(path) if materials and not srgb_colors else {}
+    srgb_colors = not gltf
     pieces = [_piece(g, path, materials, srgb_colors, gltf_info) for g in geometries]
     offsets = np.cumsum([0] + [len(pc["positions"]) for pc in pieces])
     face_offsets = np.cumsum([0] + [len(pc["faces"]) for pc in pieces])
@@ -229,9 +243,10 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
     from_file = all(pc["from_file"] for pc in pieces)
     extra = {}
     if materials:
-        if any(pc["uvs"] is not None for pc in pieces):
-            extra["uvs"] = np.concatenate([pc["uvs"] if pc["uvs"] is not None else np.zeros((len(pc["positions"]), 2))
-                                           for pc in pieces]).astype("f4")
+        for key in ("uvs", "uvs1"):
+            if any(pc[key] is not None for pc in pieces):
+                extra[key] = np.concatenate([pc[key] if pc[key] is not None else np.zeros((len(pc["positions"]), 2))
+                                             for pc in pieces]).astype("f4")
         if any(pc["colors"] is not None for pc in pieces):
             extra["colors"] = np.concatenate([pc["colors"] if pc["colors"] is not None
                                               else np.ones((len(pc["positions"]), 3)) for pc in pieces]).astype("f4")
@@ -241,10 +256,16 @@ def load_mesh(path: str | os.PathLike, *, normalise: bool = True, on_ground: boo
             extra["parts"] = _merge_parts(parts)
     mesh = _finish(positions, normals, faces, path.name, bool(from_file),
                    normalise=normalise, on_ground=on_ground, **extra)
-    if mesh.uvs is not None and any(p.material is not None and p.material.normal_texture is not None
-                                    for p in mesh.parts):
-        mesh = dataclasses.replace(mesh, tangents=vertex_tangents(mesh.positions, mesh.normals, mesh.uvs,
-                                                                  mesh.faces))
+    mapped = [p for p in mesh.parts if p.material is not None and p.material.normal_texture is not None]
+    if mesh.uvs is not None and mapped:
+        tangents = vertex_tangents(mesh.positions, mesh.normals, mesh.uvs, mesh.faces)
+        on_second = [p for p in mapped if p.material.uses_second_uv_set("normal_texture")]
+        if on_second:  # a normal map's tangent frame follows the texture coordinates it is read at
+            second = vertex_tangents(mesh.positions, mesh.normals, mesh.uvs1, mesh.faces)
+            for p in on_second:
+                used = np.unique(mesh.faces[p.first_face: p.first_face + p.face_count])
+                tangents[used] = second[used]
+        mesh = dataclasses.replace(mesh, tangents=tangents)
     return mesh
 
 
@@ -299,6 +320,7 @@ def combine_meshes(meshes, offsets=None, *, gap: float = ROW_GAP, name: str | No
                 np.concatenate([m.faces + np.uint32(v0) for m, v0 in zip(meshes, vertex_start)]).astype(np.uint32),
                 name or " + ".join(m.name for m in meshes), all(m.normals_from_file for m in meshes),
                 uvs=stacked("uvs", 2, 0.0), colors=stacked("colors", 3, 1.0), tangents=tangents,
+                uvs1=stacked("uvs1", 2, 0.0),
                 parts=_merge_parts(tuple(parts)) if any(p.material is not None for p in parts) else ())
 
 
@@ -337,6 +359,23 @@ def _gltf_json(path: Path) -> dict | None:
 
 _TEXTURE_SLOTS = (("pbrMetallicRoughness", "baseColorTexture"), ("pbrMetallicRoughness", "metallicRoughnessTexture"),
                   (None, "normalTexture"), (None, "occlusionTexture"), (None, "emissiveTexture"))
+#: each glTF texture slot's :class:`Material` field
+_SLOT_FIELDS = {"baseColorTexture": "base_color_texture", "metallicRoughnessTexture": "metallic_roughness_texture",
+                "normalTexture": "normal_texture", "occlusionTexture": "occlusion_texture",
+                "emissiveTexture": "emissive_texture"}
+#: the name under which the loader hands a primitive's TEXCOORD_1 to trimesh, which keeps custom
+#: attributes (names starting with "_") but drops every texture coordinate set after the first
+_SECOND_SET_ATTRIBUTE = "_SONDA_TEXCOORD_1"
+
+
+def _texcoord(info: dict) -> int:
+    """The texture coordinate set a textureInfo reads: KHR_texture_transform's ``texCoord`` overrides
+    the textureInfo's own (the extension's specification)."""
+    extensions = info.get("extensions")
+    ext = extensions.get("KHR_texture_transform") if isinstance(extensions, dict) else None
+    if isinstance(ext, dict) and "texCoord" in ext:
+        return int(ext["texCoord"])
+    return int(info.get("texCoord", 0))
 
 
 def _uv_transform(info: dict) -> np.ndarray | None:
@@ -357,8 +396,10 @@ def _uv_transform(info: dict) -> np.ndarray | None:
 
 def gltf_texture_info(path: Path) -> dict:
     """What trimesh drops from a glTF's materials, by material name: ``{name: {"normal_scale",
-    "occlusion_strength", "uv_transform" (3 × 3 or None), "warnings" (list)}}``. Names that appear twice
-    with different values are left out (trimesh's materials are matched by name), with a warning."""
+    "occlusion_strength", "uv_transforms" ({set: 3 × 3} for the sets 0 and 1 whose textures share a
+    KHR_texture_transform), "second_set" (the Material fields read at TEXCOORD_1), "warnings" (list)}}``.
+    Names that appear twice with different values are left out (trimesh's materials are matched by
+    name), with a warning."""
     doc = _gltf_json(path)
     if doc is None or not isinstance(doc.get("materials"), list):
         return {}
@@ -368,16 +409,21 @@ def gltf_texture_info(path: Path) -> dict:
         if not isinstance(m, dict):
             continue
         name = str(m.get("name") or "material")
-        notes, transforms = [], []
+        notes, transforms, second = [], {0: [], 1: []}, []
         try:
             for group, slot in _TEXTURE_SLOTS:
                 holder = m.get(group) if group else m
                 info = holder.get(slot) if isinstance(holder, dict) else None
                 if not isinstance(info, dict):
                     continue
-                if int(info.get("texCoord", 0)) != 0:
-                    notes.append(f"{slot} uses TEXCOORD_{int(info['texCoord'])}: drawn with TEXCOORD_0")
-                transforms.append(_uv_transform(info))
+                texcoord = _texcoord(info)
+                if texcoord not in (0, 1):  # the Khronos Sample Viewer reads two sets too
+                    notes.append(f"{slot} uses TEXCOORD_{texcoord}: drawn with TEXCOORD_0 (the renderer reads "
+                                 "the sets 0 and 1)")
+                    texcoord = 0
+                if texcoord == 1:
+                    second.append(_SLOT_FIELDS[slot])
+                transforms[texcoord].append(_uv_transform(info))
             normal = m.get("normalTexture") if isinstance(m.get("normalTexture"), dict) else {}
             occlusion = m.get("occlusionTexture") if isinstance(m.get("occlusionTexture"), dict) else {}
             normal_scale = float(normal.get("scale", 1.0))
@@ -386,18 +432,20 @@ def gltf_texture_info(path: Path) -> dict:
             raise RenderError(f"--mesh {path}: material {name!r} has a texture field that is not a number; "
                               "the file is damaged") from None
         if not (math.isfinite(normal_scale) and math.isfinite(strength)) or any(
-                t is not None and not np.all(np.isfinite(t)) for t in transforms):
+                t is not None and not np.all(np.isfinite(t)) for ts in transforms.values() for t in ts):
             raise RenderError(f"--mesh {path}: material {name!r} has a non-finite texture scale, strength or "
                               "transform; the file is damaged")
-        uv_transform = None
-        if any(t is not None for t in transforms):
-            first = transforms[0] if transforms[0] is not None else np.eye(3)
-            if all(np.allclose(first, np.eye(3) if t is None else t) for t in transforms):
-                uv_transform = first
-            else:
-                notes.append("its textures have different KHR_texture_transforms: drawn untransformed")
+        uv_transforms = {}
+        for texcoord, ts in transforms.items():
+            if any(t is not None for t in ts):
+                first = ts[0] if ts[0] is not None else np.eye(3)
+                if all(np.allclose(first, np.eye(3) if t is None else t) for t in ts):
+                    uv_transforms[texcoord] = first
+                else:
+                    notes.append(f"its textures on TEXCOORD_{texcoord} have different KHR_texture_transforms: "
+                                 "drawn untransformed")
         entry = {"normal_scale": max(normal_scale, 0.0), "occlusion_strength": min(max(strength, 0.0), 1.0),
-                 "uv_transform": uv_transform, "warnings": notes}
+                 "uv_transforms": uv_transforms, "second_set": tuple(second), "warnings": notes}
         if name in out and not _same_info(out[name], entry):
             clashes.add(name)
         out[name] = entry
@@ -409,9 +457,41 @@ def gltf_texture_info(path: Path) -> dict:
 
 
 def _same_info(a: dict, b: dict) -> bool:
-    ta, tb = a["uv_transform"], b["uv_transform"]
+    ta, tb = a["uv_transforms"], b["uv_transforms"]
     return (a["normal_scale"] == b["normal_scale"] and a["occlusion_strength"] == b["occlusion_strength"]
-            and ((ta is None and tb is None) or (ta is not None and tb is not None and np.allclose(ta, tb))))
+            and a["second_set"] == b["second_set"] and ta.keys() == tb.keys()
+            and all(np.allclose(ta[k], tb[k]) for k in ta))
+
+
+def _with_second_set(path: Path):
+    """The glTF at ``path`` with each primitive's TEXCOORD_1 also named :data:`_SECOND_SET_ATTRIBUTE`, as
+    ``(file object, file type)`` for trimesh, or None where no primitive has a TEXCOORD_1 (or the file
+    cannot be read: trimesh then reads it and reports). A GLB is rebuilt around the new JSON chunk (padded
+    with spaces to 4 bytes, as the format asks), its binary chunk unchanged."""
+    import io
+    import json
+    import struct
+
+    doc = _gltf_json(path)
+    found = False
+    for m in (doc or {}).get("meshes") or []:
+        for p in (m.get("primitives") or []) if isinstance(m, dict) else []:
+            attributes = p.get("attributes") if isinstance(p, dict) else None
+            if isinstance(attributes, dict) and "TEXCOORD_1" in attributes:
+                attributes[_SECOND_SET_ATTRIBUTE] = attributes["TEXCOORD_1"]
+                found = True
+    if not found:
+        return None
+    text = json.dumps(doc).encode("utf-8")
+    if path.suffix.lower() != ".glb":
+        return io.BytesIO(text), "gltf"
+    data = path.read_bytes()
+    (old_length,) = struct.unpack_from("<I", data, 12)
+    rest = data[20 + old_length:]
+    text += b" " * (-len(text) % 4)
+    version = struct.unpack_from("<I", data, 4)[0]
+    header = struct.pack("<4sII", b"glTF", version, 12 + 8 + len(text) + len(rest))
+    return io.BytesIO(header + struct.pack("<I4s", len(text), b"JSON") + text + rest), "glb"
 
 
 def _piece(loaded, path: Path, materials: bool, srgb_colors: bool, gltf_info: dict | None = None) -> dict:
@@ -451,7 +531,7 @@ def _piece(loaded, path: Path, materials: bool, srgb_colors: bool, gltf_info: di
         raise RenderError(f"--mesh {path}: trimesh cannot compute its normals ({exc}); the file is damaged") from None
     remap = np.cumsum(used) - 1
     piece = dict(positions=kept, normals=normals[used], faces=remap[faces], from_file=from_file,
-                 uvs=None, colors=None, material=None,
+                 uvs=None, uvs1=None, colors=None, material=None,
                  name=str(getattr(loaded, "metadata", {}).get("name") or path.stem))
     if not materials:
         return piece
@@ -469,19 +549,37 @@ def _piece(loaded, path: Path, materials: bool, srgb_colors: bool, gltf_info: di
             if not np.all(np.isfinite(uv)):
                 raise RenderError(f"--mesh {path}: texture coordinates hold NaN/Inf; repair the mesh")
             piece["uvs"] = uv
+        second = np.asarray((getattr(loaded, "vertex_attributes", None) or {}).get(_SECOND_SET_ATTRIBUTE, ()))
+        if piece["uvs"] is not None and second.shape == (len(vertices), 2):
+            second = np.asarray(second, np.float64)[used]
+            if not np.all(np.isfinite(second)):
+                raise RenderError(f"--mesh {path}: texture coordinates hold NaN/Inf; repair the mesh")
+            piece["uvs1"] = np.column_stack([second[:, 0], 1.0 - second[:, 1]])  # glTF's v flipped, as trimesh's
         trimesh_material = getattr(visual, "material", None)
         piece["material"] = material_from_trimesh(trimesh_material, path, has_uvs=piece["uvs"] is not None)
         extra = (gltf_info or {}).get(str(getattr(trimesh_material, "name", None) or "material"))
         if extra is not None and piece["material"] is not None:
+            name = piece["material"].name
+            notes = list(extra["warnings"])
+            second_set = extra["second_set"]
+            if second_set and piece["uvs1"] is None:
+                notes.append(f"{', '.join(second_set)} read TEXCOORD_1, which the mesh lacks: drawn with "
+                             "TEXCOORD_0")
+                second_set = ()
             piece["material"] = dataclasses.replace(piece["material"], normal_scale=extra["normal_scale"],
-                                                    occlusion_strength=extra["occlusion_strength"])
-            for note in extra["warnings"]:
-                warnings.warn(f"{path}: material {piece['material'].name!r}: {note}", stacklevel=3)
-            if extra["uv_transform"] is not None and piece["uvs"] is not None:
-                # trimesh flips v on import (OpenGL's origin): transform in glTF's (u, 1 − v) and flip back
-                uv = piece["uvs"]
-                gl = np.column_stack([uv[:, 0], 1.0 - uv[:, 1], np.ones(len(uv))]) @ extra["uv_transform"].T
-                piece["uvs"] = np.column_stack([gl[:, 0], 1.0 - gl[:, 1]])
+                                                    occlusion_strength=extra["occlusion_strength"],
+                                                    second_uv_set=second_set)
+            for note in notes:
+                warnings.warn(f"{path}: material {name!r}: {note}", stacklevel=3)
+            for texcoord, key in ((0, "uvs"), (1, "uvs1")):
+                transform = extra["uv_transforms"].get(texcoord)
+                if transform is not None and piece[key] is not None:
+                    # kept with OpenGL's v (flipped on import): transform in glTF's (u, 1 − v) and flip back
+                    uv = piece[key]
+                    gl = np.column_stack([uv[:, 0], 1.0 - uv[:, 1], np.ones(len(uv))]) @ transform.T
+                    piece[key] = np.column_stack([gl[:, 0], 1.0 - gl[:, 1]])
+        if piece["uvs1"] is not None and not (piece["material"] is not None and piece["material"].second_uv_set):
+            piece["uvs1"] = None  # no texture reads it
     return piece
 
 

@@ -36,17 +36,29 @@ from . import _adapters
 from .context import (Releasable, RenderError, ResourceList, StageTimer, attach_cube_face, load_program,
                       mat_bytes, park_framebuffer, release_cube_face_target)
 from .environment import MAX_SH_ORDER, Environment
-from .material import Material, MaterialTexture
+from .material import TEXTURE_FIELDS, Material, MaterialTexture
 from .mesh import Mesh, OrbitCamera, look_at, perspective
 from .post import PostChain, PostSettings
 from .shadow import shadow_defines
 
-# floats per vertex: position 3, normal 3, ao 1, bent normal 3, transfer 9, uv 2, colour 3, tangent 4
+# floats per vertex: position 3, normal 3, ao 1, bent normal 3, transfer 9, uv 2, colour 3, tangent 4,
+# second uv set 2
 _LAYOUT = (("in_position", 3), ("in_normal", 3), ("in_ao", 1), ("in_bent", 3),
-           ("in_t0", 3), ("in_t1", 3), ("in_t2", 3), ("in_uv", 2), ("in_color", 3), ("in_tangent", 4))
+           ("in_t0", 3), ("in_t1", 3), ("in_t2", 3), ("in_uv", 2), ("in_color", 3), ("in_tangent", 4),
+           ("in_uv1", 2))
 _STRIDE = sum(n for _, n in _LAYOUT)
 MAX_LIGHTS = 8
 _MATERIAL_TEXTURE_UNIT = 8  # units 8..12: a material's textures (1, 2: reflections, 5: sun shadow)
+
+
+def _check_uvs(material: Material, mesh: Mesh) -> None:
+    """A textured material needs the texture coordinates its textures read."""
+    if material.textures and mesh.uvs is None:
+        raise RenderError(f"material {material.name!r} has textures but mesh {mesh.name} has no texture "
+                          "coordinates; give a mesh with uvs or a material without textures")
+    if material.needs_second_uv_set and mesh.uvs1 is None:
+        raise RenderError(f"material {material.name!r} reads a second set of texture coordinates but mesh "
+                          f"{mesh.name} has one set; give a mesh with uvs1 or set second_uv_set=()")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,9 +182,7 @@ class SceneObject(Releasable):
         self.vbo = self._res.add(ctx.buffer(reserve=mesh.vertex_count * _STRIDE * 4))
         self.dynamic_cube: moderngl.TextureCube | None = None
         for _, _, m in self.parts:
-            if m.textures and mesh.uvs is None:
-                raise RenderError(f"material {m.name!r} has textures but mesh {mesh.name} has no texture "
-                                  "coordinates; give a mesh with uvs or a material without textures")
+            _check_uvs(m, mesh)
             for t in m.textures.values():
                 self._texture(t)
         self.set_ao(ao)
@@ -193,8 +203,7 @@ class SceneObject(Releasable):
         """Draw part ``part`` (the whole mesh when it has one) with ``material`` (the preview's panel edits it)."""
         if not isinstance(material, Material):
             raise RenderError(f"material must be a render.Material, got {type(material).__name__}")
-        if material.textures and self.mesh.uvs is None:
-            raise RenderError(f"material {material.name!r} has textures but mesh {self.mesh.name} has no uvs")
+        _check_uvs(material, self.mesh)
         for t in material.textures.values():
             self._texture(t)
         parts = list(self.parts)
@@ -238,6 +247,8 @@ class SceneObject(Releasable):
         v[:, 21:24] = mesh.colors if mesh.colors is not None else 1.0
         if mesh.tangents is not None:
             v[:, 24:28] = mesh.tangents
+        if mesh.uvs1 is not None:
+            v[:, 28:30] = mesh.uvs1
         self.ao = ao
         self.vbo.write(v.tobytes())
 
@@ -552,8 +563,11 @@ class Renderer(Releasable):
             if sun is not None:
                 defines.update(USE_SUN=1, **shadow_defines())
         textures = m.textures
-        for uniform in textures:
-            defines["USE_" + uniform[2:].upper()] = 1  # u_base_color_map -> USE_BASE_COLOR_MAP
+        for field, uniform in TEXTURE_FIELDS.items():
+            if uniform in textures:
+                defines["USE_" + uniform[2:].upper()] = 1  # u_base_color_map -> USE_BASE_COLOR_MAP
+                if m.uses_second_uv_set(field):
+                    defines[uniform[2:].upper() + "_UV1"] = 1  # -> BASE_COLOR_MAP_UV1
         if aov:
             defines["OUTPUT_NORMAL"] = 1
         prog = load_program(ctx, "scene", defines)

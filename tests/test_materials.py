@@ -376,11 +376,111 @@ def test_gltf_texture_settings_it_cannot_draw_are_warned(tmp_path):
         mesh = load_mesh(differing)
     np.testing.assert_allclose(mesh.uvs, plain.uvs)
     second_set = _box_with(tmp_path, "set1.gltf", occlusionTexture={"index": 0, "texCoord": 1})
-    with pytest.warns(UserWarning, match="occlusionTexture uses TEXCOORD_1: drawn with TEXCOORD_0"):
-        load_mesh(second_set)
+    with pytest.warns(UserWarning, match="occlusion_texture read TEXCOORD_1, which the mesh lacks: drawn with "
+                                         "TEXCOORD_0"):
+        assert load_mesh(second_set).parts[0].material.second_uv_set == ()
+    third_set = _box_with(tmp_path, "set2.gltf", occlusionTexture={"index": 0, "texCoord": 2})
+    with pytest.warns(UserWarning, match="occlusionTexture uses TEXCOORD_2: drawn with TEXCOORD_0"):
+        load_mesh(third_set)
     damaged = _box_with(tmp_path, "bad.gltf", normalTexture={"index": 0, "scale": "big"})
     with pytest.raises(RenderError, match="material 'Texture' has a texture field that is not a number"):
         load_mesh(damaged)
+
+
+def _box_with_second_set(tmp_path, name="box1.gltf", glb=False, **material):
+    """BoxTextured with a second set of texture coordinates (TEXCOORD_1: glTF's v = 1 − v₀, u = 0.5 u₀ +
+    0.25, a different reading of the logo) and its material's fields replaced; ``glb``: as a GLB whose
+    binary chunk holds the new set (buffer 0), the rest as data URIs. Returns (path, TEXCOORD_1 as stored)."""
+    import base64
+
+    doc = json.loads(BOX_TEXTURED.read_text())
+    doc["materials"][0].update(material)
+    primitive = doc["meshes"][0]["primitives"][0]
+    plain = load_mesh(BOX_TEXTURED)
+    first = np.column_stack([plain.uvs[:, 0], 1.0 - plain.uvs[:, 1]])  # glTF's (u, v)
+    second = np.column_stack([0.5 * first[:, 0] + 0.25, 1.0 - first[:, 1]]).astype(np.float32)
+    data = second.tobytes()
+    if glb:
+        doc["buffers"].insert(0, {"byteLength": len(data)})
+        for view in doc["bufferViews"]:
+            view["buffer"] += 1
+        doc["bufferViews"].append({"buffer": 0, "byteLength": len(data), "byteOffset": 0})
+    else:
+        doc["buffers"].append({"byteLength": len(data),
+                               "uri": "data:application/octet-stream;base64," + base64.b64encode(data).decode()})
+        doc["bufferViews"].append({"buffer": len(doc["buffers"]) - 1, "byteLength": len(data), "byteOffset": 0})
+    doc["accessors"].append({"bufferView": len(doc["bufferViews"]) - 1, "componentType": 5126,
+                             "count": len(second), "type": "VEC2"})
+    primitive["attributes"]["TEXCOORD_1"] = len(doc["accessors"]) - 1
+    path = tmp_path / name
+    if glb:
+        text = json.dumps(doc).encode()
+        text += b" " * (-len(text) % 4)
+        chunks = struct.pack("<I4s", len(text), b"JSON") + text + struct.pack("<I4s", len(data), b"BIN\0") + data
+        path.write_bytes(struct.pack("<4sII", b"glTF", 2, 12 + len(chunks)) + chunks)
+    else:
+        path.write_text(json.dumps(doc))
+    return path, second
+
+
+@pytest.mark.parametrize("glb", [False, True], ids=["gltf", "glb"])
+def test_gltf_textures_on_the_second_uv_set_read_it(gl_context, tmp_path, glb):
+    """texCoord 1 (the Khronos Sample Viewer's UVSet): the base colour read at TEXCOORD_1 draws the frame of
+    a mesh whose first set is that TEXCOORD_1, and differs from the file read at set 0."""
+    path, second = _box_with_second_set(tmp_path, "box1.glb" if glb else "box1.gltf", glb=glb,
+                                        pbrMetallicRoughness={"baseColorTexture": {"index": 0, "texCoord": 1},
+                                                              "metallicFactor": 0.0})
+    mesh = load_mesh(path)
+    m = mesh.parts[0].material
+    assert m.second_uv_set == ("base_color_texture",) and m.uses_second_uv_set("base_color_texture")
+    np.testing.assert_allclose(mesh.uvs1, np.column_stack([second[:, 0], 1.0 - second[:, 1]]), atol=1e-7)
+    swapped = Mesh(mesh.positions, mesh.normals, mesh.faces, "swapped", True, uvs=mesh.uvs1,
+                   parts=(MeshPart(0, len(mesh.faces), m.replace(second_uv_set=())),))
+    camera = OrbitCamera(azimuth=30.0, elevation=20.0, distance=2.5, target=(0.0, 0.5, 0.0))
+    frames = []
+    with Environment.uniform(gl_context, (1.0, 1.0, 1.0)) as env:
+        for each in (mesh, swapped, load_mesh(BOX_TEXTURED)):
+            with Renderer(gl_context, env, timer=None) as r:
+                r.add_object(each)
+                frames.append(r.render_hdr(camera, (96, 96), PLAIN))
+    on_box = frames[0][..., 3] == 1.0
+    assert on_box.sum() > 2000
+    np.testing.assert_array_equal(frames[0], frames[1])
+    assert np.abs(frames[0] - frames[2])[on_box].max() > 0.2  # set 0 reads other texels
+    # the CPU's colour of the object (its bounce) samples the same set
+    np.testing.assert_allclose(mesh.vertex_base_color(), swapped.vertex_base_color())
+
+
+def test_gltf_second_uv_set_transforms_and_tangents(tmp_path):
+    """KHR_texture_transform applies to the set its textures read (its own texCoord overriding), and a
+    normal map on TEXCOORD_1 gets the tangent frame of TEXCOORD_1."""
+    transform = {"offset": [0.1, 0.2], "scale": [2.0, 3.0]}
+    path, second = _box_with_second_set(tmp_path, normalTexture={"index": 0, "texCoord": 1},
+                                        occlusionTexture={"index": 0, "extensions": {"KHR_texture_transform":
+                                                          dict(transform, texCoord=1)}},
+                                        pbrMetallicRoughness={"baseColorTexture": {"index": 0}})
+    doc = json.loads(path.read_text())
+    doc["materials"][0]["normalTexture"]["extensions"] = {"KHR_texture_transform": transform}
+    path.write_text(json.dumps(doc))
+    mesh = load_mesh(path)
+    m = mesh.parts[0].material
+    assert set(m.second_uv_set) == {"normal_texture", "occlusion_texture"}
+    u, v = 2.0 * second[:, 0] + 0.1, 3.0 * second[:, 1] + 0.2  # T · S in glTF's (u, v)
+    np.testing.assert_allclose(mesh.uvs1, np.column_stack([u, 1.0 - v]), atol=1e-6)
+    np.testing.assert_allclose(mesh.uvs, load_mesh(BOX_TEXTURED).uvs)  # set 0 untransformed
+    np.testing.assert_array_equal(mesh.tangents, vertex_tangents(mesh.positions, mesh.normals, mesh.uvs1,
+                                                                 mesh.faces))
+    assert not np.array_equal(mesh.tangents, vertex_tangents(mesh.positions, mesh.normals, mesh.uvs, mesh.faces))
+
+
+def test_a_second_uv_set_the_mesh_lacks_is_refused(gl_context):
+    m = Material(occlusion_texture=MaterialTexture(np.ones((2, 2, 3), np.float32)),
+                 second_uv_set=("occlusion_texture",))
+    with Environment.uniform(gl_context, (1.0, 1.0, 1.0)) as env, Renderer(gl_context, env, timer=None) as r:
+        with pytest.raises(RenderError, match="reads a second set of texture coordinates but mesh quad has one"):
+            r.add_object(_quad(), m)
+    with pytest.raises(RenderError, match="second_uv_set must be a tuple of texture fields"):
+        Material(second_uv_set=("albedo",))
 
 
 def test_explicit_material_overrides_the_files(gl_context, tmp_path):

@@ -14,7 +14,8 @@
 //      (g), tangent-space normals (B = w N x T), occlusion (r: the image-based terms only), emissive.
 // Defines: SH_ORDER (0..8), SH_NORMS, USE_BENT_NORMALS, USE_PRT, USE_SPECULAR, USE_IBL, USE_SUN,
 //          USE_BASE_COLOR_MAP, USE_METALLIC_ROUGHNESS_MAP, USE_NORMAL_MAP, USE_OCCLUSION_MAP,
-//          USE_EMISSIVE_MAP, LIGHT_COUNT (0..8), OUTPUT_NORMAL (an AOV: world normal instead of radiance),
+//          USE_EMISSIVE_MAP (each with <MAP>_UV1: read at the second set of texture coordinates, glTF's
+//          texCoord 1, as the Khronos Sample Viewer's UVSet does), LIGHT_COUNT (0..8), OUTPUT_NORMAL (an AOV: world normal instead of radiance),
 //          DIFFUSE_MODEL, MODEL_LOBES, MODEL_LIGHTS, SG_TABLE_ANGLES (a fitted lighting model: _model.glsl),
 //          SHADOWED_LIGHTS (its lights with their own shadows: _model_shadows.glsl).
 #if defined VERTEX_SHADER
@@ -26,6 +27,7 @@ in vec3 in_t0;
 in vec3 in_t1;
 in vec3 in_t2;
 in vec2 in_uv;
+in vec2 in_uv1;
 in vec3 in_color;
 in vec4 in_tangent;
 uniform mat4 u_model;
@@ -39,6 +41,7 @@ out vec3 v_t0;
 out vec3 v_t1;
 out vec3 v_t2;
 out vec2 v_uv;
+out vec2 v_uv1;
 out vec3 v_color;
 out vec4 v_tangent;
 void main() {
@@ -46,6 +49,7 @@ void main() {
     v_world = w.xyz;
     v_normal = u_normal_matrix * in_normal;
     v_uv = in_uv;
+    v_uv1 = in_uv1;
     v_color = in_color;
     v_tangent = vec4(mat3(u_model) * in_tangent.xyz, in_tangent.w);
     v_bent = u_normal_matrix * in_bent;
@@ -69,9 +73,35 @@ in vec3 v_t0;
 in vec3 v_t1;
 in vec3 v_t2;
 in vec2 v_uv;
+in vec2 v_uv1;
 in vec3 v_color;
 in vec4 v_tangent;
 out vec4 f_color;
+#ifdef BASE_COLOR_MAP_UV1
+#define BASE_COLOR_UV v_uv1
+#else
+#define BASE_COLOR_UV v_uv
+#endif
+#ifdef METALLIC_ROUGHNESS_MAP_UV1
+#define METALLIC_ROUGHNESS_UV v_uv1
+#else
+#define METALLIC_ROUGHNESS_UV v_uv
+#endif
+#ifdef NORMAL_MAP_UV1
+#define NORMAL_UV v_uv1
+#else
+#define NORMAL_UV v_uv
+#endif
+#ifdef OCCLUSION_MAP_UV1
+#define OCCLUSION_UV v_uv1
+#else
+#define OCCLUSION_UV v_uv
+#endif
+#ifdef EMISSIVE_MAP_UV1
+#define EMISSIVE_UV v_uv1
+#else
+#define EMISSIVE_UV v_uv
+#endif
 uniform vec3 u_eye;
 uniform vec3 u_albedo;         // base colour factor [7]
 uniform float u_specular;      // dielectric Schlick F0 (0: no specular lobe)
@@ -139,7 +169,7 @@ void main() {
         vec3 t = v_tangent.xyz - n * dot(n, v_tangent.xyz);
         t = dot(t, t) > 1e-20 ? normalize(t) * facing : vec3(0.0);
         vec3 b = v_tangent.w * cross(n, t);
-        vec3 tn = texture(u_normal_map, v_uv).xyz * 2.0 - 1.0;
+        vec3 tn = texture(u_normal_map, NORMAL_UV).xyz * 2.0 - 1.0;
         tn.xy *= u_normal_scale;
         vec3 mapped = tn.x * t + tn.y * b + tn.z * n;
         if (dot(t, t) > 0.0 && dot(mapped, mapped) > 1e-20) n = normalize(mapped);
@@ -147,18 +177,18 @@ void main() {
 #endif
     vec3 base = u_albedo * v_color;
 #ifdef USE_BASE_COLOR_MAP
-    base *= texture(u_base_color_map, v_uv).rgb;
+    base *= texture(u_base_color_map, BASE_COLOR_UV).rgb;
 #endif
     float metallic = u_metallic;
     float roughness = u_roughness;
 #ifdef USE_METALLIC_ROUGHNESS_MAP
-    vec4 mr = texture(u_metallic_roughness_map, v_uv);
+    vec4 mr = texture(u_metallic_roughness_map, METALLIC_ROUGHNESS_UV);
     roughness *= mr.g;
     metallic *= mr.b;
 #endif
     float occlusion = 1.0;
 #ifdef USE_OCCLUSION_MAP
-    occlusion = 1.0 + u_occlusion_strength * (texture(u_occlusion_map, v_uv).r - 1.0);
+    occlusion = 1.0 + u_occlusion_strength * (texture(u_occlusion_map, OCCLUSION_UV).r - 1.0);
 #endif
     vec3 f0 = mix(vec3(u_specular), base, metallic);
     vec3 diffuse_color = base * ((1.0 - metallic) * (1.0 - u_specular));  // the rest is the specular lobe's
@@ -268,7 +298,7 @@ void main() {
 #endif
     vec3 emitted = u_emissive;
 #ifdef USE_EMISSIVE_MAP
-    emitted *= texture(u_emissive_map, v_uv).rgb;
+    emitted *= texture(u_emissive_map, EMISSIVE_UV).rgb;
 #endif
     color += emitted;
     f_color = vec4(color, 1.0);
