@@ -8,9 +8,14 @@ Stages (each switchable in :class:`PostSettings`, each timed by :class:`~render.
    ``adapt``: a 1×1 target follows it with L_a ← L_a + (L̄_w − L_a)(1 − e^(−Δt/τ))
    (temporal adaptation, preview only; stills use the current frame).
 2. ``downsample`` + ``bright``: half resolution with the soft-knee bright pass in
-   exposed units (threshold T, knee K·T), then a chain of further halvings.
+   exposed units (threshold T, knee K·T), then a chain of further halvings (box filters: an odd size
+   gives ⌊size/2⌋ texels, each the overlap-weighted mean of the up to 3 texels under it).
 3. ``blur``: a separable Gaussian (σ = ``glare_sigma`` texels of each level) at four
-   levels of the chain (1/2 … 1/16: four radii); ``combine``: their sum weighted by ``glare_weights``,
+   levels of the chain (1/2 … 1/16: four radii); with ``sparse_glare`` (default) each level first marks
+   the cells of C × C texels (C = max(8, ⌈3σ⌉), the blur's reach) that hold a non-zero texel, dilated by
+   one cell, and the two passes write the Gaussian's exact 0 without reading the level wherever their
+   cell is unmarked (shaders/glare_mask.glsl; the bright pass is zero over most of a sunny frame, and the
+   marks cost one read per texel); ``combine``: their sum weighted by ``glare_weights``,
    at half resolution, so that the tone map reads one glare texture (not four).
 4. ``tonemap``: L = a/L̄_w · 2^EV · L_w, L_d = L (1 + L/L_white²)/(1 + L) (eq. 2, 4),
    plus the glare, then the sRGB transfer function into an RGBA8 target.
@@ -46,6 +51,7 @@ class PostSettings:
     knee: float = 0.5               # soft knee width as a fraction of the threshold
     glare_sigma: float = 2.0        # Gaussian σ in texels of each chain level
     glare_weights: tuple[float, float, float, float] = (0.08, 0.06, 0.04, 0.03)
+    sparse_glare: bool = True       # blur only where a level is non-zero (the same image, faster)
     adaptation: bool = False        # temporal adaptation (preview)
     adaptation_tau: float = 0.5     # seconds
     srgb: bool = True
@@ -58,6 +64,11 @@ class PostSettings:
             raise RenderError("post settings key, white, delta and glare_sigma must be positive")
         if len(self.glare_weights) != GLARE_LEVELS:
             raise RenderError(f"glare_weights needs {GLARE_LEVELS} weights (one per chain level)")
+
+
+def _ratio(source, target) -> tuple[float, float]:
+    """Source texels per target texel along x and y (2.0 where a size halves exactly)."""
+    return source[0] / target[0], source[1] / target[1]
 
 
 class PostChain(Releasable):
@@ -73,8 +84,13 @@ class PostChain(Releasable):
             "loglum": load_program(ctx, "loglum"),
             "adapt": load_program(ctx, "adapt"),
             "down": load_program(ctx, "downsample"),
+            "down_box": load_program(ctx, "downsample", {"BOX": 1}),
             "bright": load_program(ctx, "downsample", {"BRIGHT_PASS": 1}),
+            "bright_box": load_program(ctx, "downsample", {"BRIGHT_PASS": 1, "BOX": 1}),
             "blur": load_program(ctx, "blur"),
+            "blur_sparse": load_program(ctx, "blur", {"SPARSE": 1}),
+            "mask_build": load_program(ctx, "glare_mask", {"BUILD": 1}),
+            "mask_dilate": load_program(ctx, "glare_mask"),
             "tonemap": load_program(ctx, "tonemap"),
             "tonemap_glare": load_program(ctx, "tonemap", {"GLARE": 1}),
             "combine": load_program(ctx, "glare_combine"),
@@ -105,6 +121,7 @@ class PostChain(Releasable):
         self.glare.filter = (moderngl.LINEAR, moderngl.LINEAR)
         self.glare.repeat_x = self.glare.repeat_y = False
         self._glare_fbo = r.add(ctx.framebuffer([self.glare]))
+        self._masks: dict[int, list] = {}  # cell size → per level (marks, dilated marks) and their framebuffers
         self.output = r.add(ctx.texture(self.size, 4, dtype="f1"))
         self._output_fbo = r.add(ctx.framebuffer([self.output]))
         self.log_average: float | None = None
@@ -151,7 +168,9 @@ class PostChain(Releasable):
         exposure = 2.0 ** settings.exposure_ev
         if settings.glare:
             with timer.stage("bright"):
-                p = self._progs["bright"]
+                ratio = _ratio(scene.size, self.chain[0].size)
+                name = "bright" if ratio == (2.0, 2.0) else "bright_box"
+                p = self._progs[name]
                 self._chain_fbo[0].use()
                 scene.use(0)
                 adapted.use(1)
@@ -162,28 +181,44 @@ class PostChain(Releasable):
                 p["u_threshold"].value = settings.threshold
                 p["u_knee"].value = settings.knee
                 p["u_auto_exposure"].value = int(auto)
-                self._vaos["bright"].render(moderngl.TRIANGLES, vertices=3)
+                if name == "bright_box":
+                    p["u_ratio"].value = ratio
+                self._vaos[name].render(moderngl.TRIANGLES, vertices=3)
             with timer.stage("downsample"):
-                p = self._progs["down"]
-                p["u_source"].value = 0
                 for i in range(1, GLARE_LEVELS):
+                    ratio = _ratio(self.chain[i - 1].size, self.chain[i].size)
+                    name = "down" if ratio == (2.0, 2.0) else "down_box"
+                    p = self._progs[name]
+                    p["u_source"].value = 0
+                    if name == "down_box":
+                        p["u_ratio"].value = ratio
                     self._chain_fbo[i].use()
                     self.chain[i - 1].use(0)
-                    self._vaos["down"].render(moderngl.TRIANGLES, vertices=3)
+                    self._vaos[name].render(moderngl.TRIANGLES, vertices=3)
             with timer.stage("blur"):
-                p = self._progs["blur"]
+                name = "blur_sparse" if settings.sparse_glare else "blur"
+                p, vao = self._progs[name], self._vaos[name]
                 p["u_source"].value = 0
                 p["u_sigma"].value = settings.glare_sigma
+                masks = self._glare_masks(settings.glare_sigma) if settings.sparse_glare else None
                 for i in range(GLARE_LEVELS):
                     w, h = self.chain[i].size
-                    self._tmp_fbo[i].use()
-                    self.chain[i].use(0)
-                    p["u_step"].value = (1.0 / w, 0.0)
-                    self._vaos["blur"].render(moderngl.TRIANGLES, vertices=3)
-                    self._blur_fbo[i].use()
-                    self._tmp[i].use(0)
-                    p["u_step"].value = (0.0, 1.0 / h)
-                    self._vaos["blur"].render(moderngl.TRIANGLES, vertices=3)
+                    draw = {"vertices": 3}
+                    if masks is not None:
+                        _, dilated, _, _, cell = masks[i]
+                        dilated.use(1)
+                        p["u_mask"].value = 1
+                        p["u_cell"].value = cell
+                        p["u_level_size"].value = (float(w), float(h))
+                        draw = {"vertices": 6, "instances": dilated.size[0] * dilated.size[1]}
+                    for fbo, source, step in ((self._tmp_fbo[i], self.chain[i], (1.0 / w, 0.0)),
+                                              (self._blur_fbo[i], self._tmp[i], (0.0, 1.0 / h))):
+                        fbo.use()
+                        if masks is not None:
+                            fbo.clear(0.0, 0.0, 0.0, 1.0)  # what the blur of zeros writes
+                        source.use(0)
+                        p["u_step"].value = step
+                        vao.render(moderngl.TRIANGLES, **draw)
             with timer.stage("combine"):
                 p = self._progs["combine"]
                 self._glare_fbo.use()
@@ -210,6 +245,37 @@ class PostChain(Releasable):
             p["u_srgb"].value = int(settings.srgb)
             self._vaos["tonemap_glare" if settings.glare else "tonemap"].render(moderngl.TRIANGLES, vertices=3)
         return self.output
+
+    def _glare_masks(self, sigma: float) -> list:
+        """Mark, for each chain level, the cells that the blur must compute (module doc, stage 3): the
+        level's non-zero cells, then those dilated by one cell. Returns per level (marks, dilated marks,
+        their framebuffers, cell size), made once per cell size."""
+        ctx = self.ctx
+        cell = max(8, int(math.ceil(3.0 * sigma)))
+        masks = self._masks.get(cell)
+        if masks is None:
+            masks = []
+            for level in self.chain:
+                w, h = level.size
+                size = (-(-w // cell), -(-h // cell))
+                marks = [self._res.add(ctx.texture(size, 1, dtype="f1")) for _ in range(2)]
+                for t in marks:
+                    t.filter = (moderngl.NEAREST, moderngl.NEAREST)
+                    t.repeat_x = t.repeat_y = False
+                fbos = [self._res.add(ctx.framebuffer([t])) for t in marks]
+                masks.append((marks[0], marks[1], fbos[0], fbos[1], cell))
+            self._masks[cell] = masks
+        build, dilate = self._progs["mask_build"], self._progs["mask_dilate"]
+        build["u_source"].value = dilate["u_source"].value = 0
+        build["u_cell"].value = cell
+        for level, (marks, _, marks_fbo, dilated_fbo, _) in zip(self.chain, masks):
+            marks_fbo.use()
+            level.use(0)
+            self._vaos["mask_build"].render(moderngl.TRIANGLES, vertices=3)
+            dilated_fbo.use()
+            marks.use(0)
+            self._vaos["mask_dilate"].render(moderngl.TRIANGLES, vertices=3)
+        return masks
 
     def adapted_luminance(self) -> float:
         """The adapted log-average luminance L̄_w the last tone map used (reads back one texel)."""

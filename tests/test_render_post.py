@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -157,3 +159,60 @@ def test_blur_is_the_gaussian(gl_context):
     # bilinear weights are 8-bit fixed point in llvmpipe's sampler (and GPUs'): ~1/256 of each tap
     np.testing.assert_allclose(out[10:23], kernel, atol=2e-3)
     assert abs(out.sum() - 1.0) < 1e-3
+
+
+def _glare_levels(ctx, hdr, settings):
+    """The blurred glare levels and the combined glare the tone map reads (float32, GL rows)."""
+    h, w = hdr.shape[:2]
+    rgba = np.concatenate([hdr, np.ones((h, w, 1), np.float32)], -1)[::-1]
+    tex = ctx.texture((w, h), 4, np.ascontiguousarray(rgba, np.float16).tobytes(), dtype="f2")
+    with PostChain(ctx, (w, h)) as chain:
+        chain.run(tex, settings)
+        levels = [np.frombuffer(t.read(), np.float16).reshape(t.size[1], t.size[0], 4).astype(np.float32)
+                  for t in [*chain.blurred, chain.glare]]
+        out = chain.read_output()
+    tex.release()
+    return levels, out
+
+
+@pytest.mark.parametrize("size, sigma", [((203, 117), 2.0), ((160, 96), 3.3), ((96, 64), 0.6)],
+                         ids=["odd-size", "wide", "narrow"])
+def test_sparse_glare_is_the_dense_glare_bit_for_bit(gl_context, rng, size, sigma):
+    """The sparse blur (marked cells only, the rest the clear's zeros) gives the dense blur's glare exactly:
+    spots at the corners and edges (where the blur clamps), in the middle, and a scene bright everywhere."""
+    w, h = size
+    hdr = np.full((h, w, 3), 0.05, np.float32)
+    for y, x in ((0, 0), (h - 1, w - 1), (0, w - 1), (h // 2, 3), (h // 3, w // 2)):
+        hdr[max(0, y - 1): y + 2, max(0, x - 1): x + 2] = rng.uniform(20.0, 200.0, 3)
+    bright = rng.uniform(0.0, 40.0, (h, w, 3)).astype(np.float32)
+    # the bright scene without the key's normalisation, so that most of it passes the threshold
+    for scene, zeros, tonemap in ((hdr, 0.3, True), (bright, 0.0, False)):
+        settings = PostSettings(glare_sigma=sigma, tonemap=tonemap)
+        dense, dense_out = _glare_levels(gl_context, scene, dataclasses.replace(settings, sparse_glare=False))
+        sparse, sparse_out = _glare_levels(gl_context, scene, settings)
+        assert dense[0][..., :3].max() > 0.1 and dense[3][..., :3].max() > 0.0  # glare at every level
+        for a, b in zip(dense, sparse):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(dense_out, sparse_out)
+        # the dark scene's first level is mostly the exact zero that the sparse blur does not compute
+        assert np.mean(sparse[0][..., :3].max(-1) == 0.0) >= zeros
+
+
+def test_odd_sizes_keep_every_row_and_column_of_the_glare_chain(gl_context):
+    """Halving an odd size box-filters up to 3 texels (a one-texel line is not skipped, as a single
+    bilinear tap at each block centre skipped it): every chain level keeps the bright pass's mean."""
+    from render.post import GLARE_LEVELS
+
+    h, w = 117, 203
+    hdr = np.full((h, w, 3), 0.01, np.float32)
+    hdr[50:53, 100:103] = 100.0  # a 3 x 3 spot: one column of the first level after the halving
+    rgba = np.concatenate([hdr, np.ones((h, w, 1), np.float32)], -1)[::-1]
+    tex = gl_context.texture((w, h), 4, np.ascontiguousarray(rgba, np.float16).tobytes(), dtype="f2")
+    with PostChain(gl_context, (w, h)) as chain:
+        chain.run(tex, PostSettings(tonemap=False))
+        means = [np.frombuffer(t.read(), np.float16).astype(np.float64).reshape(-1, 4)[:, :3].mean(0)
+                 for t in chain.chain]
+    tex.release()
+    assert len(means) == GLARE_LEVELS and means[0].max() > 0.01
+    for m in means[1:]:
+        np.testing.assert_allclose(m, means[0], rtol=5e-3)
