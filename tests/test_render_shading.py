@@ -63,9 +63,10 @@ def _scipy_sh(dirs, order):
     return np.stack(out, -1)
 
 
-def test_glsl_sh_evaluation_matches_scipy(gl_context, rng):
-    # Random irradiance coefficients up to order 8, albedo 1: each pixel must read E(n)/π.
-    order = 8
+@pytest.mark.parametrize("order", [0, 1, 2, 3, 8])
+def test_glsl_sh_evaluation_matches_scipy(gl_context, rng, order):
+    # Random irradiance coefficients, albedo 1: each pixel must read E(n)/π (orders 0-2 are written out
+    # in _common.glsl, higher orders run the Legendre recurrence).
     faces = np.ones((6, 8, 8, 3), np.float32)
     coeffs = np.zeros(((order + 1) ** 2, 3))
     coeffs[0] = 6.0

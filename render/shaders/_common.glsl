@@ -15,6 +15,23 @@ const float SH_K[SH_COUNT] = float[SH_COUNT](SH_NORMS);
 // sum_k c_k Y_k(d) for the real orthonormal SH up to SH_ORDER, index k = l(l+1)+m, no Condon-Shortley
 // phase, on the world direction d = (x, y, z) with z the polar axis (band 1: y, z, x times 0.488603).
 // Y_lm = K_lm Q_l^m(z) * {1, sqrt2 Re (x+iy)^m, sqrt2 Im (x+iy)^|m|}; Q by the Legendre recurrence [1].
+#if SH_ORDER <= 2
+// Orders 0-2 written out: the recurrence below for these terms (Q_1^0 = z, Q_1^1 = 1, Q_2^0 = (3z^2 - 1)/2,
+// Q_2^1 = 3z, Q_2^2 = 3; (x + iy)^2 = x^2 - y^2 + 2ixy). llvmpipe runs every side of the recurrence's
+// branches: the loop form made the bunny's diffuse shading at 1280x720 take 19 ms instead of 8.
+vec3 sh_eval(vec3 c[SH_COUNT], vec3 d) {
+    vec3 sum = c[0] * SH_K[0];
+#if SH_ORDER >= 1
+    const float S2 = 1.41421356237;
+    sum += c[2] * (SH_K[2] * d.z) + (c[3] * d.x + c[1] * d.y) * (S2 * SH_K[3]);
+#endif
+#if SH_ORDER >= 2
+    sum += c[6] * (SH_K[6] * (1.5 * d.z * d.z - 0.5)) + (c[7] * d.x + c[5] * d.y) * (S2 * SH_K[7] * 3.0 * d.z)
+         + (c[8] * (d.x * d.x - d.y * d.y) + c[4] * (2.0 * d.x * d.y)) * (S2 * SH_K[8] * 3.0);
+#endif
+    return sum;
+}
+#else
 vec3 sh_eval(vec3 c[SH_COUNT], vec3 d) {
     vec3 sum = vec3(0.0);
     float re = 1.0, im = 0.0;   // (x + i y)^m
@@ -42,6 +59,7 @@ vec3 sh_eval(vec3 c[SH_COUNT], vec3 d) {
     }
     return sum;
 }
+#endif
 #endif
 
 // Van der Corput radical inverse: the Hammersley point set for fixed-count quadrature [2].
