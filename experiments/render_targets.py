@@ -34,6 +34,67 @@ STAGES = ("scene", "luminance", "adapt", "bright", "downsample", "blur", "combin
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
+_FILL = "#version 330\nout vec4 f; void main() { f = vec4(0.5); }"
+_READ = ("#version 330\nuniform sampler2D s; out vec4 f;\n"
+         "void main() { f = texture(s, gl_FragCoord.xy / vec2(textureSize(s, 0))); }")
+_VERTEX = ("#version 330\nvoid main() { vec2 p = vec2(float((gl_VertexID << 1) & 2), float(gl_VertexID & 2));"
+           " gl_Position = vec4(p * 2.0 - 1.0, 0.0, 1.0); }")
+
+
+def _loop(n: int) -> float:
+    t0 = time.perf_counter()
+    total = 0
+    for i in range(n):
+        total += i
+    return time.perf_counter() - t0
+
+
+def cpu_loop_s() -> float:
+    """Seconds a fixed pure-Python loop (3 million additions) takes on each of two processes at once, the
+    slower: this shared host's speed drifts by up to 2x within minutes (and llvmpipe renders on both
+    cores), so the tables record it beside the load average."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # spawned: a fork of a process that has started JAX's threads may deadlock
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return max(pool.map(_loop, [3_000_000] * 2))
+
+
+def elementary_passes(ctx, size, runs: int = 9) -> dict:
+    """What llvmpipe charges for the least a full-screen pass can do at ``size``: write a constant into an
+    RGBA16F target (``fill``) and read one bilinear texel of an RGBA16F texture per pixel (``read``). Each
+    draw is timed alone, ``ctx.finish()`` after it: llvmpipe drops a full-screen draw that the next one
+    covers before it ran, so back-to-back draws would time only the last."""
+    import moderngl
+
+    w, h = size
+    target = ctx.texture((w, h), 4, dtype="f2")
+    source = ctx.texture((w, h), 4, np.full((h, w, 4), 0.5, np.float16).tobytes(), dtype="f2")
+    source.filter = (moderngl.LINEAR, moderngl.LINEAR)
+    fbo = ctx.framebuffer([target])
+    out = {}
+    for name, fragment in (("fill", _FILL), ("read", _READ)):
+        prog = ctx.program(vertex_shader=_VERTEX, fragment_shader=fragment)
+        vao = ctx.vertex_array(prog, [])
+        times = []
+        for i in range(runs + 3):
+            ctx.finish()
+            t0 = time.perf_counter()
+            fbo.use()
+            source.use(0)
+            vao.render(moderngl.TRIANGLES, vertices=3)
+            ctx.finish()
+            if i >= 3:
+                times.append((time.perf_counter() - t0) * 1e3)
+        out[name] = float(np.median(times))
+        vao.release()
+        prog.release()
+    for obj in (fbo, source, target):
+        obj.release()
+    return out
+
+
 def measure(sizes, frames: int, warmup: int, probe_name: str, mesh_name: str):
     import irradiance
     from irradiance import read_hdr
@@ -84,6 +145,7 @@ def measure(sizes, frames: int, warmup: int, probe_name: str, mesh_name: str):
             for s in STAGES:
                 row[f"gpu_{s}"] = float(np.nanmedian(gpu[s])) if np.isfinite(gpu[s]).any() else float("nan")
                 row[f"wall_{s}"] = float(np.nanmedian(wall[s]))
+            row.update({f"floor_{k}": v for k, v in elementary_passes(ctx, (w, h)).items()})
             rows.append(row)
             print(f"{row['size']:>10s}  {row['frame_ms']:8.1f} ms  {row['fps']:6.2f} fps  "
                   + "  ".join(f"{s} {row[f'wall_{s}']:.1f}" for s in STAGES), flush=True)
@@ -100,7 +162,8 @@ def write_table(rows, info, args, path: Path) -> None:
         f"GL_VENDOR: `{info.get('GL_VENDOR')}`",
         f"- CPU: `{platform.processor() or platform.machine()}`, {os.cpu_count()} cores; "
         f"Python {platform.python_version()}; {datetime.date.today().isoformat()}; load average before/after "
-        f"the run {args.load_before:.1f} / {os.getloadavg()[0]:.1f} (a shared machine: other jobs compete for "
+        f"the run {args.load_before:.1f} / {os.getloadavg()[0]:.1f}; a fixed CPU loop on both cores took "
+        f"{args.cpu_before:.2f} / {cpu_loop_s():.2f} s before/after (a shared machine: other jobs compete for "
         "the cores, so treat the numbers as upper bounds)",
         f"- Scene: {args.mesh} on a ground plane under {args.probe} (cube 128², 6 GGX mips), SH order 2, "
         "baked AO (64 directions, without the ground) along bent normals, the local ground, the probe's sun "
@@ -122,6 +185,25 @@ def write_table(rows, info, args, path: Path) -> None:
             g = r[f"gpu_{s}"]
             cells.append(f"{r[f'wall_{s}']:.1f} ({g:.1f})" if np.isfinite(g) else f"{r[f'wall_{s}']:.1f}")
         lines.append(f"| {r['size']} | {r['frame_ms']:.1f} | {r['fps']:.2f} | " + " | ".join(cells) + " |")
+    post_stages = [s for s in STAGES if s != "scene"]
+    lines += [
+        "",
+        "## What a frame cannot go below here",
+        "",
+        "`post chain` is the sum of the post stages' wall clock above (the dissertation's chain: log-average, "
+        "bright pass, four Gaussian glare levels, combine, tone map), `fill` a full-screen pass that writes a "
+        "constant into an RGBA16F target and `read` one that reads one bilinear texel of an RGBA16F texture per "
+        "pixel: the least a pass costs on this rasteriser (each draw timed alone, `ctx.finish()` after it). "
+        "The tone map alone reads the scene and the glare and writes sRGB; the log-average reads every scene "
+        "pixel.",
+        "",
+        "| size | frame ms | post chain ms | fill ms | read ms | 30 fps budget ms | 60 fps budget ms |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        post = sum(r[f"wall_{s}"] for s in post_stages if np.isfinite(r[f"wall_{s}"]))
+        lines.append(f"| {r['size']} | {r['frame_ms']:.1f} | {post:.1f} | {r['floor_fill']:.2f} | "
+                     f"{r['floor_read']:.2f} | 33.3 | 16.7 |")
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -174,6 +256,7 @@ def main(argv=None) -> int:
     else:
         sizes = SIZES
     args.load_before = os.getloadavg()[0]
+    args.cpu_before = cpu_loop_s()
     rows, info = measure(sizes, args.frames, args.warmup, args.probe, args.mesh)
     args.out.mkdir(parents=True, exist_ok=True)
     suffix = "" if args.tag == "llvmpipe" else f"_{args.tag}"
