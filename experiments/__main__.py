@@ -38,6 +38,7 @@ EXPERIMENTS: dict[str, str] = {
     "materials": "a textured glTF and metallic-roughness spheres against Mitsuba 3",
     "response_prior": "learn the bundled DoRF response prior and its β, λ, κ from the even (training) curves",
     "learned_response": "the learned response prior on held-out DoRF curves and Memorial subsets vs every method",
+    "response_limits": "what holds sparse brackets back: noise, bit depth, and an oracle that knows every exposure",
     "reliability": "every reader fuzzed (100k inputs each), resource bounds, interruption and concurrency tests",
 }
 

@@ -118,4 +118,4 @@ def test_every_registered_experiment_is_listed():
     assert list(runner.EXPERIMENTS) == ["response", "merge", "self_consistency", "lighting", "lighting_models", "lighting_prior", "ao",
                                         "render_targets", "texture_formats", "stability", "ground_truth",
                                         "materials", "response_prior",
-                                        "learned_response", "reliability"]
+                                        "learned_response", "response_limits", "reliability"]
