@@ -77,6 +77,10 @@ def add_composite_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--ao", type=int, default=64, metavar="N", help="bake AO from N directions (0: no shadows)")
     s.add_argument("--prt", action="store_true", help="shadowed SH transfer (shadows follow the light)")
     s.add_argument("--sh-order", type=int, default=2, help="SH order of the diffuse lighting (0..8)")
+    s.add_argument("--lighting", type=Path, default=None, metavar="LIGHT_JSON",
+                   help="light the object and the plane with a fitted model (python -m fitting light --out "
+                        "LIGHT_JSON) instead of the probe's SH; the plate, the sky and the reflections stay the "
+                        "probe's, and the local ground and the plane bounce, which need the probe, are off")
     s.add_argument("--plane-albedo", help="ground-plane albedo (one value or R,G,B); default: fitted to the plate")
     s.add_argument("--plane-size", type=float, default=3.0, help="half size of the ground-plane proxy")
     s.add_argument("--no-local-ground", action="store_true",
@@ -119,8 +123,19 @@ class Setup:
             raise InputError("--prt needs visibility samples: give --ao N with N > 0")
         if not 4 <= args.cube_size <= 4096:
             raise InputError(f"--cube-size {args.cube_size}: give a face size in 4..4096")
+        self.lighting = None
+        if getattr(args, "lighting", None) is not None:
+            from fitting import load_lighting
+
+            if args.prt:
+                raise InputError("--prt needs the probe's SH radiance; it does not combine with --lighting")
+            self.lighting = load_lighting(args.lighting)
+            say(f"diffuse lighting: {self.lighting.family} from {args.lighting}")
+        model = self.lighting is not None
         self.settings = RenderSettings(sh_order=args.sh_order, ao=args.ao > 0, prt=args.prt,
-                                       supersample=args.supersample, local_ground=not args.no_local_ground,
+                                       supersample=args.supersample,
+                                       local_ground=not args.no_local_ground and not model,
+                                       plane_bounce=not model,
                                        sun_shadows=not getattr(args, "no_sun_shadows", False))
         # None: the mesh's own materials (when it has any: decided once the mesh is read)
         material = None if (args.albedo is None and args.specular is None and args.roughness is None) else Material(
@@ -208,7 +223,7 @@ def run(args) -> int:
             say("compositing (plane albedo, two passes, post chain)")
             result = composite(ctx, env, setup.scene, plate=setup.plate, probe_image=setup.probe_image,
                                mapping=setup.mapping, mesh=setup.mesh, bake=bake, settings=setup.settings,
-                               post=post, robust=setup.robust)
+                               post=post, robust=setup.robust, lighting=setup.lighting)
         finally:
             env.release()
     w, h = setup.scene.size
@@ -242,7 +257,8 @@ def _preview(setup, post, args, say) -> int:
 
     factory = preview_factory(setup.probe_image, setup.mapping, setup.scene, mesh=setup.mesh,
                               ao_directions=setup.ao, plate=setup.plate, settings=setup.settings,
-                              cube_size=setup.cube_size, cache=setup.cache, robust=setup.robust, progress=say)
+                              cube_size=setup.cube_size, cache=setup.cache, robust=setup.robust, progress=say,
+                              lighting=setup.lighting)
     settings = dataclasses.replace(setup.settings, supersample=1)
     summary = run_preview(factory, size=setup.scene.size, settings=settings,
                           post=dataclasses.replace(post, adaptation=True), frames=args.frames,
@@ -291,12 +307,12 @@ def composite_preview_factory(args, *, progress=lambda m: None):
         plane_albedo=args.composite_plane_albedo, plane_size=3.0, robust=args.robust, supersample=1,
         cube_size=args.cube_size, cache_dir=args.cache_dir,
         no_local_ground=getattr(args, "no_local_ground", False),
-        no_sun_shadows=getattr(args, "no_sun_shadows", False))
+        no_sun_shadows=getattr(args, "no_sun_shadows", False), lighting=getattr(args, "lighting", None))
     setup = Setup(namespace, say=progress)
     factory = preview_factory(setup.probe_image, setup.mapping, setup.scene, mesh=setup.mesh,
                               ao_directions=setup.ao, plate=setup.plate, settings=setup.settings,
                               cube_size=setup.cube_size, cache=setup.cache, robust=setup.robust,
-                              progress=progress)
+                              progress=progress, lighting=setup.lighting)
     return factory, setup.scene.size, setup.settings
 
 

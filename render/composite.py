@@ -445,8 +445,10 @@ class Compositor(Releasable):
     """
 
     def __init__(self, ctx: moderngl.Context, environment: Environment, scene: CompositeScene, *,
-                 mesh: Mesh | None = None, bake: AOBake | None = None, bounce: bool = True):
+                 mesh: Mesh | None = None, bake: AOBake | None = None, bounce: bool = True, lighting=None):
         self.bounce = bool(bounce)
+        #: a fitted diffuse lighting model (:class:`fitting.LightingFit`) drawn instead of the probe's SH, or None
+        self.lighting = lighting
         self.ctx = ctx
         self.environment = environment
         self.scene = scene
@@ -459,6 +461,9 @@ class Compositor(Releasable):
             self.with_object.add_object(mesh, scene.material, ao=bake)
         self.with_object.set_plane(scene.plane_half_size, albedo, ao=bake if mesh is not None else None)
         self.without_object.set_plane(scene.plane_half_size, albedo, ao=None)
+        if lighting is not None:
+            for r in (self.with_object, self.without_object):
+                r.set_diffuse_lighting(lighting)
         self._clear = _clear_sky_bake(bake) if (bake is not None and mesh is not None) else None
         self._clear_attached = False
         self._posts: dict[tuple, PostChain] = {}
@@ -485,7 +490,11 @@ class Compositor(Releasable):
         """E(+Y) (3,) as the unshadowed plane shader uses it: the SH irradiance at the renderer's order,
         or π Σ_k T_k L_k of the unoccluded transfer under PRT (so ρ/π·E is what the proxy renders); with
         the sun drawn as a light (``settings.sun_shadows``, :mod:`render.sun`) the SH part is the probe's
-        remainder and the sun adds ``E_sun max(l_y, 0)``."""
+        remainder and the sun adds ``E_sun max(l_y, 0)``; under a fitted lighting model, the model's E(+Y)
+        with its lights (the plane without the object has no shadows)."""
+        if self.lighting is not None:
+            e = np.asarray(self.lighting.irradiance_at(np.array([[0.0, 1.0, 0.0]])), np.float64)[0]
+            return np.maximum(e, 0.0) * settings.env_scale
         env = self.environment
         sun = self.without_object.active_sun(settings)
         rem = sun is not None
@@ -528,13 +537,20 @@ class Compositor(Releasable):
             return np.zeros(3)
         # the SH the object is drawn with: with the local ground (render.ground) it depends on the plane
         obj = self.with_object.objects[0]
-        irradiance = self.with_object.object_lighting(obj, settings)[1][: (settings.sh_order + 1) ** 2]
-        key = ("bounce", settings.sh_order, settings.env_scale, obj.parts, irradiance.tobytes())
+        n = self.mesh.normals.astype(np.float64)
+        if self.lighting is not None:  # the model at each vertex, its lights under the AO too (not their shadows)
+            key = ("bounce", "model", id(self.lighting), settings.env_scale, obj.parts)
+            irradiance = None
+        else:
+            irradiance = self.with_object.object_lighting(obj, settings)[1][: (settings.sh_order + 1) ** 2]
+            key = ("bounce", settings.sh_order, settings.env_scale, obj.parts, irradiance.tobytes())
         cached = getattr(self, "_bounce_cache", None)
         if cached is not None and cached[0] == key:
             return cached[1]
-        n = self.mesh.normals.astype(np.float64)
-        e = _adapters.sh_basis(n, settings.sh_order) @ irradiance.astype(np.float32).astype(np.float64)
+        if irradiance is None:
+            e = np.asarray(self.lighting.irradiance_at(n), np.float64)
+        else:
+            e = _adapters.sh_basis(n, settings.sh_order) @ irradiance.astype(np.float32).astype(np.float64)
         shade = np.maximum(e, 0.0) * self.bake.vertex_ao[:, None]
         # With the sun drawn as a light (render.sun) this is the remainder's bounce only: a uniform L̄ would
         # spread the sunlit side's light round the object, into its sun shadow (a directional bounce is
@@ -717,15 +733,23 @@ def composite(ctx: moderngl.Context, environment: Environment, scene: CompositeS
               plate: np.ndarray | None = None, probe_image: np.ndarray | None = None, mapping: str = "equirect",
               mesh: Mesh | None = None, bake: AOBake | None = None,
               settings: RenderSettings = RenderSettings(supersample=2), post: PostSettings = PostSettings(),
-              robust: str = "huber") -> CompositeResult:
+              robust: str = "huber", lighting=None) -> CompositeResult:
     """Render ``mesh`` into the plate by differential rendering; the whole pipeline of one frame.
 
     ``plate``: a linear photograph taken with ``scene.camera`` (size ``scene.size``), or None to cut it
     from ``probe_image`` (``mapping``) along the scene's camera rays (:func:`plate_from_probe`).
     ``environment`` is the same probe on the GPU (:meth:`Environment.from_probe`). The plane's albedo
     is ``scene.plane_albedo`` or fitted from the plate. ``bake``: the object's AO bake (contact
-    shadows; its transfer under ``settings.prt``).
+    shadows; its transfer under ``settings.prt``). ``lighting``: a fitted diffuse model
+    (:class:`fitting.LightingFit`, e.g. ``fitting.load_lighting("light.json")``) lights the object and
+    the plane instead of the probe's SH (:meth:`render.Renderer.set_diffuse_lighting`); the local ground,
+    PRT and the renderer's plane bounce need the probe's radiance, so the settings turn them off (the
+    compositor's own bounce, from the model, stays), and the bake should have the ground occluding.
     """
+    if lighting is not None:
+        if settings.prt:
+            raise InputError("PRT needs the probe's SH radiance; it does not combine with a lighting model")
+        settings = dataclasses.replace(settings, local_ground=False, plane_bounce=False)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     w, h = (int(v) for v in scene.size)
@@ -740,7 +764,7 @@ def composite(ctx: moderngl.Context, environment: Environment, scene: CompositeS
     check_finite("plate", plate)
     plate = np.maximum(plate, 0.0)
     timings["plate"] = (time.perf_counter() - t0) * 1e3
-    with Compositor(ctx, environment, scene, mesh=mesh, bake=bake) as comp:
+    with Compositor(ctx, environment, scene, mesh=mesh, bake=bake, lighting=lighting) as comp:
         fit = None
         t0 = time.perf_counter()
         if scene.plane_albedo is None:
@@ -848,7 +872,7 @@ class CompositePreview(Releasable):
 
 def preview_factory(probe_image, mapping: str, scene: CompositeScene, *, mesh=None, ao_directions: int = 64,
                     plate=None, settings: RenderSettings = RenderSettings(), cube_size: int = 128,
-                    cache=True, robust: str = "huber", progress=None):
+                    cache=True, robust: str = "huber", progress=None, lighting=None):
     """``factory(ctx) -> (CompositePreview, [environment])`` for :func:`render.preview.run_preview`:
     loads the probe, bakes AO, fits the plane albedo to the plate (cut from the probe when ``plate`` is
     None) and returns the composite stand-in. The preview's ``--composite`` option calls this."""
@@ -864,7 +888,7 @@ def preview_factory(probe_image, mapping: str, scene: CompositeScene, *, mesh=No
             say(f"baking AO from {ao_directions} directions")
             bake = bake_ao(ctx, mesh, AOSettings(directions=ao_directions, ground=ground_occludes(True, settings.local_ground)),
                            cache=cache)
-        comp = Compositor(ctx, env, scene, mesh=mesh, bake=bake)
+        comp = Compositor(ctx, env, scene, mesh=mesh, bake=bake, lighting=lighting)
         view = CompositePreview(comp, probe_image=probe_image, mapping=mapping, plate=plate)
         view.window = _current_window()  # the factory runs inside the preview's window context
         if scene.plane_albedo is None:

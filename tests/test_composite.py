@@ -275,6 +275,33 @@ def test_plane_albedo_fit_recovers_rendered_albedo(gl_context, env, probe_image)
     assert not jax.config.jax_enable_x64  # the fit's float64 stayed inside its own scope
 
 
+def test_composite_under_a_fitted_lighting_model(gl_context, env, bunny, scene, plate, probe_image):
+    """``composite(..., lighting=fit)``: the probe's own order-2 SH as a fitted model gives the plain
+    composite (the same lighting, up to the two projections), and the model at twice the light fits half
+    the plane albedo to the same plate and draws the object twice as bright."""
+    import fitting
+
+    mesh, bake = bunny
+    s = RenderSettings(supersample=1, local_ground=False, plane_bounce=False, sun_shadows=False)
+    free = dataclasses.replace(scene, plane_albedo=None)
+    plain = composite(gl_context, env, free, plate=plate, mesh=mesh, bake=bake, settings=s)
+    fit = fitting.fit_lighting(probe_image, order=2)
+    model = composite(gl_context, env, free, plate=plate, mesh=mesh, bake=bake, settings=s, lighting=fit)
+    on = plain.alpha > 0.99
+    assert on.sum() > 200
+    np.testing.assert_allclose(model.plane_albedo, plain.plane_albedo, rtol=0.02)
+    ratio = np.median(model.linear[on].sum(-1) / np.maximum(plain.linear[on].sum(-1), 1e-6))
+    assert abs(ratio - 1.0) < 0.02
+    double = composite(gl_context, env, free, plate=plate, mesh=mesh, bake=bake, settings=s,
+                       lighting=fitting.fit_lighting(2.0 * probe_image, order=2))
+    np.testing.assert_allclose(double.plane_albedo, model.plane_albedo / 2.0, rtol=1e-2)
+    ratio = np.median(double.linear[on].sum(-1) / np.maximum(model.linear[on].sum(-1), 1e-6))
+    assert abs(ratio - 2.0) < 0.02
+    with pytest.raises(InputError, match="PRT needs the probe's SH radiance"):
+        composite(gl_context, env, free, plate=plate, mesh=mesh, bake=bake,
+                  settings=dataclasses.replace(s, prt=True), lighting=fit)
+
+
 def test_plane_albedo_fit_robust_to_outliers(rng):
     e = np.array([6.0, 5.0, 4.0])
     truth = np.array([0.25, 0.4, 0.6])
@@ -397,6 +424,28 @@ def test_cli_composite_writes_files(tmp_path, capsys, data_dir, sonda_cache, _ke
                        "--hdr-out", tmp_path / "n.exr"], capsys)
     assert rc == 0, err
     np.testing.assert_array_equal(read_exr_rgb(tmp_path / "n.exr"), background)  # same half floats
+
+
+def test_cli_composite_with_a_lighting_file(tmp_path, capsys, data_dir, sonda_cache, _keep_context):
+    from fitting.cli import main as fitting_main
+
+    probe_path = data_dir / "probes" / "pisa.hdr"
+    light = tmp_path / "light.json"
+    assert fitting_main(["light", str(probe_path), "--mapping", "equirect", "--family", "ambient_cube",
+                         "--out", str(light)]) == 0
+    capsys.readouterr()
+    common = ["--probe", probe_path, "--view", "30,-25,50", "--size", "64x48", "--cube-size", "16", "--ao", "16"]
+    rc, stdout, err = _cli(["composite", *common, "--lighting", light, "--out", tmp_path / "m.png",
+                            "--hdr-out", tmp_path / "m.exr"], capsys)
+    assert rc == 0, err
+    assert "diffuse lighting: ambient_cube from" in err and "plane albedo" in stdout
+    rc, _, err = _cli(["composite", *common, "--out", tmp_path / "p.png", "--hdr-out", tmp_path / "p.exr"], capsys)
+    assert rc == 0, err
+    model, plain = read_exr_rgb(tmp_path / "m.exr"), read_exr_rgb(tmp_path / "p.exr")
+    assert model.shape == plain.shape == (48, 64, 3) and np.all(np.isfinite(model))
+    assert np.abs(model - plain).max() > 1e-3  # the object is lit by the ambient cube, not the SH
+    rc, _, err = _cli(["composite", *common, "--lighting", light, "--prt", "--out", tmp_path / "x.png"], capsys)
+    assert rc == 2 and "--prt needs the probe's SH radiance" in err and not (tmp_path / "x.png").exists()
 
 
 def test_cli_composite_ldr_background(tmp_path, capsys, data_dir, sonda_cache, _keep_context):
