@@ -91,6 +91,10 @@ def _interrupt_handler(signum, frame):
     if not _INTERRUPT["armed"]:
         _INTERRUPT["armed"] = True
         threading.Thread(target=_interrupt_watchdog, name="sonda-interrupt", daemon=True).start()
+    # One KeyboardInterrupt per command: a later SIGINT (a second Ctrl-C, or a re-delivery scheduled
+    # above) raising again while the first unwinds, or after it is reported, would escape the report
+    # and Python would end by the signal (status -2) instead of 130. The watchdog ends a stuck unwind.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     raise KeyboardInterrupt
 
 
@@ -115,10 +119,9 @@ def module_main(package: str) -> None:
         print("error: interrupted", file=sys.stderr)
         code = 130
     if code == 130:
-        # Reported and unwinding: a SIGINT re-delivered late (the garbage-collector path of
-        # _interrupt_handler) would meet the default handler that interpreter shutdown restores and
-        # kill the process by the signal instead of status 130 (seen once in test_interrupt under
-        # load). The watchdog still ends a shutdown that hangs.
+        # Reported and unwinding: a SIGINT from now on is ignored (the handler ignores them once it has
+        # raised), so none can meet the default handler that interpreter shutdown restores and end the
+        # process by the signal instead of status 130. The watchdog still ends a shutdown that hangs.
         import signal
 
         signal.signal(signal.SIGINT, signal.SIG_IGN)

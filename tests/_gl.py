@@ -27,9 +27,11 @@ def gl_context(gl_module_context):
     # An in-process CLI run releases its own EGL context and leaves none current:
     # make the module's context current again for every test.
     ctx.__enter__()
-    assert ctx.error == "GL_NO_ERROR"
+    error = ctx.error  # reading the flag clears it: read it once
+    assert error == "GL_NO_ERROR", f"a GL error was pending before the test: {error}"
     yield ctx
-    assert ctx.error == "GL_NO_ERROR"
+    error = ctx.error
+    assert error == "GL_NO_ERROR", f"the test left a GL error pending: {error}"
 
 
 @pytest.fixture(autouse=False)
