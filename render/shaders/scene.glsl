@@ -17,7 +17,8 @@
 //          USE_EMISSIVE_MAP (each with <MAP>_UV1: read at the second set of texture coordinates, glTF's
 //          texCoord 1, as the Khronos Sample Viewer's UVSet does), LIGHT_COUNT (0..8), OUTPUT_NORMAL (an AOV: world normal instead of radiance),
 //          DIFFUSE_MODEL, MODEL_LOBES, MODEL_LIGHTS, SG_TABLE_ANGLES (a fitted lighting model: _model.glsl),
-//          SHADOWED_LIGHTS (its lights with their own shadows: _model_shadows.glsl).
+//          SHADOWED_LIGHTS (its lights with their own shadows: _model_shadows.glsl), MODEL_SUN_SPECULAR
+//          (one of them is the probe's sun: its highlight, beside the reflections without it).
 #if defined VERTEX_SHADER
 in vec3 in_position;
 in vec3 in_normal;
@@ -231,6 +232,13 @@ void main() {
     float sun_lit = sun_cos > 0.0 ? sun_visibility(v_world, n_geometric) : 0.0;
     color += diffuse_color / PI * u_sun_irradiance * sun_cos * sun_lit * u_env_scale;
 #endif
+#ifdef MODEL_SUN_SPECULAR
+    // the fitted model's light that is the probe's sun: its diffuse term is the model's (above); its
+    // highlight is the sun's, below, under that light's shadow (u_shadow_map: its map) [6]
+    float sun_cos = max(dot(n, u_sun_direction), 0.0);
+    float sun_lit = 0.0;
+    if (sun_cos > 0.0) sun_lit = sun_visibility(v_world, n_geometric);
+#endif
 #ifdef USE_SPECULAR
     vec3 r = reflect(-v, n);
 #ifndef NO_DOMINANT_DIRECTION
@@ -253,7 +261,7 @@ void main() {
     // Specular occlusion: a heuristic, AO applied in proportion to roughness (a mirror's reflection
     // direction is mostly unoccluded where AO is low; a rough lobe sees the occluders as diffuse does).
     color += specular * (mix(1.0, v_ao, u_ao_amount * roughness) * u_env_scale * occlusion);
-#if defined(USE_SUN) && !defined(NO_SUN_SPECULAR)
+#if (defined(USE_SUN) || defined(MODEL_SUN_SPECULAR)) && !defined(NO_SUN_SPECULAR)
     // The sun's highlight [6, 7]: the reflections above are the probe's remainder, and the sun is a GGX
     // light with its shadow. Its disk widens the lobe by about half its angular radius in half-vector
     // space, and the spread of the normal across the pixel widens it too (geometric specular
