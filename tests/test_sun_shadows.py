@@ -282,25 +282,35 @@ def _ggx_highlight(n, v, l, alpha, e_sun):
     return e_sun * d * vis * nl
 
 
+@pytest.mark.parametrize("lighting", ["environment", "model"])
 @pytest.mark.parametrize("roughness", [0.35, 0.6])
-def test_the_suns_highlight_is_a_shadowed_ggx_light(gl_context, roughness):
-    # a white metal quad facing the camera (n = v = -Z, the sun's side); the sun off to the side. The frame with
-    # the sun minus the frame of the sky alone is the highlight: E D V F (n.l), and none in the shadow
-    # of a sphere held between the quad and the sun
+def test_the_suns_highlight_is_a_shadowed_ggx_light(gl_context, roughness, lighting):
+    """A white metal quad facing the camera (n = v = -Z, the sun's side), the sun off to the side: the frame
+    with the sun minus the frame of the sky alone is the highlight, E D V F (n.l), and there is none in the
+    shadow of a sphere held between the quad and the sun. ``model``: under a fitted lighting model whose
+    light is the probe's sun (``fit_lighting(..., lights=1)``), the same; with the lights unshadowed the
+    probe's sun stays in the reflected, prefiltered probe."""
+    import fitting
+
     img, _ = _sun_probe()
-    sky_only = np.full_like(img, SKY)
     quad = Mesh(np.array([[-0.5, 0, 0], [0.5, 0, 0], [0.5, 1, 0], [-0.5, 1, 0]], np.float32),
                 np.tile(np.float32([0, 0, -1]), (4, 1)), np.array([[0, 2, 1], [0, 3, 2]], np.uint32), "quad", True)
     metal = Material((1.0, 1.0, 1.0), 0.04, roughness, metallic=1.0)
     cam = OrbitCamera(azimuth=180.0, elevation=0.0, distance=2.0, fov=40.0, target=(0.0, 0.5, 0.0))
     frames = {}
-    for name, probe_image in (("sun", img), ("sky", sky_only)):
+    for name, probe_image in (("sun", img), ("sky", np.full_like(img, SKY))):
         with Environment.from_probe(gl_context, probe_image, "equirect", cube_size=64) as env, \
                 Renderer(gl_context, env, timer=None) as r:
             r.add_object(quad, metal)
+            if lighting == "model":
+                r.set_diffuse_lighting(fitting.fit_lighting(probe_image, order=2, lights=1 if name == "sun" else 0))
             frames[name] = r.render_hdr(cam, (96, 96), RenderSettings(ao=False))[..., :3]
             if name == "sun":
                 sun = env.sun
+                if lighting == "model":
+                    assert r._diffuse.sun_light(sun) == 0
+                    frames["unshadowed"] = r.render_hdr(cam, (96, 96),
+                                                        RenderSettings(ao=False, sun_shadows=False))[..., :3]
                 # the same with a sphere between the quad's centre and the sun: its shadow falls there
                 r.add_object(sphere_mesh(0.08, centre=tuple(np.array([0.0, 0.5, 0.0]) + 0.4 * sun.direction)),
                              Material.diffuse(0.5))
@@ -312,41 +322,5 @@ def test_the_suns_highlight_is_a_shadowed_ggx_light(gl_context, roughness):
     got = float((frames["sun"][centre] - frames["sky"][centre]).mean())
     assert got == pytest.approx(expected, rel=0.03)
     assert float((frames["shadowed"][centre] - frames["sky"][centre]).mean()) < 0.05 * expected
-
-
-@pytest.mark.parametrize("roughness", [0.35, 0.6])
-def test_a_models_sun_is_a_shadowed_ggx_light_too(gl_context, roughness):
-    """Under a fitted lighting model whose light is the probe's sun (``fit_lighting(..., lights=1)``), a
-    specular object reflects the probe without the sun and gets the sun's highlight under that light's
-    shadow, as beside the environment's own sun: the same quad, the same analytic term, none in the shadow."""
-    import fitting
-
-    img, _ = _sun_probe()
-    quad = Mesh(np.array([[-0.5, 0, 0], [0.5, 0, 0], [0.5, 1, 0], [-0.5, 1, 0]], np.float32),
-                np.tile(np.float32([0, 0, -1]), (4, 1)), np.array([[0, 2, 1], [0, 3, 2]], np.uint32), "quad", True)
-    metal = Material((1.0, 1.0, 1.0), 0.04, roughness, metallic=1.0)
-    cam = OrbitCamera(azimuth=180.0, elevation=0.0, distance=2.0, fov=40.0, target=(0.0, 0.5, 0.0))
-    frames = {}
-    for name, probe_image in (("sun", img), ("sky", np.full_like(img, SKY))):
-        fit = fitting.fit_lighting(probe_image, order=2, lights=1 if name == "sun" else 0)
-        with Environment.from_probe(gl_context, probe_image, "equirect", cube_size=64) as env, \
-                Renderer(gl_context, env, timer=None) as r:
-            r.add_object(quad, metal)
-            r.set_diffuse_lighting(fit)
-            frames[name] = r.render_hdr(cam, (96, 96), RenderSettings(ao=False))[..., :3]
-            if name == "sun":
-                sun = env.sun
-                assert r._diffuse.sun_light(sun) == 0
-                # unshadowed lights: the model's sun stays in the reflected probe, as before
-                frames["unshadowed"] = r.render_hdr(cam, (96, 96), RenderSettings(ao=False, sun_shadows=False))[..., :3]
-                r.add_object(sphere_mesh(0.08, centre=tuple(np.array([0.0, 0.5, 0.0]) + 0.4 * sun.direction)),
-                             Material.diffuse(0.5))
-                frames["shadowed"] = r.render_hdr(cam, (96, 96), RenderSettings(ao=False))[..., :3]
-    centre = (48, 48)
-    expected = _ggx_highlight(np.array([0.0, 0.0, -1.0]), np.array([0.0, 0.0, -1.0]), sun.direction,
-                              roughness ** 2, float(sun.irradiance.mean()))
-    got = float((frames["sun"][centre] - frames["sky"][centre]).mean())
-    assert got == pytest.approx(expected, rel=0.03)
-    assert float((frames["shadowed"][centre] - frames["sky"][centre]).mean()) < 0.05 * expected
-    # the prefiltered probe's sun, unshadowed, is the same light spread by the mips: the same order of size
-    assert float((frames["unshadowed"][centre] - frames["sky"][centre]).mean()) > 0.3 * expected
+    if lighting == "model":  # unshadowed: the probe's own sun, spread by the mips, of the same order
+        assert float((frames["unshadowed"][centre] - frames["sky"][centre]).mean()) > 0.3 * expected
