@@ -66,9 +66,11 @@ class PostSettings:
             raise RenderError(f"glare_weights needs {GLARE_LEVELS} weights (one per chain level)")
 
 
-def _ratio(source, target) -> tuple[float, float]:
-    """Source texels per target texel along x and y (2.0 where a size halves exactly)."""
-    return source[0] / target[0], source[1] / target[1]
+def _halving(name: str, source, target) -> tuple[str, tuple[float, float]]:
+    """The program that halves ``source`` to ``target`` (sizes): ``name``, or its box-filter variant
+    ``name + "_box"`` where a size is odd; and the source texels per target texel along x and y."""
+    ratio = (source[0] / target[0], source[1] / target[1])
+    return (name if ratio == (2.0, 2.0) else name + "_box"), ratio
 
 
 class PostChain(Releasable):
@@ -168,8 +170,7 @@ class PostChain(Releasable):
         exposure = 2.0 ** settings.exposure_ev
         if settings.glare:
             with timer.stage("bright"):
-                ratio = _ratio(scene.size, self.chain[0].size)
-                name = "bright" if ratio == (2.0, 2.0) else "bright_box"
+                name, ratio = _halving("bright", scene.size, self.chain[0].size)
                 p = self._progs[name]
                 self._chain_fbo[0].use()
                 scene.use(0)
@@ -186,8 +187,7 @@ class PostChain(Releasable):
                 self._vaos[name].render(moderngl.TRIANGLES, vertices=3)
             with timer.stage("downsample"):
                 for i in range(1, GLARE_LEVELS):
-                    ratio = _ratio(self.chain[i - 1].size, self.chain[i].size)
-                    name = "down" if ratio == (2.0, 2.0) else "down_box"
+                    name, ratio = _halving("down", self.chain[i - 1].size, self.chain[i].size)
                     p = self._progs[name]
                     p["u_source"].value = 0
                     if name == "down_box":

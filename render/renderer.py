@@ -551,6 +551,7 @@ class Renderer(Releasable):
         defines = {"LIGHT_COUNT": len(lights)}
         model = self._diffuse if settings.ibl else None
         shadowed = model is not None and bool(model.lights) and settings.sun_shadows and not aov
+        model_sun = None  # the index of the model's light that is the probe's sun, for a specular part
         if settings.ibl:
             defines["USE_IBL"] = 1
             defines.update(_sh_defines(sh_order) if model is None else model.defines_for(shadowed))
@@ -561,8 +562,8 @@ class Renderer(Releasable):
                     defines["ENV_ENCODING"] = env.encoding  # the dynamic cube is always float
                 if dynamic:
                     defines["NO_SUN_SPECULAR"] = 1  # the dynamic cube's sky has the sun in it
-                sun_light = model.sun_light(env.sun) if shadowed and not dynamic else None
-                if sun_light is not None:
+                model_sun = model.sun_light(env.sun) if shadowed and not dynamic else None
+                if model_sun is not None:
                     defines.update(MODEL_SUN_SPECULAR=1, **shadow_defines())
             if obj.ao is not None:
                 if settings.prt and model is None:
@@ -603,7 +604,6 @@ class Renderer(Releasable):
                 prog["u_sh"].write(irradiance[: (sh_order + 1) ** 2].astype("f4").tobytes())
             if "u_sh_radiance" in prog:
                 prog["u_sh_radiance"].write(radiance[:9].astype("f4").tobytes())
-        model_sun = model.sun_light(env.sun) if (model is not None and "MODEL_SUN_SPECULAR" in defines) else None
         if model_sun is not None:
             # the model's light that is the probe's sun: its highlight with that light's shadow (units 5-6,
             # free without the environment's own sun), beside the reflections of the probe without it
