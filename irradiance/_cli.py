@@ -98,6 +98,18 @@ def _interrupt_handler(signum, frame):
     raise KeyboardInterrupt
 
 
+def raised_by_interrupt(exc: BaseException) -> bool:
+    """Whether ``exc`` was raised because of Ctrl-C: a KeyboardInterrupt that Python wrapped on its way up
+    (a class body's ``__set_name__`` turns it into a RuntimeError, as when the SIGINT lands while
+    equinox's modules load), found along the chain of causes and contexts."""
+    seen = 0
+    while exc is not None and seen < 32:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    return False
+
+
 def _in_gc_callback(frame) -> bool:
     import gc
 
@@ -116,6 +128,11 @@ def module_main(package: str) -> None:
         install_interrupt_handler()
         code = importlib.import_module(f"{package}.cli").main()
     except KeyboardInterrupt:  # while the modules load, before the command's own handler
+        print("error: interrupted", file=sys.stderr)
+        code = 130
+    except Exception as exc:
+        if not raised_by_interrupt(exc):
+            raise
         print("error: interrupted", file=sys.stderr)
         code = 130
     if code == 130:
@@ -175,6 +192,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {exc}{where}", file=sys.stderr)
         return USER_ERROR_STATUS
     except KeyboardInterrupt:
+        _INTERRUPT["reported"] = True
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        if not raised_by_interrupt(exc):
+            raise
         _INTERRUPT["reported"] = True
         print("error: interrupted", file=sys.stderr)
         return 130

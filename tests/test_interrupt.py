@@ -340,3 +340,27 @@ def test_a_really_full_and_a_really_read_only_disk_say_so_and_leave_the_old_outp
         expected = ("cannot write", "no space left") if case == "full" else ("not writable", "read-only")
         assert any(word in err.lower() for word in expected), (case, err)
         assert json.loads((logs / f"{case}.json").read_text()) == old, case
+
+
+def test_an_interrupt_that_python_wrapped_is_still_an_interruption(capsys):
+    """A KeyboardInterrupt raised in a class body's ``__set_name__`` reaches the command as a RuntimeError
+    (Python wraps it; seen when Ctrl-C landed while equinox's modules loaded): it is reported as the
+    interruption, status 130, while an ordinary RuntimeError still propagates."""
+    import argparse
+
+    from irradiance import _cli
+
+    class Interrupting:
+        def __set_name__(self, owner, name):
+            raise KeyboardInterrupt
+
+    def interrupted(args):
+        type("Layer", (), {"field": Interrupting()})
+
+    def broken(args):
+        raise RuntimeError("a bug")
+
+    assert _cli.run(argparse.Namespace(func=interrupted)) == 130
+    assert capsys.readouterr().err == "error: interrupted\n"
+    with pytest.raises(RuntimeError, match="a bug"):
+        _cli.run(argparse.Namespace(func=broken))
