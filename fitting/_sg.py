@@ -16,7 +16,10 @@ lobe.
 The fit (:func:`fit_lobes`) is greedy and refined: a lobe is added at the normal where the irradiance is
 most under-predicted, and the axes and sharpness are refined by Optimistix Levenberg–Marquardt on the
 irradiance residual with the amplitudes projected out (variable projection: they are linear, solved
-exactly inside the residual), then solved by linear least squares. With ``nonnegative=True`` (the
+exactly inside the residual, and the residual's Jacobian is written out: :func:`_vp_residual_and_jacobian`),
+then solved by linear least squares. A refinement that runs out of steps still keeps its last iterate,
+which Levenberg–Marquardt only accepts where it lowers the cost (before, the next lobe started from the
+unrefined start: grace needed 8 lobes and missed 1 %, now 4 meet it). With ``nonnegative=True`` (the
 lobes a physical radiance) every number is refined at once, the amplitudes as squares, started from
 non-negative least squares. K is chosen by the data: the smallest K whose mean irradiance error meets
 the tolerance, up to ``max_lobes``. The fit reads every other row and column of the 64 × 32 fit grid.
@@ -29,6 +32,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optimistix as optx
 
@@ -43,11 +47,13 @@ INITIAL_SHARPNESS = 4.0
 #: sharp lobes change fastest) × TABLE_SHARPNESS values of ln λ
 TABLE_ANGLES = 513
 TABLE_SHARPNESS = 161
-#: Levenberg–Marquardt's stopping rule for the refinement (optimistix's Cauchy test on the parameters, whose
-#: scale is 1: unit axes, logit sharpness, amplitudes over the mean irradiance: a change of 1e-4 moves the
-#: irradiance far less than the 1 % tolerance; 1e-6 gave the same errors in 1.5–2× the steps) and its budget
+#: Levenberg–Marquardt's stopping rule for the refinement: optimistix's Cauchy test under the RMS norm, so
+#: it stops when the parameters (scale 1: unit axes, the sharpness phase, amplitudes over the mean
+#: irradiance) and the residual (the irradiance over its mean) each moved by under ~1e-4 RMS on the last
+#: step: 1 % of the 1 % tolerance. The max norm with an absolute 1e-6 held every residual element that
+#: fits well to 1e-6, and ran the 10 probes' refinements to 1.5–3× the steps for the same errors
 REFINE_RTOL = 1e-4
-REFINE_ATOL = 1e-6
+REFINE_ATOL = 1e-4
 REFINE_MAX_STEPS = 100
 
 
@@ -152,11 +158,18 @@ def lobe_irradiance(cos_alpha, sharpness, values=None):
     return _lobe_irradiance(cos_alpha, sharpness, values)
 
 
+#: the sharpness map of the refinement, ``ln λ(φ) = LOG_SHARPNESS_MID + LOG_SHARPNESS_HALF · sin φ``: periodic,
+#: so that λ reaches either end of the table at a finite φ (±π/2) where its derivative is 0. A sigmoid's
+#: tail made a lobe heading for a point light (a sun: λ → 400) crawl: on wells, 150 steps of which the
+#: last 130 moved the cost by 1e-5 of itself
+LOG_SHARPNESS_MID = 0.5 * (math.log(MIN_SHARPNESS) + math.log(MAX_SHARPNESS))
+LOG_SHARPNESS_HALF = 0.5 * (math.log(MAX_SHARPNESS) - math.log(MIN_SHARPNESS))
+
+
 def _unpack(params):
-    axes, sharpness_logit = params
+    axes, phase = params
     axes = axes / jnp.linalg.norm(axes, axis=-1, keepdims=True)
-    sharpness = MIN_SHARPNESS + (MAX_SHARPNESS - MIN_SHARPNESS) * jax.nn.sigmoid(sharpness_logit)
-    return axes, sharpness
+    return axes, jnp.exp(LOG_SHARPNESS_MID + LOG_SHARPNESS_HALF * jnp.sin(phase))
 
 
 def design(normals, axes, sharpness, values=None):
@@ -165,57 +178,174 @@ def design(normals, axes, sharpness, values=None):
     return lobe_irradiance(normals @ axes.T, jnp.broadcast_to(sharpness, (normals.shape[0], axes.shape[0])), values)
 
 
-def _projected_amplitudes(a, target, active):
-    """The least-squares amplitudes of the active columns of ``a`` (inactive ones: 0): the K × K normal
-    equations, ridged by 1e-9 of the Gram matrix's mean diagonal (two lobes on one axis are collinear),
-    solved by LU. Inside the residual, so plain ``jnp.linalg.solve``: lineax's checks would raise on a
-    rejected trial step's NaN."""
-    a = a * active[None, :]
-    gram = a.T @ a
-    ridge = 1e-9 * jnp.trace(gram) / jnp.maximum(jnp.sum(active), 1.0)
-    gram = gram + jnp.diag(1.0 - active) + ridge * jnp.eye(gram.shape[0], dtype=gram.dtype)
-    return jnp.linalg.solve(gram, a.T @ target)
+def _design_and_partials(params, normals, active, values):
+    """The masked design ``a (M, K)`` (:func:`design`, times ``active``) and its partial derivatives
+    ``(M, K, 4)``: lobe k's column depends on its own four numbers only,
+
+        ∂a_mk/∂r_k = E_c(c_mk, λ_k) (n_m − c_mk μ_k) / |r_k|,     ∂a_mk/∂ℓ_k = E_λ(c_mk, λ_k) λ'(ℓ_k),
+
+    with ``μ_k = r_k/|r_k|`` the axis of the raw 3-vector ``r_k``, ``c_mk = n_m·μ_k``, λ(ℓ) the periodic map
+    of :func:`_unpack` (``λ' = λ · LOG_SHARPNESS_HALF · cos ℓ``), and ``E_c``, ``E_λ`` the table's own
+    derivatives (:func:`_lookup`)."""
+    raw, phase = params
+    length = jnp.linalg.norm(raw, axis=-1, keepdims=True)
+    axes = raw / length
+    sharpness = jnp.exp(LOG_SHARPNESS_MID + LOG_SHARPNESS_HALF * jnp.sin(phase))
+    cos_alpha = normals @ axes.T
+    value, d_cos, d_lam = _lookup(cos_alpha, jnp.broadcast_to(sharpness, cos_alpha.shape), values)
+    d_axes = (d_cos * active)[:, :, None] * (normals[:, None, :] - cos_alpha[:, :, None] * axes[None]) / length[None]
+    d_phase = d_lam * active * (sharpness * LOG_SHARPNESS_HALF * jnp.cos(phase))
+    return value * active, jnp.concatenate([d_axes, d_phase[:, :, None]], axis=-1)
 
 
-def _residual(params, data):
-    """Variable projection (Golub & Pereyra 1973): the amplitudes are linear, so for given axes and
-    sharpness they are solved exactly, and Levenberg–Marquardt sees ``(I − A A⁺) b`` over the 4 K
-    nonlinear numbers alone."""
+#: the gauge rows' weight (:func:`_gauge`), against residuals of order 1 (the target over its mean)
+GAUGE_WEIGHT = 1.0
+
+
+def _gauge(params, active):
+    """Rows that make the Jacobian full rank without moving the fit: ``|r_k|² − 1`` for an active lobe (its
+    residual ignores the raw axis's length) and ``r_k − ŷ``, ``ℓ_k`` (and, for the joint fit, the
+    amplitudes) for an inactive one (padding, which the residual ignores): each is 0 at the start
+    (:func:`fit_lobes` starts unit axes and pads with ŷ, ℓ = 0, amplitude 0) and at a minimum, so the
+    solution is unchanged, and Levenberg–Marquardt's damped normal equations stay positive definite as
+    the damping goes to 0 (what lets them be solved by Cholesky)."""
+    raw, phase = params[:2]
+    idle = 1.0 - active
+    rows = [GAUGE_WEIGHT * active * (jnp.sum(raw * raw, axis=-1) - 1.0),
+            GAUGE_WEIGHT * (idle[:, None] * (raw - jnp.asarray([0.0, 1.0, 0.0], raw.dtype))).reshape(-1),
+            GAUGE_WEIGHT * idle * phase]
+    if len(params) == 3:
+        rows.append(GAUGE_WEIGHT * (idle[:, None] * params[2]).reshape(-1))
+    return jnp.concatenate(rows)
+
+
+def _vp_residual_and_jacobian(params, data):
+    """Variable projection (Golub & Pereyra 1973) with its exact Jacobian.
+
+    For lobes θ the amplitudes are ``x = G⁻¹ Aᵀ b`` with ``G = AᵀA + ρ I`` (ρ = 1e-9 of the Gram matrix's mean
+    diagonal: two lobes on one axis are collinear), and the residual ``r = A x − b``, ``(M, C)``. A
+    parameter p of lobe k moves column k only (``dA = d e_kᵀ``, d = ∂a_k/∂p), so
+
+        dx = G⁻¹ (−e_k dᵀr − (Aᵀd) x_kᵀ − dρ x),    dr = d x_kᵀ + A dx,    dρ = 2e-9 dᵀa_k / K,
+
+    one K × K factorisation for every parameter: the Jacobian ``(M, C, 4K)`` costs a few small products,
+    where forward-mode differentiation through the solve cost 10 residuals. A design made non-finite by
+    a trial step (an axis through zero) gives a huge residual, which Levenberg–Marquardt rejects."""
     normals, target, active, values = data
-    axes, sharpness = _unpack(params)
-    a = design(normals, axes, sharpness, values)
-    # a trial step through a zero axis makes the design non-finite: that step is given a huge residual,
-    # which Levenberg–Marquardt rejects, and the solve below never sees a NaN
-    finite = jnp.all(jnp.isfinite(a))
-    a = jnp.where(finite, a, 0.0)
-    residual = (a * active[None, :]) @ _projected_amplitudes(a, target, active) - target
-    return jnp.where(finite, residual, 1e6)
+    a, d = _design_and_partials(params, normals, active, values)
+    finite = jnp.all(jnp.isfinite(a)) & jnp.all(jnp.isfinite(d))
+    a, d = jnp.where(finite, a, 0.0), jnp.where(finite, d, 0.0)
+    m, k = a.shape
+    count = jnp.maximum(jnp.sum(active), 1.0)
+    gram = a.T @ a
+    ridge = 1e-9 * jnp.trace(gram) / count
+    factor = jax.scipy.linalg.lu_factor(gram + jnp.diag(1.0 - active) + ridge * jnp.eye(k, dtype=a.dtype))
+    x = jax.scipy.linalg.lu_solve(factor, a.T @ target)                       # (K, C)
+    r = a @ x - target                                                         # (M, C)
+    channels = r.shape[1]
+    d = d.reshape(m, 4 * k)                                                    # parameter P = 4 k + p
+    lobe = np.repeat(np.arange(k), 4)
+    own = np.asarray(lobe[None, :] == np.arange(k)[:, None], np.float64)      # (K, P): e_k of each parameter
+    d_r, d_a, x_k = r.T @ d, a.T @ d, x[lobe].T                                # (C, P), (K, P), (C, P)
+    d_ridge = 2e-9 * jnp.sum(d_a * own, axis=0) / count                        # (P,)
+    rhs = -own[:, None, :] * d_r[None] - d_a[:, None, :] * x_k[None] - x[:, :, None] * d_ridge[None, None]
+    dx = jax.scipy.linalg.lu_solve(factor, rhs.reshape(k, -1))                # (K, C·P)
+    jac = d[:, None, :] * x_k[None] + (a @ dx).reshape(m, channels, -1)        # (M, C, P)
+    return jnp.where(finite, r, 1e6), jnp.where(finite, jac, 0.0)
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _refine(residual, params0, normals, target, active, values):
-    """Levenberg–Marquardt on ``residual`` (:func:`_residual` or :func:`_joint_residual`); the lobes are
-    padded to ``max_lobes`` and masked by ``active`` so that one compilation serves every K."""
-    sol = optx.least_squares(residual, optx.LevenbergMarquardt(rtol=REFINE_RTOL, atol=REFINE_ATOL), params0,
-                             args=(normals, target, active, values), max_steps=REFINE_MAX_STEPS, throw=False)
+def _joint_residual_and_jacobian(params, data):
+    """All of a lobe's numbers at once, the amplitudes as squares (``r = A (s² ⊙ active) − b``), with its
+    Jacobian: ``∂r/∂θ_kp = d_kp (s_k²)ᵀ`` and ``∂r_c/∂s_kc = 2 s_kc a_k`` (module doc)."""
+    normals, target, active, values = data
+    a, d = _design_and_partials(params[:2], normals, active, values)
+    m, k = a.shape
+    weights = jnp.square(params[2]) * active[:, None]                          # (K, C)
+    r = a @ weights - target
+    channels = r.shape[1]
+    jac_lobes = (d[:, None, :, :] * weights.T[None, :, :, None]).reshape(m, channels, 4 * k)
+    own_channel = np.eye(channels)                                             # (C, C)
+    jac_amp = (a[:, None, :, None] * (2.0 * params[2])[None, None] * own_channel[None, :, None, :])
+    return r, jnp.concatenate([jac_lobes, jac_amp.reshape(m, channels, k * channels)], axis=-1)
+
+
+def _flatten_tangent(tangents):
+    raw, phase = tangents[:2]
+    lobes = jnp.concatenate([raw, phase[:, None]], axis=-1).reshape(-1)
+    return lobes if len(tangents) == 2 else jnp.concatenate([lobes, tangents[2].reshape(-1)])
+
+
+def _with_gauge(kernel):
+    """A residual ``(params, data) -> (M·C + gauge rows,)`` from ``kernel`` (residual and Jacobian), with a
+    JVP that applies the kernel's Jacobian: differentiable in ``params`` (``data`` is not differentiated:
+    a tangent on it raises)."""
+
+    @jax.custom_jvp
+    def residual(params, data):
+        return jnp.concatenate([kernel(params, data)[0].reshape(-1), _gauge(params, data[2])])
+
+    def rule(primals, tangents):
+        params, data = primals
+        if not all(isinstance(t, jax.custom_derivatives.SymbolicZero) for t in jax.tree_util.tree_leaves(
+                tangents[1], is_leaf=lambda t: isinstance(t, jax.custom_derivatives.SymbolicZero))):
+            raise NotImplementedError("the SG refinement's residual is differentiable in its parameters only")
+        r, jac = kernel(params, data)
+        gauge, gauge_jvp = jax.jvp(lambda p: _gauge(p, data[2]), (params,), (_instantiate(tangents[0], params),))
+        t = _flatten_tangent(_instantiate(tangents[0], params))
+        return (jnp.concatenate([r.reshape(-1), gauge]),
+                jnp.concatenate([jac.reshape(-1, t.shape[0]) @ t, gauge_jvp]))
+
+    residual.defjvp(rule, symbolic_zeros=True)
+    return residual
+
+
+def _instantiate(tangents, primals):
+    return jax.tree_util.tree_map(
+        lambda t, p: jnp.zeros_like(p) if isinstance(t, jax.custom_derivatives.SymbolicZero) else t,
+        tangents, primals, is_leaf=lambda t: isinstance(t, jax.custom_derivatives.SymbolicZero))
+
+
+#: the residuals Levenberg–Marquardt refines (module doc): the lobes with the amplitudes projected out, and
+#: every number at once with the amplitudes as squares (the non-negative family)
+_residual = _with_gauge(_vp_residual_and_jacobian)
+_joint_residual = _with_gauge(_joint_residual_and_jacobian)
+
+
+#: the trust region's update (optimistix's ClassicalTrustRegion): a step is accepted where the cost falls by
+#: at least ``TRUST_LOW`` of the linear model's prediction, and the region grows by ``TRUST_GROW`` where it
+#: falls by ``TRUST_HIGH`` of it. optimistix's Levenberg–Marquardt grows it only at 0.99: on this large-
+#: residual problem (K lobes never fit exactly) the damping then stayed high and the steps short
+TRUST_HIGH, TRUST_LOW, TRUST_GROW, TRUST_SHRINK = 0.99, 0.01, 3.5, 0.25
+
+
+class _LevenbergMarquardt(optx.AbstractGaussNewton):
+    """Levenberg–Marquardt (damped Gauss–Newton steps in a classical trust region) with the trust region's
+    constants of :data:`TRUST_HIGH` …; the damped steps solved by Cholesky on the normal equations."""
+
+    rtol: float
+    atol: float
+    norm: object = optx.rms_norm
+    descent: optx.DampedNewtonDescent = optx.DampedNewtonDescent(linear_solver=lx.Normal(lx.Cholesky()))
+    search: optx.ClassicalTrustRegion = optx.ClassicalTrustRegion(
+        high_cutoff=TRUST_HIGH, low_cutoff=TRUST_LOW, high_constant=TRUST_GROW, low_constant=TRUST_SHRINK)
+    verbose: object = lambda **kwargs: None  # noqa: E731 - optimistix calls it with the step's numbers
+
+
+@functools.partial(jax.jit, static_argnums=(0, 6))
+def _refine(residual, params0, normals, target, active, values, max_steps):
+    """Levenberg–Marquardt on ``residual`` (:data:`_residual` or :data:`_joint_residual`); the lobes are
+    padded to a bucket and masked by ``active`` so that few compilations serve every K. The damped steps
+    are solved by Cholesky on the normal equations (:func:`_gauge` keeps them positive definite):
+    float64, 4K–9K unknowns, the damping bounded below: half the cost of a QR of the tall Jacobian."""
+    solver = _LevenbergMarquardt(rtol=REFINE_RTOL, atol=REFINE_ATOL)
+    sol = optx.least_squares(residual, solver, params0, args=(normals, target, active, values),
+                             max_steps=max_steps, throw=False)
     return sol.value, sol.result, sol.stats["num_steps"]
 
 
-def _joint_residual(params, data):
-    """All of a lobe's numbers at once, the amplitudes as squares so that they stay ≥ 0 (the non-negative
-    family, where projecting out least-squares amplitudes could make them negative). Squares rather than
-    a softplus: an amplitude that wants to be 0 reaches it at a finite parameter instead of drifting
-    towards −∞ (on pedestrian_overpass: 4 lobes and 2 s against 7 lobes, 4.6 s and no convergence)."""
-    normals, target, active, values = data
-    axes_raw, sharpness_logit, amplitudes_raw = params
-    axes, sharpness = _unpack((axes_raw, sharpness_logit))
-    return design(normals, axes, sharpness, values) @ (jnp.square(amplitudes_raw) * active[:, None]) - target
-
-
 def _sharpness_parameter(lam: float) -> float:
-    """The inverse of :func:`_unpack`'s sigmoid map."""
-    p = (lam - MIN_SHARPNESS) / (MAX_SHARPNESS - MIN_SHARPNESS)
-    return math.log(p / (1.0 - p))
+    """The inverse of :func:`_unpack`'s map, in (−π/2, π/2)."""
+    return math.asin(min(1.0, max(-1.0, (math.log(lam) - LOG_SHARPNESS_MID) / LOG_SHARPNESS_HALF)))
 
 
 def _amplitudes(a: np.ndarray, b: np.ndarray, nonnegative: bool) -> np.ndarray:
@@ -255,18 +385,21 @@ def design_numpy(normals, axes, sharpness) -> np.ndarray:
     return top + (bottom - top) * wl
 
 
-def _unpack_numpy(axes, sharpness_logit):
+def _unpack_numpy(axes, phase):
     axes = np.asarray(axes, np.float64)
     axes = axes / np.linalg.norm(axes, axis=-1, keepdims=True)
-    return axes, MIN_SHARPNESS + (MAX_SHARPNESS - MIN_SHARPNESS) / (1.0 + np.exp(-np.asarray(sharpness_logit)))
+    return axes, np.exp(LOG_SHARPNESS_MID + LOG_SHARPNESS_HALF * np.sin(np.asarray(phase, np.float64)))
 
 
 def fit_lobes(normals: np.ndarray, target: np.ndarray, max_lobes: int, *, nonnegative: bool = False,
-              enough=None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, bool, int]]:
+              enough=None, max_steps: int = REFINE_MAX_STEPS
+              ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, bool, int]]:
     """Greedy SG fits of 1, 2, … lobes to ``target (M, C)`` irradiance at ``normals (M, 3)`` (module doc).
 
     Returns one ``(axes (K, 3), sharpness (K,), amplitudes (K, C), converged, LM steps)`` per K, stopping at
-    ``max_lobes`` or as soon as ``enough(fit)`` says a fit is good enough. The axes and sharpness are
+    ``max_lobes`` or as soon as ``enough(fit)`` says a fit is good enough. ``converged``: the refinement
+    met its stopping rule within ``max_steps`` Levenberg–Marquardt steps (otherwise its last iterate is
+    kept all the same). The axes and sharpness are
     refined with the amplitudes projected out (:func:`_residual`), and the amplitudes are then the least-
     squares ones at those lobes; with ``nonnegative`` every number is refined at once, the amplitudes
     as squares (:func:`_joint_residual`; projecting them out, then non-negative least squares, needed 8
@@ -285,25 +418,27 @@ def fit_lobes(normals: np.ndarray, target: np.ndarray, max_lobes: int, *, nonneg
             under = _luminance(b) - _luminance(design_numpy(normals, axes, sharp) @ amps)
             axes = np.vstack([axes, normals[int(np.argmax(under))]])
             sharp = np.append(sharp, INITIAL_SHARPNESS)
-            # padded to a bucket of lobes (inactive ones: +y, λ = INITIAL, masked out): few compilations
+            # padded to a bucket of lobes (inactive ones: +y, phase 0, amplitude 0, masked out and held
+            # there by the gauge rows, _gauge): few compilations
             pad = _bucket(k)
             axes_p = np.vstack([axes, np.tile([0.0, 1.0, 0.0], (pad - k, 1))])
-            sharp_p = np.append(sharp, np.full(pad - k, INITIAL_SHARPNESS))
-            params0 = (jnp.asarray(axes_p), jnp.asarray([_sharpness_parameter(float(l)) for l in sharp_p]))
+            phases = np.append([_sharpness_parameter(float(l)) for l in sharp], np.zeros(pad - k))
+            params0 = (jnp.asarray(axes_p), jnp.asarray(phases))
             mask = jnp.asarray(np.arange(pad) < k, jnp.float64)
             if nonnegative:
                 start = _amplitudes(design_numpy(normals, axes, sharp), b, True)
-                start = np.vstack([start, np.zeros((pad - k, b.shape[1]))])
                 # square roots, kept off zero so that the refinement can move them
-                params0 += (jnp.asarray(np.sqrt(np.maximum(start, 1e-3))),)
-                value, result, steps = _refine(_joint_residual, params0, n, b_jax, mask, table)
+                start = np.vstack([np.sqrt(np.maximum(start, 1e-3)), np.zeros((pad - k, b.shape[1]))])
+                params0 += (jnp.asarray(start),)
+                value, result, steps = _refine(_joint_residual, params0, n, b_jax, mask, table, max_steps)
             else:
-                value, result, steps = _refine(_residual, params0, n, b_jax, mask, table)
+                value, result, steps = _refine(_residual, params0, n, b_jax, mask, table, max_steps)
             refined = [v[:k] for v in _unpack_numpy(*value[:2])]
-            ok = bool(result == optx.RESULTS.successful) and all(np.all(np.isfinite(v)) for v in refined)
-            if ok:  # a failed refinement keeps the greedy start for the next lobe
-                axes, sharp = refined
-            if nonnegative and ok:
+            finite = all(np.all(np.isfinite(v)) for v in refined)
+            ok = bool(result == optx.RESULTS.successful) and finite
+            if finite:  # Levenberg–Marquardt only accepts steps that lower the cost: its last iterate is
+                axes, sharp = refined  # better than the start even where the step budget ran out
+            if nonnegative and finite:
                 amps = np.square(np.asarray(value[2]))[:k]
             else:
                 amps = _amplitudes(design_numpy(normals, axes, sharp), b, nonnegative)

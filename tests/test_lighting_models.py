@@ -139,6 +139,108 @@ def test_sg_fit_separates_a_sun_from_a_sky():
             assert np.all(fit.coefficients >= 0)
 
 
+def _reference_residuals():
+    """The SG refinement's two residuals written plainly (JAX differentiates them): what the hand-written
+    Jacobians of fitting._sg must equal."""
+    import jax.numpy as jnp
+
+    from fitting import _sg
+
+    def variable_projection(params, data):
+        normals, target, active, values = data
+        axes, sharpness = _sg._unpack(params)
+        a = _sg.design(normals, axes, sharpness, values) * active
+        gram = a.T @ a
+        ridge = 1e-9 * jnp.trace(gram) / jnp.sum(active)
+        x = jnp.linalg.solve(gram + jnp.diag(1.0 - active) + ridge * jnp.eye(a.shape[1]), a.T @ target)
+        return jnp.concatenate([(a @ x - target).reshape(-1), _sg._gauge(params, active)])
+
+    def joint(params, data):
+        normals, target, active, values = data
+        axes, sharpness = _sg._unpack(params[:2])
+        a = _sg.design(normals, axes, sharpness, values) * active
+        return jnp.concatenate([(a @ (params[2] ** 2 * active[:, None]) - target).reshape(-1),
+                                _sg._gauge(params, active)])
+
+    return variable_projection, joint
+
+
+def test_sg_refinement_jacobians_are_the_residuals_own():
+    """The written-out Jacobians of the variable-projection and joint residuals (one padded lobe inactive)
+    equal forward- and reverse-mode differentiation of the plain formulas; differentiating in the data
+    is refused rather than answered wrong."""
+    import jax
+    import jax.numpy as jnp
+
+    from fitting import _sg
+
+    rng = np.random.default_rng(3)
+    normals = rng.normal(size=(200, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    with jax.enable_x64(True):
+        data = (jnp.asarray(normals), jnp.asarray(rng.random((200, 3))), jnp.asarray([1.0, 1.0, 1.0, 0.0]),
+                jnp.asarray(_sg.table_values()))
+        lobes = (jnp.asarray(rng.normal(size=(4, 3))), jnp.asarray(rng.normal(size=4)))
+        reference_vp, reference_joint = _reference_residuals()
+        for residual, reference, params in ((_sg._residual, reference_vp, lobes),
+                                            (_sg._joint_residual, reference_joint,
+                                             lobes + (jnp.asarray(rng.random((4, 3))),))):
+            np.testing.assert_allclose(residual(params, data), reference(params, data), rtol=1e-12, atol=1e-12)
+            expected = jax.jacfwd(reference)(params, data)
+            for mode in (jax.jacfwd, jax.jacrev):
+                for got, want in zip(jax.jit(mode(residual))(params, data), expected):
+                    np.testing.assert_allclose(got, want, rtol=0, atol=1e-11 * float(jnp.max(jnp.abs(want))))
+        with pytest.raises(NotImplementedError, match="differentiable in its parameters only"):
+            jax.jacfwd(lambda target: _sg._residual(lobes, (data[0], target) + data[2:]))(data[1])
+
+
+def test_sg_refinement_keeps_its_last_iterate_when_steps_run_out():
+    """With a budget of 3 Levenberg–Marquardt steps a two-lobe fit is not converged, yet it keeps what the
+    steps found: its cost is below that of the greedy start it began from (the one-lobe fit plus a λ = 4
+    lobe at the most under-predicted normal), which is what it used to return."""
+    from fitting import _sg
+    from fitting.lighting import _luminance
+
+    normals = lm.normal_grid(32, 16)
+    sun, sky = np.array([0.6, 0.5, -0.62]), np.array([-0.2, 0.95, 0.24])
+    sun, sky = sun / np.linalg.norm(sun), sky / np.linalg.norm(sky)
+    target = (_sg.exact_irradiance(normals @ sun, 30.0)[:, None] * np.array([5.0, 4.5, 4.0])
+              + _sg.exact_irradiance(normals @ sky, 1.5)[:, None] * np.array([0.3, 0.4, 0.6]))
+
+    def cost(axes, sharpness):  # with the least-squares amplitudes, as the refinement sees it
+        a = _sg.design_numpy(normals, axes, sharpness)
+        return float(np.sum((a @ np.linalg.lstsq(a, target, rcond=None)[0] - target) ** 2))
+
+    short = _sg.fit_lobes(normals, target, 2, max_steps=3)
+    one_axis, one_sharpness, one_amplitudes = short[0][:3]
+    under = _luminance(target) - _luminance(_sg.evaluate(normals, one_axis, one_sharpness, one_amplitudes))
+    start = (np.vstack([one_axis, normals[np.argmax(under)]]), np.append(one_sharpness, _sg.INITIAL_SHARPNESS))
+    assert [f[4] for f in short] == [3, 3] and not short[1][3]
+    assert cost(*short[1][:2]) < 0.9 * cost(*start)
+    full = _sg.fit_lobes(normals, target, 2)
+    assert full[1][3] and cost(*full[1][:2]) < cost(*short[1][:2])
+    assert lm.irradiance_error(_sg.evaluate(normals, *full[1][:3]), target)["mean"] < 1e-3
+
+
+def test_sg_lobe_heading_for_a_point_light_converges():
+    """A lobe as sharp as the table allows (λ = 400, a sun) beside a sky: the refinement reaches the
+    table's end and meets its stopping rule (under a sigmoid map of λ it crawled for 150 steps)."""
+    from fitting import _sg
+
+    normals = lm.normal_grid(32, 16)
+    sun, sky = np.array([0.3, 0.8, -0.52]), np.array([0.0, 1.0, 0.0])
+    sun /= np.linalg.norm(sun)
+    target = (_sg.exact_irradiance(normals @ sun, _sg.MAX_SHARPNESS)[:, None] * np.array([300.0, 280.0, 250.0])
+              + _sg.exact_irradiance(normals @ sky, 2.0)[:, None] * np.array([0.5, 0.6, 0.9]))
+    fits = _sg.fit_lobes(normals, target, 2)
+    axes, sharpness, amplitudes, converged, steps = fits[1]
+    sharp = int(np.argmax(sharpness))
+    assert converged and steps < _sg.REFINE_MAX_STEPS
+    assert sharpness[sharp] == pytest.approx(_sg.MAX_SHARPNESS, rel=1e-3)
+    assert math.degrees(math.acos(min(1.0, float(axes[sharp] @ sun)))) < 0.5
+    np.testing.assert_allclose(amplitudes[sharp], (300.0, 280.0, 250.0), rtol=0.01)
+
+
 def test_sg_table_derivatives_are_the_interpolants_own():
     """The custom JVP of the table lookup: forward and reverse mode agree with central differences of
     the bilinear interpolant inside a cell, and the NumPy evaluation is the JAX one."""
