@@ -36,6 +36,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
+from . import _varpro
 from .lighting import _luminance
 
 #: Gauss–Legendre nodes of the irradiance integral (resolves lobes up to λ ≈ MAX_SHARPNESS)
@@ -202,13 +203,14 @@ def _design_and_partials(params, normals, active, values):
 GAUGE_WEIGHT = 1.0
 
 
-def _gauge(params, active):
+def _gauge(params, data):
     """Rows that make the Jacobian full rank without moving the fit: ``|r_k|² − 1`` for an active lobe (its
     residual ignores the raw axis's length) and ``r_k − ŷ``, ``ℓ_k`` (and, for the joint fit, the
     amplitudes) for an inactive one (padding, which the residual ignores): each is 0 at the start
     (:func:`fit_lobes` starts unit axes and pads with ŷ, ℓ = 0, amplitude 0) and at a minimum, so the
     solution is unchanged, and Levenberg–Marquardt's damped normal equations stay positive definite as
     the damping goes to 0 (what lets them be solved by Cholesky)."""
+    active = data[2]
     raw, phase = params[:2]
     idle = 1.0 - active
     rows = [GAUGE_WEIGHT * active * (jnp.sum(raw * raw, axis=-1) - 1.0),
@@ -219,38 +221,20 @@ def _gauge(params, active):
     return jnp.concatenate(rows)
 
 
+#: the amplitudes' ridge: 1e-9 of the Gram matrix's mean diagonal (two lobes on one axis are collinear)
+AMPLITUDE_RIDGE = 1e-9
+
+
 def _vp_residual_and_jacobian(params, data):
-    """Variable projection (Golub & Pereyra 1973) with its exact Jacobian.
-
-    For lobes θ the amplitudes are ``x = G⁻¹ Aᵀ b`` with ``G = AᵀA + ρ I`` (ρ = 1e-9 of the Gram matrix's mean
-    diagonal: two lobes on one axis are collinear), and the residual ``r = A x − b``, ``(M, C)``. A
-    parameter p of lobe k moves column k only (``dA = d e_kᵀ``, d = ∂a_k/∂p), so
-
-        dx = G⁻¹ (−e_k dᵀr − (Aᵀd) x_kᵀ − dρ x),    dr = d x_kᵀ + A dx,    dρ = 2e-9 dᵀa_k / K,
-
-    one K × K factorisation for every parameter: the Jacobian ``(M, C, 4K)`` costs a few small products,
-    where forward-mode differentiation through the solve cost 10 residuals. A design made non-finite by
-    a trial step (an axis through zero) gives a huge residual, which Levenberg–Marquardt rejects."""
+    """Variable projection with its exact Jacobian (:func:`fitting._varpro.residual_and_jacobian`): the
+    amplitudes solved for the lobes, ridged by :data:`AMPLITUDE_RIDGE`. A design made non-finite by a
+    trial step (an axis through zero) gives a huge residual, which Levenberg–Marquardt rejects."""
     normals, target, active, values = data
     a, d = _design_and_partials(params, normals, active, values)
     finite = jnp.all(jnp.isfinite(a)) & jnp.all(jnp.isfinite(d))
     a, d = jnp.where(finite, a, 0.0), jnp.where(finite, d, 0.0)
-    m, k = a.shape
-    count = jnp.maximum(jnp.sum(active), 1.0)
-    gram = a.T @ a
-    ridge = 1e-9 * jnp.trace(gram) / count
-    factor = jax.scipy.linalg.lu_factor(gram + jnp.diag(1.0 - active) + ridge * jnp.eye(k, dtype=a.dtype))
-    x = jax.scipy.linalg.lu_solve(factor, a.T @ target)                       # (K, C)
-    r = a @ x - target                                                         # (M, C)
-    channels = r.shape[1]
-    d = d.reshape(m, 4 * k)                                                    # parameter P = 4 k + p
-    lobe = np.repeat(np.arange(k), 4)
-    own = np.asarray(lobe[None, :] == np.arange(k)[:, None], np.float64)      # (K, P): e_k of each parameter
-    d_r, d_a, x_k = r.T @ d, a.T @ d, x[lobe].T                                # (C, P), (K, P), (C, P)
-    d_ridge = 2e-9 * jnp.sum(d_a * own, axis=0) / count                        # (P,)
-    rhs = -own[:, None, :] * d_r[None] - d_a[:, None, :] * x_k[None] - x[:, :, None] * d_ridge[None, None]
-    dx = jax.scipy.linalg.lu_solve(factor, rhs.reshape(k, -1))                # (K, C·P)
-    jac = d[:, None, :] * x_k[None] + (a @ dx).reshape(m, channels, -1)        # (M, C, P)
+    r, jac, _ = _varpro.residual_and_jacobian(a, d, target, active, AMPLITUDE_RIDGE,
+                                              jnp.maximum(jnp.sum(active), 1.0))
     return jnp.where(finite, r, 1e6), jnp.where(finite, jac, 0.0)
 
 
@@ -275,40 +259,10 @@ def _flatten_tangent(tangents):
     return lobes if len(tangents) == 2 else jnp.concatenate([lobes, tangents[2].reshape(-1)])
 
 
-def _with_gauge(kernel):
-    """A residual ``(params, data) -> (M·C + gauge rows,)`` from ``kernel`` (residual and Jacobian), with a
-    JVP that applies the kernel's Jacobian: differentiable in ``params`` (``data`` is not differentiated:
-    a tangent on it raises)."""
-
-    @jax.custom_jvp
-    def residual(params, data):
-        return jnp.concatenate([kernel(params, data)[0].reshape(-1), _gauge(params, data[2])])
-
-    def rule(primals, tangents):
-        params, data = primals
-        if not all(isinstance(t, jax.custom_derivatives.SymbolicZero) for t in jax.tree_util.tree_leaves(
-                tangents[1], is_leaf=lambda t: isinstance(t, jax.custom_derivatives.SymbolicZero))):
-            raise NotImplementedError("the SG refinement's residual is differentiable in its parameters only")
-        r, jac = kernel(params, data)
-        gauge, gauge_jvp = jax.jvp(lambda p: _gauge(p, data[2]), (params,), (_instantiate(tangents[0], params),))
-        t = _flatten_tangent(_instantiate(tangents[0], params))
-        return (jnp.concatenate([r.reshape(-1), gauge]),
-                jnp.concatenate([jac.reshape(-1, t.shape[0]) @ t, gauge_jvp]))
-
-    residual.defjvp(rule, symbolic_zeros=True)
-    return residual
-
-
-def _instantiate(tangents, primals):
-    return jax.tree_util.tree_map(
-        lambda t, p: jnp.zeros_like(p) if isinstance(t, jax.custom_derivatives.SymbolicZero) else t,
-        tangents, primals, is_leaf=lambda t: isinstance(t, jax.custom_derivatives.SymbolicZero))
-
-
 #: the residuals Levenberg–Marquardt refines (module doc): the lobes with the amplitudes projected out, and
 #: every number at once with the amplitudes as squares (the non-negative family)
-_residual = _with_gauge(_vp_residual_and_jacobian)
-_joint_residual = _with_gauge(_joint_residual_and_jacobian)
+_residual = _varpro.with_jacobian(_vp_residual_and_jacobian, _flatten_tangent, _gauge)
+_joint_residual = _varpro.with_jacobian(_joint_residual_and_jacobian, _flatten_tangent, _gauge)
 
 
 #: the trust region's update (optimistix's ClassicalTrustRegion): a step is accepted where the cost falls by

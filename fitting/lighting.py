@@ -42,7 +42,7 @@ import scipy.fft
 from irradiance import InputError, probe
 from irradiance._errors import check_finite
 
-from . import _traced
+from . import _traced, _varpro
 from .sh import (
     _basis,
     _check_order,
@@ -596,17 +596,37 @@ def _projected_solve(design, keep, target):
     callbacks are never kept in the persistent compilation cache, so every process recompiled the
     refinement (0.8 s a light count, in each batch worker and each CLI run)."""
     gram = design.T @ design
-    gram = gram + 1e-12 * jnp.trace(gram) * jnp.eye(gram.shape[0])  # keeps a light ≈ SH column PD
+    gram = gram + LIGHT_RIDGE * jnp.trace(gram) * jnp.eye(gram.shape[0])  # keeps a light ≈ SH column PD
     gram = gram + jnp.diag(1.0 - keep)  # a padded light's unknown decouples (solution 0)
     return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(gram), design.T @ target)
 
 
-def _projected_residual(angles, data):
-    """Variable projection (Golub & Pereyra 1973): the light model's residual with its linear part
-    eliminated, ``r(θ) = D(θ) D(θ)⁺ t − t``, a function of the light directions alone."""
+def _projected_kernel(angles, data):
+    """The light model's residual with its linear part eliminated, ``r(θ) = D(θ) D(θ)⁺ t − t`` (variable
+    projection, Golub & Pereyra 1973; the solve of :func:`_projected_solve`), and its exact Jacobian in the
+    directions (:func:`fitting._varpro.residual_and_jacobian`). Light k's column is ``max(n·d_k, 0)``, so
+    ``∂D_mk/∂θ_k = [n_m·d_k > 0] n_m·∂d_k/∂θ_k`` with ``d = (sin θ sin φ, cos θ, −sin θ cos φ)``."""
     active, normals, even_basis, target = data
-    design, keep = _projected_design(angles, active, normals, even_basis)
-    return design @ _projected_solve(design, keep, target) - target
+    theta, phi = angles[:, 0], angles[:, 1]
+    st, ct, sp, cp = jnp.sin(theta), jnp.cos(theta), jnp.sin(phi), jnp.cos(phi)
+    dirs = jnp.stack([st * sp, ct, -st * cp], -1)
+    d_theta = jnp.stack([ct * sp, -st, -ct * cp], -1)
+    d_phi = jnp.stack([st * cp, jnp.zeros_like(st), st * sp], -1)
+    cosine = normals @ dirs.T                                            # (M, K)
+    lit = jnp.where(cosine > 0.0, active, 0.0)
+    partials = jnp.stack([(normals @ d_theta.T) * lit, (normals @ d_phi.T) * lit], axis=-1)   # (M, K, 2)
+    design = jnp.concatenate([jnp.maximum(cosine, 0.0) * active, even_basis], axis=1)
+    keep = jnp.concatenate([active, jnp.ones(even_basis.shape[1], active.dtype)])
+    r, jac, _ = _varpro.residual_and_jacobian(design, partials, target, keep, LIGHT_RIDGE)
+    return r, jac
+
+
+#: :func:`_projected_solve`'s ridge, relative to the Gram matrix's trace: keeps a light ≈ SH column PD
+LIGHT_RIDGE = 1e-12
+
+#: Variable projection's residual of the light directions, ``(M·C,)``, differentiated by its written-out
+#: Jacobian (:func:`_projected_kernel`): a smaller program than forward mode through the solve
+_projected_residual = _varpro.with_jacobian(_projected_kernel, lambda tangent: tangent.reshape(-1))
 
 
 @jax.jit

@@ -380,6 +380,28 @@ def test_light_refinement_by_variable_projection_matches_the_joint_solve(noise):
         np.testing.assert_allclose(np.asarray(angles), truth, atol=1e-7)
 
 
+
+def test_light_refinement_jacobian_is_the_residuals_own():
+    """The written-out Jacobian of the variable-projection residual (fitting._varpro), with a padded light,
+    equals forward- and reverse-mode differentiation of the plain formula (the projected solve)."""
+    from fitting import lighting
+
+    _, start, (normals, even, target) = _light_problem(0.01)
+    with jax.enable_x64(True):
+        angles = jnp.concatenate([start[0], jnp.asarray([[0.5, 0.5]])])
+        data = (jnp.asarray([1.0, 1.0, 0.0]), normals, even, target)
+
+        def plain(angles, data):
+            design, keep = lighting._projected_design(angles, *data[:3])
+            return (design @ lighting._projected_solve(design, keep, data[3]) - data[3]).reshape(-1)
+
+        np.testing.assert_allclose(lighting._projected_residual(angles, data), plain(angles, data), rtol=0, atol=1e-12)
+        want = jax.jacfwd(plain)(angles, data)
+        for mode in (jax.jacfwd, jax.jacrev):
+            got = jax.jit(mode(lighting._projected_residual))(angles, data)
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(want))))
+        assert not np.any(np.asarray(want)[:, 2])  # the padded light moves nothing
+
 def test_light_refinement_padded_to_more_lights_is_the_same_fit():
     """Padded to 3 or 5 light slots (inert: their columns zeroed, their unknowns decoupled), the refinement
     of 2 lights returns the same directions and linear part as unpadded, from one compilation per slot

@@ -153,14 +153,14 @@ def _reference_residuals():
         gram = a.T @ a
         ridge = 1e-9 * jnp.trace(gram) / jnp.sum(active)
         x = jnp.linalg.solve(gram + jnp.diag(1.0 - active) + ridge * jnp.eye(a.shape[1]), a.T @ target)
-        return jnp.concatenate([(a @ x - target).reshape(-1), _sg._gauge(params, active)])
+        return jnp.concatenate([(a @ x - target).reshape(-1), _sg._gauge(params, data)])
 
     def joint(params, data):
         normals, target, active, values = data
         axes, sharpness = _sg._unpack(params[:2])
         a = _sg.design(normals, axes, sharpness, values) * active
         return jnp.concatenate([(a @ (params[2] ** 2 * active[:, None]) - target).reshape(-1),
-                                _sg._gauge(params, active)])
+                                _sg._gauge(params, data)])
 
     return variable_projection, joint
 
