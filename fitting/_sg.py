@@ -38,6 +38,7 @@ import optimistix as optx
 
 from . import _varpro
 from .lighting import _luminance
+from .sh import to_device
 
 #: Gauss–Legendre nodes of the irradiance integral (resolves lobes up to λ ≈ MAX_SHARPNESS)
 NODES = 128
@@ -366,8 +367,8 @@ def fit_lobes(normals: np.ndarray, target: np.ndarray, max_lobes: int, *, nonneg
     axes, sharp = np.zeros((0, 3)), np.zeros(0)
     amps = np.zeros((0, b.shape[1]))
     with jax.enable_x64(True):
-        n, b_jax = jnp.asarray(normals), jnp.asarray(b)
-        table = jnp.asarray(table_values())
+        n, b_jax = to_device(normals), to_device(b)
+        table = to_device(table_values())
         for k in range(1, max_lobes + 1):
             under = _luminance(b) - _luminance(design_numpy(normals, axes, sharp) @ amps)
             axes = np.vstack([axes, normals[int(np.argmax(under))]])
@@ -377,13 +378,13 @@ def fit_lobes(normals: np.ndarray, target: np.ndarray, max_lobes: int, *, nonneg
             pad = _bucket(k)
             axes_p = np.vstack([axes, np.tile([0.0, 1.0, 0.0], (pad - k, 1))])
             phases = np.append([_sharpness_parameter(float(l)) for l in sharp], np.zeros(pad - k))
-            params0 = (jnp.asarray(axes_p), jnp.asarray(phases))
-            mask = jnp.asarray(np.arange(pad) < k, jnp.float64)
+            params0 = (to_device(axes_p), to_device(phases))
+            mask = to_device(np.arange(pad) < k, np.float64)
             if nonnegative:
                 start = _amplitudes(design_numpy(normals, axes, sharp), b, True)
                 # square roots, kept off zero so that the refinement can move them
                 start = np.vstack([np.sqrt(np.maximum(start, 1e-3)), np.zeros((pad - k, b.shape[1]))])
-                params0 += (jnp.asarray(start),)
+                params0 += (to_device(start),)
                 value, result, steps = _refine(_joint_residual, params0, n, b_jax, mask, table, max_steps)
             else:
                 value, result, steps = _refine(_residual, params0, n, b_jax, mask, table, max_steps)
