@@ -32,6 +32,13 @@ lighting by :func:`fitting.inverse_lighting` with the held-out prior (its data w
 other probes' simulated photos) and without (the best of ``λ = 1e-4, 1e-2, 1``, chosen with the
 truth). Objects: a box's corner (its +X, +Y and +Z faces: three normals) and the Stanford bunny
 seen from +Z (its front-facing vertex normals stand for the pixels; no self-shadowing).
+
+What the observations leave undetermined, two bounds that use the truth: for the 90° views, the error
+of the best *uniform* lighting (a constant irradiance, the median of the true one: the exposure known
+exactly, no direction), split by whether the probe's brightest pixel (its sun or lamp) is inside the
+view; for inverse lighting, the error of the order-2 SH fitted by least squares to the whole sphere's
+brute-force irradiance (``fitting.lighting_models.fit_family("sh2", ...)``), which no order-2 answer
+from a photo can beat.
 """
 
 from __future__ import annotations
@@ -107,6 +114,7 @@ def _inverse(image, prior, normals, pixel_normals):
 def run(out: Path, *, quick: bool = False) -> Result:
     from fitting import (brute_force_irradiance, complete_probe, fit_lighting, irradiance_error,
                          learn_lighting_prior, normal_grid, observation_masks)
+    from fitting import lighting_models as lm
     from fitting.lighting import LUMINANCE_WEIGHTS
 
     start = time.perf_counter()
@@ -116,6 +124,8 @@ def run(out: Path, *, quick: bool = False) -> Result:
     names = [n for n, _ in probes]
     normals = normal_grid()
     rows = []      # probe, task, heading, completed, sh2, no prior, coverage
+    views = []     # probe, heading, brightest pixel in view, completed, best uniform lighting
+    floors = []    # probe, order-2 SH fitted to the whole sphere's irradiance
     chosen = []
     inverse_rows = []   # probe, box corner with prior, without (oracle λ), bunny with, without
     bunny = _bunny_normals()
@@ -140,8 +150,15 @@ def run(out: Path, *, quick: bool = False) -> Result:
             coverage = float(np.mean(miss <= 1.96 * sigma))
             rows.append((name, task, heading, completed, sh2, _no_prior_error(view, observed, truth, normals),
                          coverage))
+            if task == "view90":
+                luminance = view @ LUMINANCE_WEIGHTS
+                lit = bool(observed.reshape(-1)[int(np.argmax(luminance))])
+                true_y = truth @ LUMINANCE_WEIGHTS
+                uniform = float(np.mean(np.abs(true_y - np.median(true_y))) / np.mean(true_y))
+                views.append((name, heading, "yes" if lit else "no", completed, uniform))
         inverse_rows.append((name, *_inverse(image, prior, normals, np.eye(3)),
                              *_inverse(image, prior, normals, bunny)))
+        floors.append(lm.fit_family("sh2", lm.references(image)).error["mean"])
         log_progress(NAME, f"{name}: prior of {prior.components} components, beta {prior.beta:g}")
 
     def pick(task, col, heading=None):
@@ -160,6 +177,16 @@ def run(out: Path, *, quick: bool = False) -> Result:
     inv_plain = np.array([r[2] for r in inverse_rows])
     bun_prior = np.array([r[3] for r in inverse_rows])
     bun_plain = np.array([r[4] for r in inverse_rows])
+    bounds = []
+    for label, flag in (("brightest pixel in the view", "yes"), ("brightest pixel outside it", "no")):
+        picked = [v for v in views if v[2] == flag]
+        if picked:
+            bounds.append((label, len(picked), float(np.median([v[3] for v in picked])),
+                           float(np.median([v[4] for v in picked]))))
+    bounds.append(("every 90° view", len(views), float(np.median([v[3] for v in views])),
+                   float(np.median([v[4] for v in views]))))
+    out_of_view = next((b for b in bounds if b[0] == "brightest pixel outside it"), None)
+    floor = float(np.median(floors))
     findings = (f"Leave-one-probe-out over {len(probes)} probes, the prior learned from the other "
                 f"{len(probes) - 1}. Upper hemisphere: median {up[1]:.3f}, worst {up[2]:.3f} of the mean irradiance "
                 f"with the prior (completed probe; order-2 SH {up[3]:.3f} / {up[4]:.3f}) against {up[5]:.3f} / "
@@ -170,16 +197,27 @@ def run(out: Path, *, quick: bool = False) -> Result:
                 f"median {np.median(inv_prior):.3f} with the prior against {np.median(inv_plain):.3f} without "
                 f"(better on {int(np.sum(inv_prior < inv_plain))}/{len(inverse_rows)} probes); of the bunny's "
                 f"{len(bunny)} front-facing normals: {np.median(bun_prior):.3f} with, {np.median(bun_plain):.3f} "
-                f"without (target: halved).")
+                f"without (target: halved). Bounds that use the truth: where the brightest pixel is outside a 90° "
+                f"view ({out_of_view[1] if out_of_view else 0} of {len(views)} views), the prior's median is "
+                f"{out_of_view[2] if out_of_view else float('nan'):.3f} and the best uniform lighting, exposure "
+                f"known exactly, {out_of_view[3] if out_of_view else float('nan'):.3f}: the view does not say where "
+                f"the sun is. The order-2 SH fitted to the whole sphere's irradiance errs by a median {floor:.3f}, "
+                f"so halving the bunny's {np.median(bun_plain):.3f} asks for {np.median(bun_plain) / 2:.3f}; on "
+                f"{int(np.sum(bun_plain / 2 < np.asarray(floors)))}/{len(floors)} probes half the prior-free error "
+                f"is below that probe's own whole-sphere order-2 error, which no order-2 answer beats.")
     sections = [
         ("Median and worst over probes", markdown_table(
             ["observed", "prior: completed, median", "worst", "prior: SH 2, median", "worst",
              "no prior (oracle λ), median", "worst", "95 % band coverage (median)"], summary)),
+        ("What a 90° view leaves undetermined (bounds that use the truth)", markdown_table(
+            ["views", "count", "prior: completed, median", "best uniform lighting (exposure known), median"],
+            bounds)),
         ("Hyperparameters chosen per held-out probe (from the other probes only)", markdown_table(
             ["held out", "components", "beta", "posterior scale", "inverse beta"], chosen)),
         ("Inverse lighting from a photo of a white object (order 2)", markdown_table(
             ["held out", "box corner: with the prior", "without (oracle λ)", "bunny: with the prior",
-             "without (oracle λ)"], inverse_rows)),
+             "without (oracle λ)", "order 2 fitted to the whole sphere"],
+            [row + (f,) for row, f in zip(inverse_rows, floors)])),
         ("Every probe × observation", markdown_table(
             ["probe", "observed", "heading (turns)", "prior: completed", "prior: SH 2", "no prior", "coverage"],
             rows)),
