@@ -9,8 +9,8 @@ the ambient cube, each fitted by linear least squares to the brute-force irradia
 (the choice across families, ``lights="auto"``: SH, SH + lights, ZH3, ambient cube, SG), with
 ``prefer="parameters"`` (the fewest stored numbers, then the shader cost) and ``prefer="shader"``
 (the shader cost first), each against its oracle: the cheapest by the same rule of every other row of
-the probe within 1 % (non-negative SG included, which auto does not try). Errors: mean and max
-luminance irradiance error relative to the mean (:func:`fitting.irradiance_error`) on the
+the probe within 1 % (non-negative SG included, which auto tries only with fewer lobes than free SG
+met 1 % with). Errors: mean and max luminance irradiance error relative to the mean (:func:`fitting.irradiance_error`) on the
 32 × 16 grid. Fit time: the solve alone for the families (the reference irradiance, which every
 family shares, is timed on its own), the whole call for ``fit_lighting``; warm, median of 3 (SG: one
 warm call, after one that compiles).

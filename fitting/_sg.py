@@ -20,8 +20,10 @@ exactly inside the residual, and the residual's Jacobian is written out: :func:`
 then solved by linear least squares. A refinement that runs out of steps still keeps its last iterate,
 which Levenberg–Marquardt only accepts where it lowers the cost (before, the next lobe started from the
 unrefined start: grace needed 8 lobes and missed 1 %, now 4 meet it). With ``nonnegative=True`` (the
-lobes a physical radiance) every number is refined at once, the amplitudes as squares, started from
-non-negative least squares. K is chosen by the data: the smallest K whose mean irradiance error meets
+lobes a physical radiance) the amplitudes projected out are the non-negative least-squares ones
+(Lawson & Hanson's active set inside the residual, :func:`_nnls`), the Jacobian that of their free set.
+Refining every number at once with the amplitudes as squares, as before, took 2249 Levenberg–Marquardt
+steps over the 10 sample probes where this takes 1276, and one lobe more on four of them. K is chosen by the data: the smallest K whose mean irradiance error meets
 the tolerance, up to ``max_lobes``. The fit reads every other row and column of the 64 × 32 fit grid.
 """
 
@@ -206,20 +208,17 @@ GAUGE_WEIGHT = 1.0
 
 def _gauge(params, data):
     """Rows that make the Jacobian full rank without moving the fit: ``|r_k|² − 1`` for an active lobe (its
-    residual ignores the raw axis's length) and ``r_k − ŷ``, ``ℓ_k`` (and, for the joint fit, the
-    amplitudes) for an inactive one (padding, which the residual ignores): each is 0 at the start
-    (:func:`fit_lobes` starts unit axes and pads with ŷ, ℓ = 0, amplitude 0) and at a minimum, so the
+    residual ignores the raw axis's length) and ``r_k − ŷ``, ``ℓ_k`` for an inactive one (padding,
+    which the residual ignores): each is 0 at the start (:func:`fit_lobes` starts unit axes and pads
+    with ŷ, ℓ = 0) and at a minimum, so the
     solution is unchanged, and Levenberg–Marquardt's damped normal equations stay positive definite as
     the damping goes to 0 (what lets them be solved by Cholesky)."""
     active = data[2]
-    raw, phase = params[:2]
+    raw, phase = params
     idle = 1.0 - active
-    rows = [GAUGE_WEIGHT * active * (jnp.sum(raw * raw, axis=-1) - 1.0),
-            GAUGE_WEIGHT * (idle[:, None] * (raw - jnp.asarray([0.0, 1.0, 0.0], raw.dtype))).reshape(-1),
-            GAUGE_WEIGHT * idle * phase]
-    if len(params) == 3:
-        rows.append(GAUGE_WEIGHT * (idle[:, None] * params[2]).reshape(-1))
-    return jnp.concatenate(rows)
+    return jnp.concatenate([GAUGE_WEIGHT * active * (jnp.sum(raw * raw, axis=-1) - 1.0),
+                            GAUGE_WEIGHT * (idle[:, None] * (raw - jnp.asarray([0.0, 1.0, 0.0], raw.dtype))).reshape(-1),
+                            GAUGE_WEIGHT * idle * phase])
 
 
 #: the amplitudes' ridge: 1e-9 of the Gram matrix's mean diagonal (two lobes on one axis are collinear)
@@ -239,31 +238,85 @@ def _vp_residual_and_jacobian(params, data):
     return jnp.where(finite, r, 1e6), jnp.where(finite, jac, 0.0)
 
 
-def _joint_residual_and_jacobian(params, data):
-    """All of a lobe's numbers at once, the amplitudes as squares (``r = A (s² ⊙ active) − b``), with its
-    Jacobian: ``∂r/∂θ_kp = d_kp (s_k²)ᵀ`` and ``∂r_c/∂s_kc = 2 s_kc a_k`` (module doc)."""
+def _nnls(gram, rhs, active):
+    """``argmin_{x ≥ 0} ½ xᵀGx − hᵀx`` over the lobes that ``active`` marks (the others: 0), and its free
+    set: Lawson & Hanson's active-set method (1974) on the normal equations, K ≤ 8 unknowns, each
+    subproblem a Cholesky solve on the free set. Returns ``(x (K,), free (K,) bool)``."""
+    k = rhs.shape[0]
+    allowed = active > 0.5
+    tolerance = 1e-12 * (jnp.max(jnp.abs(rhs)) + 1e-300)
+
+    def solve(free):
+        both = free[:, None] & free[None, :]
+        g = jnp.where(both, gram, 0.0) + jnp.diag(jnp.where(free, 0.0, 1.0))
+        return jnp.where(free, jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(g), jnp.where(free, rhs, 0.0)), 0.0)
+
+    def outer_cond(state):
+        x, free, it = state
+        w = rhs - gram @ x
+        return (it < 3 * k) & jnp.any(allowed & ~free & (w > tolerance))
+
+    def outer_body(state):
+        x, free, it = state
+        w = rhs - gram @ x
+        j = jnp.argmax(jnp.where(allowed & ~free, w, -jnp.inf))
+        free = free.at[j].set(True)
+
+        def inner_cond(inner):
+            x, free, z, n = inner
+            return (n < k) & jnp.any(free & (z <= 0.0))
+
+        def inner_body(inner):
+            x, free, z, n = inner
+            blocking = free & (z <= 0.0)
+            ratio = jnp.where(blocking, x / jnp.where(blocking, x - z, 1.0), jnp.inf)
+            alpha = jnp.clip(jnp.min(ratio), 0.0, 1.0)
+            x = x + alpha * (z - x)
+            free = free & ~(blocking & (ratio <= alpha))    # the unknowns the step took to 0 leave
+            x = jnp.where(free, x, 0.0)
+            return x, free, solve(free), n + 1
+
+        x, free, z, _ = jax.lax.while_loop(inner_cond, inner_body, (x, free, solve(free), 0))
+        return jnp.where(free, z, 0.0), free, it + 1
+
+    x0, free0 = jnp.zeros(k, gram.dtype), jnp.zeros(k, bool)
+    x, free, _ = jax.lax.while_loop(outer_cond, outer_body, (x0, free0, 0))
+    return x, free
+
+
+def _nonnegative_vp_residual_and_jacobian(params, data):
+    """Variable projection under ``amplitudes ≥ 0``: per channel, the amplitudes are the non-negative
+    least-squares ones (:func:`_nnls`), and the residual and its Jacobian are the variable projection's on
+    their free set (:func:`fitting._varpro.residual_and_jacobian`; exact wherever the free set does not
+    change, which is everywhere but on a set of measure zero)."""
     normals, target, active, values = data
-    a, d = _design_and_partials(params[:2], normals, active, values)
-    m, k = a.shape
-    weights = jnp.square(params[2]) * active[:, None]                          # (K, C)
-    r = a @ weights - target
-    channels = r.shape[1]
-    jac_lobes = (d[:, None, :, :] * weights.T[None, :, :, None]).reshape(m, channels, 4 * k)
-    own_channel = np.eye(channels)                                             # (C, C)
-    jac_amp = (a[:, None, :, None] * (2.0 * params[2])[None, None] * own_channel[None, :, None, :])
-    return r, jnp.concatenate([jac_lobes, jac_amp.reshape(m, channels, k * channels)], axis=-1)
+    a, d = _design_and_partials(params, normals, active, values)
+    finite = jnp.all(jnp.isfinite(a)) & jnp.all(jnp.isfinite(d))
+    a, d = jnp.where(finite, a, 0.0), jnp.where(finite, d, 0.0)
+    count = jnp.maximum(jnp.sum(active), 1.0)
+    gram = a.T @ a
+    gram = gram + AMPLITUDE_RIDGE * jnp.trace(gram) / count * jnp.eye(gram.shape[0], dtype=gram.dtype)
+
+    def channel(b):
+        _, free = _nnls(gram, a.T @ b, active)
+        keep = free.astype(a.dtype)
+        r, jac, _ = _varpro.residual_and_jacobian(a * keep, d * keep[None, :, None], b[:, None], keep,
+                                                  AMPLITUDE_RIDGE, count)
+        return r[:, 0], jac[:, 0]
+
+    r, jac = jax.vmap(channel, in_axes=1, out_axes=1)(target)                 # (M, C), (M, C, 4K)
+    return jnp.where(finite, r, 1e6), jnp.where(finite, jac, 0.0)
 
 
 def _flatten_tangent(tangents):
-    raw, phase = tangents[:2]
-    lobes = jnp.concatenate([raw, phase[:, None]], axis=-1).reshape(-1)
-    return lobes if len(tangents) == 2 else jnp.concatenate([lobes, tangents[2].reshape(-1)])
+    raw, phase = tangents
+    return jnp.concatenate([raw, phase[:, None]], axis=-1).reshape(-1)
 
 
 #: the residuals Levenberg–Marquardt refines (module doc): the lobes with the amplitudes projected out, and
 #: every number at once with the amplitudes as squares (the non-negative family)
 _residual = _varpro.with_jacobian(_vp_residual_and_jacobian, _flatten_tangent, _gauge)
-_joint_residual = _varpro.with_jacobian(_joint_residual_and_jacobian, _flatten_tangent, _gauge)
+_nonnegative_residual = _varpro.with_jacobian(_nonnegative_vp_residual_and_jacobian, _flatten_tangent, _gauge)
 
 
 #: the trust region's update (optimistix's ClassicalTrustRegion): a step is accepted where the cost falls by
@@ -288,7 +341,7 @@ class _LevenbergMarquardt(optx.AbstractGaussNewton):
 
 @functools.partial(jax.jit, static_argnums=(0, 6))
 def _refine(residual, params0, normals, target, active, values, max_steps):
-    """Levenberg–Marquardt on ``residual`` (:data:`_residual` or :data:`_joint_residual`); the lobes are
+    """Levenberg–Marquardt on ``residual`` (:data:`_residual` or :data:`_nonnegative_residual`); the lobes are
     padded to a bucket and masked by ``active`` so that few compilations serve every K. The damped steps
     are solved by Cholesky on the normal equations (:func:`_gauge` keeps them positive definite):
     float64, 4K–9K unknowns, the damping bounded below: half the cost of a QR of the tall Jacobian."""
@@ -355,10 +408,10 @@ def fit_lobes(normals: np.ndarray, target: np.ndarray, max_lobes: int, *, nonneg
     ``max_lobes`` or as soon as ``enough(fit)`` says a fit is good enough. ``converged``: the refinement
     met its stopping rule within ``max_steps`` Levenberg–Marquardt steps (otherwise its last iterate is
     kept all the same). The axes and sharpness are
-    refined with the amplitudes projected out (:func:`_residual`), and the amplitudes are then the least-
-    squares ones at those lobes; with ``nonnegative`` every number is refined at once, the amplitudes
-    as squares (:func:`_joint_residual`; projecting them out, then non-negative least squares, needed 8
-    lobes where the joint fit needs 4 on pedestrian_overpass).
+    refined with the amplitudes projected out (:data:`_residual`), and the amplitudes are then the least-
+    squares ones at those lobes; with ``nonnegative`` the projected amplitudes are the non-negative least-
+    squares ones inside the refinement too (:data:`_nonnegative_residual`; refining with free amplitudes
+    and only then solving them non-negatively needed 8 lobes where 4 do on pedestrian_overpass).
     """
     scale = float(np.mean(np.abs(target))) or 1.0
     b = np.asarray(target, np.float64) / scale
@@ -380,23 +433,14 @@ def fit_lobes(normals: np.ndarray, target: np.ndarray, max_lobes: int, *, nonneg
             phases = np.append([_sharpness_parameter(float(l)) for l in sharp], np.zeros(pad - k))
             params0 = (to_device(axes_p), to_device(phases))
             mask = to_device(np.arange(pad) < k, np.float64)
-            if nonnegative:
-                start = _amplitudes(design_numpy(normals, axes, sharp), b, True)
-                # square roots, kept off zero so that the refinement can move them
-                start = np.vstack([np.sqrt(np.maximum(start, 1e-3)), np.zeros((pad - k, b.shape[1]))])
-                params0 += (to_device(start),)
-                value, result, steps = _refine(_joint_residual, params0, n, b_jax, mask, table, max_steps)
-            else:
-                value, result, steps = _refine(_residual, params0, n, b_jax, mask, table, max_steps)
+            residual = _nonnegative_residual if nonnegative else _residual
+            value, result, steps = _refine(residual, params0, n, b_jax, mask, table, max_steps)
             refined = [v[:k] for v in _unpack_numpy(*value[:2])]
             finite = all(np.all(np.isfinite(v)) for v in refined)
             ok = bool(result == optx.RESULTS.successful) and finite
             if finite:  # Levenberg–Marquardt only accepts steps that lower the cost: its last iterate is
                 axes, sharp = refined  # better than the start even where the step budget ran out
-            if nonnegative and finite:
-                amps = np.square(np.asarray(value[2]))[:k]
-            else:
-                amps = _amplitudes(design_numpy(normals, axes, sharp), b, nonnegative)
+            amps = _amplitudes(design_numpy(normals, axes, sharp), b, nonnegative)
             fits.append((axes.copy(), sharp.copy(), amps * scale, ok, int(steps)))
             if enough is not None and enough(fits[-1]):
                 break

@@ -1021,14 +1021,24 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
                                      texture_reads=fam.shader["texture_reads"], converged=fam.converged)
             candidates.append(cand)
             models.append([cand, None, None, (fam, tuple(lights_k))])
+            return cand
 
+        lobes_met = None  # the fewest lobes a free SG model met the tolerance with
         for name in (lm.AUTO_FAMILIES if family == "auto" else (family,)):
             max_lobes = lm.MAX_SG_LOBES
             if name.startswith("sg") and family == "auto" and prefer == "parameters" and sh_params:
                 max_lobes = min(max_lobes, (min(sh_params) - 1) // (3 + channels))
-                if max_lobes < 1:
-                    continue  # no SG model could store fewer numbers than an SH one that meets the tolerance
-            family_candidate(name, () if family == "auto" else tuple(extracted[:lights]) if lights else (), max_lobes)
+            if name == "sg_nonnegative" and family == "auto" and lobes_met is not None:
+                # non-negative lobes are worth trying only with fewer of them (each lobe costs as many numbers
+                # and shader work as a free one): its greedy path differs, and on quarry 4 meet 1 % where free
+                # SG needed 5
+                max_lobes = min(max_lobes, lobes_met - 1)
+            if name.startswith("sg") and family == "auto" and max_lobes < 1:
+                continue  # no SG model could be cheaper than one already found
+            cand = family_candidate(name, () if family == "auto" else tuple(extracted[:lights]) if lights else (),
+                                    max_lobes)
+            if name == "sg" and cand.meets_tolerance and cand.converged:
+                lobes_met = cand.parameters // (3 + channels)
         if family == "auto" and counts and max(counts) > 0:
             # the brightest extracted light (its measured power) with an SG remainder: a sun casts its
             # shadow and a few lobes hold the sky (the light fitted first, the lobes to what it leaves).

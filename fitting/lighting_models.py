@@ -48,8 +48,8 @@ FAMILIES = ("sh1", "sh2", "zh3", "ambient_cube", "sg", "sg_nonnegative")
 #: the families that are one linear solve (the default of :func:`compare_families`; SG fits refine)
 LINEAR_FAMILIES = ("sh1", "sh2", "zh3", "ambient_cube")
 #: what ``fit_lighting(family="auto")`` tries beside its SH search (SH orders 1 and 2 are in that search
-#: already, as projections; non-negative SG costs seconds where free SG costs a tenth of that)
-AUTO_FAMILIES = ("zh3", "ambient_cube", "sg")
+#: already, as projections; non-negative SG only with fewer lobes than free SG met the tolerance with)
+AUTO_FAMILIES = ("zh3", "ambient_cube", "sg", "sg_nonnegative")
 #: the most spherical-Gaussian lobes a fit may use, and the error (on the fit grid) that stops adding them
 MAX_SG_LOBES = 8
 SG_TOLERANCE = 0.01

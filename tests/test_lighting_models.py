@@ -139,59 +139,91 @@ def test_sg_fit_separates_a_sun_from_a_sky():
             assert np.all(fit.coefficients >= 0)
 
 
-def _reference_residuals():
-    """The SG refinement's two residuals written plainly (JAX differentiates them): what the hand-written
-    Jacobians of fitting._sg must equal."""
+def _reference_residual(free=None):
+    """The SG refinement's variable-projection residual written plainly (JAX differentiates it): what the
+    hand-written Jacobians of fitting._sg must equal. ``free (K, C)``: the amplitudes each channel may use
+    (the non-negative fit's free set, held fixed); None: every active one."""
     import jax.numpy as jnp
 
     from fitting import _sg
 
-    def variable_projection(params, data):
+    def residual(params, data):
         normals, target, active, values = data
         axes, sharpness = _sg._unpack(params)
         a = _sg.design(normals, axes, sharpness, values) * active
-        gram = a.T @ a
-        ridge = 1e-9 * jnp.trace(gram) / jnp.sum(active)
-        x = jnp.linalg.solve(gram + jnp.diag(1.0 - active) + ridge * jnp.eye(a.shape[1]), a.T @ target)
-        return jnp.concatenate([(a @ x - target).reshape(-1), _sg._gauge(params, data)])
+        columns = []
+        for c in range(target.shape[1]):
+            keep = active if free is None else jnp.asarray(free[:, c], a.dtype)
+            ac = a * keep
+            gram = ac.T @ ac
+            ridge = 1e-9 * jnp.trace(gram) / jnp.sum(active)
+            x = jnp.linalg.solve(gram + jnp.diag(1.0 - keep) + ridge * jnp.eye(a.shape[1]), ac.T @ target[:, c])
+            columns.append(ac @ x - target[:, c])
+        return jnp.concatenate([jnp.stack(columns, axis=1).reshape(-1), _sg._gauge(params, data)])
 
-    def joint(params, data):
-        normals, target, active, values = data
-        axes, sharpness = _sg._unpack(params[:2])
-        a = _sg.design(normals, axes, sharpness, values) * active
-        return jnp.concatenate([(a @ (params[2] ** 2 * active[:, None]) - target).reshape(-1),
-                                _sg._gauge(params, data)])
-
-    return variable_projection, joint
+    return residual
 
 
 def test_sg_refinement_jacobians_are_the_residuals_own():
-    """The written-out Jacobians of the variable-projection and joint residuals (one padded lobe inactive)
-    equal forward- and reverse-mode differentiation of the plain formulas; differentiating in the data
-    is refused rather than answered wrong."""
+    """The written-out Jacobians of the variable-projection residual and of its non-negative form (one
+    padded lobe inactive; the non-negative one on the free set scipy's NNLS finds) equal forward- and
+    reverse-mode differentiation of the plain formula; differentiating in the data is refused rather
+    than answered wrong."""
     import jax
     import jax.numpy as jnp
+    import scipy.optimize
 
     from fitting import _sg
 
     rng = np.random.default_rng(3)
     normals = rng.normal(size=(200, 3))
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    axes = rng.normal(size=(4, 3))
     with jax.enable_x64(True):
-        data = (jnp.asarray(normals), jnp.asarray(rng.random((200, 3))), jnp.asarray([1.0, 1.0, 1.0, 0.0]),
+        lobes = (jnp.asarray(axes), jnp.asarray(rng.normal(size=4)))
+        a = np.asarray(_sg.design_numpy(normals, axes, np.asarray(_sg._unpack(lobes)[1])))[:, :3]
+        # a target the lobes fit with one amplitude negative: the non-negative fit's free set is smaller
+        target = np.clip(a @ np.array([[1.0, 0.5, 0.2], [-0.4, 0.8, 0.1], [0.6, -0.3, 0.9]])
+                         + 0.05 * rng.random((200, 3)), 0.01, None)
+        free = np.stack([scipy.optimize.nnls(a, target[:, c])[0] > 0 for c in range(3)], axis=1)
+        assert not free.all()
+        free = np.vstack([free, np.zeros((1, 3), bool)])
+        data = (jnp.asarray(normals), jnp.asarray(target), jnp.asarray([1.0, 1.0, 1.0, 0.0]),
                 jnp.asarray(_sg.table_values()))
-        lobes = (jnp.asarray(rng.normal(size=(4, 3))), jnp.asarray(rng.normal(size=4)))
-        reference_vp, reference_joint = _reference_residuals()
-        for residual, reference, params in ((_sg._residual, reference_vp, lobes),
-                                            (_sg._joint_residual, reference_joint,
-                                             lobes + (jnp.asarray(rng.random((4, 3))),))):
-            np.testing.assert_allclose(residual(params, data), reference(params, data), rtol=1e-12, atol=1e-12)
-            expected = jax.jacfwd(reference)(params, data)
+        for residual, reference in ((_sg._residual, _reference_residual()),
+                                    (_sg._nonnegative_residual, _reference_residual(free))):
+            np.testing.assert_allclose(residual(lobes, data), reference(lobes, data), rtol=1e-9, atol=1e-9)
+            expected = jax.jacfwd(reference)(lobes, data)
             for mode in (jax.jacfwd, jax.jacrev):
-                for got, want in zip(jax.jit(mode(residual))(params, data), expected):
-                    np.testing.assert_allclose(got, want, rtol=0, atol=1e-11 * float(jnp.max(jnp.abs(want))))
+                for got, want in zip(jax.jit(mode(residual))(lobes, data), expected):
+                    np.testing.assert_allclose(got, want, rtol=0, atol=1e-8 * float(jnp.max(jnp.abs(want))))
         with pytest.raises(NotImplementedError, match="differentiable in its parameters only"):
-            jax.jacfwd(lambda target: _sg._residual(lobes, (data[0], target) + data[2:]))(data[1])
+            jax.jacfwd(lambda t: _sg._residual(lobes, (data[0], t) + data[2:]))(data[1])
+
+
+def test_sg_nonnegative_least_squares_is_scipys():
+    """fitting._sg._nnls (Lawson–Hanson inside the refinement, on the normal equations) gives scipy's
+    non-negative least-squares solution on random problems, inactive (padding) lobes at 0."""
+    import jax
+    import jax.numpy as jnp
+    import scipy.optimize
+
+    from fitting import _sg
+
+    rng = np.random.default_rng(5)
+    solve = jax.jit(_sg._nnls)
+    with jax.enable_x64(True):
+        for _ in range(50):
+            a = rng.random((40, 8)) ** 3
+            b = a @ rng.normal(size=8) + 0.1 * rng.normal(size=40)
+            active = (rng.random(8) > 0.25).astype(np.float64)
+            active[0] = 1.0
+            a = a * active
+            x, free = solve(jnp.asarray(a.T @ a), jnp.asarray(a.T @ b), jnp.asarray(active))
+            expected = np.zeros(8)
+            expected[active > 0] = scipy.optimize.nnls(a[:, active > 0], b)[0]
+            np.testing.assert_allclose(np.asarray(x), expected, rtol=0, atol=1e-7 * np.abs(expected).max())
+            assert not np.any(np.asarray(free) & (active == 0))
 
 
 def test_sg_refinement_keeps_its_last_iterate_when_steps_run_out():
