@@ -38,7 +38,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from . import _varpro
+from . import _traced, _varpro
 from .lighting import _luminance
 from .sh import to_device
 
@@ -339,16 +339,35 @@ class _LevenbergMarquardt(optx.AbstractGaussNewton):
     verbose: object = lambda **kwargs: None  # noqa: E731 - optimistix calls it with the step's numbers
 
 
-@functools.partial(jax.jit, static_argnums=(0, 6))
-def _refine(residual, params0, normals, target, active, values, max_steps):
+def _refine_impl(residual, params0, normals, target, active, values, max_steps):
     """Levenberg–Marquardt on ``residual`` (:data:`_residual` or :data:`_nonnegative_residual`); the lobes are
     padded to a bucket and masked by ``active`` so that few compilations serve every K. The damped steps
     are solved by Cholesky on the normal equations (:func:`_gauge` keeps them positive definite):
-    float64, 4K–9K unknowns, the damping bounded below: half the cost of a QR of the tall Jacobian."""
+    float64, 4K–8K unknowns, the damping bounded below: half the cost of a QR of the tall Jacobian.
+    Returns ``(parameters, converged, steps)``, the result code compared here (traced: a comparison
+    outside would compile an eager operation each time)."""
     solver = _LevenbergMarquardt(rtol=REFINE_RTOL, atol=REFINE_ATOL)
     sol = optx.least_squares(residual, solver, params0, args=(normals, target, active, values),
                              max_steps=max_steps, throw=False)
-    return sol.value, sol.result, sol.stats["num_steps"]
+    return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+
+
+_refine = jax.jit(_refine_impl, static_argnums=(0, 6))
+
+
+@jax.jit
+def _refine_lobes(raw, phase, normals, target, active, values):
+    """:func:`_refine_impl` of :data:`_residual` at the default step budget, on flat array arguments and
+    without static ones, so that :func:`fitting._traced.call` keeps its traced program on disk (tracing and
+    lowering one lobe bucket's refinement took 0.7–0.9 s in every new process, the XLA cache
+    notwithstanding)."""
+    return _refine_impl(_residual, (raw, phase), normals, target, active, values, REFINE_MAX_STEPS)
+
+
+@jax.jit
+def _refine_nonnegative_lobes(raw, phase, normals, target, active, values):
+    """:func:`_refine_lobes` of :data:`_nonnegative_residual`."""
+    return _refine_impl(_nonnegative_residual, (raw, phase), normals, target, active, values, REFINE_MAX_STEPS)
 
 
 def _sharpness_parameter(lam: float) -> float:
@@ -433,11 +452,15 @@ def fit_lobes(normals: np.ndarray, target: np.ndarray, max_lobes: int, *, nonneg
             phases = np.append([_sharpness_parameter(float(l)) for l in sharp], np.zeros(pad - k))
             params0 = (to_device(axes_p), to_device(phases))
             mask = to_device(np.arange(pad) < k, np.float64)
-            residual = _nonnegative_residual if nonnegative else _residual
-            value, result, steps = _refine(residual, params0, n, b_jax, mask, table, max_steps)
+            if max_steps == REFINE_MAX_STEPS:
+                program = _refine_nonnegative_lobes if nonnegative else _refine_lobes
+                value, successful, steps = _traced.call(program, *params0, n, b_jax, mask, table)
+            else:
+                residual = _nonnegative_residual if nonnegative else _residual
+                value, successful, steps = _refine(residual, params0, n, b_jax, mask, table, max_steps)
             refined = [v[:k] for v in _unpack_numpy(*value[:2])]
             finite = all(np.all(np.isfinite(v)) for v in refined)
-            ok = bool(result == optx.RESULTS.successful) and finite
+            ok = bool(successful) and finite
             if finite:  # Levenberg–Marquardt only accepts steps that lower the cost: its last iterate is
                 axes, sharp = refined  # better than the start even where the step budget ran out
             amps = _amplitudes(design_numpy(normals, axes, sharp), b, nonnegative)

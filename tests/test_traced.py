@@ -107,3 +107,28 @@ def test_a_damaged_file_is_replaced_and_the_switch_turns_it_off(cache_dir, monke
         for a, b in zip(want, off):
             np.testing.assert_array_equal(a, b)
     assert not list(cache_dir.glob(".tmp-*"))
+
+
+@pytest.mark.parametrize("nonnegative", [False, True])
+def test_sg_refinement_goes_through_the_trace_cache(cache_dir, monkeypatch, nonnegative):
+    """fitting._sg.fit_lobes refines through the trace cache (one exported program per lobe bucket: tracing
+    one took 0.7–0.9 s in every new process) and fits the same bytes as with the cache off."""
+    from fitting import _sg
+    from fitting.lighting import normal_grid
+
+    normals = normal_grid(32, 16)
+    sun, sky = np.array([0.6, 0.5, -0.62]), np.array([-0.2, 0.95, 0.24])
+    sun, sky = sun / np.linalg.norm(sun), sky / np.linalg.norm(sky)
+    target = (_sg.exact_irradiance(normals @ sun, 30.0)[:, None] * np.array([5.0, 4.5, 4.0])
+              + _sg.exact_irradiance(normals @ sky, 1.5)[:, None] * np.array([0.3, 0.4, 0.6]))
+    cached = _sg.fit_lobes(normals, target, 3, nonnegative=nonnegative)
+    assert _traced.STATS["exported"] == 2 and _traced.STATS["fallback"] == 0    # buckets of 2 and 4 lobes
+    name = "_refine_nonnegative_lobes" if nonnegative else "_refine_lobes"
+    assert len(list(cache_dir.glob(f"{name}-*.bin"))) == 2
+    monkeypatch.setenv("SONDA_TRACE_CACHE", "0")
+    plain = _sg.fit_lobes(normals, target, 3, nonnegative=nonnegative)
+    assert len(cached) == 3 and cached[1][3]                  # converged fits, not stubs
+    for a, b in zip(cached, plain):
+        for x, y in zip(a[:3], b[:3]):
+            np.testing.assert_array_equal(x, y)
+        assert a[3:] == b[3:]
