@@ -28,7 +28,8 @@ were tried and read worse), and no probe outside them has tested the choice. Rea
 cross-validated, not as a fresh test set's.
 
 Inverse lighting: a photo of a white object under each held-out probe (1 % noise), order-2
-lighting by :func:`fitting.inverse_lighting` with the held-out prior (its data weight tuned on the
+lighting (for the bunny also order 6 with the prior and order 4 without) by
+:func:`fitting.inverse_lighting` with the held-out prior (its data weight tuned on the
 other probes' simulated photos) and without (the best of ``λ = 1e-4, 1e-2, 1``, chosen with the
 truth). Objects: a box's corner (its +X, +Y and +Z faces: three normals) and the Stanford bunny
 seen from +Z (its front-facing vertex normals stand for the pixels; no self-shadowing).
@@ -57,6 +58,8 @@ NAME = "lighting_prior"
 TASKS = (("upper", 0.0), ("view90", 0.0), ("view90", 0.25), ("view90", 0.5), ("view90", 0.75), ("photographer", 0.0))
 STRENGTHS = (1e-3, 1e-2, 1e-1)
 TARGETS = {"upper": (0.10, 0.20), "view90": (0.35, None)}
+#: the bunny's inverse lighting beyond order 2: the prior's answer at its own order, the plain fit at order 4
+HIGH_ORDER, HIGH_FREE_ORDER = 6, 4
 
 
 def _probes():
@@ -89,9 +92,10 @@ def _bunny_normals() -> np.ndarray:
     return n[n[:, 2] > 0.05]
 
 
-def _inverse(image, prior, normals, pixel_normals):
-    """Order-2 irradiance error of inverse lighting from a white object's photo (``pixel_normals``, 1 % noise),
-    with the prior and without it (the best of three Laplacian strengths, picked with the truth)."""
+def _inverse(image, prior, normals, pixel_normals, order: int = 2, free_order: int | None = None):
+    """Irradiance error of inverse lighting from a white object's photo (``pixel_normals``, 1 % noise), with the
+    prior at ``order`` and without it at ``free_order`` (default ``order``; the best of three Laplacian
+    strengths, picked with the truth)."""
     from fitting import eval_sh, inverse_lighting, irradiance_error, irradiance_sh
 
     h, w = image.shape[:2]
@@ -105,8 +109,9 @@ def _inverse(image, prior, normals, pixel_normals):
     def error(fit):
         return irradiance_error(eval_sh(irradiance_sh(fit.coefficients), normals.astype(np.float32)), truth)["mean"]
 
-    with_prior = error(inverse_lighting(pixel_normals, photo, 2, prior=prior))
-    without = min(error(inverse_lighting(pixel_normals, photo, 2, regularization=lam))
+    with_prior = error(inverse_lighting(pixel_normals, photo, order, prior=prior))
+    without = min(error(inverse_lighting(pixel_normals, photo, order if free_order is None else free_order,
+                                         regularization=lam))
                   for lam in (1e-4, 1e-2, 1.0))
     return with_prior, without
 
@@ -157,7 +162,8 @@ def run(out: Path, *, quick: bool = False) -> Result:
                 uniform = float(np.mean(np.abs(true_y - np.median(true_y))) / np.mean(true_y))
                 views.append((name, heading, "yes" if lit else "no", completed, uniform))
         inverse_rows.append((name, *_inverse(image, prior, normals, np.eye(3)),
-                             *_inverse(image, prior, normals, bunny)))
+                             *_inverse(image, prior, normals, bunny),
+                             *_inverse(image, prior, normals, bunny, HIGH_ORDER, HIGH_FREE_ORDER)))
         floors.append(lm.fit_family("sh2", lm.references(image)).error["mean"])
         log_progress(NAME, f"{name}: prior of {prior.components} components, beta {prior.beta:g}")
 
@@ -177,6 +183,8 @@ def run(out: Path, *, quick: bool = False) -> Result:
     inv_plain = np.array([r[2] for r in inverse_rows])
     bun_prior = np.array([r[3] for r in inverse_rows])
     bun_plain = np.array([r[4] for r in inverse_rows])
+    bun_prior_high = np.array([r[5] for r in inverse_rows])
+    bun_plain_high = np.array([r[6] for r in inverse_rows])
     bounds = []
     for label, flag in (("brightest pixel in the view", "yes"), ("brightest pixel outside it", "no")):
         picked = [v for v in views if v[2] == flag]
@@ -204,7 +212,11 @@ def run(out: Path, *, quick: bool = False) -> Result:
                 f"the sun is. The order-2 SH fitted to the whole sphere's irradiance errs by a median {floor:.3f}, "
                 f"so halving the bunny's {np.median(bun_plain):.3f} asks for {np.median(bun_plain) / 2:.3f}; on "
                 f"{int(np.sum(bun_plain / 2 < np.asarray(floors)))}/{len(floors)} probes half the prior-free error "
-                f"is below that probe's own whole-sphere order-2 error, which no order-2 answer beats.")
+                f"is below that probe's own whole-sphere order-2 error, which no order-2 answer beats. Beyond "
+                f"order 2 the bunny's error is {np.median(bun_plain_high):.3f} without the prior (order "
+                f"{HIGH_FREE_ORDER}) and {np.median(bun_prior_high):.3f} with it (order {HIGH_ORDER}): the prior "
+                f"is {'better' if np.median(bun_prior_high) < np.median(bun_plain_high) else 'no better'} there "
+                f"(better on {int(np.sum(bun_prior_high < bun_plain_high))}/{len(inverse_rows)} probes).")
     sections = [
         ("Median and worst over probes", markdown_table(
             ["observed", "prior: completed, median", "worst", "prior: SH 2, median", "worst",
@@ -214,9 +226,10 @@ def run(out: Path, *, quick: bool = False) -> Result:
             bounds)),
         ("Hyperparameters chosen per held-out probe (from the other probes only)", markdown_table(
             ["held out", "components", "beta", "posterior scale", "inverse beta"], chosen)),
-        ("Inverse lighting from a photo of a white object (order 2)", markdown_table(
+        ("Inverse lighting from a photo of a white object", markdown_table(
             ["held out", "box corner: with the prior", "without (oracle λ)", "bunny: with the prior",
-             "without (oracle λ)", "order 2 fitted to the whole sphere"],
+             "without (oracle λ)", f"bunny, order {HIGH_ORDER}: with the prior",
+             f"order {HIGH_FREE_ORDER}: without (oracle λ)", "order 2 fitted to the whole sphere"],
             [row + (f,) for row, f in zip(inverse_rows, floors)])),
         ("Every probe × observation", markdown_table(
             ["probe", "observed", "heading (turns)", "prior: completed", "prior: SH 2", "no prior", "coverage"],
