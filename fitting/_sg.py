@@ -225,16 +225,21 @@ def _gauge(params, data):
 AMPLITUDE_RIDGE = 1e-9
 
 
-def _vp_residual_and_jacobian(params, data):
-    """Variable projection with its exact Jacobian (:func:`fitting._varpro.residual_and_jacobian`): the
-    amplitudes solved for the lobes, ridged by :data:`AMPLITUDE_RIDGE`. A design made non-finite by a
-    trial step (an axis through zero) gives a huge residual, which Levenberg–Marquardt rejects."""
-    normals, target, active, values = data
+def _finite_design(params, data):
+    """:func:`_design_and_partials` zeroed where a trial step (an axis through zero) made it non-finite, and
+    whether it was finite: such a step is given a huge residual, which Levenberg–Marquardt rejects."""
+    normals, _, active, values = data
     a, d = _design_and_partials(params, normals, active, values)
     finite = jnp.all(jnp.isfinite(a)) & jnp.all(jnp.isfinite(d))
-    a, d = jnp.where(finite, a, 0.0), jnp.where(finite, d, 0.0)
-    r, jac, _ = _varpro.residual_and_jacobian(a, d, target, active, AMPLITUDE_RIDGE,
-                                              jnp.maximum(jnp.sum(active), 1.0))
+    return jnp.where(finite, a, 0.0), jnp.where(finite, d, 0.0), finite
+
+
+def _vp_residual_and_jacobian(params, data):
+    """Variable projection with its exact Jacobian (:func:`fitting._varpro.residual_and_jacobian`): the
+    amplitudes solved for the lobes, ridged by :data:`AMPLITUDE_RIDGE`."""
+    target, active = data[1], data[2]
+    a, d, finite = _finite_design(params, data)
+    r, jac = _varpro.residual_and_jacobian(a, d, target, active, AMPLITUDE_RIDGE, jnp.maximum(jnp.sum(active), 1.0))
     return jnp.where(finite, r, 1e6), jnp.where(finite, jac, 0.0)
 
 
@@ -289,10 +294,8 @@ def _nonnegative_vp_residual_and_jacobian(params, data):
     least-squares ones (:func:`_nnls`), and the residual and its Jacobian are the variable projection's on
     their free set (:func:`fitting._varpro.residual_and_jacobian`; exact wherever the free set does not
     change, which is everywhere but on a set of measure zero)."""
-    normals, target, active, values = data
-    a, d = _design_and_partials(params, normals, active, values)
-    finite = jnp.all(jnp.isfinite(a)) & jnp.all(jnp.isfinite(d))
-    a, d = jnp.where(finite, a, 0.0), jnp.where(finite, d, 0.0)
+    target, active = data[1], data[2]
+    a, d, finite = _finite_design(params, data)
     count = jnp.maximum(jnp.sum(active), 1.0)
     gram = a.T @ a
     gram = gram + AMPLITUDE_RIDGE * jnp.trace(gram) / count * jnp.eye(gram.shape[0], dtype=gram.dtype)
@@ -300,8 +303,8 @@ def _nonnegative_vp_residual_and_jacobian(params, data):
     def channel(b):
         _, free = _nnls(gram, a.T @ b, active)
         keep = free.astype(a.dtype)
-        r, jac, _ = _varpro.residual_and_jacobian(a * keep, d * keep[None, :, None], b[:, None], keep,
-                                                  AMPLITUDE_RIDGE, count)
+        r, jac = _varpro.residual_and_jacobian(a * keep, d * keep[None, :, None], b[:, None], keep,
+                                               AMPLITUDE_RIDGE, count)
         return r[:, 0], jac[:, 0]
 
     r, jac = jax.vmap(channel, in_axes=1, out_axes=1)(target)                 # (M, C), (M, C, 4K)

@@ -25,7 +25,7 @@ import numpy as np
 
 
 def residual_and_jacobian(a, partials, target, keep, ridge: float, divisor=1.0):
-    """``(r (M, C), ∂r/∂θ (M, C, K·P), x (N, C))`` (module doc) for ``a (M, N)`` (padding columns already
+    """``(r (M, C), ∂r/∂θ (M, C, K·P))`` (module doc) for ``a (M, N)`` (padding columns already
     zeroed), ``partials (M, K, P)`` = ∂a_mk/∂θ_kp (zero for padding), ``target (M, C)``, ``keep (N,)``.
     Parameter index ``k·P + p``."""
     m, n = a.shape
@@ -45,7 +45,7 @@ def residual_and_jacobian(a, partials, target, keep, ridge: float, divisor=1.0):
     rhs = -own[:, None, :] * d_r[None] - d_a[:, None, :] * x_k[None] - x[:, :, None] * d_ridge[None, None]
     dx = jax.scipy.linalg.cho_solve(factor, rhs.reshape(n, -1))                 # (N, C·KP)
     jac = d[:, None, :] * x_k[None] + (a @ dx).reshape(m, channels, -1)          # (M, C, K·P)
-    return r, jac, x
+    return r, jac
 
 
 def _is_zero(t) -> bool:

@@ -514,11 +514,19 @@ def _even_bands_mask(order: int) -> np.ndarray:
     return clamped_cosine_coefficients(order)[band_of_index(order)] != 0
 
 
+def _light_directions(angles):
+    """``d = (sin θ sin φ, cos θ, −sin θ cos φ)`` for ``angles (K, 2)`` of (θ, φ), and ``∂d/∂θ``, ``∂d/∂φ``:
+    three ``(K, 3)`` arrays."""
+    theta, phi = angles[:, 0], angles[:, 1]
+    st, ct, sp, cp = jnp.sin(theta), jnp.cos(theta), jnp.sin(phi), jnp.cos(phi)
+    return (jnp.stack([st * sp, ct, -st * cp], -1), jnp.stack([ct * sp, -st, -ct * cp], -1),
+            jnp.stack([st * cp, jnp.zeros_like(st), st * sp], -1))
+
+
 def _light_design(angles, normals, even_basis):
     """Columns of the irradiance model: K clamped cosines, then the SH bands with Â_l ≠ 0 (``even_basis``,
     :func:`_even_basis`: they do not depend on the lights, so they are data, not recomputed each step)."""
-    theta, phi = angles[:, 0], angles[:, 1]
-    dirs = jnp.stack([jnp.sin(theta) * jnp.sin(phi), jnp.cos(theta), -jnp.sin(theta) * jnp.cos(phi)], -1)
+    dirs = _light_directions(angles)[0]
     cosines = jnp.maximum(normals @ dirs.T, 0.0)  # (M, K)
     return jnp.concatenate([cosines, even_basis], axis=1)
 
@@ -550,8 +558,7 @@ def _light_model_solve(angles, normals, even_basis, target, n_lights, n_even):
     light count ≤ K and remainder order ≤ ``top``. Returns (light irradiances
     (P, K, C), SH irradiance coefficients (P, E, C), solve ok (P,)).
     """
-    theta, phi = angles[:, 0], angles[:, 1]
-    dirs = jnp.stack([jnp.sin(theta) * jnp.sin(phi), jnp.cos(theta), -jnp.sin(theta) * jnp.cos(phi)], -1)
+    dirs = _light_directions(angles)[0]
     design = jnp.concatenate([jnp.maximum(normals @ dirs.T, 0.0), even_basis], axis=1)
     k = angles.shape[0]
     full_gram = design.T @ design
@@ -607,18 +614,13 @@ def _projected_kernel(angles, data):
     directions (:func:`fitting._varpro.residual_and_jacobian`). Light k's column is ``max(n·d_k, 0)``, so
     ``∂D_mk/∂θ_k = [n_m·d_k > 0] n_m·∂d_k/∂θ_k`` with ``d = (sin θ sin φ, cos θ, −sin θ cos φ)``."""
     active, normals, even_basis, target = data
-    theta, phi = angles[:, 0], angles[:, 1]
-    st, ct, sp, cp = jnp.sin(theta), jnp.cos(theta), jnp.sin(phi), jnp.cos(phi)
-    dirs = jnp.stack([st * sp, ct, -st * cp], -1)
-    d_theta = jnp.stack([ct * sp, -st, -ct * cp], -1)
-    d_phi = jnp.stack([st * cp, jnp.zeros_like(st), st * sp], -1)
+    dirs, d_theta, d_phi = _light_directions(angles)
     cosine = normals @ dirs.T                                            # (M, K)
     lit = jnp.where(cosine > 0.0, active, 0.0)
     partials = jnp.stack([(normals @ d_theta.T) * lit, (normals @ d_phi.T) * lit], axis=-1)   # (M, K, 2)
     design = jnp.concatenate([jnp.maximum(cosine, 0.0) * active, even_basis], axis=1)
     keep = jnp.concatenate([active, jnp.ones(even_basis.shape[1], active.dtype)])
-    r, jac, _ = _varpro.residual_and_jacobian(design, partials, target, keep, LIGHT_RIDGE)
-    return r, jac
+    return _varpro.residual_and_jacobian(design, partials, target, keep, LIGHT_RIDGE)
 
 
 #: :func:`_projected_solve`'s ridge, relative to the Gram matrix's trace: keeps a light ≈ SH column PD
