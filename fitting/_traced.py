@@ -33,6 +33,11 @@ _CUSTOM_CALLS = ("lapack_dgeqrf_ffi", "lapack_dorgqr_ffi", "lapack_dormqr_ffi", 
                  "lapack_dtrsm_ffi", "lapack_sgeqrf_ffi", "lapack_sorgqr_ffi", "lapack_sormqr_ffi",
                  "lapack_spotrf_ffi", "lapack_strsm_ffi")
 _MEMORY: dict = {}
+#: XLA options of the programs :func:`quick_jit` made, by function name (``call`` compiles their
+#: exported programs with them too)
+_OPTIONS: dict = {}
+#: what :func:`quick_jit` asks XLA for: no LLVM optimisation passes
+QUICK_COMPILE = {"xla_backend_optimization_level": 0}
 #: What this process did, for tests and benchmarks: programs exported, loaded from disk, fallbacks.
 STATS = {"exported": 0, "loaded": 0, "fallback": 0}
 
@@ -56,6 +61,28 @@ def fingerprint() -> str:
     return h.hexdigest()[:32]
 
 
+def _name(jitted) -> str:
+    return f"{getattr(jitted, '__module__', '')}.{getattr(jitted, '__qualname__', repr(jitted))}"
+
+
+def quick_jit(fn):
+    """``jax.jit(fn)`` compiled without LLVM's optimisation passes (:data:`QUICK_COMPILE`), here and
+    through :func:`call`.
+
+    For programs that are costly to compile and cheap to run: a Levenberg–Marquardt loop of a few
+    parameters whose steps are small solves. On the light-direction refinement the passes took 0.3 s
+    of each new process's compile (1.5 → 1.2 s with the tracing) and saved no measurable run time
+    (5–10 ms a fit either way); on the SH basis of 2048 normals they would cost 4.8 → 13 ms a call, so
+    programs of bulk arithmetic keep them. Every caller gets the same program, so results never
+    depend on who compiled it (the compilation cache keys hold the options).
+    """
+    import jax
+
+    jitted = jax.jit(fn, compiler_options=QUICK_COMPILE)
+    _OPTIONS[_name(jitted)] = QUICK_COMPILE
+    return jitted
+
+
 def _folder() -> Path:
     root = Path(os.environ.get("SONDA_CACHE") or Path.home() / ".cache" / "sonda")
     return root / "traced"
@@ -74,7 +101,7 @@ def call(jitted, *args):
         return jitted(*args)
     import jax
 
-    name = f"{getattr(jitted, '__module__', '')}.{getattr(jitted, '__qualname__', repr(jitted))}"
+    name = _name(jitted)
     key = (name, bool(jax.config.jax_enable_x64),
            tuple((tuple(a.shape), str(a.dtype)) for a in args))
     exported = _MEMORY.get(key)
@@ -83,8 +110,11 @@ def call(jitted, *args):
         if exported is None:
             STATS["fallback"] += 1
             return jitted(*args)
+        options = _OPTIONS.get(name)
+        # the exported program compiled as its function would be (quick_jit's options, if any)
+        exported = exported.call if options is None else jax.jit(exported.call, compiler_options=options)
         _MEMORY[key] = exported
-    return exported.call(*args)
+    return exported(*args)
 
 
 def _load_or_export(jitted, key, args):

@@ -631,7 +631,7 @@ LIGHT_RIDGE = 1e-12
 _projected_residual = _varpro.with_jacobian(_projected_kernel, lambda tangent: tangent.reshape(-1))
 
 
-@jax.jit
+@_traced.quick_jit
 def _refine_projected(angles0, active, normals, even_basis, target):
     """Levenberg–Marquardt on the light directions alone (:func:`_projected_residual`), then their
     linear part; the lights padded to a fixed count (``active`` marks the real ones), so that one
@@ -1071,8 +1071,10 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
                               normals, completion, timings, started, reference_done, candidates)
     if cand.lights > 0:  # refine the chosen model's directions (_refine_lights) and re-measure it
         rest_full = rest_coefficients(cand.lights, cand.order)
+        # the search's linear solve starts the refinement: solving it again at the top order was a program of
+        # its own (0.4 s of a light call from empty caches) for numbers the search already has
         ls, c = _remainder_model(extracted[: cand.lights], rest_full, fit_target, cand.order, refine=True, top=top,
-                                 max_lights=max(counts))
+                                 max_lights=max(counts), linear=linear[(cand.lights, cand.order)])
         if window != "none":
             c = window_sh(c, window, target="irradiance")
         before = len(candidates)

@@ -57,6 +57,8 @@ def test_exported_refinement_equals_the_jitted_one_and_is_reused(cache_dir):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a, c)
     assert bool(np.asarray(first[1]))                       # converged: a real solve, not a stub
+    # compiled without LLVM's passes, jitted or exported alike (quick_jit), and still the same bytes
+    assert _traced._OPTIONS[_traced._name(lighting._refine_projected)] == {"xla_backend_optimization_level": 0}
     # a new shape is a new program
     with jax.enable_x64(True):
         bigger = _problem()
