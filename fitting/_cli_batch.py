@@ -47,12 +47,14 @@ def add_parser(subparsers) -> None:
     light = tasks.add_parser("light", help="fit the lighting of every HDR probe in INPUTS (options of `light`)")
     _add_common(light)
     add_fit_options(light)
-    light.set_defaults(func=run)
+    # the parent process computes nothing with JAX (its workers enable the compilation cache themselves):
+    # importing JAX to configure the cache was 0.5-0.8 s before the first worker started
+    light.set_defaults(func=run, compiles=False)
     calibrate = tasks.add_parser("calibrate", help="calibrate every bracket folder (or CSV list) in INPUTS "
                                                    "(options of `calibrate`)")
     _add_common(calibrate)
     add_calibrate_options(calibrate)
-    calibrate.set_defaults(func=run)
+    calibrate.set_defaults(func=run, compiles=False)
 
 
 def run(args: argparse.Namespace) -> int:

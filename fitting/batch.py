@@ -531,7 +531,9 @@ def _write_report(out: Path, task: str, rows: list[dict], elapsed: float, engine
     ax.set_xlabel(label)
     ax.set_ylabel("items")
     ax.set_title(f"{len(ok)} items fitted, {len(failed)} failed")
-    fig.tight_layout()
+    # fixed margins rather than tight_layout, which lays the text out once more to measure it (0.14 s of a
+    # 0.27 s plot, paid once per batch after the last item, whatever the number of workers)
+    fig.subplots_adjust(left=0.1, right=0.97, bottom=0.15, top=0.91)
     with atomic_output(out / "report.md", overwrite=True) as tmp_md, \
             atomic_output(out / "report.png", overwrite=True) as tmp_png:
         tmp_md.write_text("\n".join(lines))

@@ -175,7 +175,8 @@ def run(args: argparse.Namespace) -> int:
     (Ctrl-C's watchdog is installed by :func:`module_main` only, in a ``python -m`` process: a
     Python session that calls ``main()`` keeps its own SIGINT handling.)
     """
-    enable_compilation_cache()
+    if getattr(args, "compiles", True):  # a command whose own process runs no JAX says compiles=False
+        enable_compilation_cache()
     for name, value in vars(args).items():   # found by the reliability run: os calls raise ValueError on NUL
         values = value if isinstance(value, (list, tuple)) else [value]
         if any(isinstance(v, (str, os.PathLike)) and "\x00" in os.fspath(v) for v in values):

@@ -363,3 +363,15 @@ def test_the_batch_parent_process_imports_no_jax():
     assert (module, defined_in) == ("fitting.lighting", "fitting.lighting")
     with pytest.raises(AttributeError, match="has no attribute 'nonesuch'"):
         __import__("fitting").nonesuch
+
+
+def test_the_batch_command_sets_up_no_jax_in_its_parent(tmp_path):
+    """The parent only hands out items: importing JAX to set up a compilation cache it never uses cost
+    0.5–0.8 s before the first worker started. An empty input folder stops the run after that set-up."""
+    (tmp_path / "empty").mkdir()
+    script = ("import sys\nfrom fitting.cli import main\n"
+              f"code = main(['batch', 'calibrate', {str(tmp_path / 'empty')!r}, '--out', {str(tmp_path / 'out')!r}])\n"
+              "print(code, 'jax' in sys.modules)\n")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert proc.stdout.split() == ["2", "False"], proc.stdout + proc.stderr
+    assert "no" in proc.stderr.lower() and "error:" in proc.stderr
