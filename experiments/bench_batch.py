@@ -11,9 +11,13 @@ sRGB curve, half a code of noise) of the same probes. ``batch light`` runs with 
 
 Rows: one-at-a-time CLI calls (``python -m fitting light`` per item, ``--cli`` items, a fresh
 process each: its start-up, imports and compilation are paid every time; the compilation cache
-on disk is warm), the local engine with 1 and 2 workers, and Dask with a 2-worker
-``LocalCluster``. Throughput is items / wall time of the whole command (start-up included); CPU
-per item is the CPU time of the process tree over the items. Each engine run starts from an
+on disk is warm), the local engine with 1 and 2 workers, Dask with a 1- and a 2-worker
+``LocalCluster`` that the command starts and stops itself (``--engine dask --workers N``), and
+Dask on a standing cluster of 1 or 2 workers (``--scheduler ADDRESS``: started before, warmed by
+one batch, kept up, as ``dask scheduler`` and ``dask worker`` run on a real cluster; its
+workers keep their imports and compiled programs from command to command). Throughput is items /
+wall time of the whole command (start-up included); CPU per item is the CPU time of the process
+tree over the items (with a standing cluster, of its worker processes too). Each engine run starts from an
 empty output folder; every row's result columns are checked equal to the first run's. The
 engine runs are repeated ``--rounds`` times, round-robin, and each row gives the median and the
 range: this shared host's speed drifts by a quarter within minutes (two single passes on
@@ -37,6 +41,8 @@ import numpy as np
 import irradiance
 from irradiance import Response, camera
 
+#: the rows of the Dask clusters kept up between commands (:class:`StandingClusters`)
+STANDING = "Dask, standing cluster"
 PROBES = ["quarry_01_1k", "venice_sunset_1k", "royal_esplanade_1k", "pedestrian_overpass_1k"]
 
 
@@ -78,6 +84,54 @@ def timed(command: list[str]) -> tuple[float, float]:
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(command[:6])}… failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
     return wall, cpu
+
+
+class StandingClusters:
+    """Dask clusters started before the timed commands and kept up between them, as ``dask scheduler`` and
+    ``dask worker`` run on a real cluster: one per worker count, each warmed by one batch first, so a timed
+    command (``--scheduler ADDRESS``) finds its workers with the fits imported and compiled. Their CPU time is
+    read from their processes (they are not children that exit, so ``getrusage`` cannot see it)."""
+
+    def __init__(self, counts):
+        import dask
+        from distributed import LocalCluster
+
+        from fitting import batch
+        from irradiance._worker import ONE_THREAD_ENV, one_thread_environment
+
+        self.clusters = {}
+        for n in counts:   # the workers the dask engine would start itself: one thread, no profiler
+            with dask.config.set(batch.DASK_WORKER_CONFIG), one_thread_environment():
+                self.clusters[n] = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                                env=dict(ONE_THREAD_ENV), dashboard_address=None)
+
+    def address(self, n: int) -> str:
+        return self.clusters[n].scheduler_address
+
+    def cpu(self, n: int) -> float:
+        """CPU seconds so far of cluster ``n``'s worker processes and their nannies."""
+        import psutil
+
+        total = 0.0
+        for child in psutil.Process().children(recursive=True):
+            try:
+                if child.pid in self._pids(n):
+                    times = child.cpu_times()
+                    total += times.user + times.system
+            except psutil.NoSuchProcess:
+                pass
+        return total
+
+    def _pids(self, n: int) -> set:
+        info = self.clusters[n].scheduler_info["workers"].values()
+        pids = {w.get("pid") for w in info}
+        import psutil
+
+        return pids | {psutil.Process(p).ppid() for p in pids if p}
+
+    def close(self):
+        for cluster in self.clusters.values():
+            cluster.close()
 
 
 def vmap_projection_check(count: int = 8, order: int = 16, repeats: int = 3) -> str:
@@ -151,11 +205,19 @@ def main() -> None:
                 w, c = timed(command)
                 wall, cpu = wall + w, cpu + c
             rows.append((task, "one CLI call per item", 1, len(singles), len(singles) / wall, cpu / len(singles), "–",
-                         None, None, None, None))
+                         None, None, None, None, None))
             reference = None
+            standing = StandingClusters((1, 2))
+            for n in (1, 2):  # each standing cluster's warm-up: its workers import and compile the fits once
+                warm = root / f"warm-{task}-{n}"
+                timed(py + ["batch", task, *map(str, sorted(inputs.iterdir())[:2 * n]), "--out", str(warm), *options,
+                            "--engine", "dask", "--scheduler", standing.address(n), "--no-progress"])
+                shutil.rmtree(warm)
             configs = [("local engine", ["--workers", "1"], 1), ("local engine", ["--workers", "2"], 2),
                        ("Dask LocalCluster", ["--engine", "dask", "--workers", "1"], 1),
-                       ("Dask LocalCluster", ["--engine", "dask", "--workers", "2"], 2)]
+                       ("Dask LocalCluster", ["--engine", "dask", "--workers", "2"], 2),
+                       (STANDING, ["--engine", "dask", "--scheduler", standing.address(1)], 1),
+                       (STANDING, ["--engine", "dask", "--scheduler", standing.address(2)], 2)]
             runs = {(label, workers): [] for label, _, workers in configs}
             # Round-robin: a slow spell of the host then hits every configuration alike, and each
             # round's 2-worker run is compared with the 1-worker run next to it.
@@ -164,9 +226,13 @@ def main() -> None:
                     out = root / f"out-{task}-{label.split()[0]}-{workers}"
                     command = py + ["batch", task, str(inputs), "--out", str(out), *options, *extra, "--no-progress"]
                     began = time.time()
+                    cluster_cpu = standing.cpu(workers) if label == STANDING else 0.0
                     w, c = timed(command)
+                    if label == STANDING:
+                        c += standing.cpu(workers) - cluster_cpu
                     finished = sorted(os.path.getmtime(f / "row.json") for f in (out / "items").iterdir())
-                    ramp = (finished[0] - began, began + w - finished[-1])
+                    ramp = (finished[0] - began, began + w - finished[-1],
+                            (len(finished) - 1) / max(finished[-1] - finished[0], 1e-9))
                     table = pq.read_table(out / "results.parquet")
                     same = "–"
                     results = table.select(batch.RESULT_COLUMNS[task])
@@ -183,6 +249,7 @@ def main() -> None:
                             name for name in results.column_names if not results[name].equals(reference[name]))
                     runs[label, workers].append((count / w, c / count, same, *ramp))
                     shutil.rmtree(out)
+            standing.close()
             for (label, workers), got in runs.items():
                 rates = [g[0] for g in got]
                 sames = {g[2] for g in got}
@@ -190,7 +257,7 @@ def main() -> None:
                                                    "; ".join(x for x in sames if x.startswith("NO")))
                 rows.append((task, label, workers, count, float(np.median(rates)), float(np.median([g[1] for g in got])),
                              same, float(np.median([g[3] for g in got])), float(np.median([g[4] for g in got])),
-                             (min(rates), max(rates)), rates))
+                             (min(rates), max(rates)), rates, [g[5] for g in got]))
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
@@ -200,27 +267,38 @@ def main() -> None:
     def spread(value):
         return "–" if value is None else f"{value[0]:.2f}–{value[1]:.2f}"
 
+    def steady(value):
+        return "–" if not value else f"{np.median(value):.2f}"
+
     lines = ["| task | how | workers | items | items/s (median) | items/s (range over rounds) | CPU s per item | "
-             "cores busy | s to the first item | s after the last | result columns = 1-worker run |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "cores busy | s to the first item | s after the last | items/s, first to last item "
+             "| result columns = 1-worker run |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     lines += [f"| {t} | {how} | {w} | {n} | {rate:.2f} | {spread(rng)} | {cpu:.2f} | {rate * cpu:.2f} | "
-              f"{seconds(first)} | {seconds(last)} | {same} |"
-              for t, how, w, n, rate, cpu, same, first, last, rng, _ in rows]
+              f"{seconds(first)} | {seconds(last)} | {steady(inner)} | {same} |"
+              for t, how, w, n, rate, cpu, same, first, last, rng, _, inner in rows]
     scaling = []
     for task in tasks:
-        by = {(how, w): each for t, how, w, *_, each in rows if t == task and each}
-        one, two = by.get(("local engine", 1)), by.get(("local engine", 2))
-        dask_one, dask_two = by.get(("Dask LocalCluster", 1)), by.get(("Dask LocalCluster", 2))
-        if one and two and dask_one and dask_two:
-            local = [b / a for a, b in zip(one, two)]
-            dask = [b / a for a, b in zip(dask_one, dask_two)]
-            scaling.append(f"- {task}: local engine {np.median(local):.2f}× (2 workers against 1; rounds "
-                           f"{', '.join(f'{r:.2f}' for r in local)}); Dask {np.median(dask):.2f}× (rounds "
-                           f"{', '.join(f'{r:.2f}' for r in dask)}); 2 Dask workers "
-                           f"{np.median(dask_two) / np.median(one):.2f}× the local engine's 1")
+        by = {(how, w): (each, inner) for t, how, w, *_, each, inner in rows if t == task and each}
+
+        def ratios(label, which=0):
+            one, two = by.get((label, 1)), by.get((label, 2))
+            return [b / a for a, b in zip(one[which], two[which])] if one and two else []
+
+        def said(values):
+            return f"{np.median(values):.2f}× (rounds {', '.join(f'{r:.2f}' for r in values)})"
+
+        if ratios("local engine") and ratios("Dask LocalCluster") and ratios(STANDING):
+            scaling.append(f"- {task}, whole commands: local engine {said(ratios('local engine'))}; Dask "
+                           f"LocalCluster {said(ratios('Dask LocalCluster'))}; {STANDING} {said(ratios(STANDING))}")
+            scaling.append(f"- {task}, first to last item: local engine {said(ratios('local engine', 1))}; Dask "
+                           f"LocalCluster {said(ratios('Dask LocalCluster', 1))}; {STANDING} "
+                           f"{said(ratios(STANDING, 1))}")
     lines += ["", f"Scaling from 1 to 2 workers, the median over {max(1, args.rounds)} rounds of each round's "
-              "2-worker run against its 1-worker run (whole commands: the start-up and the wind-down, the "
-              "columns before last, are paid once whatever the number of workers):", *scaling, "",
+              "2-worker run against its 1-worker run. Whole commands: the start-up and the wind-down (the "
+              "columns 's to the first item' and 's after the last') are paid once whatever the number of "
+              "workers. First to last item: the rate between the first and the last item finished, without "
+              "them:", *scaling, "",
               "Where the time goes (1-worker run, per item: median s, mean s; `reference_s` is the error "
               "evaluation's irradiance sums, part of `fit_s`):", "",
               "| task | stage | median s | mean s |", "|---|---|---|---|"]

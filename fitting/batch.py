@@ -667,6 +667,7 @@ def run(task: str, inputs: Sequence[str] | str, out, options: dict | None = None
         if todo:
             n_workers = min(n_workers, len(todo)) if engine == "local" else n_workers
             runner = _LocalEngine(n_workers, task) if engine == "local" else _DaskEngine(scheduler, workers)
+            _import_in_background(WIND_DOWN_IMPORTS)
             if runner.address:
                 log(f"Dask dashboard: {runner.address}")
             interrupted = _drive(runner, task, options, todo, rows, counts, out, progress, skipped)
@@ -680,6 +681,27 @@ def run(task: str, inputs: Sequence[str] | str, out, options: dict | None = None
     return BatchResult(out=out, rows=sorted(final, key=lambda r: r["input"]), fitted=counts["fitted"],
                        skipped=skipped, failed=failed, lost=counts["lost"], interrupted=interrupted,
                        seconds=elapsed)
+
+
+#: What the parent needs once the items are done (the table, the report's plot): 0.6 s of imports, which it
+#: makes while the workers fit instead of after the last item
+WIND_DOWN_IMPORTS = ("pyarrow.parquet", "matplotlib.figure", "matplotlib.backends.backend_agg")
+
+
+def _import_in_background(names) -> None:
+    """Import ``names`` in a thread (Python's import lock makes a later import of them wait for it, never
+    load them twice); an import that fails is left for the code that needs it to report."""
+    import importlib
+    import threading
+
+    def load():
+        for name in names:
+            try:
+                importlib.import_module(name)
+            except Exception:  # noqa: BLE001 - reported where the module is used
+                pass
+
+    threading.Thread(target=load, name="sonda-batch-imports").start()
 
 
 def _drive(runner, task, options, todo, rows, counts, out, progress, skipped) -> bool:
