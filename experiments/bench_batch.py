@@ -103,31 +103,27 @@ class StandingClusters:
         for n in counts:   # the workers the dask engine would start itself: one thread, no profiler
             with dask.config.set(batch.DASK_WORKER_CONFIG), one_thread_environment():
                 self.clusters[n] = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                                env=dict(ONE_THREAD_ENV), dashboard_address=None)
+                                                env=dict(ONE_THREAD_ENV), dashboard_address=":0")
 
     def address(self, n: int) -> str:
         return self.clusters[n].scheduler_address
 
-    def cpu(self, n: int) -> float:
-        """CPU seconds so far of cluster ``n``'s worker processes and their nannies."""
+    @staticmethod
+    def cpu() -> float:
+        """CPU seconds so far of the clusters: their worker and nanny processes (every live descendant of
+        this process while no timed command runs) and their schedulers (threads of this process, which
+        only waits while a command runs)."""
         import psutil
 
-        total = 0.0
+        usage = resource.getrusage(resource.RUSAGE_SELF)
+        total = usage.ru_utime + usage.ru_stime
         for child in psutil.Process().children(recursive=True):
             try:
-                if child.pid in self._pids(n):
-                    times = child.cpu_times()
-                    total += times.user + times.system
+                times = child.cpu_times()
+                total += times.user + times.system
             except psutil.NoSuchProcess:
                 pass
         return total
-
-    def _pids(self, n: int) -> set:
-        info = self.clusters[n].scheduler_info["workers"].values()
-        pids = {w.get("pid") for w in info}
-        import psutil
-
-        return pids | {psutil.Process(p).ppid() for p in pids if p}
 
     def close(self):
         for cluster in self.clusters.values():
@@ -226,10 +222,10 @@ def main() -> None:
                     out = root / f"out-{task}-{label.split()[0]}-{workers}"
                     command = py + ["batch", task, str(inputs), "--out", str(out), *options, *extra, "--no-progress"]
                     began = time.time()
-                    cluster_cpu = standing.cpu(workers) if label == STANDING else 0.0
+                    cluster_cpu = standing.cpu() if label == STANDING else 0.0
                     w, c = timed(command)
                     if label == STANDING:
-                        c += standing.cpu(workers) - cluster_cpu
+                        c += standing.cpu() - cluster_cpu
                     finished = sorted(os.path.getmtime(f / "row.json") for f in (out / "items").iterdir())
                     ramp = (finished[0] - began, began + w - finished[-1],
                             (len(finished) - 1) / max(finished[-1] - finished[0], 1e-9))
