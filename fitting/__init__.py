@@ -27,6 +27,7 @@ _EXPORTS = {
     # --- spherical harmonics (sh.py) --------------------------------------------
     "clamped_cosine_coefficients": ".sh",
     "eval_sh": ".sh",
+    "eval_sh_latlong": ".sh",
     "fit_sh": ".sh",
     "irradiance_sh": ".sh",
     "project_sh": ".sh",

@@ -128,9 +128,8 @@ def _preview(image, mapping, fit, distance, mask, width=256) -> np.ndarray:
     else:
         src_mask = None if mask is None else mask
         latlong = probe.resample(image, mapping, "equirect", (h, width), src_distance=distance, src_mask=src_mask)
-    dirs = probe.directions(h, width, "equirect").reshape(-1, 3)
-    recon = fit.radiance_at(dirs).reshape(h, width, -1)
-    diffuse = fit.irradiance_at(dirs).reshape(h, width, -1) / math.pi
+    recon = fit.radiance_latlong(h)
+    diffuse = fit.irradiance_latlong(h) / math.pi
     panels = _tonemap([latlong[..., :3], recon[..., :3], diffuse[..., :3]])
     gap = np.ones((h, 4, 3))
     return np.concatenate([panels[0], gap, panels[1], gap, panels[2]], axis=1)

@@ -51,6 +51,7 @@ from .sh import (
     basis_array,
     clamped_cosine_coefficients,
     eval_sh,
+    eval_sh_latlong,
     irradiance_sh,
     project_sh,
     project_weighted,
@@ -342,6 +343,24 @@ class LightingFit:
     def radiance_at(self, directions) -> np.ndarray:
         """SH radiance (the lights are deltas and do not show), ``(M, C)``."""
         return eval_sh(self.coefficients, np.asarray(directions, np.float32)).astype(np.float64)
+
+    def radiance_latlong(self, height: int) -> np.ndarray:
+        """:meth:`radiance_at` at the pixel centres of a ``(height, 2·height)`` lat-long, ``(H, 2H, C)``,
+        evaluated separably (:func:`fitting.sh.eval_sh_latlong`: where ``eval_sh`` at every pixel's direction
+        compiled a program of 0.25–0.4 s for the ``light`` preview in each fresh process)."""
+        return eval_sh_latlong(self.coefficients, height).astype(np.float64)
+
+    def irradiance_latlong(self, height: int) -> np.ndarray:
+        """:meth:`irradiance_at` at the pixel centres of a ``(height, 2·height)`` lat-long, ``(H, 2H, C)``: an SH
+        part separably (:meth:`radiance_latlong`), plus the lights; a family model at the pixels' normals."""
+        normals = lambda: probe.directions(height, 2 * height, "equirect").reshape(-1, 3)  # noqa: E731
+        if self.model is not None:
+            return self.irradiance_at(normals()).reshape(height, 2 * height, -1)
+        e = eval_sh_latlong(self.irradiance, height).astype(np.float64)
+        if self.lights:
+            flat = normals()
+            e = e + sum(light.evaluate(flat) for light in self.lights).reshape(e.shape)
+        return e
 
     @classmethod
     def load(cls, path) -> "LightingFit":

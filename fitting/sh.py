@@ -52,6 +52,7 @@ __all__ = [
     "sh_basis",
     "basis_array",
     "eval_sh",
+    "eval_sh_latlong",
     "project_sh",
     "fit_sh",
     "irradiance_sh",
@@ -377,6 +378,49 @@ def _project_latlong(image: np.ndarray, order: int) -> np.ndarray:
     out = _project_latlong_jit(f32(image), f32(omega_rows), f32(cos_table), f32(sin_table), f32(row_factor),
                                f32(rotation), order)
     return np.asarray(out, np.float64)
+
+
+@functools.partial(jax.jit, static_argnums=5)
+def _synthesise_latlong(coeffs_primed, row_factor, cos_table, sin_table, pick, order):
+    """``f_ij = Σ_k c'_k R_k(θ_i) T_k(φ_j)`` (:func:`eval_sh_latlong`): the rows' sums per |m| and cos/sin
+    first (``pick`` (K, 2(L+1)) one-hot), then one product with the column tables."""
+    per_m = jnp.einsum("hk,kc,km->hmc", row_factor, coeffs_primed, pick)      # (H, 2(L+1), C)
+    n = order + 1
+    return (jnp.einsum("hmc,wm->hwc", per_m[:, :n], cos_table)
+            + jnp.einsum("hmc,wm->hwc", per_m[:, n:], sin_table))
+
+
+def eval_sh_latlong(coeffs, height: int) -> np.ndarray:
+    """:func:`eval_sh` at the pixel centres of a ``(height, 2·height)`` lat-long: ``(H, 2H, C)`` float32
+    (``(H, 2H)`` for ``((L+1)²,)`` coefficients), at the directions of :func:`irradiance.probe.directions`.
+
+    Separable, like :func:`project_sh`'s lat-long sums run backwards: with ``c' = Mᵀ c`` (``Y(d) = M Y(A d)``,
+    :func:`_latlong_tables`), ``f(θ_i, φ_j) = Σ_k c'_k R_k(θ_i) T_k(φ_j)``, where ``R_k`` is the basis at
+    the primed row direction and ``T_k`` is ``cos`` or ``sin`` of ``|m|(π − φ_j)``. That is an (H × K) and
+    a (W × 2L+2) table instead of the (H·W × K) basis, and the tables share the SH basis program that
+    the lighting fits compile (:func:`basis_array`), so a preview costs no compilation of its own but
+    this small product.
+    """
+    c = np.asarray(coeffs, np.float64)
+    squeeze = c.ndim == 1
+    c = c[:, None] if squeeze else c
+    order = sh_order(c.shape[0])
+    check_finite("coefficients", c)
+    if isinstance(height, bool) or int(height) != height or height < 1:
+        raise InputError(f"height={height!r} must be a positive whole number of pixels")
+    height = int(height)
+    width = 2 * height
+    phi = 2 * np.pi * (np.arange(width) + 0.5) / width
+    m = np.arange(order + 1)
+    row_factor, rotation = _latlong_tables(height, order)
+    _, ms, use_sin, _ = _assembly_tables(order)
+    pick = np.zeros((len(ms), 2 * (order + 1)))
+    pick[np.arange(len(ms)), ms + (order + 1) * use_sin] = 1.0
+    f32 = lambda a: to_device(a, np.float32)  # noqa: E731 - cast in NumPy: no conversion compiled per shape
+    out = _synthesise_latlong(f32(rotation.T @ c), f32(row_factor), f32(np.cos(np.outer(np.pi - phi, m))),
+                              f32(np.sin(np.outer(np.pi - phi, m))), f32(pick), order)
+    out = np.asarray(out)
+    return out[..., 0] if squeeze else out
 
 
 def project_sh(envmap, order: int, mapping: str = "equirect", *, distance=None, mask=None) -> np.ndarray:

@@ -121,6 +121,12 @@ def test_directional_light_is_found_and_preferred_for_a_sunny_sky():
     image, s = sun_probe()
     fit = fitting.fit_lighting(image, order=2, tolerance=0.01, lights="auto", max_lights=1)
     assert len(fit.lights) == 1
+    # the lat-long evaluation (the light CLI's preview) is the per-direction one, lights included
+    d = probe.directions(32, 64).reshape(-1, 3)
+    np.testing.assert_allclose(fit.irradiance_latlong(32).reshape(-1, 3), fit.irradiance_at(d),
+                               rtol=1e-5, atol=1e-5 * np.abs(fit.irradiance_at(d)).max())
+    np.testing.assert_allclose(fit.radiance_latlong(32).reshape(-1, 3), fit.radiance_at(d),
+                               rtol=1e-5, atol=1e-5 * np.abs(fit.radiance_at(d)).max())
     light = fit.lights[0]
     # The sun's power: radiance × disc solid angle 2π(1 − cos 1.5°) = 2.15e-3 sr,
     # integrated on the 64×128 grid (±15 % pixelisation of a 3-pixel disc).

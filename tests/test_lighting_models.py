@@ -371,6 +371,9 @@ def test_one_family_alone_and_the_errors_of_the_choice():
     cube = fitting.fit_lighting(image, family="ambient_cube")
     assert cube.family == "ambient_cube" and cube.parameters == 18 and len(cube.candidates) == 1
     np.testing.assert_allclose(cube.irradiance_at(normal_grid()), cube.model.irradiance_at(normal_grid()))
+    from irradiance import probe   # the light CLI's preview: a family model at every pixel's normal
+    np.testing.assert_allclose(cube.irradiance_latlong(16).reshape(-1, 3),
+                               cube.model.irradiance_at(probe.directions(16, 32).reshape(-1, 3)))
     with pytest.raises(InputError, match="unknown lighting family 'sg2'"):
         fitting.fit_lighting(image, family="sg2")
     with pytest.raises(InputError, match="prefer='speed' must be 'parameters' or 'shader'"):

@@ -92,6 +92,28 @@ def test_separable_latlong_projection_equals_the_plain_sum():
         np.testing.assert_allclose(fitting.project_sh(image, order), plain, atol=3e-6 * np.abs(plain).max())
 
 
+def test_separable_latlong_evaluation_equals_eval_sh_at_the_pixel_directions():
+    """eval_sh_latlong (the separable sums run backwards) is eval_sh at probe.directions, to float32
+    rounding, at every order the fits use and down to a one-row map; 1-D coefficients give (H, 2H)."""
+    rng = np.random.default_rng(11)
+    for order in (0, 1, 2, 5, 16):
+        coeffs = rng.normal(size=((order + 1) ** 2, 3))
+        for height in (1, 9, 64):
+            plain = fitting.eval_sh(coeffs, probe.directions(height, 2 * height).reshape(-1, 3))
+            got = fitting.eval_sh_latlong(coeffs, height)
+            assert got.shape == (height, 2 * height, 3) and got.dtype == np.float32
+            np.testing.assert_allclose(got.reshape(-1, 3), plain, atol=3e-6 * np.abs(plain).max())
+    single = fitting.eval_sh_latlong(coeffs[:, 1], 8)
+    np.testing.assert_allclose(single, fitting.eval_sh_latlong(coeffs, 8)[..., 1], atol=1e-6)
+    for bad, message in ((0, "positive whole number"), (2.5, "positive whole number"), (True, "positive whole")):
+        with pytest.raises(InputError, match=message):
+            fitting.eval_sh_latlong(coeffs, bad)
+    with pytest.raises(InputError, match="coefficients"):
+        fitting.eval_sh_latlong(np.full((9, 3), np.nan), 8)
+    with pytest.raises(InputError):
+        fitting.eval_sh_latlong(np.ones((8, 3)), 8)  # not a square number of coefficients
+
+
 @pytest.mark.parametrize("mapping,shape", [("cube", (32, 32)), ("angular", (128, 128)), ("cross_horizontal", (96, 128))])
 def test_project_sh_any_mapping(mapping, shape):
     coeffs = np.zeros((9, 1))
