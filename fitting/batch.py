@@ -402,6 +402,7 @@ class _DaskEngine:
         except ImportError:  # pragma: no cover - distributed is a dependency
             raise InputError("--engine dask needs dask.distributed: pip install 'dask[distributed]'") from None
         self._own = []
+        self._own_cluster = False
         if scheduler is None:
             from irradiance._worker import ONE_THREAD_ENV, one_thread_environment
 
@@ -413,6 +414,7 @@ class _DaskEngine:
                 cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
                                        processes=True, env=dict(ONE_THREAD_ENV), dashboard_address=":0")
             self._own.append(cluster)
+            self._own_cluster = True
             scheduler = cluster
         if isinstance(scheduler, Client):
             self.client = scheduler
@@ -450,8 +452,16 @@ class _DaskEngine:
         pass
 
     def close(self, cancel: bool = False, wait: bool = True):
-        for thing in self._own:
-            thing.close()
+        """Close the client and the cluster this engine started; with ``wait=False`` in a thread, which the
+        interpreter joins at exit, so that the table and the report are written meanwhile (closing a
+        2-worker ``LocalCluster`` takes 0.7 s: its nannies stop their workers one by one)."""
+        if wait or not self._own_cluster:  # a client of the caller's cluster closes at once (milliseconds)
+            for thing in self._own:
+                thing.close()
+            return
+        import threading
+
+        threading.Thread(target=lambda: [thing.close() for thing in self._own], name="sonda-dask-close").start()
 
 
 # --------------------------------------------------------------------------------------------- table
