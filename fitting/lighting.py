@@ -346,8 +346,8 @@ class LightingFit:
 
     def radiance_latlong(self, height: int) -> np.ndarray:
         """:meth:`radiance_at` at the pixel centres of a ``(height, 2·height)`` lat-long, ``(H, 2H, C)``,
-        evaluated separably (:func:`fitting.sh.eval_sh_latlong`: where ``eval_sh`` at every pixel's direction
-        compiled a program of 0.25–0.4 s for the ``light`` preview in each fresh process)."""
+        evaluated separably (:func:`fitting.sh.eval_sh_latlong`: a program of about 0.1 s to compile, where
+        ``eval_sh`` at every pixel's direction took 0.25–0.4 s for the ``light`` preview in each fresh process)."""
         return eval_sh_latlong(self.coefficients, height).astype(np.float64)
 
     def irradiance_latlong(self, height: int) -> np.ndarray:
