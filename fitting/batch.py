@@ -535,9 +535,12 @@ def _write_report(out: Path, task: str, rows: list[dict], elapsed: float, engine
     ax = fig.add_subplot()
     values = np.asarray([v for v in measure if v is not None and math.isfinite(v) and v > 0])
     if len(values):
-        bins = np.geomspace(values.min(), max(values.max(), values.min() * 1.01), 30)
-        ax.hist(values, bins=bins, color="tab:blue")
-        ax.set_xscale("log")
+        low, high = values.min(), max(values.max(), values.min() * 1.01)
+        if high / low >= 10.0:  # a log axis where the errors span a decade or more
+            ax.hist(values, bins=np.geomspace(low, high, 30), color="tab:blue")
+            ax.set_xscale("log")
+        else:  # within a decade a log axis labels every minor tick, one over the other
+            ax.hist(values, bins=np.linspace(low, high, 30), color="tab:blue")
     ax.set_xlabel(label)
     ax.set_ylabel("items")
     ax.set_title(f"{len(ok)} items fitted, {len(failed)} failed")
