@@ -347,6 +347,14 @@ def _cycle_rotation(order: int) -> np.ndarray:
     return _latlong_tables(1, order)[1]
 
 
+def _latlong_column_tables(width: int, order: int) -> tuple[np.ndarray, np.ndarray]:
+    """``cos`` and ``sin`` of ``m(π − φ_j)`` at a lat-long's column centres ``φ_j``, ``m = 0..order``:
+    the column part of the separable basis (:func:`_project_latlong`, :func:`eval_sh_latlong`), (W, L+1) each."""
+    phi = 2 * np.pi * (np.arange(width) + 0.5) / width
+    angles = np.outer(np.pi - phi, np.arange(order + 1))
+    return np.cos(angles), np.sin(angles)
+
+
 @functools.partial(jax.jit, static_argnums=6)
 def _project_latlong_jit(image, omega_rows, cos_table, sin_table, row_factor, rotation, order):
     f_cos = jnp.einsum("hwc,wm->hmc", image, cos_table)  # Σ_j L_ij cos(m(π − φ_j))
@@ -368,11 +376,8 @@ def _project_latlong(image: np.ndarray, order: int) -> np.ndarray:
     per row instead of the (N × K) basis; ``c = M c'`` rotates back (``Y(d) = M Y(A d)``).
     """
     h, w = image.shape[:2]
-    phi = 2 * np.pi * (np.arange(w) + 0.5) / w
     omega_rows = probe.solid_angle(h, w, "equirect")[:, 0]
-    m = np.arange(order + 1)
-    cos_table = np.cos(np.outer(np.pi - phi, m))
-    sin_table = np.sin(np.outer(np.pi - phi, m))
+    cos_table, sin_table = _latlong_column_tables(w, order)
     row_factor, rotation = _latlong_tables(h, order)  # √2 P̄_l^|m| sin^|m| θ (or P̄_l^0), and M
     f32 = lambda a: to_device(a, np.float32)  # noqa: E731 - cast in NumPy: no conversion compiled per shape
     out = _project_latlong_jit(f32(image), f32(omega_rows), f32(cos_table), f32(sin_table), f32(row_factor),
@@ -409,16 +414,14 @@ def eval_sh_latlong(coeffs, height: int) -> np.ndarray:
     if isinstance(height, bool) or int(height) != height or height < 1:
         raise InputError(f"height={height!r} must be a positive whole number of pixels")
     height = int(height)
-    width = 2 * height
-    phi = 2 * np.pi * (np.arange(width) + 0.5) / width
-    m = np.arange(order + 1)
+    cos_table, sin_table = _latlong_column_tables(2 * height, order)
     row_factor, rotation = _latlong_tables(height, order)
     _, ms, use_sin, _ = _assembly_tables(order)
     pick = np.zeros((len(ms), 2 * (order + 1)))
     pick[np.arange(len(ms)), ms + (order + 1) * use_sin] = 1.0
     f32 = lambda a: to_device(a, np.float32)  # noqa: E731 - cast in NumPy: no conversion compiled per shape
-    out = _synthesise_latlong(f32(rotation.T @ c), f32(row_factor), f32(np.cos(np.outer(np.pi - phi, m))),
-                              f32(np.sin(np.outer(np.pi - phi, m))), f32(pick), order)
+    out = _synthesise_latlong(f32(rotation.T @ c), f32(row_factor), f32(cos_table), f32(sin_table), f32(pick),
+                              order)
     out = np.asarray(out)
     return out[..., 0] if squeeze else out
 
