@@ -142,7 +142,21 @@ def module_main(package: str) -> None:
         import signal
 
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+        _forget_interrupts_seen_by_exec()
     sys.exit(code)
+
+
+def _forget_interrupts_seen_by_exec() -> None:
+    """Clear CPython's record of a KeyboardInterrupt that went through ``exec`` of a string.
+
+    ``exec(source)`` runs through CPython's ``run_eval_code_obj``, which notes a KeyboardInterrupt
+    passing through it as unhandled (``_Py_UnhandledKeyboardInterrupt``), even when a caller catches
+    it: after ``python -m`` returns, ``Py_RunMain`` then ends the process by SIGINT (status -2) instead
+    of the 130 reported. Dataclasses, named tuples and scipy's array-API shim exec strings while
+    modules load, so a Ctrl-C there (about one in six on ``calibrate``) hit it. The same function
+    clears the record each time it starts: one string run to the end clears it.
+    """
+    exec("pass")  # noqa: S102 -- a constant: the point is the entry into run_eval_code_obj
 
 
 def install_interrupt_handler() -> None:

@@ -364,3 +364,25 @@ def test_an_interrupt_that_python_wrapped_is_still_an_interruption(capsys):
     assert capsys.readouterr().err == "error: interrupted\n"
     with pytest.raises(RuntimeError, match="a bug"):
         _cli.run(argparse.Namespace(func=broken))
+
+
+@pytest.mark.parametrize("caught_by", ["module_main", "the command"])
+def test_an_interrupt_that_went_through_exec_still_ends_with_status_130(tmp_path, caught_by):
+    """CPython notes a KeyboardInterrupt that passes through ``exec`` of a string as unhandled even when
+    it is caught, and after ``python -m`` ends the process by SIGINT (returncode -2) instead of the
+    status reported: what one Ctrl-C in six did to ``calibrate`` while dataclasses and scipy's array-API
+    shim were being created. The command, under ``python -m`` as a user runs it, ends with 130."""
+    package = tmp_path / "interrupted_cmd"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "__main__.py").write_text("from irradiance._cli import module_main\nmodule_main('interrupted_cmd')\n")
+    body = {"module_main": "    exec('raise KeyboardInterrupt')\n",
+            "the command": ("    try:\n        exec('raise KeyboardInterrupt')\n    except KeyboardInterrupt:\n"
+                            "        import sys\n        print('error: interrupted', file=sys.stderr)\n"
+                            "        return 130\n")}[caught_by]
+    (package / "cli.py").write_text("def main():\n" + body)
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), str(root)]))
+    proc = subprocess.run([sys.executable, "-m", "interrupted_cmd"], capture_output=True, text=True, env=env,
+                          cwd=tmp_path, timeout=60)
+    assert (proc.returncode, proc.stderr) == (130, "error: interrupted\n")
