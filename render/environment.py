@@ -110,6 +110,7 @@ class Environment(Releasable):
             self.remainder_sh_irradiance = _adapters.irradiance_sh(self.remainder_sh_radiance)
         self._remainder_faces = remainder_faces
         self._specular_remainder = None
+        self._specular_without = None  # (key of the lights, chain, removed irradiance): specular_without
         self.specular = self._res.add(self._prefilter(work))
         #: RGBM's range (the largest value stored): a uniform of the decoding shaders
         self.rgbm_range = 1.0
@@ -169,9 +170,10 @@ class Environment(Releasable):
 
     def memory_bytes(self) -> int:
         """Bytes of the environment's textures the frames read: the sky (level 0) and the specular levels in
-        use (twice, once :attr:`specular_remainder` is made: the reflections beside a sun drawn as a light)."""
+        use, once per chain made: the whole probe's, :attr:`specular_remainder`'s (the reflections beside a
+        sun drawn as a light) and :meth:`specular_without`'s (beside a fitted model's lights)."""
         texel = ENV_FORMATS[self.format]
-        chains = 2 if self._specular_remainder is not None else 1  # the sun's remainder has its own chain
+        chains = 1 + (self._specular_remainder is not None) + (self._specular_without is not None)
         return int(6 * texel * (self.size ** 2 + chains * sum(max(1, self.size >> l) ** 2 for l in range(self.levels))))
 
     def _store(self, env_format: str) -> None:
@@ -238,23 +240,49 @@ class Environment(Releasable):
         if self.sun is None:
             return self.specular
         if self._specular_remainder is None:
-            ctx, size = self.ctx, self.size
-            work = "f2" if self.format == "rgba16f" else "f4"
-            faces = self.remainder_cube_faces
-            rgba = np.concatenate([faces, np.ones(faces.shape[:3] + (1,), np.float32)], -1)
-            source = ctx.texture_cube((size, size), 4, rgba.astype(work).tobytes(), dtype=work)
-            source.build_mipmaps()
-            source.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
-            try:
-                chain = self._prefilter(work, source=source)
-            finally:
-                source.release()
-            if self.format not in ("rgba16f", "rgba32f"):
-                stored = self._stored_chain(self._read_chain(chain))
-                chain.release()
-                chain = stored
-            self._specular_remainder = self._res.add(chain)
+            self._specular_remainder = self._res.add(self._chain_of(self.remainder_cube_faces))
         return self._specular_remainder
+
+    def specular_without(self, lights) -> tuple[object, list[np.ndarray]]:
+        """``(chain, removed)``: the prefiltered specular chain of the probe without ``lights`` and the RGB
+        irradiance taken out round each (:func:`render.sun.remove_lights` on the cube faces).
+
+        ``lights``: ``(direction, angular_radius)`` pairs, a fitted lighting model's lights drawn as shadowed
+        GGX lights (:class:`render.renderer.DiffuseModel`): the highlights carry ``removed`` and the
+        reflections the rest, so that remainder + highlights = probe and a metal in a light's shadow does
+        not mirror it. One more prefilter the first time; the last set of lights asked for is kept (a new
+        set replaces it and releases its chain)."""
+        from .sun import remove_lights
+
+        key = tuple((tuple(np.round(np.asarray(d, np.float64), 12)), round(float(a), 12)) for d, a in lights)
+        if self._specular_without is not None and self._specular_without[0] == key:
+            return self._specular_without[1], self._specular_without[2]
+        removed, faces = remove_lights(self.cube_faces, "cube", lights)
+        chain = self._chain_of(faces)
+        if self._specular_without is not None:
+            old = self._specular_without[1]
+            self._res.remove(old)
+            old.release()
+        self._specular_without = (key, self._res.add(chain), removed)
+        return chain, removed
+
+    def _chain_of(self, faces: np.ndarray):
+        """The prefiltered specular chain of cube ``faces`` (6, S, S, 3) in the stored format."""
+        ctx, size = self.ctx, self.size
+        work = "f2" if self.format == "rgba16f" else "f4"
+        rgba = np.concatenate([faces, np.ones(faces.shape[:3] + (1,), np.float32)], -1)
+        source = ctx.texture_cube((size, size), 4, rgba.astype(work).tobytes(), dtype=work)
+        source.build_mipmaps()
+        source.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+        try:
+            chain = self._prefilter(work, source=source)
+        finally:
+            source.release()
+        if self.format not in ("rgba16f", "rgba32f"):
+            stored = self._stored_chain(self._read_chain(chain))
+            chain.release()
+            chain = stored
+        return chain
 
     def _prefilter(self, dtype: str = "f2", source=None) -> moderngl.TextureCube:
         ctx = self.ctx

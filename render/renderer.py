@@ -405,11 +405,12 @@ class Renderer(Releasable):
         again; the model's own lights (up to 4) are, with ``sun_shadows`` (default on), each a disk light
         of its measured angular radius with its own soft shadow map on the objects and the plane (the sun's PCSS, :mod:`render.shadow`), and without it part of
         the irradiance under the AO. The ground-aware SH, PRT and the plane bounce, which need the probe's
-        radiance, are off; the plane gets the model's ``E(+Y)``. The sky and the reflections stay the
-        environment's, but for the sun: where one of the model's lights is the probe's sun
-        (:meth:`DiffuseModel.sun_light`) and the lights are drawn shadowed, a specular object reflects the
-        probe without it and gets the sun's GGX highlight under that light's shadow, as beside the
-        environment's own sun, so that a metal in a light's shadow does not mirror it.
+        radiance, are off; the plane gets the model's ``E(+Y)``. The sky stays the environment's. With the
+        lights drawn shadowed, a specular object reflects the probe without them (each light's disk taken
+        out: :meth:`render.environment.Environment.specular_without`) and gets each light's GGX highlight,
+        carrying what was taken out round it, under that light's own shadow, as beside the environment's
+        own sun: a metal in a light's shadow does not mirror it. Unshadowed, the reflections are the
+        whole probe's.
         """
         if self._diffuse is not None:
             self._diffuse.release()
@@ -458,9 +459,8 @@ class Renderer(Releasable):
         shadowed = model is not None and bool(model.lights) and settings.sun_shadows
         if shadowed:  # each light's depth pass, before the target is bound
             model.update_shadows(self._casters(objects, exclude), settings.shadow_resolution)
-            if (objects and model.sun_light(env.sun) is not None
-                    and any(o.visible and o.has_specular for o in self.objects)):
-                env.specular_remainder  # noqa: B018 -- as above: made by its own passes, before the target is bound
+            if objects and any(o.visible and o.has_specular for o in self.objects):
+                model.specular_of(env)  # the reflections without the lights: made by its own passes, before the target is bound
         fbo.use()
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         ctx.disable(moderngl.BLEND | moderngl.CULL_FACE)
@@ -551,7 +551,7 @@ class Renderer(Releasable):
         defines = {"LIGHT_COUNT": len(lights)}
         model = self._diffuse if settings.ibl else None
         shadowed = model is not None and bool(model.lights) and settings.sun_shadows and not aov
-        model_sun = None  # the index of the model's light that is the probe's sun, for a specular part
+        light_specular = None  # (chain, removed irradiance): the model's lights as highlights, for a specular part
         if settings.ibl:
             defines["USE_IBL"] = 1
             defines.update(_sh_defines(sh_order) if model is None else model.defines_for(shadowed))
@@ -562,9 +562,9 @@ class Renderer(Releasable):
                     defines["ENV_ENCODING"] = env.encoding  # the dynamic cube is always float
                 if dynamic:
                     defines["NO_SUN_SPECULAR"] = 1  # the dynamic cube's sky has the sun in it
-                model_sun = model.sun_light(env.sun) if shadowed and not dynamic else None
-                if model_sun is not None:
-                    defines.update(MODEL_SUN_SPECULAR=1, **shadow_defines())
+                if shadowed and not dynamic:
+                    light_specular = model.specular_of(env)
+                    defines["MODEL_LIGHT_SPECULAR"] = 1
             if obj.ao is not None:
                 if settings.prt and model is None:
                     defines["USE_PRT"] = 1
@@ -604,13 +604,14 @@ class Renderer(Releasable):
                 prog["u_sh"].write(irradiance[: (sh_order + 1) ** 2].astype("f4").tobytes())
             if "u_sh_radiance" in prog:
                 prog["u_sh_radiance"].write(radiance[:9].astype("f4").tobytes())
-        if model_sun is not None:
-            # the model's light that is the probe's sun: its highlight with that light's shadow (units 5-6,
-            # free without the environment's own sun), beside the reflections of the probe without it
-            model.shadows[model_sun].set_uniforms(prog, 5, env.sun)
+        if light_specular is not None and "u_light_specular" in prog:
+            # each of the model's lights: its highlight under its shadow, beside the probe without them
+            prog["u_light_specular"].write(np.asarray(light_specular[1], "f4").tobytes())
         if "u_env_specular" in prog:
-            # beside the sun drawn as a light, the reflections are those of the probe without it
-            cube = env.specular_remainder if (sun is not None or model_sun is not None) else env.specular
+            # beside the sun (or the model's lights) drawn as lights, the reflections are the probe's without them
+            cube = env.specular_remainder if sun is not None else env.specular
+            if light_specular is not None:
+                cube = light_specular[0]
             max_lod = float(env.levels - 1)
             if obj.dynamic_cube is not None and settings.dynamic_env:
                 cube = obj.dynamic_cube
@@ -1099,18 +1100,12 @@ class DiffuseModel(Releasable):
             return self.defines
         return dict(self.defines, MODEL_LIGHTS=0, SHADOWED_LIGHTS=len(self.lights), **shadow_defines())
 
-    def sun_light(self, sun) -> int | None:
-        """The index of this model's light that is the environment's sun (:class:`render.sun.Sun`), or None:
-        the nearest light within twice the sun's angular radius plus 1° of its direction. A specular object
-        then reflects the probe without the sun and gets the sun's GGX highlight under that light's shadow
-        (as beside the environment's own sun), so that a shadowed light is not mirrored unshadowed."""
-        if sun is None or not self.lights:
-            return None
-        tolerance = 2.0 * float(sun.angular_radius) + math.radians(1.0)
-        angles = [math.acos(float(np.clip(np.dot(d / np.linalg.norm(d), sun.direction), -1.0, 1.0)))
-                  for d, _, _ in self.lights]
-        best = int(np.argmin(angles))
-        return best if angles[best] <= tolerance else None
+    def specular_of(self, env):
+        """``(chain, removed)``: the environment's reflections without this model's lights and the RGB
+        irradiance taken out round each (:meth:`render.environment.Environment.specular_without`, each light
+        a disk of its angular radius): with the lights drawn shadowed, each is a GGX highlight of that
+        irradiance under its own shadow, so that a metal in a light's shadow does not mirror it."""
+        return env.specular_without([(d, a) for d, _, a in self.lights])
 
     def irradiance_up(self, shadowed: bool) -> np.ndarray:
         """E(+Y) of the model, for the plane: without its lights when they are drawn shadowed."""

@@ -25,7 +25,11 @@ behind clouds have no such light and keep the SH alone. The four Poly Haven prob
 quarry 10° high and royal_esplanade 83° high carry ~0.4 of E(+Y) in a disk under 2°; pedestrian
 overpass and venice sunset have none.
 
-Public: :class:`Sun`, :func:`extract_sun`.
+The same disk removal, around directions given rather than found, takes a fitted lighting model's
+lights out of the probe (:func:`remove_lights`): the reflections beside those lights drawn as shadowed
+GGX lights (:meth:`render.environment.Environment.specular_without`).
+
+Public: :class:`Sun`, :func:`extract_sun`, :func:`remove_lights`.
 """
 
 from __future__ import annotations
@@ -87,11 +91,7 @@ def extract_sun(image, mapping: str = "equirect", *, radius_deg: float = 2.0, mi
     peak = np.unravel_index(int(np.argmax(lum)), lum.shape)
     if not np.isfinite(lum[peak]) or lum[peak] <= 0.0:
         return None, remainder
-    cos_peak = dirs @ dirs[peak]
-    cos_r, cos_2r = math.cos(math.radians(radius_deg)), math.cos(math.radians(2 * radius_deg))
-    core = valid & (cos_peak > cos_r)
-    ring = valid & (cos_peak <= cos_r) & (cos_peak > cos_2r)
-    background = np.median(rgb[ring], axis=0) if np.any(ring) else np.zeros(3)
+    core, background = _disk(rgb, dirs, valid, dirs[peak], math.radians(radius_deg))
     excess = np.maximum(rgb[core] - background, 0.0)                # S(ω) on the disk
     w_core = omega[core]
     power = (excess * w_core[:, None]).sum(0)                       # E_sun, RGB
@@ -115,3 +115,63 @@ def extract_sun(image, mapping: str = "equirect", *, radius_deg: float = 2.0, mi
     sun = Sun(direction=direction, irradiance=power, angular_radius=radius, solid_angle=float(w_core.sum()),
               share=share)
     return sun, remainder
+
+
+def _disk(rgb, dirs, valid, centre, radius: float):
+    """``(core, L_bg)``: the valid pixels within ``radius`` (rad) of ``centre`` and the per-channel median of
+    the ring between ``radius`` and ``2 radius`` round it, the sky there (zeros where the ring is empty)."""
+    cos_centre = dirs @ centre
+    cos_r, cos_2r = math.cos(radius), math.cos(min(2.0 * radius, math.pi))
+    core = valid & (cos_centre > cos_r)
+    ring = valid & (cos_centre <= cos_r) & (cos_centre > cos_2r)
+    background = np.median(rgb[ring], axis=0) if np.any(ring) else np.zeros(rgb.shape[-1])
+    return core, background
+
+
+#: the smallest disk :func:`remove_lights` takes round a light (degrees), as :func:`extract_sun`'s
+MIN_REMOVAL_RADIUS_DEG = 2.0
+#: the largest (degrees): twice the largest angular radius a fitted light is given
+MAX_REMOVAL_RADIUS_DEG = 30.0
+
+
+def remove_lights(image, mapping: str, lights, *, distance=None) -> tuple[list[np.ndarray], np.ndarray]:
+    """``(removed, remainder)``: each light's compact excess taken out of a probe, as :func:`extract_sun` takes
+    the sun, round directions given rather than found.
+
+    ``image``: linear radiance in ``mapping`` (``(H, W, 3)``, or ``(6, S, S, 3)`` for ``"cube"``);
+    ``lights``: ``(direction, angular_radius)`` pairs (a unit vector towards the light, radians). Round
+    each light the disk of radius ``r = min(max(2 a, 2°, 3 p), 30°)`` (``p`` the angular width of the
+    largest pixel: a light resampled to a cube map spreads over the texels round it) loses its excess
+    over the ring between ``r`` and ``2 r``:
+    ``S(ω) = max(L(ω) − L_bg, 0)``, ``L_rem = min(L, L_bg)`` in the disk, so that
+    ``L_rem + Σ S_i = L`` pixel by pixel. Lights are taken in order, each from what the ones before left
+    (two overlapping disks never count a pixel twice). ``removed[i] = Σ_disk S_i(ω) Ω`` is RGB irradiance
+    at normal incidence (the probe's units × sr), float64; ``remainder`` is float32, of the image's shape.
+    """
+    image = np.asarray(image)
+    if image.shape[-1:] != (3,):
+        raise InputError(f"probe image must have 3 channels (RGB), got shape {image.shape}")
+    rgb = np.asarray(image, np.float64)
+    check_finite("probe", rgb)
+    h, w = probe.check_image(rgb, mapping)
+    valid = probe.valid_mask(h, w, mapping, distance=distance)
+    dirs = probe.directions(h, w, mapping, distance=distance)
+    omega = probe.solid_angle(h, w, mapping, distance=distance)
+    # a resampled light spreads over the pixels round it: three of the largest pixels' width at least
+    pixel = math.sqrt(float(omega[valid].max())) if np.any(valid) else 0.0
+    removed = []
+    for direction, angular_radius in lights:
+        l = np.asarray(direction, np.float64).reshape(3)
+        norm = float(np.linalg.norm(l))
+        if not (np.all(np.isfinite(l)) and norm > 0.0):
+            raise InputError(f"light direction {tuple(np.round(l, 6))} must be a finite, non-zero vector")
+        a = float(angular_radius)
+        if not (math.isfinite(a) and a >= 0.0):
+            raise InputError(f"light angular radius {a!r} must be a finite angle >= 0 (radians)")
+        radius = min(max(2.0 * a, math.radians(MIN_REMOVAL_RADIUS_DEG), 3.0 * pixel),
+                     math.radians(MAX_REMOVAL_RADIUS_DEG))
+        core, background = _disk(rgb, dirs, valid, l / norm, radius)
+        excess = np.maximum(rgb[core] - background, 0.0)
+        removed.append((excess * omega[core][:, None]).sum(0))
+        rgb[core] -= excess                                         # = min(L, L_bg)
+    return removed, rgb.astype(np.float32)

@@ -13,7 +13,7 @@ from irradiance import InputError, probe, read_hdr
 from render import Environment, Material, Mesh, OrbitCamera, Renderer, RenderSettings, sphere_mesh
 from render.composite import CompositeScene, Compositor
 from render.ground import plane_radiance_function
-from render.sun import extract_sun
+from render.sun import extract_sun, remove_lights
 
 SKY = 0.1          # uniform sky radiance of the synthetic probe
 SUN_RADIANCE = 2e3  # radiance of its sun disk
@@ -103,6 +103,64 @@ def test_extraction_rejects_bad_parameters():
         extract_sun(img, radius_deg=0.0)
     with pytest.raises(InputError, match="min_share"):
         extract_sun(img, min_share=2.0)
+
+
+#: a second compact light beside the sun: a lamp low in the west, wider and dimmer
+LAMP = dict(elevation=20.0, azimuth=-40.0, radius_deg=2.0, radiance=300.0)
+
+
+def _two_light_probe(h=256, w=512):
+    """The sun probe plus the lamp; and each disk's mask."""
+    img, sun_disk = _sun_probe(h, w)
+    d = probe.directions(h, w, "equirect")
+    lamp_disk = d @ _direction(LAMP["elevation"], LAMP["azimuth"]) > math.cos(math.radians(LAMP["radius_deg"]))
+    img[lamp_disk] = LAMP["radiance"]
+    return img, sun_disk, lamp_disk
+
+
+@pytest.mark.parametrize("mapping", ["equirect", "cube"])
+def test_removing_two_lights_conserves_power_and_refills_the_sky(mapping):
+    """remove_lights round given directions: each light's excess over the sky, Σ (L − SKY) Ω over its disk,
+    is what it takes out; the remainder is the sky in both holes and the probe elsewhere; remainder +
+    lights = probe in power. On a 64² cube map (the sun spread over the texels round it) to 0.1 %."""
+    img, sun_disk, lamp_disk = _two_light_probe()
+    omega = probe.solid_angle(*img.shape[:2], "equirect")
+    expected = [(SUN_RADIANCE - SKY) * omega[sun_disk].sum(), (LAMP["radiance"] - SKY) * omega[lamp_disk].sum()]
+    source = img if mapping == "equirect" else probe.cube_faces(img, "equirect", 64)
+    lights = [(_direction(SUN_ELEVATION_DEG, SUN_AZIMUTH_DEG), math.radians(SUN_RADIUS_DEG)),
+              (_direction(LAMP["elevation"], LAMP["azimuth"]), math.radians(LAMP["radius_deg"]))]
+    removed, rem = remove_lights(source, mapping, lights)
+    assert rem.shape == source.shape and rem.dtype == np.float32
+    for got, want in zip(removed, expected):
+        np.testing.assert_allclose(got, want, rtol=1e-6 if mapping == "equirect" else 1e-3)
+    h, w = source.shape[-3:-1]
+    power = lambda x: (np.asarray(x, np.float64) * probe.solid_angle(h, w, mapping)[..., None]).reshape(-1, 3).sum(0)
+    np.testing.assert_allclose(power(rem) + sum(removed), power(source), rtol=1e-6)
+    if mapping == "equirect":
+        np.testing.assert_allclose(rem[sun_disk | lamp_disk], SKY, rtol=1e-6)
+        np.testing.assert_array_equal(rem[~(sun_disk | lamp_disk)], img[~(sun_disk | lamp_disk)])
+    else:
+        np.testing.assert_allclose(rem, SKY, rtol=1e-3)  # the whole cube is sky again
+    # the same light twice: the second finds nothing left (no pixel counted twice)
+    again, rem2 = remove_lights(source, mapping, [lights[0], lights[0]])
+    np.testing.assert_allclose(again[0], removed[0], rtol=1e-9)
+    np.testing.assert_allclose(again[1], 0.0, atol=1e-9 * float(removed[0][0]))
+
+
+def test_removing_lights_rejects_bad_lights():
+    img, _ = _sun_probe(64, 128)
+    with pytest.raises(InputError, match="direction"):
+        remove_lights(img, "equirect", [((0.0, 0.0, 0.0), 0.01)])
+    with pytest.raises(InputError, match="direction"):
+        remove_lights(img, "equirect", [((np.nan, 1.0, 0.0), 0.01)])
+    with pytest.raises(InputError, match="angular radius"):
+        remove_lights(img, "equirect", [((0.0, 1.0, 0.0), -1.0)])
+    with pytest.raises(InputError, match="3 channels"):
+        remove_lights(img[..., :2], "equirect", [((0.0, 1.0, 0.0), 0.01)])
+    bad = img.copy()
+    bad[3, 4, 1] = np.inf
+    with pytest.raises(InputError, match="probe"):
+        remove_lights(bad, "equirect", [((0.0, 1.0, 0.0), 0.01)])
 
 
 def test_plane_radiance_adds_the_shadowed_sun():
@@ -308,7 +366,10 @@ def test_the_suns_highlight_is_a_shadowed_ggx_light(gl_context, roughness, light
             if name == "sun":
                 sun = env.sun
                 if lighting == "model":
-                    assert r._diffuse.sun_light(sun) == 0
+                    # the model's light, taken out of the cube faces round its direction, carries the sun's
+                    # power as extract_sun took it from the lat-long (the resampling keeps power to 0.5 %)
+                    _, (removed,) = r._diffuse.specular_of(env)
+                    np.testing.assert_allclose(removed, sun.irradiance, rtol=0.01)
                     frames["unshadowed"] = r.render_hdr(cam, (96, 96),
                                                         RenderSettings(ao=False, sun_shadows=False))[..., :3]
                 # the same with a sphere between the quad's centre and the sun: its shadow falls there
@@ -324,3 +385,50 @@ def test_the_suns_highlight_is_a_shadowed_ggx_light(gl_context, roughness, light
     assert float((frames["shadowed"][centre] - frames["sky"][centre]).mean()) < 0.05 * expected
     if lighting == "model":  # unshadowed: the probe's own sun, spread by the mips, of the same order
         assert float((frames["unshadowed"][centre] - frames["sky"][centre]).mean()) > 0.3 * expected
+
+
+@pytest.mark.parametrize("roughness", [0.35, 0.6])
+def test_every_model_light_is_a_shadowed_ggx_highlight(gl_context, roughness):
+    """A fitted model with two lights, the sun and a lamp (``fit_lighting(..., lights=2)``), over a white
+    metal quad facing the camera: the reflections are the probe without either light, and each light is a
+    GGX highlight carrying what was taken out round it, E_i D V F (n.l_i), under its own shadow. A sphere
+    held towards one light takes that light's highlight away and leaves the other's; with the lights drawn
+    unshadowed both stay in the reflected probe."""
+    import fitting
+
+    img, _, _ = _two_light_probe()
+    quad = Mesh(np.array([[-0.5, 0, 0], [0.5, 0, 0], [0.5, 1, 0], [-0.5, 1, 0]], np.float32),
+                np.tile(np.float32([0, 0, -1]), (4, 1)), np.array([[0, 2, 1], [0, 3, 2]], np.uint32), "quad", True)
+    metal = Material((1.0, 1.0, 1.0), 0.04, roughness, metallic=1.0)
+    cam = OrbitCamera(azimuth=180.0, elevation=0.0, distance=2.0, fov=40.0, target=(0.0, 0.5, 0.0))
+    centre, size, n = (48, 48), (96, 96), np.array([0.0, 0.0, -1.0])
+    frames = {}
+    with Environment.from_probe(gl_context, np.full_like(img, SKY), "equirect", cube_size=64) as env, \
+            Renderer(gl_context, env, timer=None) as r:
+        r.add_object(quad, metal)
+        r.set_diffuse_lighting(fitting.fit_lighting(np.full_like(img, SKY), order=2, lights=0))
+        sky = r.render_hdr(cam, size, RenderSettings(ao=False))[centre][:3]
+    with Environment.from_probe(gl_context, img, "equirect", cube_size=64) as env, \
+            Renderer(gl_context, env, timer=None) as r:
+        r.add_object(quad, metal)
+        r.set_diffuse_lighting(fitting.fit_lighting(img, order=2, lights=2))
+        model = r._diffuse
+        chain, removed = model.specular_of(env)
+        assert model.specular_of(env)[0] is chain  # made once, not prefiltered again a frame
+        level_bytes = [6 * 8 * (64 >> level) ** 2 for level in range(env.levels)]  # RGBA16F
+        assert env.memory_bytes() == level_bytes[0] + 2 * sum(level_bytes)  # the sky, the probe's chain and this
+        frames["lit"] = r.render_hdr(cam, size, RenderSettings(ao=False))[centre][:3]
+        frames["unshadowed"] = r.render_hdr(cam, size, RenderSettings(ao=False, sun_shadows=False))[centre][:3]
+        for i, (direction, _, _) in enumerate(model.lights):
+            blocker = r.add_object(sphere_mesh(0.08, centre=tuple(np.array([0.0, 0.5, 0.0]) + 0.4 * direction)),
+                                   Material.diffuse(0.5))
+            frames[f"without {i}"] = r.render_hdr(cam, size, RenderSettings(ao=False))[centre][:3]
+            blocker.visible = False
+    highlight = [_ggx_highlight(n, n, d, roughness ** 2, float(e.mean())) for (d, _, _), e in zip(model.lights, removed)]
+    assert len(highlight) == 2 and min(highlight) > 0.1 * max(highlight)  # both lights count
+    assert float((frames["lit"] - sky).mean()) == pytest.approx(sum(highlight), rel=0.03)
+    for i in range(2):  # in light i's shadow, the other light's highlight alone
+        assert float((frames[f"without {i}"] - sky).mean()) == pytest.approx(highlight[1 - i], rel=0.03,
+                                                                           abs=0.02 * sum(highlight))
+    # unshadowed: both lights stay in the prefiltered probe, spread by the mips, of the same order
+    assert float((frames["unshadowed"] - sky).mean()) > 0.3 * sum(highlight)

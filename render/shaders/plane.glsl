@@ -85,7 +85,11 @@ void main() {
 #endif
 #ifdef SHADOWED_LIGHTS
     // the fitted model's lights, each with its own soft shadow (u_sky_irradiance is the rest of the model)
-    color += u_albedo / PI * model_lights(v_world, vec3(0.0, 1.0, 0.0), vec3(0.0, 1.0, 0.0));
+    {
+        float lit[SHADOWED_LIGHTS];
+        model_light_cosines(v_world, vec3(0.0, 1.0, 0.0), vec3(0.0, 1.0, 0.0), lit);
+        color += u_albedo / PI * model_lights(lit);
+    }
 #endif
     color *= u_env_scale;
 #if LIGHT_COUNT > 0

@@ -17,8 +17,8 @@
 //          USE_EMISSIVE_MAP (each with <MAP>_UV1: read at the second set of texture coordinates, glTF's
 //          texCoord 1, as the Khronos Sample Viewer's UVSet does), LIGHT_COUNT (0..8), OUTPUT_NORMAL (an AOV: world normal instead of radiance),
 //          DIFFUSE_MODEL, MODEL_LOBES, MODEL_LIGHTS, SG_TABLE_ANGLES (a fitted lighting model: _model.glsl),
-//          SHADOWED_LIGHTS (its lights with their own shadows: _model_shadows.glsl), MODEL_SUN_SPECULAR
-//          (one of them is the probe's sun: its highlight, beside the reflections without it).
+//          SHADOWED_LIGHTS (its lights with their own shadows: _model_shadows.glsl), MODEL_LIGHT_SPECULAR
+//          (each of them a shadowed GGX highlight, beside the reflections of the probe without them).
 #if defined VERTEX_SHADER
 in vec3 in_position;
 in vec3 in_normal;
@@ -153,6 +153,30 @@ uniform vec3 u_light_radiance[LIGHT_COUNT];  // irradiance at normal incidence (
 uniform float u_shininess;
 #endif
 
+#ifdef USE_SPECULAR
+// A distant disk light's GGX specular BRDF, D V F [2, 7] (glTF's height-correlated Smith V): times
+// E (n.l) it is the light's highlight. The disk widens the lobe by about half its angular radius in
+// half-vector space, and the spread of the normal across the pixel widens it too (geometric specular
+// antialiasing, after Tokuyoshi & Kaplanyan 2019), so that a mirror's small, bright light is not missed
+// between pixels. normal_spread: min(2 |fwidth(n)|^2, 0.18), taken in uniform control flow by the
+// caller (derivatives inside a branch some pixels of a quad skip are undefined).
+vec3 disk_specular(vec3 n, vec3 v, vec3 l, float tan_radius, float roughness, vec3 f0, float n_dot_v,
+                   float normal_spread) {
+    float n_dot_l = max(dot(n, l), 0.0);
+    vec3 h = normalize(l + v);
+    float n_dot_h = max(dot(n, h), 0.0);
+    float v_dot_h = clamp(dot(v, h), 0.0, 1.0);  // pow of a negative rounding error is NaN
+    float a = roughness * roughness;
+    float a2 = min(a * a + 0.25 * tan_radius * tan_radius + normal_spread, 1.0);
+    float t = n_dot_h * n_dot_h * (a2 - 1.0) + 1.0;
+    float d = a2 / (PI * t * t);
+    float vis = 0.5 / max(n_dot_l * sqrt(n_dot_v * n_dot_v * (1.0 - a2) + a2)
+                          + n_dot_v * sqrt(n_dot_l * n_dot_l * (1.0 - a2) + a2), 1e-12);
+    vec3 fresnel = f0 + (1.0 - f0) * pow(1.0 - v_dot_h, 5.0);
+    return d * vis * fresnel;
+}
+#endif
+
 void main() {
     vec3 n_geometric = normalize(v_normal);
     vec3 v = normalize(u_eye - v_world);
@@ -224,20 +248,15 @@ void main() {
 #endif
 #ifdef SHADOWED_LIGHTS
     // the fitted model's lights: Lambert with their own shadows instead of AO, as the sun [6]
-    color += diffuse_color / PI * model_lights(v_world, n, n_geometric) * u_env_scale;
+    float light_lit[SHADOWED_LIGHTS];
+    model_light_cosines(v_world, n, n_geometric, light_lit);
+    color += diffuse_color / PI * model_lights(light_lit) * u_env_scale;
 #endif
 #ifdef USE_SUN
     // the sun [6]: Lambert with its shadow instead of AO (the AO is the remainder's occlusion)
     float sun_cos = max(dot(n, u_sun_direction), 0.0);
     float sun_lit = sun_cos > 0.0 ? sun_visibility(v_world, n_geometric) : 0.0;
     color += diffuse_color / PI * u_sun_irradiance * sun_cos * sun_lit * u_env_scale;
-#endif
-#ifdef MODEL_SUN_SPECULAR
-    // the fitted model's light that is the probe's sun: its diffuse term is the model's (above); its
-    // highlight is the sun's, below, under that light's shadow (u_shadow_map: its map) [6]
-    float sun_cos = max(dot(n, u_sun_direction), 0.0);
-    float sun_lit = 0.0;
-    if (sun_cos > 0.0) sun_lit = sun_visibility(v_world, n_geometric);
 #endif
 #ifdef USE_SPECULAR
     vec3 r = reflect(-v, n);
@@ -257,31 +276,27 @@ void main() {
 #endif
     vec2 ab = texture(u_brdf_lut, vec2(n_dot_v, roughness)).rg;
     // Split sum [2]: (F0 A + B); with F0 = 1 and roughness 0 this is 1 (a perfect mirror).
-    vec3 specular = prefiltered * (f0 * ab.x + ab.y * step(1e-6, max(f0.r, max(f0.g, f0.b))));
+    float has_f0 = step(1e-6, max(f0.r, max(f0.g, f0.b)));
+    vec3 specular = prefiltered * (f0 * ab.x + ab.y * has_f0);
     // Specular occlusion: a heuristic, AO applied in proportion to roughness (a mirror's reflection
     // direction is mostly unoccluded where AO is low; a rough lobe sees the occluders as diffuse does).
     color += specular * (mix(1.0, v_ao, u_ao_amount * roughness) * u_env_scale * occlusion);
-#if (defined(USE_SUN) || defined(MODEL_SUN_SPECULAR)) && !defined(NO_SUN_SPECULAR)
+    vec3 dn = fwidth(n);
+    float normal_spread = min(2.0 * dot(dn, dn), 0.18);
+#if defined(USE_SUN) && !defined(NO_SUN_SPECULAR)
     // The sun's highlight [6, 7]: the reflections above are the probe's remainder, and the sun is a GGX
-    // light with its shadow. Its disk widens the lobe by about half its angular radius in half-vector
-    // space, and the spread of the normal across the pixel widens it too (geometric specular
-    // antialiasing, after Tokuyoshi & Kaplanyan 2019), so a mirror's small, bright sun is not missed
-    // between pixels.
-    if (sun_cos > 0.0) {
-        vec3 h = normalize(u_sun_direction + v);
-        float n_dot_h = max(dot(n, h), 0.0);
-        float v_dot_h = clamp(dot(v, h), 0.0, 1.0);  // pow of a negative rounding error is NaN
-        vec3 dn = fwidth(n);
-        float a = roughness * roughness;
-        float a2 = min(a * a + 0.25 * u_sun_tan_radius * u_sun_tan_radius + min(2.0 * dot(dn, dn), 0.18), 1.0);
-        float t = n_dot_h * n_dot_h * (a2 - 1.0) + 1.0;
-        float d_sun = a2 / (PI * t * t);
-        float vis = 0.5 / max(sun_cos * sqrt(n_dot_v * n_dot_v * (1.0 - a2) + a2)
-                              + n_dot_v * sqrt(sun_cos * sun_cos * (1.0 - a2) + a2), 1e-12);
-        vec3 fresnel = f0 + (1.0 - f0) * pow(1.0 - v_dot_h, 5.0);
-        color += d_sun * vis * fresnel * sun_cos * u_sun_irradiance * (sun_lit * u_env_scale)
-               * step(1e-6, max(f0.r, max(f0.g, f0.b)));
-    }
+    // light with its shadow
+    if (sun_cos > 0.0)
+        color += disk_specular(n, v, u_sun_direction, u_sun_tan_radius, roughness, f0, n_dot_v, normal_spread)
+               * u_sun_irradiance * (sun_cos * sun_lit * u_env_scale * has_f0);
+#endif
+#if defined(MODEL_LIGHT_SPECULAR) && !defined(NO_SUN_SPECULAR)
+    // each of the fitted model's lights: its highlight under its own shadow (light_lit: max(n.l, 0) V,
+    // above), the reflections above being the probe without them
+    for (int i = 0; i < SHADOWED_LIGHTS; ++i)
+        if (light_lit[i] > 0.0)
+            color += disk_specular(n, v, u_light_disk[i].xyz, u_light_disk[i].w, roughness, f0, n_dot_v, normal_spread)
+                   * u_light_specular[i] * (light_lit[i] * u_env_scale * has_f0);
 #endif
 #endif
 #endif
