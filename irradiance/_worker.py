@@ -47,17 +47,38 @@ def init_worker(ignore_interrupt: bool = True, imports: Sequence[str] = ()) -> N
     modules its tasks need (JAX and the fits: about 2 s), imported as the worker starts, so that
     the first item's timings are the fit's, not the imports'.
     """
+    import atexit
     import importlib
 
     for key, value in ONE_THREAD_ENV.items():
         os.environ[key] = value
     if ignore_interrupt:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Registered before the imports, so it runs after their own exit handlers (atexit is last in, first out)
+    atexit.register(_exit_without_teardown)
     for name in imports:
         try:
             importlib.import_module(name)
         except Exception:  # noqa: BLE001 - the first task imports it again and reports the error as its own
             pass
+
+
+def _exit_without_teardown() -> None:
+    """A worker's last exit handler: flush its output and end the process, skipping the interpreter's teardown.
+
+    A worker exits once the pool has no more items for it: every result has been sent (the pool's result
+    queue writes synchronously) and every item's files committed. What remains of a normal exit is
+    tearing down JAX's and XLA's objects module by module: about 0.4 s, which the batch command waited
+    for at its end (the pool joins its workers at exit), with one worker as with many.
+    """
+    import sys
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError, AttributeError):  # closed or missing: nothing left to write
+            pass
+    os._exit(0)
 
 
 #: glibc's ``mallopt`` parameters (``<malloc.h>``).

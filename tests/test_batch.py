@@ -350,6 +350,32 @@ def test_tune_allocator_reuses_freed_arrays_under_dasks_trim_threshold():
     assert (int(mapped["plain"]), int(mapped["tuned"])) == (8, 0)
 
 
+_WORKER_EXIT_CODE = """
+import atexit, sys
+from irradiance._worker import init_worker
+
+init_worker(ignore_interrupt=False)
+atexit.register(lambda: sys.stdout.write("the library's exit handler ran; "))  # as JAX's, registered later
+
+
+class Teardown:
+    def __del__(self):
+        sys.stdout.write("the module teardown ran")
+
+
+kept = Teardown()
+sys.stdout.write("buffered output; ")
+"""
+
+
+def test_a_worker_ends_after_the_exit_handlers_without_the_teardown():
+    """A batch worker's interpreter teardown (about 0.4 s of JAX's objects, which the command waited for at
+    its end) is skipped: the libraries' own exit handlers still run, and its buffered output is written
+    before it ends with status 0; what a module's teardown would run does not."""
+    proc = subprocess.run([sys.executable, "-c", _WORKER_EXIT_CODE], capture_output=True, text=True, timeout=60)
+    assert (proc.returncode, proc.stdout, proc.stderr) == (0, "buffered output; the library's exit handler ran; ", "")
+
+
 def test_the_batch_parent_process_imports_no_jax():
     """``fitting`` imports its submodules on first use: a batch's parent process (hashing, scheduling,
     the table) and ``python -m fitting --help`` start without JAX, while every public name still resolves."""
