@@ -432,3 +432,29 @@ def test_every_model_light_is_a_shadowed_ggx_highlight(gl_context, roughness):
                                                                            abs=0.02 * sum(highlight))
     # unshadowed: both lights stay in the prefiltered probe, spread by the mips, of the same order
     assert float((frames["unshadowed"] - sky).mean()) > 0.3 * sum(highlight)
+
+
+def test_the_reflections_without_the_model_lights_in_every_storage_format(gl_module_context):
+    """The chain without the model's lights is stored like the probe's own (float, R11G11B10F or encoded
+    RGBE, RGBM, LogLuv, filtered after decoding): a metal quad under the two-light model reads the same in
+    each, within the format's precision (2 %) of RGBA32F, and memory_bytes counts its chain."""
+    import fitting
+
+    from render.environment import ENV_FORMATS
+
+    img, _, _ = _two_light_probe(128, 256)
+    fit = fitting.fit_lighting(img, order=2, lights=2)
+    quad = Mesh(np.array([[-0.5, 0, 0], [0.5, 0, 0], [0.5, 1, 0], [-0.5, 1, 0]], np.float32),
+                np.tile(np.float32([0, 0, -1]), (4, 1)), np.array([[0, 2, 1], [0, 3, 2]], np.uint32), "quad", True)
+    cam = OrbitCamera(azimuth=180.0, elevation=0.0, distance=2.0, fov=40.0, target=(0.0, 0.5, 0.0))
+    centre = {}
+    for fmt in ENV_FORMATS:
+        with Environment.from_probe(gl_module_context, img, "equirect", cube_size=32, env_format=fmt) as env, \
+                Renderer(gl_module_context, env, timer=None) as r:
+            r.add_object(quad, Material((1.0, 1.0, 1.0), 0.04, 0.35, metallic=1.0))
+            r.set_diffuse_lighting(fit)
+            centre[fmt] = r.render_hdr(cam, (64, 64), RenderSettings(ao=False))[32, 32, :3]
+            level_bytes = [6 * ENV_FORMATS[fmt] * (32 >> level) ** 2 for level in range(env.levels)]
+            assert env.memory_bytes() == level_bytes[0] + 2 * sum(level_bytes), fmt
+    for fmt, value in centre.items():
+        np.testing.assert_allclose(value, centre["rgba32f"], rtol=0.02, err_msg=fmt)
