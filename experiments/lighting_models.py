@@ -11,7 +11,10 @@ the ambient cube, each fitted by linear least squares to the brute-force irradia
 (the shader cost first), each against its oracle: the cheapest by the same rule of every other row of
 the probe within 1 % (non-negative SG included, which auto tries only with fewer lobes than free SG
 met 1 % with). Errors: mean and max luminance irradiance error relative to the mean (:func:`fitting.irradiance_error`) on the
-32 × 16 grid. Fit time: the solve alone for the families (the reference irradiance, which every
+32 × 16 grid. The choice ranks models by that luminance error alone, so the table also gives each
+model's colour error: the mean over normals and over R, G and B of ``|E_c − E_ref,c|``, relative to
+the same mean luminance (lobes refined to the luminance alone met 1 % with fewer lobes, and missed the
+colour by 2–11 %). Fit time: the solve alone for the families (the reference irradiance, which every
 family shares, is timed on its own), the whole call for ``fit_lighting``; warm, median of 3 (SG: one
 warm call, after one that compiles).
 Shader cost: vector ALU instructions and texture reads per pixel, ranked as ALU + 4 per read
@@ -69,13 +72,15 @@ def run(out: Path, *, quick: bool = False) -> Result:
             repeats = 1 if family.startswith("sg") else 3
             fit_s, fit = time_call(lambda: lm.fit_family(family, refs), repeats=repeats)
             rows.append((name, family, fit.parameters, fit.error["mean"], fit.error["max"], 1000 * fit_s,
-                         fit.shader["alu"], fit.shader["texture_reads"]))
+                         fit.shader["alu"], fit.shader["texture_reads"],
+                         _colour_error(lm.design(family, refs[2], fit.axis) @ fit.coefficients, refs[3])))
         for label, kwargs in (("SH auto", {}), ("lights auto + SH", {"lights": "auto"})):
             fit_s, fit = time_call(lambda: fit_lighting(image, mapping, order="auto", tolerance=0.01, **kwargs),
                                    repeats=3)
             model = f"{label} (order {fit.order}" + (f", {len(fit.lights)} light(s))" if fit.lights else ")")
             rows.append((name, model, fit.parameters, fit.error["mean"], fit.error["max"], 1000 * fit_s,
-                         lm.sh_shader_alu(fit.order) + lm.LIGHT_SHADER_ALU * len(fit.lights), 0))
+                         lm.sh_shader_alu(fit.order) + lm.LIGHT_SHADER_ALU * len(fit.lights), 0,
+                         _colour_error(fit.irradiance_at(refs[2]), refs[3])))
         meeting = [r for r in rows if r[0] == name and r[3] <= 0.01]
         winners[name] = min(meeting, key=lambda r: (lm.shader_cost(r[6], r[7]), r[2])) if meeting else None
         for prefer in ("parameters", "shader"):
@@ -83,7 +88,7 @@ def run(out: Path, *, quick: bool = False) -> Result:
                                                         prefer=prefer), repeats=1 if quick else 2)
             alu, reads = _shader(fit, lm)
             rows.append((name, f"auto ({prefer}): {_describe(fit)}", fit.parameters, fit.error["mean"],
-                         fit.error["max"], 1000 * fit_s, alu, reads))
+                         fit.error["max"], 1000 * fit_s, alu, reads, _colour_error(fit.irradiance_at(refs[2]), refs[3])))
             key = (lambda r: (r[2], lm.shader_cost(r[6], r[7]))) if prefer == "parameters" else \
                 (lambda r: (lm.shader_cost(r[6], r[7]), r[2]))
             oracle = min(meeting, key=key) if meeting else None
@@ -91,10 +96,11 @@ def run(out: Path, *, quick: bool = False) -> Result:
                               fit.error["mean"], 1000 * fit_s, oracle[1] if oracle else "none within 1 %",
                               oracle[2] if oracle else None, lm.shader_cost(oracle[6], oracle[7]) if oracle else None,
                               bool(oracle) and key(rows[-1]) <= key(oracle)))
-        rows.append((name, "(reference irradiance, shared)", None, None, None, 1000 * ref_s, None, None))
+        rows.append((name, "(reference irradiance, shared)", None, None, None, 1000 * ref_s, None, None, None))
         log_progress(NAME, f"{name} done")
 
-    headers = ["probe", "model", "parameters", "mean error", "max error", "fit ms", "shader ALU", "texture reads"]
+    headers = ["probe", "model", "parameters", "mean error", "max error", "fit ms", "shader ALU", "texture reads",
+               "colour error"]
     by_family = {}
     for r in rows:
         if r[3] is not None and r[1] in lm.FAMILIES:
@@ -123,6 +129,10 @@ def run(out: Path, *, quick: bool = False) -> Result:
                  f"(median {np.median([r[3] for r in params_auto]):.0f} against "
                  f"{np.median([sh_choice[r[0]] for r in params_auto]):.0f}); its median time "
                  f"{np.median([r[6] for r in params_auto]):.0f} ms.")
+    within = [r for r in rows if r[3] is not None and r[3] <= 0.01]
+    worst = max(within, key=lambda r: r[8])
+    findings += (f" The models within 1 % (luminance) have a colour error of median {np.median([r[8] for r in within]):.4f},"
+                 f" worst {worst[8]:.4f} ({worst[0]}, {worst[1]}).")
     sections = [
         ("The choice across families against its oracle", markdown_table(
             ["probe", "prefer", "auto's choice", "parameters", "cost", "mean error", "fit ms", "oracle",
@@ -148,6 +158,15 @@ def run(out: Path, *, quick: bool = False) -> Result:
                         setup=__doc__.split("\n\n", 1)[1], sections=sections, findings=findings, quick=quick,
                         elapsed_s=time.perf_counter() - start)
     return Result(NAME, path, plot, findings, rows)
+
+
+def _colour_error(model, reference) -> float:
+    """The mean over normals and channels of ``|E_c − E_ref,c|`` over the mean reference luminance (the same
+    scale as :func:`fitting.irradiance_error`'s luminance error)."""
+    from fitting.lighting import LUMINANCE_WEIGHTS
+
+    reference = np.asarray(reference, np.float64)
+    return float(np.mean(np.abs(np.asarray(model, np.float64) - reference)) / np.mean(reference @ LUMINANCE_WEIGHTS))
 
 
 def _describe(fit) -> str:
