@@ -60,6 +60,8 @@ ENV_FORMATS = {"rgba32f": 16, "rgba16f": 8, "r11g11b10f": 4, "rgbe8": 4, "rgbm8"
 #: the encoded formats: the shaders' ENV_ENCODING (1 RGBE, 2 RGBM, 3 LogLuv)
 ENV_ENCODINGS = {"rgbe8": 1, "rgbm8": 2, "logluv": 3}
 _GL_R11F_G11F_B10F = 0x8C3A
+#: how many sets of lights :meth:`Environment.specular_without` keeps a chain for
+KEPT_LIGHT_SETS = 4
 
 
 class Environment(Releasable):
@@ -110,7 +112,7 @@ class Environment(Releasable):
             self.remainder_sh_irradiance = _adapters.irradiance_sh(self.remainder_sh_radiance)
         self._remainder_faces = remainder_faces
         self._specular_remainder = None
-        self._specular_without = None  # (key of the lights, chain, removed irradiance): specular_without
+        self._specular_without = {}  # key of the lights -> (chain, removed irradiance): specular_without
         self.specular = self._res.add(self._prefilter(work))
         #: RGBM's range (the largest value stored): a uniform of the decoding shaders
         self.rgbm_range = 1.0
@@ -173,7 +175,7 @@ class Environment(Releasable):
         use, once per chain made: the whole probe's, :attr:`specular_remainder`'s (the reflections beside a
         sun drawn as a light) and :meth:`specular_without`'s (beside a fitted model's lights)."""
         texel = ENV_FORMATS[self.format]
-        chains = 1 + (self._specular_remainder is not None) + (self._specular_without is not None)
+        chains = 1 + (self._specular_remainder is not None) + len(self._specular_without)
         return int(6 * texel * (self.size ** 2 + chains * sum(max(1, self.size >> l) ** 2 for l in range(self.levels))))
 
     def _store(self, env_format: str) -> None:
@@ -250,20 +252,23 @@ class Environment(Releasable):
         ``lights``: ``(direction, angular_radius)`` pairs, a fitted lighting model's lights drawn as shadowed
         GGX lights (:class:`render.renderer.DiffuseModel`): the highlights carry ``removed`` and the
         reflections the rest, so that remainder + highlights = probe and a metal in a light's shadow does
-        not mirror it. One more prefilter the first time; the last set of lights asked for is kept (a new
-        set replaces it and releases its chain)."""
+        not mirror it. One more prefilter the first time a set of lights is asked for; the last
+        :data:`KEPT_LIGHT_SETS` sets are kept (renderers sharing this environment under different models do
+        not prefilter again each frame), an older one's chain released."""
         from .sun import remove_lights
 
         key = tuple((tuple(np.round(np.asarray(d, np.float64), 12)), round(float(a), 12)) for d, a in lights)
-        if self._specular_without is not None and self._specular_without[0] == key:
-            return self._specular_without[1], self._specular_without[2]
+        if key in self._specular_without:
+            self._specular_without[key] = self._specular_without.pop(key)  # the most recent last
+            return self._specular_without[key]
         removed, faces = remove_lights(self.cube_faces, "cube", lights)
-        chain = self._chain_of(faces)
-        if self._specular_without is not None:
-            old = self._specular_without[1]
-            self._res.remove(old)
-            old.release()
-        self._specular_without = (key, self._res.add(chain), removed)
+        chain = self._res.add(self._chain_of(faces))
+        self._specular_without[key] = (chain, removed)
+        while len(self._specular_without) > KEPT_LIGHT_SETS:
+            oldest = next(iter(self._specular_without))
+            old_chain, _ = self._specular_without.pop(oldest)
+            self._res.remove(old_chain)
+            old_chain.release()
         return chain, removed
 
     def _chain_of(self, faces: np.ndarray):

@@ -458,3 +458,24 @@ def test_the_reflections_without_the_model_lights_in_every_storage_format(gl_mod
             assert env.memory_bytes() == level_bytes[0] + 2 * sum(level_bytes), fmt
     for fmt, value in centre.items():
         np.testing.assert_allclose(value, centre["rgba32f"], rtol=0.02, err_msg=fmt)
+
+
+def test_the_chains_without_lights_are_kept_for_the_last_four_sets(gl_module_context):
+    """Renderers sharing one environment under different models each find their chain made: the last
+    KEPT_LIGHT_SETS sets of lights keep theirs (asked again: the same texture, no prefilter), an older
+    set's is released, and memory_bytes counts what is held."""
+    from render.environment import KEPT_LIGHT_SETS
+
+    img, _, _ = _two_light_probe(64, 128)
+    sets = [[(_direction(10.0 + 10.0 * k, 0.0), math.radians(1.0))] for k in range(KEPT_LIGHT_SETS + 1)]
+    with Environment.from_probe(gl_module_context, img, "equirect", cube_size=16) as env:
+        level_bytes = [6 * 8 * (16 >> level) ** 2 for level in range(env.levels)]
+        chains = [env.specular_without(s)[0] for s in sets]
+        assert env.memory_bytes() == level_bytes[0] + (1 + KEPT_LIGHT_SETS) * sum(level_bytes)
+        assert env.specular_without(sets[-1])[0] is chains[-1]
+        assert env.specular_without(sets[1])[0] is chains[1]      # still kept: now the most recent
+        again = env.specular_without(sets[0])[0]                   # the oldest was released: made again
+        assert again is not chains[0]
+        assert env.memory_bytes() == level_bytes[0] + (1 + KEPT_LIGHT_SETS) * sum(level_bytes)
+        assert env.specular_without(sets[1])[0] is chains[1]
+        assert env.specular_without(sets[2])[0] is not chains[2]  # pushed out by sets[0] coming back
