@@ -100,8 +100,8 @@ class StandingClusters:
         from irradiance._worker import ONE_THREAD_ENV, one_thread_environment
 
         self.clusters = {}
-        for n in counts:   # the workers the dask engine would start itself: one thread, no profiler
-            with dask.config.set(batch.DASK_WORKER_CONFIG), one_thread_environment():
+        for n in counts:   # the cluster the dask engine would start itself: one thread, no profiler, no stealing
+            with dask.config.set(batch.DASK_CLUSTER_CONFIG), one_thread_environment():
                 self.clusters[n] = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                                 env=dict(ONE_THREAD_ENV), dashboard_address=":0")
 

@@ -318,9 +318,13 @@ def process_item(task: str, item: Item, options: dict, folder: str, hashes: tupl
 
 
 # --------------------------------------------------------------------------------------------- engines
-#: Dask settings of the workers the dask engine starts itself (``dask worker`` on a cluster:
-#: ``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False``).
-DASK_WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
+#: Dask settings of the ``LocalCluster`` the dask engine starts itself (on a cluster, the environment
+#: variables of ``dask worker``, ``DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False``, and of ``dask
+#: scheduler``, ``DASK_DISTRIBUTED__SCHEDULER__WORK_STEALING=False``): no statistical profiler (it took a
+#: third of the CPU on short items), and no work stealing, which rebalances tasks every 100 ms where the
+#: scheduler's own queue already hands each worker one item at a time (2 workers on 2 cores, 80 probes:
+#: 10.5 items/s between the first and the last item without it, 9.7 with it, alternating runs).
+DASK_CLUSTER_CONFIG = {"distributed.worker.profile.enabled": False, "distributed.scheduler.work-stealing": False}
 
 
 #: The modules a worker imports as it starts (:func:`irradiance._worker.init_worker`), by task.
@@ -408,9 +412,9 @@ class _DaskEngine:
 
             import dask
 
-            # Dask's statistical profiler samples every worker thread's stack every 10 ms: on short
-            # items it took a third of the CPU (measured: 0.45× the local engine's throughput).
-            with dask.config.set(DASK_WORKER_CONFIG), one_thread_environment():
+            # DASK_CLUSTER_CONFIG: no profiler (every worker thread's stack every 10 ms: a third of the CPU
+            # on short items, 0.45x the local engine's throughput), no work stealing
+            with dask.config.set(DASK_CLUSTER_CONFIG), one_thread_environment():
                 cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
                                        processes=True, env=dict(ONE_THREAD_ENV), dashboard_address=":0")
             self._own.append(cluster)

@@ -147,6 +147,30 @@ def test_results_do_not_depend_on_the_engine_or_the_workers(reference, probes, t
     assert len(workers) == 2   # both Dask workers took items
 
 
+def test_the_dask_engine_starts_its_own_cluster_without_profiler_or_work_stealing(reference, probes, tmp_path):
+    """Without a scheduler the dask engine starts a ``LocalCluster`` of ``workers`` processes: its workers run
+    without Dask's statistical profiler and its scheduler without work stealing (DASK_CLUSTER_CONFIG), the
+    rows are the local engine's, and the cluster is gone when the run returns."""
+    import dask
+
+    engine = batch._DaskEngine(None, 1)
+    try:
+        scheduler = engine.client.cluster.scheduler
+        assert "stealing" not in scheduler.extensions
+        profiling = engine.client.run(lambda: dask.config.get("distributed.worker.profile.enabled"))
+        assert list(profiling.values()) == [False]
+    finally:
+        engine.close(wait=True)
+    assert engine.client.status == "closed"
+
+    out, _ = reference
+    inputs = [str(probes / f"{name}_0.hdr") for name in PROBES[:2]]
+    own = batch.run("light", inputs, tmp_path / "own", LIGHT_OPTIONS, engine="dask", workers=1, progress=False)
+    assert (own.fitted, own.failed) == (2, 0)
+    expected = [r for r in _results(out).to_pylist() if r["input"] in inputs]
+    assert _results(tmp_path / "own").to_pylist() == expected
+
+
 def _start_batch(probes, out, workers):
     """``batch light`` over ``probes`` in its own process group, as a terminal would start it."""
     return subprocess.Popen([sys.executable, "-m", "fitting", "batch", "light", str(probes), "--out", str(out),
