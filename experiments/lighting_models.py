@@ -163,10 +163,10 @@ def run(out: Path, *, quick: bool = False) -> Result:
 def _colour_error(model, reference) -> float:
     """The mean over normals and channels of ``|E_c − E_ref,c|`` over the mean reference luminance (the same
     scale as :func:`fitting.irradiance_error`'s luminance error)."""
-    from fitting.lighting import LUMINANCE_WEIGHTS
+    from fitting.lighting import _reference_scale
 
     reference = np.asarray(reference, np.float64)
-    return float(np.mean(np.abs(np.asarray(model, np.float64) - reference)) / np.mean(reference @ LUMINANCE_WEIGHTS))
+    return float(np.mean(np.abs(np.asarray(model, np.float64) - reference)) / _reference_scale(reference)[1])
 
 
 def _describe(fit) -> str:

@@ -130,7 +130,7 @@ def _disk(rgb, dirs, valid, centre, radius: float):
 
 #: the smallest disk :func:`remove_lights` takes round a light (degrees), as :func:`extract_sun`'s
 MIN_REMOVAL_RADIUS_DEG = 2.0
-#: the largest (degrees): twice the largest angular radius a fitted light is given
+#: the largest (degrees): the bound of :func:`extract_sun`'s ``radius_deg``
 MAX_REMOVAL_RADIUS_DEG = 30.0
 
 
@@ -151,7 +151,7 @@ def remove_lights(image, mapping: str, lights, *, distance=None) -> tuple[list[n
     image = np.asarray(image)
     if image.shape[-1:] != (3,):
         raise InputError(f"probe image must have 3 channels (RGB), got shape {image.shape}")
-    rgb = np.asarray(image, np.float64)
+    rgb = np.array(image, np.float64)  # a copy: the disks are taken out of it in place
     check_finite("probe", rgb)
     h, w = probe.check_image(rgb, mapping)
     valid = probe.valid_mask(h, w, mapping, distance=distance)

@@ -147,6 +147,15 @@ def test_removing_two_lights_conserves_power_and_refills_the_sky(mapping):
     np.testing.assert_allclose(again[1], 0.0, atol=1e-9 * float(removed[0][0]))
 
 
+def test_removing_lights_leaves_the_callers_image_as_it_was():
+    img, _, _ = _two_light_probe(64, 128)
+    source = img.astype(np.float64)  # the dtype the removal works in: no conversion copies it first
+    before = source.copy()
+    removed, _ = remove_lights(source, "equirect", [(_direction(SUN_ELEVATION_DEG, SUN_AZIMUTH_DEG), 0.02)])
+    assert removed[0][0] > 0.0
+    np.testing.assert_array_equal(source, before)
+
+
 def test_removing_lights_rejects_bad_lights():
     img, _ = _sun_probe(64, 128)
     with pytest.raises(InputError, match="direction"):
