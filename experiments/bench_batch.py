@@ -43,6 +43,8 @@ from irradiance import Response, camera
 
 #: the rows of the Dask clusters kept up between commands (:class:`StandingClusters`)
 STANDING = "Dask, standing cluster"
+#: the host's reference (no engine): two independent 1-worker commands, half the items each, at once
+SPLIT = "no engine: two 1-worker commands, half each"
 PROBES = ["quarry_01_1k", "venice_sunset_1k", "royal_esplanade_1k", "pedestrian_overpass_1k"]
 
 
@@ -83,6 +85,18 @@ def timed(command: list[str]) -> tuple[float, float]:
     wall, cpu = time.perf_counter() - t0, _children_cpu() - cpu0
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(command[:6])}… failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
+    return wall, cpu
+
+
+def timed_together(commands: list[list[str]]) -> tuple[float, float]:
+    """Wall and CPU seconds of ``commands`` started at once, until the last exits (each must exit 0)."""
+    cpu0, t0 = _children_cpu(), time.perf_counter()
+    procs = [subprocess.Popen(c, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for c in commands]
+    outputs = [p.communicate() for p in procs]
+    wall, cpu = time.perf_counter() - t0, _children_cpu() - cpu0
+    for command, proc, (_, err) in zip(commands, procs, outputs):
+        if proc.returncode != 0:
+            raise SystemExit(f"{' '.join(command[:6])}… failed ({proc.returncode}):\n{err[-2000:]}")
     return wall, cpu
 
 
@@ -166,6 +180,7 @@ print(min(seq_t[1:]), min(vm_t[1:]), float(np.abs(vm - seq).max() / np.abs(seq).
 
 
 def main() -> None:
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
     from fitting import batch
@@ -214,22 +229,36 @@ def main() -> None:
                        ("Dask LocalCluster", ["--engine", "dask", "--workers", "2"], 2),
                        (STANDING, ["--engine", "dask", "--scheduler", standing.address(1)], 1),
                        (STANDING, ["--engine", "dask", "--scheduler", standing.address(2)], 2)]
+            # The host's own reference: no engine at all, two independent 1-worker commands on half the items each,
+            # started together (what a perfect 2-worker engine would do, start-up paid once per process).
+            configs.append((SPLIT, ["--workers", "1"], 2))
             runs = {(label, workers): [] for label, _, workers in configs}
             # Round-robin: a slow spell of the host then hits every configuration alike, and each
             # round's 2-worker run is compared with the 1-worker run next to it.
             for _ in range(max(1, args.rounds)):
                 for label, extra, workers in configs:
                     out = root / f"out-{task}-{label.split()[0]}-{workers}"
-                    command = py + ["batch", task, str(inputs), "--out", str(out), *options, *extra, "--no-progress"]
                     began = time.time()
-                    cluster_cpu = standing.cpu() if label == STANDING else 0.0
-                    w, c = timed(command)
-                    if label == STANDING:
-                        c += standing.cpu() - cluster_cpu
-                    finished = sorted(os.path.getmtime(f / "row.json") for f in (out / "items").iterdir())
+                    if label == SPLIT:
+                        files = sorted(inputs.iterdir())
+                        halves = [files[: len(files) // 2], files[len(files) // 2:]]
+                        outs = [out / "a", out / "b"]
+                        w, c = timed_together([py + ["batch", task, *map(str, half), "--out", str(o), *options, *extra,
+                                                     "--no-progress"] for half, o in zip(halves, outs)])
+                        table = pa.concat_tables([pq.read_table(o / "results.parquet") for o in outs])
+                        item_folders = [f for o in outs for f in (o / "items").iterdir()]
+                    else:
+                        command = py + ["batch", task, str(inputs), "--out", str(out), *options, *extra, "--no-progress"]
+                        cluster_cpu = standing.cpu() if label == STANDING else 0.0
+                        w, c = timed(command)
+                        if label == STANDING:
+                            c += standing.cpu() - cluster_cpu
+                        table = pq.read_table(out / "results.parquet")
+                        item_folders = list((out / "items").iterdir())
+                    table = table.sort_by("input")
+                    finished = sorted(os.path.getmtime(f / "row.json") for f in item_folders)
                     ramp = (finished[0] - began, began + w - finished[-1],
                             (len(finished) - 1) / max(finished[-1] - finished[0], 1e-9))
-                    table = pq.read_table(out / "results.parquet")
                     same = "–"
                     results = table.select(batch.RESULT_COLUMNS[task])
                     if reference is None:
@@ -284,6 +313,14 @@ def main() -> None:
         def said(values):
             return f"{np.median(values):.2f}× (rounds {', '.join(f'{r:.2f}' for r in values)})"
 
+        one, split = by.get(("local engine", 1)), by.get((SPLIT, 2))
+        if one and split:
+            ceiling = [b / a for a, b in zip(one[0], split[0])]
+            engine = ratios("local engine")
+            scaling.append(f"- {task}, the host's reference (two independent 1-worker commands on half the items "
+                           f"each, against one over all of them, whole commands): {said(ceiling)}"
+                           + (f"; the local engine's 2 workers reach {np.median([e / c for e, c in zip(engine, ceiling)]):.0%} of it"
+                              if engine else ""))
         if ratios("local engine") and ratios("Dask LocalCluster") and ratios(STANDING):
             scaling.append(f"- {task}, whole commands: local engine {said(ratios('local engine'))}; Dask "
                            f"LocalCluster {said(ratios('Dask LocalCluster'))}; {STANDING} {said(ratios(STANDING))}")
