@@ -78,6 +78,11 @@ __all__ = [
 
 LUMINANCE_WEIGHTS = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709 / sRGB primaries
 _PIXEL_BLOCK = 8192
+#: The order :func:`fit_lighting` first projects a probe to where it has no separable sum (any mapping but a
+#: whole lat-long, or a mask): the order-≤ 4 candidates and the lights' first batch (``_linear_light_models``)
+#: need no more (on the 10 probes of ``experiments/results/lighting_models.md``, order auto stops at ≤ 4 on 6 and
+#: SH beside lights on 9)
+FIRST_PROJECTION_ORDER = 4
 
 
 def normal_grid(width: int = 32, height: int = 16) -> np.ndarray:
@@ -962,7 +967,19 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
             return project_sh(values.reshape(image_shape).astype(np.float32), o)
         return project_weighted(dirs, values * omega[:, None], o)
 
-    full = project(radiance, top)
+    projected = {}
+
+    def coefficients(o):
+        """The probe's radiance SH to order ``o`` or more. They are nested (an order's coefficients do not
+        depend on the highest order projected), so one projection serves every lower order: the separable
+        lat-long sum projects to the top order at once (a few ms), the per-pixel sum of any other mapping or
+        a mask to :data:`FIRST_PROJECTION_ORDER` first and to the top only if the search goes past it (its
+        cost grows as (o+1)²: order 16 was 0.58 of the 0.80 s of an order-auto fit of a 640² angular map)."""
+        at = top if separable or o > min(top, FIRST_PROJECTION_ORDER) else min(top, FIRST_PROJECTION_ORDER)
+        if at not in projected:
+            projected[at] = project(radiance, at)
+        return projected[at]
+
     orders = [o for o in range(top + 1) if o <= 1 or o % 2 == 0] if auto_order else [order]
     # The SH basis at the error normals, once for the largest order (one compilation for every
     # candidate): a candidate's model is the first (o+1)² columns times its coefficients.
@@ -1006,12 +1023,12 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
         at = max(first) if o <= max(first) else top
         if at not in changes:
             changes[at] = _removal_changes(dirs, omega, removals, at)
-        return _rest_coefficients(full, dirs, omega, removals[:k], at, changes[at])
+        return _rest_coefficients(coefficients(at), dirs, omega, removals[:k], at, changes[at])
 
     for k in counts:
         for o in orders:
             if k == 0:
-                c = full[: (o + 1) ** 2]
+                c = coefficients(o)[: (o + 1) ** 2]
                 ls = ()
             else:
                 if (k, o) not in linear:
@@ -1086,7 +1103,7 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     cand, c, e, ls = best
     if cand.family != "sh":
         model, model_lights = ls
-        return _family_result(cand, model, model_lights, full if top >= 2 else project(radiance, 2), tolerance,
+        return _family_result(cand, model, model_lights, coefficients(2) if top >= 2 else project(radiance, 2), tolerance,
                               normals, completion, timings, started, reference_done, candidates)
     if cand.lights > 0:  # refine the chosen model's directions (_refine_lights) and re-measure it
         rest_full = rest_coefficients(cand.lights, cand.order)

@@ -492,3 +492,35 @@ def test_to_device_stages_an_array_without_compiling():
     assert (a.dtype, b.dtype, c.dtype) == (jnp.float32, jnp.float64, jnp.float32)
     assert to_device(a) is a
     np.testing.assert_array_equal(np.asarray(a), np.ones((3, 5, 7)))
+
+
+@pytest.mark.parametrize("name, size, passes_order_4", [("beach_probe", None, False), ("grace", 192, True)])
+def test_a_per_pixel_probe_projected_to_order_4_first_fits_as_one_projected_to_the_top(
+        data_dir, monkeypatch, name, size, passes_order_4):
+    """An angular map (no separable sum) is projected to FIRST_PROJECTION_ORDER first and to the top order
+    only when the search goes past it: the candidates, their errors and the chosen model are those of one
+    projection to the top order (the old way), whether the search stops at order ≤ 4 (Funston Beach) or not
+    (Grace Cathedral, resampled to an angular map)."""
+    from fitting import lighting as lighting_module
+
+    if size is None:
+        image = irradiance.read_hdr(data_dir / "probes" / f"{name}.hdr")
+    else:
+        image = probe.resample(irradiance.read_hdr(data_dir / "probes" / f"{name}.hdr"), "equirect",
+                                          "angular", (size, size))
+    calls = []
+    project = lighting_module.project_weighted
+    monkeypatch.setattr(lighting_module, "project_weighted", lambda d, w, o: calls.append(o) or project(d, w, o))
+    staged = fitting.fit_lighting(image, mapping="angular", order="auto", lights="auto")
+    assert calls == ([4, 16] if passes_order_4 else [4])
+    assert any(c.order > 4 for c in staged.candidates) == passes_order_4
+    monkeypatch.setattr(lighting_module, "FIRST_PROJECTION_ORDER", 99)
+    calls.clear()
+    whole = fitting.fit_lighting(image, mapping="angular", order="auto", lights="auto")
+    assert calls == [16]
+    assert [(c.order, c.lights) for c in staged.candidates] == [(c.order, c.lights) for c in whole.candidates]
+    for a, b in zip(staged.candidates, whole.candidates):
+        assert a.error["mean"] == pytest.approx(b.error["mean"], rel=1e-5, abs=1e-7)
+    assert (staged.order, len(staged.lights)) == (whole.order, len(whole.lights))
+    scale = np.max(np.abs(whole.coefficients))
+    np.testing.assert_allclose(staged.coefficients, whole.coefficients, rtol=0, atol=1e-5 * scale)
