@@ -46,6 +46,7 @@ from . import _traced, _varpro
 from .sh import (
     _basis,
     _check_order,
+    _probe_geometry,
     _probe_samples,
     band_of_index,
     basis_array,
@@ -145,7 +146,7 @@ def _kernel_table(height: int, width: int, grid_heights: tuple) -> np.ndarray:
     return table
 
 
-def _latlong_grid_irradiance(envmap: np.ndarray, grid_height: int | Sequence[int]):
+def _latlong_grid_irradiance(envmap: np.ndarray, grid_height: int | Sequence[int], *, power: bool = False):
     """Exactly :func:`brute_force_irradiance` of a full lat-long at :func:`normal_grid` ``(2h, h)``, by FFT.
 
     With the normal ``n(α, β)`` and the pixel ``ω(θ_i, φ)``, ``n·ω = cos α cos θ_i +
@@ -157,13 +158,16 @@ def _latlong_grid_irradiance(envmap: np.ndarray, grid_height: int | Sequence[int
     ``α`` and ``π − α`` share them with the probe rows reversed, and every grid asked
     for shares one product). Needs ``W = 2H`` and ``W`` a multiple of ``2h``. Float32
     spectra, float64 sums: ~1e-6 of the mean irradiance from the float32 brute force.
-    Returns ``(2h·h, C)`` float64 (a list of them for a sequence of grid heights).
+    Returns ``(2h·h, C)`` float64 (a list of them for a sequence of grid heights). ``power``: ``envmap``
+    holds each pixel's ``L Ω`` already (:func:`_binned_power`), not its radiance.
     """
     single = isinstance(grid_height, (int, np.integer))
     grids = (int(grid_height),) if single else tuple(int(g) for g in grid_height)
     height, width, channels = envmap.shape
-    omega_row = probe.solid_angle(height, width, "equirect")[:, 0].astype(np.float32)
-    weighted = np.ascontiguousarray((np.asarray(envmap, np.float32) * omega_row[:, None, None]).transpose(0, 2, 1))
+    weighted = np.asarray(envmap, np.float32)
+    if not power:
+        weighted = weighted * probe.solid_angle(height, width, "equirect")[:, 0].astype(np.float32)[:, None, None]
+    weighted = np.ascontiguousarray(weighted.transpose(0, 2, 1))
     spectrum = scipy.fft.rfft(weighted, axis=-1)                          # (H, C, M) complex64
     # The probe rows as they are (upper normal rows) and reversed (their mirror rows): 2C columns.
     both = np.concatenate([spectrum, spectrum[::-1]], axis=1).transpose(2, 0, 1)  # (M, H, 2C)
@@ -190,12 +194,64 @@ def _latlong_grid_ok(shape, grid_height: int) -> bool:
     return width == 2 * height and width % (2 * grid_height) == 0
 
 
-def _reference_irradiance(envmap, mapping, mask, samples, normals=None, fit_grid=True):
+#: The lat-long that :func:`_binned_power` bins a probe's power into (its height; the width is twice): 0.35°
+#: pixels, whose sums by FFT take 35-45 ms whatever the probe
+BIN_HEIGHT = 512
+#: The fewest pixels a probe is binned from; a smaller one is summed pixel by pixel, which is as fast there
+#: (~3 µs a pixel for the two grids) and exact: binning a 16² cube's 5.6° pixels moved its power by
+#: too much (1e-3 of the mean irradiance into 32 × 64 bins)
+MIN_BINNED_PIXELS = 16384
+
+
+def _bilinear_bins(dirs: np.ndarray, height: int):
+    """The sparse ``(H·2H, N)`` matrix that spreads each direction's value over the four lat-long pixel
+    centres round it, with bilinear weights in (row, column) that sum to 1 (columns wrap round, rows stop
+    at the poles)."""
+    import scipy.sparse
+
+    width = 2 * height
+    coords = probe.pixels(dirs, height, width, "equirect") - 0.5       # (row, col) of the pixel centres
+    r0, c0 = np.floor(coords[:, 0]), np.floor(coords[:, 1])
+    fr, fc = coords[:, 0] - r0, coords[:, 1] - c0
+    rows = [np.clip(r0, 0, height - 1), np.clip(r0 + 1, 0, height - 1)]
+    cols = [np.mod(c0, width), np.mod(c0 + 1, width)]
+    taps = [(rows[a] * width + cols[b], (fr if a else 1.0 - fr) * (fc if b else 1.0 - fc))
+            for a in (0, 1) for b in (0, 1)]
+    index = np.concatenate([t[0] for t in taps]).astype(np.int64)
+    weight = np.concatenate([t[1] for t in taps])
+    source = np.tile(np.arange(len(dirs)), 4)
+    return scipy.sparse.csr_matrix((weight, (index, source)), shape=(height * width, len(dirs)))
+
+
+@functools.lru_cache(maxsize=4)
+def _probe_bins(h: int, w: int, mapping: str, distance):
+    """:func:`_bilinear_bins` of a probe shape's valid pixels (no user mask), cached like its geometry."""
+    _, dirs, _, _ = _probe_geometry(h, w, mapping, distance)
+    return _bilinear_bins(dirs, BIN_HEIGHT)
+
+
+def _binned_power(dirs, weighted, bins=None) -> np.ndarray:
+    """The power ``L Ω`` of every sample, moved to the lat-long pixel centres round it (bilinear): an
+    ``(H, 2H, C)`` map of power whose sums by FFT (:func:`_latlong_grid_irradiance` with ``power``) stand for
+    the brute-force sum over the samples. Power is kept exactly, and each sample's power-weighted mean
+    position in (row, column); the clamped cosine moves by a fraction of a bin."""
+    bins = _bilinear_bins(dirs, BIN_HEIGHT) if bins is None else bins
+    height = int(round(math.sqrt(bins.shape[0] / 2)))
+    return np.asarray(bins @ np.asarray(weighted, np.float64), np.float32).reshape(height, 2 * height, -1)
+
+
+def _reference_irradiance(envmap, mapping, mask, samples, normals=None, fit_grid=True, distance=None):
     """The brute-force irradiance at ``normals`` (None: :func:`normal_grid`) and, with ``fit_grid``,
     at the 64 × 32 light-fit grid (else None): ``(reference, fit_reference)``.
 
     On a full lat-long with the default grids, the same sums by FFT (:func:`_latlong_grid_irradiance`,
-    ~20× faster); otherwise one brute-force pass over ``samples = (dirs, omega, radiance)``.
+    ~20× faster). Any other probe of :data:`MIN_BINNED_PIXELS` or more on the default grids (another
+    mapping, a mask): its pixels' power binned into a 512 × 1024 lat-long (:func:`_binned_power`) and
+    summed by FFT, 10-30× faster (a 640² angular map: 36-42 ms against 1.0-1.4 s) and within ~1e-5 of
+    the mean irradiance of the pixel-by-pixel sum on average over the normals, up to 3e-3 at the worst
+    normal, at the terminator of a sun (``tests/test_lighting.py``; the brute force itself changes by
+    1.4e-3 on average, 5.2e-3 at worst, from quarry's 1k lat-long to its 2 × 2 box mean). Otherwise (given ``normals``, or a
+    small probe): one brute-force pass over ``samples = (dirs, omega, radiance)``.
     """
     grids = [16, 32] if fit_grid else [16]
     if (mapping == "equirect" and mask is None and normals is None
@@ -203,6 +259,15 @@ def _reference_irradiance(envmap, mapping, mask, samples, normals=None, fit_grid
         sums = _latlong_grid_irradiance(np.asarray(envmap), grids)
         return sums[0], (sums[1] if fit_grid else None)
     dirs, omega, radiance = samples
+    if normals is None and len(dirs) >= MIN_BINNED_PIXELS:
+        bins = None
+        if mask is None:
+            h, w = probe.check_image(envmap, mapping)
+            bins = _probe_bins(int(h), int(w), mapping, None if distance is None else float(distance))
+            if bins.shape[1] != len(dirs):  # not this probe's own pixels: bin them afresh
+                bins = None
+        sums = _latlong_grid_irradiance(_binned_power(dirs, radiance * omega[:, None], bins), grids, power=True)
+        return sums[0], (sums[1] if fit_grid else None)
     normals = normal_grid() if normals is None else normals
     both = _brute_force_samples(dirs, radiance * omega[:, None],
                                 np.concatenate([normals, normal_grid(64, 32)]) if fit_grid else normals)
@@ -955,7 +1020,7 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     separable = mapping == "equirect" and mask is None
     reference, fit_reference = _reference_irradiance(envmap, mapping, mask, (dirs, omega, radiance),
                                                      None if default_normals else normals,
-                                                     max(counts) > 0 or family != "sh")
+                                                     max(counts) > 0 or family != "sh", distance)
     _reference_scale(reference)  # a black probe: said now, not as a failed light solve's RuntimeError
     reference_done = time.perf_counter()
     top = max_order if auto_order else order

@@ -306,7 +306,7 @@ def references(envmap, mapping: str = "equirect", *, distance=None, mask=None):
     """The brute-force irradiance on the fit grid (64 × 32) and the error grid (32 × 16):
     ``(fit_normals, fit_target, error_normals, error_target)``."""
     samples = _probe_samples(envmap, mapping, distance, mask)
-    error_target, fit_target = _reference_irradiance(envmap, mapping, mask, samples)
+    error_target, fit_target = _reference_irradiance(envmap, mapping, mask, samples, distance=distance)
     return normal_grid(64, 32), fit_target, normal_grid(), error_target
 
 

@@ -524,3 +524,63 @@ def test_a_per_pixel_probe_projected_to_order_4_first_fits_as_one_projected_to_t
     assert (staged.order, len(staged.lights)) == (whole.order, len(whole.lights))
     scale = np.max(np.abs(whole.coefficients))
     np.testing.assert_allclose(staged.coefficients, whole.coefficients, rtol=0, atol=1e-5 * scale)
+
+
+def _per_pixel_reference(image, mapping, mask=None):
+    from fitting.lighting import _brute_force_samples, normal_grid
+
+    dirs, omega, radiance = sh._probe_samples(image, mapping, None, mask)
+    both = _brute_force_samples(dirs, radiance * omega[:, None], np.concatenate([normal_grid(), normal_grid(64, 32)]))
+    return both[:512], both[512:]
+
+
+@pytest.mark.parametrize("case", ["beach angular", "uffizi cube 64", "quarry upper half"])
+def test_a_binned_reference_is_within_1e_5_of_the_per_pixel_sum_on_average(data_dir, case):
+    """Probes without a separable sum have their pixels' power binned into a 512 × 1024 lat-long and summed
+    by FFT. Against the pixel-by-pixel brute force, on both grids: within 3e-5 of the mean irradiance on
+    average over the normals and 4e-3 in any channel at the worst one (3.0e-3 measured: a normal at the
+    terminator of quarry's sun, which the binning moves by up to a fifth of a degree); quarry's own brute force changes by 1.4e-3 on average
+    and 5.2e-3 at worst between its 1k lat-long and its 2 × 2 box mean."""
+    from fitting.lighting import LUMINANCE_WEIGHTS, _binned_power, _reference_irradiance
+
+    mask = None
+    if case == "beach angular":
+        image, mapping = irradiance.read_hdr(data_dir / "probes" / "beach_probe.hdr"), "angular"
+    elif case == "uffizi cube 64":
+        image, mapping = probe.resample(irradiance.read_hdr(data_dir / "probes" / "uffizi.hdr"), "equirect", "cube", 64), "cube"
+    else:
+        image, mapping = irradiance.read_hdr(data_dir / "equirect" / "quarry_01_1k.hdr")[::2, ::2].copy(), "equirect"
+        mask = np.zeros(image.shape[:2], bool)
+        mask[: image.shape[0] // 2] = True
+    samples = sh._probe_samples(image, mapping, None, mask)
+    binned = _reference_irradiance(image, mapping, mask, samples)
+    exact = _per_pixel_reference(image, mapping, mask)
+    scale = float(np.mean(exact[0] @ LUMINANCE_WEIGHTS))
+    for got, want in zip(binned, exact):
+        error = np.abs(got - want) / scale
+        assert np.mean(error) < 3e-5
+        assert np.max(error) < 4e-3
+    dirs, omega, radiance = samples
+    power = radiance * omega[:, None]
+    binned_power = _binned_power(dirs, power).astype(np.float64)
+    np.testing.assert_allclose(binned_power.sum(axis=(0, 1)), power.sum(axis=0), rtol=1e-6)
+
+
+def test_a_small_probe_is_summed_pixel_by_pixel():
+    from fitting.lighting import MIN_BINNED_PIXELS, _reference_irradiance
+
+    image = probe.resample(sun_probe(h=32)[0], "equirect", "cube", 16)       # 1536 pixels
+    samples = sh._probe_samples(image, "cube")
+    assert len(samples[0]) < MIN_BINNED_PIXELS
+    for got, want in zip(_reference_irradiance(image, "cube", None, samples), _per_pixel_reference(image, "cube")):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_fit_lighting_chooses_the_same_model_with_the_binned_reference(data_dir):
+    image = irradiance.read_hdr(data_dir / "probes" / "beach_probe.hdr")
+    binned = fitting.fit_lighting(image, mapping="angular", order="auto", lights="auto")
+    exact = fitting.fit_lighting(image, mapping="angular", order="auto", lights="auto", normals=fitting.normal_grid())
+    assert [(c.order, c.lights) for c in binned.candidates] == [(c.order, c.lights) for c in exact.candidates]
+    for a, b in zip(binned.candidates, exact.candidates):
+        assert a.error["mean"] == pytest.approx(b.error["mean"], abs=1e-4)
+    assert (binned.order, len(binned.lights)) == (exact.order, len(exact.lights))
