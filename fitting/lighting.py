@@ -225,7 +225,8 @@ def _bilinear_bins(dirs: np.ndarray, height: int):
 
 @functools.lru_cache(maxsize=4)
 def _probe_bins(h: int, w: int, mapping: str, distance):
-    """:func:`_bilinear_bins` of a probe shape's valid pixels (no user mask), cached like its geometry."""
+    """:func:`_bilinear_bins` of a probe shape's valid pixels (no user mask), cached like its geometry (four
+    taps a pixel, 12 bytes each: 18 MB for a 640² angular map)."""
     _, dirs, _, _ = _probe_geometry(h, w, mapping, distance)
     return _bilinear_bins(dirs, BIN_HEIGHT)
 
