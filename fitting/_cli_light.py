@@ -109,6 +109,30 @@ def _tonemap(images: list[np.ndarray]) -> list[np.ndarray]:
     return out
 
 
+#: The fewest probe pixels per preview pixel for :func:`_binned_preview`: fewer leave bins that no pixel reaches
+PREVIEW_PIXELS_PER_BIN = 4
+
+
+def _binnable(image, mapping: str, height: int) -> bool:
+    h, w = probe.check_image(image, mapping)
+    pixels = (6 if mapping == "cube" and np.ndim(image) == 4 else 1) * int(h) * int(w)
+    return pixels >= PREVIEW_PIXELS_PER_BIN * 2 * height * height
+
+
+def _binned_preview(image, mapping: str, distance, height: int) -> np.ndarray:
+    """The probe as an ``(h, 2h)`` lat-long for the preview: each pixel's power ``L Ω`` spread over the
+    lat-long pixel centres round it (``fitting.lighting._binned_power``, bilinear) over each lat-long pixel's
+    solid angle, a box filter by solid angle. A 640² angular map: 0.1 s, where the general resampler
+    (``irradiance.probe.resample``, supersampled) took 2.5 s of a 6 s ``light`` call."""
+    from .lighting import _bilinear_bins, _binned_power
+    from .sh import _probe_samples
+
+    dirs, omega, radiance = _probe_samples(image, mapping, distance)
+    power = _binned_power(dirs, radiance * omega[:, None], _bilinear_bins(dirs, height))
+    omega_row = probe.solid_angle(height, 2 * height, "equirect")[:, :1, None]
+    return (power / omega_row).astype(np.float32)
+
+
 def _preview(image, mapping, fit, distance, mask, width=256) -> np.ndarray:
     h = width // 2
     if mapping == "equirect" and image.shape[:2] == (h, width):
@@ -125,6 +149,8 @@ def _preview(image, mapping, fit, distance, mask, width=256) -> np.ndarray:
         columns = np.add.reduceat(np.asarray(image, np.float32), np.arange(0, image.shape[1], f), axis=1)
         blocks = np.einsum("af,afk->ak", omega_row, columns.reshape(h, f, width * channels).astype(np.float64))
         latlong = blocks.reshape(h, width, channels) / (f * omega_row.sum(1))[:, None, None]
+    elif mask is None and _binnable(image, mapping, h):
+        latlong = _binned_preview(image, mapping, distance, h)
     else:
         src_mask = None if mask is None else mask
         latlong = probe.resample(image, mapping, "equirect", (h, width), src_distance=distance, src_mask=src_mask)

@@ -125,3 +125,26 @@ def test_light_refuses_to_overwrite_without_force(tmp_path, data_dir, capsys):
     assert not out.exists() and png.read_bytes() == b"keep me"
     assert cli.main(argv + ["--force"]) == 0
     assert out.exists() and cv2.imread(str(png)) is not None
+
+
+def test_the_preview_of_a_large_probe_is_its_power_binned_into_the_lat_long(data_dir):
+    """Funston Beach (640² angular map) is shown as its pixels' power binned into the preview's lat-long:
+    the same power as the probe's own pixels, to 1e-5, and the same picture as the general resampler's
+    (a supersampled box filter) to a few per cent of the mean radiance, pixel by pixel on average."""
+    import irradiance
+    from fitting import _cli_light
+    from fitting.sh import _probe_samples
+
+    image = irradiance.read_hdr(data_dir / "probes" / "beach_probe.hdr")
+    assert _cli_light._binnable(image, "angular", 128)
+    binned = _cli_light._binned_preview(image, "angular", None, 128)
+    assert binned.shape == (128, 256, 3) and binned.dtype == np.float32 and np.all(np.isfinite(binned))
+    dirs, omega, radiance = _probe_samples(image, "angular")
+    omega_ll = probe.solid_angle(128, 256, "equirect")[..., None]
+    np.testing.assert_allclose((binned * omega_ll).sum(axis=(0, 1), dtype=np.float64),
+                               (radiance * omega[:, None]).sum(axis=0), rtol=1e-5)
+    resampled = probe.resample(image, "angular", "equirect", (128, 256))
+    assert np.mean(np.abs(binned - resampled)) < 0.05 * np.mean(resampled)
+    # a probe with fewer than 4 pixels per preview pixel goes to the resampler (bins would be left empty)
+    small = probe.resample(image, "angular", "angular", (200, 200))
+    assert not _cli_light._binnable(small, "angular", 128)
