@@ -353,3 +353,20 @@ def test_cube_faces_fast_path_keeps_power_and_constants(data_dir, size):
     np.testing.assert_allclose(out_power, power, rtol=5e-3)  # the issue's 0.5 % budget
     flat = probe.cube_faces(np.full((512, 1024, 3), 0.75, np.float32), "equirect", size)
     np.testing.assert_allclose(flat, 0.75, rtol=1e-6)  # rows of the plan sum to Ω_p: float32 rounding
+
+
+@pytest.mark.parametrize("mapping, size, distance", [("angular", 64, None), ("mirrorball", 48, None),
+                                                     ("mirrorball", 40, 2.5)])
+def test_disc_solid_angles_from_one_quadrant_equal_the_whole_images_edge_integrals(mapping, size, distance):
+    """The disc maps' solid angles are one quadrant's edge integrals, mirrored about both image axes:
+    equal to the integrals over the whole image to 1e-12 of the largest pixel, exactly symmetric, and
+    summing to 4π where the whole sphere is seen."""
+    from irradiance.probe import _solid_angle_edges
+
+    omega = probe.solid_angle(size, size, mapping, distance=distance)
+    whole = _solid_angle_edges(np.arange(size + 1.0), np.arange(size + 1.0), size, size, mapping, distance)
+    np.testing.assert_allclose(omega, whole, rtol=0, atol=1e-12 * whole.max())
+    np.testing.assert_array_equal(omega, omega[::-1])
+    np.testing.assert_array_equal(omega, omega[:, ::-1])
+    if distance is None:
+        assert omega.sum() == pytest.approx(4 * np.pi, rel=1e-12)
