@@ -24,7 +24,8 @@ lobes a physical radiance) the amplitudes projected out are the non-negative lea
 (Lawson & Hanson's active set inside the residual, :func:`_nnls`), the Jacobian that of their free set.
 Refining every number at once with the amplitudes as squares, as before, took 2249 Levenberg–Marquardt
 steps over the 10 sample probes where this takes 1276, and one lobe more on four of them. K is chosen by the data: the smallest K whose mean irradiance error meets
-the tolerance, up to ``max_lobes``. The fit reads every other row and column of the 64 × 32 fit grid.
+the tolerance, up to ``max_lobes``. The refinement reads every other row and every fourth column of the
+64 × 32 fit grid (``fitting.lighting_models.REFINEMENT_STRIDE``); the tolerance is judged on all of it.
 """
 
 from __future__ import annotations

@@ -178,10 +178,19 @@ def _zonal_axis(fit_normals, target) -> np.ndarray:
     return axis / norm if norm > 0 else np.array([0.0, 1.0, 0.0])
 
 
-def _every_other(values: np.ndarray, count: int) -> np.ndarray:
-    """Every other row and column of a 2:1 lat-long grid of ``count`` samples, ``(count / 4, C)``."""
+#: The rows and columns of the 64 × 32 fit grid that SG's refinement reads (:func:`_refinement_samples`): every
+#: other row and every fourth column, 16 × 16 normals. On the 10 probes of ``lighting_models`` (sg and
+#: sg_nonnegative, alternating): 1.05 s in all against 1.47 s with every other column (32 × 16), the same 85
+#: lobes in all (Funston Beach's free SG 4 instead of 6, Pisa's non-negative 8 instead of 6), every fit within
+#: 1 %; every fourth row too (128 normals) took 0.80 s but 89 lobes, and missed 1 % on Funston Beach
+REFINEMENT_STRIDE = (2, 4)
+
+
+def _refinement_samples(values: np.ndarray, count: int) -> np.ndarray:
+    """The rows and columns :data:`REFINEMENT_STRIDE` of a 2:1 lat-long grid of ``count`` samples."""
     height = int(round(math.sqrt(count / 2)))
-    return values.reshape(height, 2 * height, -1)[::2, ::2].reshape(-1, values.shape[-1])
+    rows, cols = REFINEMENT_STRIDE
+    return values.reshape(height, 2 * height, -1)[::rows, ::cols].reshape(-1, values.shape[-1])
 
 
 def fit_family(family: str, references, *, max_lobes: int = MAX_SG_LOBES, fixed=None,
@@ -208,9 +217,10 @@ def fit_family(family: str, references, *, max_lobes: int = MAX_SG_LOBES, fixed=
             model = _sg.evaluate(fit_normals, axes_k, sharp_k, amps_k) + fit_fixed
             return irradiance_error(model, whole_fit_target)["mean"] <= tolerance
 
-        # the lobes are refined on every other row and column of the fit grid (32 × 16 normals): the
-        # irradiance is smooth, and each Levenberg–Marquardt step costs in proportion to the normals
-        sub_normals, sub_target = (_every_other(a, fit_normals.shape[0]) for a in (fit_normals, fit_target))
+        # the lobes are refined on a subset of the fit grid (REFINEMENT_STRIDE, 16 × 16 normals): the
+        # irradiance is smooth, each Levenberg–Marquardt step costs with the normals, and whether K lobes
+        # are enough is still judged on the whole grid (enough)
+        sub_normals, sub_target = (_refinement_samples(a, fit_normals.shape[0]) for a in (fit_normals, fit_target))
         fits = _sg.fit_lobes(sub_normals, sub_target, max_lobes, nonnegative=family == "sg_nonnegative",
                              enough=enough)
         axes, sharpness, coefficients = fits[-1][:3]
