@@ -124,11 +124,11 @@ def _binned_preview(image, mapping: str, distance, height: int) -> np.ndarray:
     lat-long pixel centres round it (``fitting.lighting._binned_power``, bilinear) over each lat-long pixel's
     solid angle, a box filter by solid angle. A 640² angular map: 0.1 s, where the general resampler
     (``irradiance.probe.resample``, supersampled) took 2.5 s of a 6 s ``light`` call."""
-    from .lighting import _bilinear_bins, _binned_power
+    from .lighting import _binned_power
     from .sh import _probe_samples
 
     dirs, omega, radiance = _probe_samples(image, mapping, distance)
-    power = _binned_power(dirs, radiance * omega[:, None], _bilinear_bins(dirs, height))
+    power = _binned_power(dirs, radiance * omega[:, None], height=height)
     omega_row = probe.solid_angle(height, 2 * height, "equirect")[:, :1, None]
     return (power / omega_row).astype(np.float32)
 

@@ -195,50 +195,65 @@ def _latlong_grid_ok(shape, grid_height: int) -> bool:
 
 
 #: The lat-long that :func:`_binned_power` bins a probe's power into (its height; the width is twice): 0.35°
-#: pixels, whose sums by FFT take 35-45 ms whatever the probe
+#: pixels, whose sums by FFT take 30-45 ms whatever the probe. The binning moves no pixel by more than a
+#: fifth of a degree, so it is as accurate for a 16² cube (1536 pixels of 5.6°: within 2.2e-4 of the mean
+#: irradiance at the worst normal and channel) as for a 640² angular map, and faster than the pixel-by-pixel
+#: sum of both
 BIN_HEIGHT = 512
-#: The fewest pixels a probe is binned from; a smaller one is summed pixel by pixel, which is as fast there
-#: (~3 µs a pixel for the two grids) and exact: binning a 16² cube's 5.6° pixels moved its power by
-#: too much (1e-3 of the mean irradiance into 32 × 64 bins)
-MIN_BINNED_PIXELS = 16384
+#: Probes of up to this many pixels keep their binning matrix cached (four taps of 12 bytes a pixel: 48 MB at
+#: the limit); larger ones are binned in chunks of :data:`_BIN_CHUNK` pixels at each call, in bounded memory
+MAX_CACHED_BIN_PIXELS = 1 << 20
+_BIN_CHUNK = 1 << 18
 
 
-def _bilinear_bins(dirs: np.ndarray, height: int):
-    """The sparse ``(H·2H, N)`` matrix that spreads each direction's value over the four lat-long pixel
-    centres round it, with bilinear weights in (row, column) that sum to 1 (columns wrap round, rows stop
-    at the poles)."""
-    import scipy.sparse
-
+def _bilinear_taps(dirs: np.ndarray, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """The four lat-long pixel centres round each direction and their bilinear weights in (row, column),
+    which sum to 1 (columns wrap round, rows stop at the poles): ``(index (4, N) int64, weight (4, N))``."""
     width = 2 * height
     coords = probe.pixels(dirs, height, width, "equirect") - 0.5       # (row, col) of the pixel centres
     r0, c0 = np.floor(coords[:, 0]), np.floor(coords[:, 1])
     fr, fc = coords[:, 0] - r0, coords[:, 1] - c0
     rows = [np.clip(r0, 0, height - 1), np.clip(r0 + 1, 0, height - 1)]
     cols = [np.mod(c0, width), np.mod(c0 + 1, width)]
-    taps = [(rows[a] * width + cols[b], (fr if a else 1.0 - fr) * (fc if b else 1.0 - fc))
-            for a in (0, 1) for b in (0, 1)]
-    index = np.concatenate([t[0] for t in taps]).astype(np.int64)
-    weight = np.concatenate([t[1] for t in taps])
-    source = np.tile(np.arange(len(dirs)), 4)
-    return scipy.sparse.csr_matrix((weight, (index, source)), shape=(height * width, len(dirs)))
+    index = np.stack([rows[a] * width + cols[b] for a in (0, 1) for b in (0, 1)]).astype(np.int64)
+    weight = np.stack([(fr if a else 1.0 - fr) * (fc if b else 1.0 - fc) for a in (0, 1) for b in (0, 1)])
+    return index, weight
+
+
+def _bilinear_bins(dirs: np.ndarray, height: int):
+    """:func:`_bilinear_taps` as the sparse ``(H·2H, N)`` matrix that spreads each direction's value."""
+    import scipy.sparse
+
+    index, weight = _bilinear_taps(dirs, height)
+    source = np.broadcast_to(np.arange(len(dirs)), index.shape)
+    return scipy.sparse.csr_matrix((weight.ravel(), (index.ravel(), source.ravel())),
+                                   shape=(2 * height * height, len(dirs)))
 
 
 @functools.lru_cache(maxsize=4)
 def _probe_bins(h: int, w: int, mapping: str, distance):
-    """:func:`_bilinear_bins` of a probe shape's valid pixels (no user mask), cached like its geometry (four
-    taps a pixel, 12 bytes each: 18 MB for a 640² angular map)."""
+    """:func:`_bilinear_bins` of a probe shape's valid pixels (no user mask), cached like its geometry (18 MB
+    for a 640² angular map)."""
     _, dirs, _, _ = _probe_geometry(h, w, mapping, distance)
     return _bilinear_bins(dirs, BIN_HEIGHT)
 
 
-def _binned_power(dirs, weighted, bins=None) -> np.ndarray:
+def _binned_power(dirs, weighted, bins=None, height: int = BIN_HEIGHT) -> np.ndarray:
     """The power ``L Ω`` of every sample, moved to the lat-long pixel centres round it (bilinear): an
     ``(H, 2H, C)`` map of power whose sums by FFT (:func:`_latlong_grid_irradiance` with ``power``) stand for
     the brute-force sum over the samples. Power is kept exactly, and each sample's power-weighted mean
-    position in (row, column); the clamped cosine moves by a fraction of a bin."""
-    bins = _bilinear_bins(dirs, BIN_HEIGHT) if bins is None else bins
-    height = int(round(math.sqrt(bins.shape[0] / 2)))
-    return np.asarray(bins @ np.asarray(weighted, np.float64), np.float32).reshape(height, 2 * height, -1)
+    position in (row, column); the clamped cosine moves by a fraction of a bin. ``bins``: the samples'
+    :func:`_bilinear_bins` at ``height`` where known; else they are binned chunk by chunk."""
+    weighted = np.asarray(weighted, np.float64)
+    if bins is not None:
+        return np.asarray(bins @ weighted, np.float32).reshape(height, 2 * height, -1)
+    total = np.zeros((weighted.shape[1], 2 * height * height))
+    for start in range(0, len(dirs), _BIN_CHUNK):
+        index, weight = _bilinear_taps(dirs[start:start + _BIN_CHUNK], height)
+        for c in range(weighted.shape[1]):
+            total[c] += np.bincount(index.ravel(), (weight * weighted[start:start + _BIN_CHUNK, c]).ravel(),
+                                    minlength=total.shape[1])
+    return total.T.astype(np.float32).reshape(height, 2 * height, -1)
 
 
 def _reference_irradiance(envmap, mapping, mask, samples, normals=None, fit_grid=True, distance=None):
@@ -246,13 +261,13 @@ def _reference_irradiance(envmap, mapping, mask, samples, normals=None, fit_grid
     at the 64 × 32 light-fit grid (else None): ``(reference, fit_reference)``.
 
     On a full lat-long with the default grids, the same sums by FFT (:func:`_latlong_grid_irradiance`,
-    ~20× faster). Any other probe of :data:`MIN_BINNED_PIXELS` or more on the default grids (another
-    mapping, a mask): its pixels' power binned into a 512 × 1024 lat-long (:func:`_binned_power`) and
-    summed by FFT, 10-30× faster (a 640² angular map: 36-42 ms against 1.0-1.4 s) and within ~1e-5 of
-    the mean irradiance of the pixel-by-pixel sum on average over the normals, up to 3e-3 at the worst
-    normal, at the terminator of a sun (``tests/test_lighting.py``; the brute force itself changes by
-    1.4e-3 on average, 5.2e-3 at worst, from quarry's 1k lat-long to its 2 × 2 box mean). Otherwise (given ``normals``, or a
-    small probe): one brute-force pass over ``samples = (dirs, omega, radiance)``.
+    ~20× faster). Any other probe on the default grids (another mapping, a mask): its pixels' power
+    binned into a 512 × 1024 lat-long (:func:`_binned_power`) and summed by FFT, faster at every size (a
+    640² angular map: 36-42 ms against 1.0-1.4 s) and within ~1e-5 of the mean irradiance of the
+    pixel-by-pixel sum on average over the normals, up to 3e-3 at the worst normal, at the terminator
+    of a sun (``tests/test_lighting.py``; the brute force itself changes by 1.4e-3 on average, 5.2e-3
+    at worst, from quarry's 1k lat-long to its 2 × 2 box mean). Given ``normals``: one brute-force
+    pass over ``samples = (dirs, omega, radiance)``.
     """
     grids = [16, 32] if fit_grid else [16]
     if (mapping == "equirect" and mask is None and normals is None
@@ -260,9 +275,9 @@ def _reference_irradiance(envmap, mapping, mask, samples, normals=None, fit_grid
         sums = _latlong_grid_irradiance(np.asarray(envmap), grids)
         return sums[0], (sums[1] if fit_grid else None)
     dirs, omega, radiance = samples
-    if normals is None and len(dirs) >= MIN_BINNED_PIXELS:
+    if normals is None:
         bins = None
-        if mask is None:
+        if mask is None and len(dirs) <= MAX_CACHED_BIN_PIXELS:
             h, w = probe.check_image(envmap, mapping)
             bins = _probe_bins(int(h), int(w), mapping, None if distance is None else float(distance))
             if bins.shape[1] != len(dirs):  # not this probe's own pixels: bin them afresh

@@ -566,14 +566,41 @@ def test_a_binned_reference_is_within_1e_5_of_the_per_pixel_sum_on_average(data_
     np.testing.assert_allclose(binned_power.sum(axis=(0, 1)), power.sum(axis=0), rtol=1e-6)
 
 
-def test_a_small_probe_is_summed_pixel_by_pixel():
-    from fitting.lighting import MIN_BINNED_PIXELS, _reference_irradiance
+def test_a_small_probe_is_binned_as_accurately(data_dir):
+    """A 16² cube (1536 pixels of 5.6°): the binning moves each pixel by at most a fifth of a degree whatever
+    the probe's own pixel size, so its reference is within 1e-5 of the per-pixel sum on average and 5e-4 at
+    the worst normal and channel (measured on Grace: 4.1e-6, and 2.2e-4 on the fit grid)."""
+    from fitting.lighting import LUMINANCE_WEIGHTS, _reference_irradiance
 
-    image = probe.resample(sun_probe(h=32)[0], "equirect", "cube", 16)       # 1536 pixels
+    image = probe.resample(irradiance.read_hdr(data_dir / "probes" / "grace.hdr"), "equirect", "cube", 16)
     samples = sh._probe_samples(image, "cube")
-    assert len(samples[0]) < MIN_BINNED_PIXELS
-    for got, want in zip(_reference_irradiance(image, "cube", None, samples), _per_pixel_reference(image, "cube")):
-        np.testing.assert_array_equal(got, want)
+    assert len(samples[0]) == 6 * 16 * 16
+    binned, exact = _reference_irradiance(image, "cube", None, samples), _per_pixel_reference(image, "cube")
+    scale = float(np.mean(exact[0] @ LUMINANCE_WEIGHTS))
+    for got, want in zip(binned, exact):
+        error = np.abs(got - want) / scale
+        assert np.mean(error) < 1e-5 and np.max(error) < 5e-4
+
+
+def test_a_large_probe_is_binned_in_chunks_as_by_its_matrix(data_dir, monkeypatch):
+    """Probes above MAX_CACHED_BIN_PIXELS are binned chunk by chunk (no matrix held): the same power map as
+    the cached matrix gives, to float rounding, whatever the chunk size."""
+    from fitting import lighting as lighting_module
+
+    image = irradiance.read_hdr(data_dir / "probes" / "beach_probe.hdr")
+    dirs, omega, radiance = sh._probe_samples(image, "angular")
+    power = radiance * omega[:, None]
+    by_matrix = lighting_module._binned_power(dirs, power, lighting_module._probe_bins(640, 640, "angular", None))
+    monkeypatch.setattr(lighting_module, "_BIN_CHUNK", 100_000)  # four chunks, the last one short
+    by_chunks = lighting_module._binned_power(dirs, power)
+    np.testing.assert_allclose(by_chunks, by_matrix, rtol=1e-6, atol=1e-6 * float(by_matrix.max()))
+    monkeypatch.setattr(lighting_module, "MAX_CACHED_BIN_PIXELS", 1000)
+    samples = (dirs, omega, radiance)
+    chunked = lighting_module._reference_irradiance(image, "angular", None, samples)
+    monkeypatch.setattr(lighting_module, "MAX_CACHED_BIN_PIXELS", 1 << 20)
+    cached = lighting_module._reference_irradiance(image, "angular", None, samples)
+    for a, b in zip(chunked, cached):
+        np.testing.assert_allclose(a, b, rtol=1e-5)
 
 
 def test_fit_lighting_chooses_the_same_model_with_the_binned_reference(data_dir):
