@@ -644,6 +644,17 @@ def _even_basis_cached(normals_bytes: bytes, top: int) -> np.ndarray:
     return basis
 
 
+@functools.lru_cache(maxsize=4)
+def _error_grid_basis(top: int) -> np.ndarray:
+    """:func:`basis_array` of :func:`normal_grid` (the default error normals) to order ``top``, read-only and
+    cached: every fit on the default grid evaluated the same 512 × (top+1)² table (its rows padded to
+    2048), 6 ms of a 40 ms order-auto fit of quarry 1k. Normals of the caller's are not cached (their
+    table may be large)."""
+    basis = basis_array(normal_grid(), top)
+    basis.setflags(write=False)
+    return basis
+
+
 def _even_basis(normals: np.ndarray, top: int) -> np.ndarray:
     """The SH columns with ``Â_l ≠ 0`` up to ``top`` at ``normals`` (float64), cached: a model
     search solves many light models on the same normals."""
@@ -1064,7 +1075,7 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
     orders = [o for o in range(top + 1) if o <= 1 or o % 2 == 0] if auto_order else [order]
     # The SH basis at the error normals, once for the largest order (one compilation for every
     # candidate): a candidate's model is the first (o+1)² columns times its coefficients.
-    normals_basis = basis_array(normals, top)
+    normals_basis = _error_grid_basis(top) if default_normals else basis_array(normals, top)
 
     candidates: list[LightingCandidate] = []
     models = []  # [candidate, radiance coeffs, irradiance coeffs, lights]

@@ -611,3 +611,15 @@ def test_fit_lighting_chooses_the_same_model_with_the_binned_reference(data_dir)
     for a, b in zip(binned.candidates, exact.candidates):
         assert a.error["mean"] == pytest.approx(b.error["mean"], abs=1e-4)
     assert (binned.order, len(binned.lights)) == (exact.order, len(exact.lights))
+
+
+def test_the_error_grid_basis_is_cached_read_only_and_exact(data_dir):
+    from fitting.lighting import _error_grid_basis, basis_array, normal_grid
+
+    table = _error_grid_basis(8)
+    assert table is _error_grid_basis(8) and not table.flags.writeable
+    np.testing.assert_array_equal(table, basis_array(normal_grid(), 8))
+    image = irradiance.read_hdr(data_dir / "equirect" / "venice_sunset_1k.hdr")[::4, ::4].copy()
+    first, second = (fitting.fit_lighting(image, order="auto") for _ in range(2))
+    np.testing.assert_array_equal(first.coefficients, second.coefficients)
+    assert first.error == second.error
