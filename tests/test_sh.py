@@ -103,8 +103,11 @@ def test_separable_latlong_evaluation_equals_eval_sh_at_the_pixel_directions():
             got = fitting.eval_sh_latlong(coeffs, height)
             assert got.shape == (height, 2 * height, 3) and got.dtype == np.float32
             np.testing.assert_allclose(got.reshape(-1, 3), plain, atol=3e-6 * np.abs(plain).max())
+    # One channel alone against the same channel of three: float32 sums in another order (XLA
+    # vectorises a (N,) and an (N, 3) layout differently), so a few ulps of the largest value.
     single = fitting.eval_sh_latlong(coeffs[:, 1], 8)
-    np.testing.assert_allclose(single, fitting.eval_sh_latlong(coeffs, 8)[..., 1], atol=1e-6)
+    three = fitting.eval_sh_latlong(coeffs, 8)[..., 1]
+    np.testing.assert_allclose(single, three, rtol=0, atol=3e-6 * np.abs(three).max())
     for bad, message in ((0, "positive whole number"), (2.5, "positive whole number"), (True, "positive whole")):
         with pytest.raises(InputError, match=message):
             fitting.eval_sh_latlong(coeffs, bad)
