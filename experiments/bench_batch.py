@@ -41,6 +41,8 @@ import numpy as np
 import irradiance
 from irradiance import Response, camera
 
+from ._common import _cpu_model
+
 #: the rows of the Dask clusters kept up between commands (:class:`StandingClusters`)
 STANDING = "Dask, standing cluster"
 #: the host's reference (no engine): two independent 1-worker commands, half the items each, at once
@@ -343,7 +345,7 @@ def main() -> None:
     load = os.getloadavg()[0]
     out.write_text(f"# bench_batch ({time.strftime('%Y-%m-%d %H:%M')}, {args.probes} probes of 1024×512, "
                    f"{args.brackets} brackets of 3 × 128×64, {max(1, args.rounds)} rounds; load average {load:.1f} "
-                   f"on {os.cpu_count()} cores)\n\n"
+                   f"on {os.cpu_count()} cores of {_cpu_model()})\n\n"
                    + __doc__.split("\n\n", 2)[2] + "\n\n" + table + "\n")
 
 
