@@ -175,21 +175,24 @@ def _basis(d: jax.Array, order: int) -> jax.Array:
 
 _basis_jit = jax.jit(_basis, static_argnums=1)
 
-#: :func:`basis_array` evaluates every order up to this at this order: one compiled program per shape.
-BASIS_BUCKET_ORDER = 16
+#: :func:`basis_array` evaluates an order at the first of these that is at least as high, and slices: two
+#: compiled programs per row count serve every order ≤ 16. One bucket at 16 made the basis of a lighting
+#: fit's removed pixels (6483 of them for royal_esplanade's lights, padded to 8192) cost 11 ms at order 4,
+#: a fifth of a 1k ``lights="auto"`` fit; evaluated at 4 it costs under 1 ms.
+BASIS_BUCKET_ORDERS = (4, 16)
 #: ... for at most this many directions (above it the extra columns would cost more than a compilation).
 BASIS_BUCKET_POINTS = 8192
 
 
 def basis_array(directions, order: int) -> np.ndarray:
-    """:func:`sh_basis` in float64 as a NumPy array, one compilation for every order ≤ 16.
+    """:func:`sh_basis` in float64 as a NumPy array, two compilations per row count for every order ≤ 16.
 
     The real SH are ordered by band, so the basis of order L is the first ``(L+1)²`` columns of
     any higher order's. A lighting fit evaluates a few small sets of directions (the error
     normals, the removed lights' pixels) at several orders; each (shape, order) pair was a
     program of its own, 0.2–0.37 s to compile (a sixth of a ``light`` call with an empty
-    compilation cache). Up to :data:`BASIS_BUCKET_POINTS` directions, the basis is evaluated at
-    :data:`BASIS_BUCKET_ORDER` and sliced, so every order shares a program; rows are always
+    compilation cache). Up to :data:`BASIS_BUCKET_POINTS` directions, the basis is evaluated at the
+    first of :data:`BASIS_BUCKET_ORDERS` at least ``order`` and sliced, so orders share programs; rows are always
     padded to a power of two (at least 2048), so sizes share them too. The values are those of
     ``sh_basis`` at ``order`` (the recurrence for band l never reads higher bands, nor row i
     another row).
@@ -201,7 +204,7 @@ def basis_array(directions, order: int) -> np.ndarray:
     n = d.shape[0]
     # rows padded (with +Z) to a power of two, at least 2048: few shapes, few programs
     rows = max(2048, 1 << max(n - 1, 0).bit_length())
-    at = max(order, BASIS_BUCKET_ORDER) if n <= BASIS_BUCKET_POINTS else order
+    at = next((b for b in BASIS_BUCKET_ORDERS if b >= order), order) if n <= BASIS_BUCKET_POINTS else order
     d = np.concatenate([d, np.tile([[0.0, 0.0, 1.0]], (rows - n, 1))]) if rows > n else d
     with jax.enable_x64(True):
         full = np.asarray(_basis_jit(to_device(d), at), np.float64)

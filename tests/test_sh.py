@@ -244,9 +244,9 @@ def test_errors():
         fitting.project_sh(np.ones((8, 8, 3)), 2)
 
 
-def test_basis_array_is_the_basis_at_its_order_from_one_program_per_size_class():
-    """basis_array slices a bucketed evaluation (order 16, rows padded): the values of sh_basis at the
-    order asked for, and every order and size up to 2048 directions shares one compiled program."""
+def test_basis_array_is_the_basis_at_its_order_from_two_programs_per_size_class():
+    """basis_array slices a bucketed evaluation (order 4 or 16, rows padded): the values of sh_basis at
+    the order asked for, and every order and size up to 2048 directions shares two compiled programs."""
     rng = np.random.default_rng(3)
     sizes = (1, 100, 512, 1668, 2048, 9000)
     dirs = {n: (lambda v: v / np.linalg.norm(v, axis=1, keepdims=True))(rng.normal(size=(n, 3))) for n in sizes}
