@@ -15,7 +15,8 @@ on disk is warm), the local engine with 1 and 2 workers, Dask with a 1- and a 2-
 ``LocalCluster`` that the command starts and stops itself (``--engine dask --workers N``), and
 Dask on a standing cluster of 1 or 2 workers (``--scheduler ADDRESS``: started before, warmed by
 one batch, kept up, as ``dask scheduler`` and ``dask worker`` run on a real cluster; its
-workers keep their imports and compiled programs from command to command). Throughput is items /
+workers keep their imports and compiled programs from command to command; started anew in each
+round for its two rows and closed before the other rows run, whose workers it would take CPU from). Throughput is items /
 wall time of the whole command (start-up included); CPU per item is the CPU time of the process
 tree over the items (with a standing cluster, of its worker processes too). Each engine run starts from an
 empty output folder; every row's result columns are checked equal to the first run's. The
@@ -220,17 +221,23 @@ def main() -> None:
             rows.append((task, "one CLI call per item", 1, len(singles), len(singles) / wall, cpu / len(singles), "–",
                          None, None, None, None, None))
             reference = None
-            standing = StandingClusters((1, 2))
-            for n in (1, 2):  # each standing cluster's warm-up: its workers import and compile the fits once
-                warm = root / f"warm-{task}-{n}"
-                timed(py + ["batch", task, *map(str, sorted(inputs.iterdir())[:2 * n]), "--out", str(warm), *options,
-                            "--engine", "dask", "--scheduler", standing.address(n), "--no-progress"])
-                shutil.rmtree(warm)
+            standing = None
+
+            def start_standing():
+                """The standing clusters, up for their own rows only: idle, their 3 workers, 3 nannies and 2
+                schedulers took 6 % of a core, which the other rows' 2 workers would have paid for."""
+                clusters = StandingClusters((1, 2))
+                for n in (1, 2):  # each cluster's warm-up: its workers import and compile the fits once
+                    warm = root / f"warm-{task}-{n}"
+                    timed(py + ["batch", task, *map(str, sorted(inputs.iterdir())[:2 * n]), "--out", str(warm),
+                                *options, "--engine", "dask", "--scheduler", clusters.address(n), "--no-progress"])
+                    shutil.rmtree(warm)
+                return clusters
+
             configs = [("local engine", ["--workers", "1"], 1), ("local engine", ["--workers", "2"], 2),
                        ("Dask LocalCluster", ["--engine", "dask", "--workers", "1"], 1),
                        ("Dask LocalCluster", ["--engine", "dask", "--workers", "2"], 2),
-                       (STANDING, ["--engine", "dask", "--scheduler", standing.address(1)], 1),
-                       (STANDING, ["--engine", "dask", "--scheduler", standing.address(2)], 2)]
+                       (STANDING, None, 1), (STANDING, None, 2)]
             # The host's own reference: no engine at all, two independent 1-worker commands on half the items each,
             # started together (what a perfect 2-worker engine would do, start-up paid once per process).
             configs.append((SPLIT, ["--workers", "1"], 2))
@@ -239,6 +246,12 @@ def main() -> None:
             # round's 2-worker run is compared with the 1-worker run next to it.
             for _ in range(max(1, args.rounds)):
                 for label, extra, workers in configs:
+                    if label == STANDING:
+                        standing = standing or start_standing()
+                        extra = ["--engine", "dask", "--scheduler", standing.address(workers)]
+                    elif standing is not None:
+                        standing.close()
+                        standing = None
                     out = root / f"out-{task}-{label.split()[0]}-{workers}"
                     began = time.time()
                     if label == SPLIT:
@@ -276,7 +289,9 @@ def main() -> None:
                             name for name in results.column_names if not results[name].equals(reference[name]))
                     runs[label, workers].append((count / w, c / count, same, *ramp))
                     shutil.rmtree(out)
-            standing.close()
+            if standing is not None:
+                standing.close()
+                standing = None
             for (label, workers), got in runs.items():
                 rates = [g[0] for g in got]
                 sames = {g[2] for g in got}

@@ -159,6 +159,12 @@ def test_the_dask_engine_starts_its_own_cluster_without_profiler_or_work_stealin
         assert "stealing" not in scheduler.extensions
         profiling = engine.client.run(lambda: dask.config.get("distributed.worker.profile.enabled"))
         assert list(profiling.values()) == [False]
+        # as_completed: each future once, as it finishes, and a tick (None) for each second with none done
+        quick, slow = engine.client.submit(int, pure=False), engine.client.submit(time.sleep, 1.5, pure=False)
+        quick.result()
+        got = list(engine.as_completed([slow, quick]))
+        assert got[0] is quick and got[-1] is slow and got.count(None) >= 1
+        assert [g for g in got if g is not None] == [quick, slow]
     finally:
         engine.close(wait=True)
     assert engine.client.status == "closed"
