@@ -1135,7 +1135,14 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
                 break
     if family != "sh":
         refs = (fit_normals, fit_reference, normals, reference)
-        sh_params = [m[0].parameters for m in models if m[0].meets_tolerance]
+
+        def fewest_met():
+            """The fewest numbers of any candidate so far that meets the tolerance and converged (None if none
+            does): under ``prefer="parameters"`` a later SG candidate must store fewer to be chosen, so it is
+            given no more lobes than that allows (the sun + SG candidate of quarry 1k was refined to 4 lobes,
+            29 numbers, after non-negative SG had met 1 % with 24)."""
+            met = [m[0].parameters for m in models if m[0].meets_tolerance and m[0].converged]
+            return min(met) if met else None
 
         def family_candidate(name, lights_k, max_lobes=lm.MAX_SG_LOBES):
             """``name`` as the remainder of ``lights_k`` (their measured power, fitted first), recorded."""
@@ -1156,8 +1163,8 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
         lobes_met = None  # the fewest lobes a free SG model met the tolerance with
         for name in (lm.AUTO_FAMILIES if family == "auto" else (family,)):
             max_lobes = lm.MAX_SG_LOBES
-            if name.startswith("sg") and family == "auto" and prefer == "parameters" and sh_params:
-                max_lobes = min(max_lobes, (min(sh_params) - 1) // (3 + channels))
+            if name.startswith("sg") and family == "auto" and prefer == "parameters" and fewest_met() is not None:
+                max_lobes = min(max_lobes, (fewest_met() - 1) // (3 + channels))
             if name == "sg_nonnegative" and family == "auto" and lobes_met is not None:
                 # non-negative lobes are worth trying only with fewer of them (each lobe costs as many numbers
                 # and shader work as a free one): its greedy path differs, and on quarry 4 meet 1 % where free
@@ -1176,8 +1183,8 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
             # count tripled the search; more lights beside SG: fit_lighting(family="sg", lights=K)
             k = 1
             max_lobes = lm.MAX_SG_LOBES
-            if prefer == "parameters" and sh_params:
-                max_lobes = min(max_lobes, (min(sh_params) - 1 - (2 + channels) * k) // (3 + channels))
+            if prefer == "parameters" and fewest_met() is not None:
+                max_lobes = min(max_lobes, (fewest_met() - 1 - (2 + channels) * k) // (3 + channels))
             if max_lobes >= 1:
                 family_candidate("sg", tuple(extracted[:k]), max_lobes)
 

@@ -344,6 +344,30 @@ def test_auto_family_chooses_one_lobe_for_a_one_lobe_probe():
     assert {c.family for c in plain.candidates} == {"sh"}
 
 
+def test_auto_gives_a_later_sg_candidate_only_the_lobes_that_could_store_fewer_numbers(data_dir):
+    """Under prefer="parameters" an SG candidate is chosen only if it stores fewer numbers than every
+    candidate before it that met the tolerance, so it is refined with no more lobes than that allows
+    (pedestrian_overpass's sun + SG candidate was refined to 23 numbers after free SG had met 1 % with 18)."""
+    import fitting
+
+    image = irradiance.read_hdr(data_dir / "equirect" / "pedestrian_overpass_1k.hdr")[::8, ::8].copy()
+    fit = fitting.fit_lighting(image, family="auto", lights="auto")
+    fewest = None
+    sg_rows = 0
+    for c in fit.candidates:
+        if c.family in ("sg", "sg_nonnegative") and fewest is not None:
+            assert c.parameters < fewest, (c, fewest)
+            sg_rows += 1
+        if c.meets_tolerance and c.converged:
+            fewest = c.parameters if fewest is None else min(fewest, c.parameters)
+    assert sg_rows >= 2     # free SG, and what came after it
+    meeting = [c for c in fit.candidates if c.meets_tolerance and c.converged]
+    assert fit.parameters == min(c.parameters for c in meeting)
+    # prefer="shader" ranks by the shader cost first: no cap by numbers stored
+    shader = fitting.fit_lighting(image, family="auto", lights="auto", prefer="shader")
+    assert shader.error["meets_tolerance"]
+
+
 def test_a_candidate_that_did_not_converge_is_recorded_and_never_chosen(monkeypatch):
     """The rule's worst candidate: an SG fit that ran out of steps, however good its numbers look."""
     import dataclasses
