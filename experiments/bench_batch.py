@@ -10,19 +10,19 @@ sRGB curve, half a code of noise) of the same probes. ``batch light`` runs with 
 --lights auto``; ``batch calibrate`` with the defaults.
 
 Rows: one-at-a-time CLI calls (``python -m fitting light`` per item, ``--cli`` items, a fresh
-process each: its start-up, imports and compilation are paid every time; the compilation cache
-on disk is warm), the local engine with 1 and 2 workers, Dask with a 1- and a 2-worker
-``LocalCluster`` that the command starts and stops itself (``--engine dask --workers N``), and
-Dask on a standing cluster of 1 or 2 workers (``--scheduler ADDRESS``: started before, warmed by
-one batch, kept up, as ``dask scheduler`` and ``dask worker`` run on a real cluster; its
-workers keep their imports and compiled programs from command to command; started anew in each
-round for its two rows and closed before the other rows run, whose workers it would take CPU from). Throughput is items /
-wall time of the whole command (start-up included); CPU per item is the CPU time of the process
-tree over the items (with a standing cluster, of its worker processes too). Each engine run starts from an
-empty output folder; every row's result columns are checked equal to the first run's. The
-engine runs are repeated ``--rounds`` times, round-robin, and each row gives the median and the
-range: this shared host's speed drifts by a quarter within minutes (two single passes on
-2026-12-23 gave the 2-worker local light run 9.58 and 7.50 probes/s).
+process each: its start-up, imports and compilation are paid every time; the compilation cache on
+disk is warm), the local engine with 1 and 2 workers, Dask with a 1- and a 2-worker ``LocalCluster``
+that the command starts and stops itself (``--engine dask --workers N``), and Dask on a standing
+cluster of 1 or 2 workers (``--scheduler ADDRESS``: started before, warmed by one batch, kept up, as
+``dask scheduler`` and ``dask worker`` run on a real cluster; its workers keep their imports and
+compiled programs from command to command; started anew in each round for its two rows and closed
+before the other rows run, whose workers it would take CPU from). Throughput is items / wall time of
+the whole command (start-up included); CPU per item is the CPU time of the process tree over the
+items (with a standing cluster, of its worker processes too). Each engine run starts from an empty
+output folder; every row's result columns are checked equal to the first run's. The engine runs are
+repeated ``--rounds`` times, round-robin, and each row gives the median and the range: this shared
+host's speed drifts by a quarter within minutes (two single passes on 2026-12-23 gave the 2-worker
+local light run 9.58 and 7.50 probes/s).
 """
 
 from __future__ import annotations
@@ -225,7 +225,7 @@ def main() -> None:
 
             def start_standing():
                 """The standing clusters, up for their own rows only: idle, their 3 workers, 3 nannies and 2
-                schedulers took 6 % of a core, which the other rows' 2 workers would have paid for."""
+                schedulers took 6–9 % of a core, which the other rows' 2 workers would have paid for."""
                 clusters = StandingClusters((1, 2))
                 for n in (1, 2):  # each cluster's warm-up: its workers import and compile the fits once
                     warm = root / f"warm-{task}-{n}"
