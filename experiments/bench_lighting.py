@@ -1,6 +1,7 @@
 """Speed of SH projection and brute-force irradiance: JAX (jitted, warm) against plain NumPy.
 
-Run: ``python -m experiments.bench_lighting [--probe PATH] [--repeats N]``
+Run: ``python -m experiments.bench_lighting [--probe PATH] [--repeats N]``; with ``--fits``, the warm
+``fit_lighting`` time of every family on each 1k sample probe instead (the README's 1k fit times).
 
 Both sides get the same precomputed pixel directions and solid-angle weights
 ``L·Ω`` of a 1024×512 lat-long and do the same quadrature ``c_k = Σ_i Y_k(ω_i) L_i Ω_i``
@@ -87,13 +88,42 @@ def timed(fn, repeats):
     return first, warm, float(np.median(times))
 
 
+#: the fits ``--fits`` times: (label, fit_lighting keywords)
+FIT_CONFIGS = (("sh, order auto", {}), ("sh + lights auto", {"lights": "auto"}), ("zh3", {"family": "zh3"}),
+               ("ambient_cube", {"family": "ambient_cube"}), ("sg", {"family": "sg"}),
+               ("sg_nonnegative", {"family": "sg_nonnegative"}),
+               ("family auto + lights auto", {"family": "auto", "lights": "auto"}))
+
+
+def fit_times(repeats: int) -> None:
+    """Warm ``fit_lighting`` of every family on each 1k sample probe (the reference irradiance included),
+    median of ``repeats`` after a warm-up call: the table the README's 1k fit times come from."""
+    from pathlib import Path
+
+    from fitting import fit_lighting
+
+    paths = sorted(Path(irradiance.sample_data("equirect")).glob("*_1k.hdr"))
+    images = [irradiance.read_hdr(path) for path in paths]
+    names = [path.stem.replace("_1k", "") for path in paths]
+    print(f"fit_lighting, warm, ms (median of {repeats} after a warm-up call)")
+    print(f"{'fit':<28}" + "".join(f"{n[:20]:>22}" for n in names))
+    for label, kwargs in FIT_CONFIGS:
+        ms = [timed(lambda: fit_lighting(image, **kwargs), repeats)[2] * 1e3 for image in images]
+        print(f"{label:<28}" + "".join(f"{t:22.1f}" for t in ms))
+
+
 def main(argv=None) -> int:
     from fitting import lighting, sh
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--probe", default=str(irradiance.sample_data("equirect", "quarry_01_1k.hdr")))
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--fits", action="store_true",
+                        help="time fit_lighting of every family on the 1k sample probes instead")
     args = parser.parse_args(argv)
+    if args.fits:
+        fit_times(max(1, args.repeats))
+        return 0
     image = irradiance.read_hdr(args.probe)
     h, w = image.shape[:2]
     d = probe.directions(h, w).reshape(-1, 3)

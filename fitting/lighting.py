@@ -284,7 +284,6 @@ def _reference_irradiance(envmap, mapping, mask, samples, normals=None, fit_grid
                 bins = None
         sums = _latlong_grid_irradiance(_binned_power(dirs, radiance * omega[:, None], bins), grids, power=True)
         return sums[0], (sums[1] if fit_grid else None)
-    normals = normal_grid() if normals is None else normals
     both = _brute_force_samples(dirs, radiance * omega[:, None],
                                 np.concatenate([normals, normal_grid(64, 32)]) if fit_grid else normals)
     return both[: len(normals)], (both[len(normals):] if fit_grid else None)
@@ -1163,8 +1162,9 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
         lobes_met = None  # the fewest lobes a free SG model met the tolerance with
         for name in (lm.AUTO_FAMILIES if family == "auto" else (family,)):
             max_lobes = lm.MAX_SG_LOBES
-            if name.startswith("sg") and family == "auto" and prefer == "parameters" and fewest_met() is not None:
-                max_lobes = min(max_lobes, (fewest_met() - 1) // (3 + channels))
+            fewest = fewest_met()
+            if name.startswith("sg") and family == "auto" and prefer == "parameters" and fewest is not None:
+                max_lobes = min(max_lobes, (fewest - 1) // (3 + channels))
             if name == "sg_nonnegative" and family == "auto" and lobes_met is not None:
                 # non-negative lobes are worth trying only with fewer of them (each lobe costs as many numbers
                 # and shader work as a free one): its greedy path differs, and on quarry 4 meet 1 % where free
@@ -1183,8 +1183,9 @@ def fit_lighting(envmap, mapping: str = "equirect", *, order="auto", tolerance: 
             # count tripled the search; more lights beside SG: fit_lighting(family="sg", lights=K)
             k = 1
             max_lobes = lm.MAX_SG_LOBES
-            if prefer == "parameters" and fewest_met() is not None:
-                max_lobes = min(max_lobes, (fewest_met() - 1 - (2 + channels) * k) // (3 + channels))
+            fewest = fewest_met()
+            if prefer == "parameters" and fewest is not None:
+                max_lobes = min(max_lobes, (fewest - 1 - (2 + channels) * k) // (3 + channels))
             if max_lobes >= 1:
                 family_candidate("sg", tuple(extracted[:k]), max_lobes)
 
