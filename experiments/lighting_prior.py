@@ -28,11 +28,14 @@ were tried and read worse), and no probe outside them has tested the choice. Rea
 cross-validated, not as a fresh test set's.
 
 Inverse lighting: a photo of a white object under each held-out probe (1 % noise), order-2
-lighting (for the bunny also order 6 with the prior and order 4 without) by
-:func:`fitting.inverse_lighting` with the held-out prior (its data weight tuned on the
-other probes' simulated photos) and without (the best of ``λ = 1e-4, 1e-2, 1``, chosen with the
-truth). Objects: a box's corner (its +X, +Y and +Z faces: three normals) and the Stanford bunny
-seen from +Z (its front-facing vertex normals stand for the pixels; no self-shadowing).
+lighting by :func:`fitting.inverse_lighting` with the held-out prior (its data weight per pixel
+tuned on the other probes' simulated photos of a box corner and of a ball, never of the bunny) and
+without (the best of ``λ = 1e-4, 1e-2, 1``, chosen with the truth). Objects: a box's corner (its
++X, +Y and +Z faces: three normals) and the Stanford bunny seen from +Z (its front-facing vertex
+normals stand for the pixels; no self-shadowing). For the bunny also order 6, the prior's own
+order, with the prior and without it (oracle λ), the best prior-free fit of any order 2..6
+(order and λ both chosen with the truth), and the best of those prior-free fits truncated to
+order 2 (a higher-order fit's first nine coefficients can beat the order-2 fit).
 
 What the observations leave undetermined, two bounds that use the truth: for the 90° views, the error
 of the best *uniform* lighting (a constant irradiance, the median of the true one: the exposure known
@@ -44,6 +47,7 @@ from a photo can beat.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -58,8 +62,11 @@ NAME = "lighting_prior"
 TASKS = (("upper", 0.0), ("view90", 0.0), ("view90", 0.25), ("view90", 0.5), ("view90", 0.75), ("photographer", 0.0))
 STRENGTHS = (1e-3, 1e-2, 1e-1)
 TARGETS = {"upper": (0.10, 0.20), "view90": (0.35, None)}
-#: the bunny's inverse lighting beyond order 2: the prior's answer at its own order, the plain fit at order 4
-HIGH_ORDER, HIGH_FREE_ORDER = 6, 4
+#: the bunny's inverse lighting beyond order 2: both fits at the prior's own order, and the prior-free orders
+#: the oracle picks its best from
+HIGH_ORDER, FREE_ORDERS = 6, (2, 3, 4, 5, 6)
+#: the prior-free inverse fits' Laplacian strengths (the oracle picks the best with the truth)
+INVERSE_STRENGTHS = (1e-4, 1e-2, 1.0)
 
 
 def _probes():
@@ -92,10 +99,11 @@ def _bunny_normals() -> np.ndarray:
     return n[n[:, 2] > 0.05]
 
 
-def _inverse(image, prior, normals, pixel_normals, order: int = 2, free_order: int | None = None):
-    """Irradiance error of inverse lighting from a white object's photo (``pixel_normals``, 1 % noise), with the
-    prior at ``order`` and without it at ``free_order`` (default ``order``; the best of three Laplacian
-    strengths, picked with the truth)."""
+def _inverse(image, prior, normals, pixel_normals, order: int = 2, free_orders: tuple = ()):
+    """Irradiance errors of inverse lighting from a white object's photo (``pixel_normals``, 1 % noise): with the
+    prior at ``order``, without it at ``order`` (the best of :data:`INVERSE_STRENGTHS`, picked with the truth),
+    without it at the best of ``order`` and ``free_orders`` (order and strength picked with the truth), and that
+    best prior-free fit's lighting truncated to order 2 (the best over orders and strengths)."""
     from fitting import eval_sh, inverse_lighting, irradiance_error, irradiance_sh
 
     h, w = image.shape[:2]
@@ -110,10 +118,11 @@ def _inverse(image, prior, normals, pixel_normals, order: int = 2, free_order: i
         return irradiance_error(eval_sh(irradiance_sh(fit.coefficients), normals.astype(np.float32)), truth)["mean"]
 
     with_prior = error(inverse_lighting(pixel_normals, photo, order, prior=prior))
-    without = min(error(inverse_lighting(pixel_normals, photo, order if free_order is None else free_order,
-                                         regularization=lam))
-                  for lam in (1e-4, 1e-2, 1.0))
-    return with_prior, without
+    fits = {o: [inverse_lighting(pixel_normals, photo, o, regularization=lam) for lam in INVERSE_STRENGTHS]
+            for o in sorted({order, *free_orders})}
+    without = {o: min(error(f) for f in fs) for o, fs in fits.items()}
+    truncated = min(error(dataclasses.replace(f, coefficients=f.coefficients[:9])) for fs in fits.values() for f in fs)
+    return with_prior, without[order], min(without.values()), truncated
 
 
 def run(out: Path, *, quick: bool = False) -> Result:
@@ -161,9 +170,9 @@ def run(out: Path, *, quick: bool = False) -> Result:
                 true_y = truth @ LUMINANCE_WEIGHTS
                 uniform = float(np.mean(np.abs(true_y - np.median(true_y))) / np.mean(true_y))
                 views.append((name, heading, "yes" if lit else "no", completed, uniform))
-        inverse_rows.append((name, *_inverse(image, prior, normals, np.eye(3)),
-                             *_inverse(image, prior, normals, bunny),
-                             *_inverse(image, prior, normals, bunny, HIGH_ORDER, HIGH_FREE_ORDER)))
+        inverse_rows.append((name, *_inverse(image, prior, normals, np.eye(3))[:2],
+                             *_inverse(image, prior, normals, bunny)[:2],
+                             *_inverse(image, prior, normals, bunny, HIGH_ORDER, FREE_ORDERS)))
         floors.append(lm.fit_family("sh2", lm.references(image)).error["mean"])
         log_progress(NAME, f"{name}: prior of {prior.components} components, beta {prior.beta:g}")
 
@@ -185,6 +194,8 @@ def run(out: Path, *, quick: bool = False) -> Result:
     bun_plain = np.array([r[4] for r in inverse_rows])
     bun_prior_high = np.array([r[5] for r in inverse_rows])
     bun_plain_high = np.array([r[6] for r in inverse_rows])
+    bun_plain_best = np.array([r[7] for r in inverse_rows])
+    bun_plain_truncated = np.array([r[8] for r in inverse_rows])
     bounds = []
     for label, flag in (("brightest pixel in the view", "yes"), ("brightest pixel outside it", "no")):
         picked = [v for v in views if v[2] == flag]
@@ -205,18 +216,23 @@ def run(out: Path, *, quick: bool = False) -> Result:
                 f"median {np.median(inv_prior):.3f} with the prior against {np.median(inv_plain):.3f} without "
                 f"(better on {int(np.sum(inv_prior < inv_plain))}/{len(inverse_rows)} probes); of the bunny's "
                 f"{len(bunny)} front-facing normals: {np.median(bun_prior):.3f} with, {np.median(bun_plain):.3f} "
-                f"without (target: halved). Bounds that use the truth: where the brightest pixel is outside a 90° "
+                f"without (target: halved), and {np.median(bun_plain_truncated):.3f} for a prior-free fit of higher "
+                f"order truncated to order 2 (order and λ picked with the truth). Bounds that use the truth: where the brightest pixel is outside a 90° "
                 f"view ({out_of_view[1] if out_of_view else 0} of {len(views)} views), the prior's median is "
                 f"{out_of_view[2] if out_of_view else float('nan'):.3f} and the best uniform lighting, exposure "
                 f"known exactly, {out_of_view[3] if out_of_view else float('nan'):.3f}: the view does not say where "
                 f"the sun is. The order-2 SH fitted to the whole sphere's irradiance errs by a median {floor:.3f}, "
                 f"so halving the bunny's {np.median(bun_plain):.3f} asks for {np.median(bun_plain) / 2:.3f}; on "
                 f"{int(np.sum(bun_plain / 2 < np.asarray(floors)))}/{len(floors)} probes half the prior-free error "
-                f"is below that probe's own whole-sphere order-2 error, which no order-2 answer beats. Beyond "
-                f"order 2 the bunny's error is {np.median(bun_plain_high):.3f} without the prior (order "
-                f"{HIGH_FREE_ORDER}) and {np.median(bun_prior_high):.3f} with it (order {HIGH_ORDER}): the prior "
-                f"is {'better' if np.median(bun_prior_high) < np.median(bun_plain_high) else 'no better'} there "
-                f"(better on {int(np.sum(bun_prior_high < bun_plain_high))}/{len(inverse_rows)} probes).")
+                f"is below that probe's own whole-sphere order-2 error, which no order-2 answer beats. At the "
+                f"prior's order {HIGH_ORDER} the bunny's error is {np.median(bun_prior_high):.4f} with the prior "
+                f"against {np.median(bun_plain_high):.4f} without (oracle λ; better on "
+                f"{int(np.sum(bun_prior_high < bun_plain_high))}/{len(inverse_rows)} probes, a median ratio of "
+                f"{np.median(bun_prior_high / bun_plain_high):.2f}), and the best prior-free fit of any order "
+                f"{FREE_ORDERS[0]}..{FREE_ORDERS[-1]}, order and λ both picked with the truth, errs "
+                f"{np.median(bun_plain_best):.4f} (the prior better on "
+                f"{int(np.sum(bun_prior_high < bun_plain_best))}/{len(inverse_rows)}, median ratio "
+                f"{np.median(bun_prior_high / bun_plain_best):.2f}).")
     sections = [
         ("Median and worst over probes", markdown_table(
             ["observed", "prior: completed, median", "worst", "prior: SH 2, median", "worst",
@@ -229,7 +245,10 @@ def run(out: Path, *, quick: bool = False) -> Result:
         ("Inverse lighting from a photo of a white object", markdown_table(
             ["held out", "box corner: with the prior", "without (oracle λ)", "bunny: with the prior",
              "without (oracle λ)", f"bunny, order {HIGH_ORDER}: with the prior",
-             f"order {HIGH_FREE_ORDER}: without (oracle λ)", "order 2 fitted to the whole sphere"],
+             f"order {HIGH_ORDER}: without (oracle λ)",
+             f"best of orders {FREE_ORDERS[0]}..{FREE_ORDERS[-1]} without (oracle order and λ)",
+             "without, any order truncated to order 2 (oracle)",
+             "order 2 fitted to the whole sphere"],
             [row + (f,) for row, f in zip(inverse_rows, floors)])),
         ("Every probe × observation", markdown_table(
             ["probe", "observed", "heading (turns)", "prior: completed", "prior: SH 2", "no prior", "coverage"],

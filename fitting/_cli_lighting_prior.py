@@ -117,7 +117,8 @@ def run(args) -> int:
     print(f"learned a lighting prior (log-radiance SH, order {prior.order}) from {len(info['probes'])} probes x "
           f"{info['rotations'] * (2 if info['mirror'] else 1)} headings: {info['components']} components explain "
           f"{100 * info['variance_explained']:.1f} % of the standardised variance; data weight beta = {prior.beta:g}, "
-          f"posterior scale {prior.posterior_scale:.3g}")
+          f"posterior scale {prior.posterior_scale:.3g}, inverse-lighting data weight "
+          f"{info['inverse_beta']:g} per pixel")
     rows = info.get("cross_validation", [])
     if rows:
         best = min(rows, key=lambda r: r["mean_error"])

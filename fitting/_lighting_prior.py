@@ -83,7 +83,8 @@ from ._model_file import json_default, load_model, save_model
 from .sh import _check_order, band_of_index, clamped_cosine_coefficients, project_weighted, sh_basis, sh_order
 
 FORMAT = "sonda.lighting_prior"
-FORMAT_VERSION = 1
+#: 2: ``inverse_beta`` is a weight per pixel (it was per photo)
+FORMAT_VERSION = 2
 BUNDLED = Path(__file__).resolve().parent / "data" / "lighting_prior.npz"
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 CHANNELS = 3
@@ -704,8 +705,9 @@ def learn_lighting_prior(probes, *, order: int = 6, components="auto", beta="aut
         beta: the likelihood's data weight, or ``"auto"`` (cross-validated with ``components``).
         rotations: headings per probe (columns rolled); ``mirror`` adds the mirror images.
         names: names of array probes (default ``probe0``, …); ``exclude``: names (or indices) left out.
-        inverse_beta: the data weight of inverse lighting from a photo of a diffuse object, or ``"auto"``:
-            chosen on simulated photos of each held-out probe (:func:`inverse_lighting_with_prior`).
+        inverse_beta: the data weight per pixel of inverse lighting from a photo of a diffuse object
+            (``1/σ²`` of a relative pixel error σ), or ``"auto"``: chosen on simulated photos of held-out probes
+            (:func:`inverse_lighting_with_prior`).
 
     Cross-validation needs at least 3 probes; with fixed ``components`` and ``beta`` 2 suffice.
     """
@@ -785,7 +787,8 @@ INVERSE_MAX_STEPS = 8192
 
 
 def _inverse_residual(a, data):
-    """Residuals of the MAP photo fit: per pixel ``√(β w_i) (model_i − B_i) / B̄`` and the prior ``R (a − μ)``."""
+    """Residuals of the MAP photo fit: per pixel ``√w_i (model_i − B_i) / B̄`` (``w_i``: β, 0 for padding) and the
+    prior ``R (a − μ)``."""
     design, values, weights, quadrature, field_basis, mean, root, scale = data
     radiance_coeffs = quadrature @ jnp.exp(field_basis @ a.reshape(-1, CHANNELS))     # (K_out, 3)
     model = jnp.einsum("nkc,kc->nc", design, radiance_coeffs)
@@ -829,9 +832,18 @@ def inverse_lighting_with_prior(normals, pixel_values, order: int, prior, *, vis
     """MAP lighting from a photo of a diffuse object (:func:`fitting.inverse_lighting` with ``prior=``).
 
     Model: ``B_i = ρ/π · V_i · Σ_k Â_l Y_k(n_i) L_k(a)`` with the radiance SH
-    ``L_k(a) = Σ_j Ω_j Y_k(ω_j) exp(Y(ω_j)ᵀ a)`` of the log field over a 64 × 32 grid, and
-    ``−2 ln p = β Σ_i w_i ((model_i − B_i)/B̄)² + (a − μ)ᵀ P (a − μ)`` (``w_i = 1/N``, ``B̄`` the mean
-    pixel value: relative errors, independent of the pixel count). Nonlinear in ``a``: BFGS on the
+    ``L_k(a) = Σ_j Ω_j Y_k(ω_j) exp(Y(ω_j)ᵀ a)`` of the log field over a 32 × 16 grid, summed to the
+    field's own order (or ``order``, if higher): the photo is the irradiance of the whole field, and the
+    coefficients returned are its radiance projected to ``order``. (Truncating the model at order 2, as
+    the prior-free fit must, made the photo of a bunny unfittable at a weight that trusts its pixels:
+    BFGS did not converge.) And
+    ``−2 ln p = β Σ_i ((model_i − B_i)/B̄)² + (a − μ)ᵀ P (a − μ)`` (``B̄`` the mean pixel value: relative
+    errors). ``β`` is a weight *per pixel*, ``1/σ²`` for a relative pixel error ``σ`` (10⁴: 1 %), so a
+    photo of many normals says more than one of three. With a weight per photo (``Σ_i`` over ``N``
+    divided by ``N``), a photo of a bunny's 1254 normals kept the weight tuned on a box's three: its
+    residual stayed 1.3–1.6 times the one a weight per pixel leaves, and its order-6 irradiance erred a
+    median 0.029 of the mean (leave-one-probe-out) against 0.011 now
+    (``experiments/results/lighting_prior.md``). Nonlinear in ``a``: BFGS on the
     objective (optimistix) from the prior mean at the photo's exposure. ``β`` defaults to the prior's
     ``inverse_beta`` (tuned on simulated photos of the training probes). The posterior is the Laplace
     approximation ``(JᵀJ)⁻¹`` at the optimum, carried to ``L`` by its Jacobian.
@@ -847,17 +859,21 @@ def inverse_lighting_with_prior(normals, pixel_values, order: int, prior, *, vis
     if not scale > 0:
         raise InputError("the pixel values hold no light (all zero): the lighting cannot be inferred")
     beta = float(prior.info.get("inverse_beta", 1e3)) if beta is None else float(beta)
-    field, quadrature, _, _ = _inverse_tables(prior.order, order)
-    a_l = clamped_cosine_coefficients(order)[band_of_index(order)]
+    # the photo is rendered from the field's own irradiance, not from its order-`order` truncation: the order
+    # asked for is a projection of the fitted lighting, not a limit on the model the photo must fit
+    render_order = max(order, prior.order)
+    field, quadrature, _, _ = _inverse_tables(prior.order, render_order)
+    output = _inverse_tables(prior.order, order)[1]
+    a_l = clamped_cosine_coefficients(render_order)[band_of_index(render_order)]
     vis = np.ones(n.shape[0]) if visibility is None else np.asarray(visibility, np.float64)
     rho = np.broadcast_to(np.asarray(albedo, np.float64), (CHANNELS,))
-    basis = np.asarray(sh_basis(n.astype(np.float32), order), np.float64) * a_l[None, :] / math.pi
+    basis = np.asarray(sh_basis(n.astype(np.float32), render_order), np.float64) * a_l[None, :] / math.pi
     design = (basis * vis[:, None])[:, :, None] * rho[None, None, :]          # (N, K_out, 3)
     size = 1 << max(8, math.ceil(math.log2(n.shape[0])))                      # bucketed: one compilation
     pad = size - n.shape[0]
     design = np.concatenate([design, np.zeros((pad,) + design.shape[1:])])
     values = np.concatenate([v, np.zeros((pad, CHANNELS))])
-    weights = np.concatenate([np.full(n.shape[0], 1.0 / n.shape[0]), np.zeros(pad)]) * beta
+    weights = np.concatenate([np.ones(n.shape[0]), np.zeros(pad)]) * beta
     mean = prior.mean.reshape(-1)
     # start: the prior mean at the photo's exposure (one shift of the three a₀₀)
     start_model = np.einsum("nkc,kc->nc", design[: n.shape[0]], quadrature @ np.exp(field @ prior.mean))
@@ -874,27 +890,41 @@ def inverse_lighting_with_prior(normals, pixel_values, order: int, prior, *, vis
                          "check the normals and pixel values, or fit without the prior")
     cov_a = np.linalg.pinv(jac.T @ jac, hermitian=True)
     radiance = np.exp(field @ a.reshape(-1, CHANNELS))                          # (G, 3)
-    coeffs = quadrature @ radiance
-    jl = [(quadrature * radiance[:, c][None, :]) @ field for c in range(CHANNELS)]  # (K_out, K) per channel
+    coeffs = output @ radiance
+    jl = [(output * radiance[:, c][None, :]) @ field for c in range(CHANNELS)]  # (K_out, K) per channel
     cov = _propagate(jl, cov_a)
     return coeffs, cov, a.reshape(-1, CHANNELS), ok
 
 
-#: the photographs the inverse data weight is tuned on: a white box's corner, its three faces +X, +Y, +Z in view
-#: (a few normals: where the prior matters; a sphere's visible half determines order-2 lighting without it)
+#: the photographs the inverse data weight is tuned on. A white box's corner, its three faces +X, +Y, +Z in view:
+#: a few normals, where the prior matters most; tuned at order 2.
 BOX_CORNER_NORMALS = np.eye(3)
-#: at most this many held-out probes tune the inverse data weight (each costs a nonlinear solve per β)
+
+
+def _ball_normals(count: int = 512) -> np.ndarray:
+    """The front half (``z > 0.05``) of ``count`` Fibonacci-sphere normals: a white ball photographed from +Z.
+    Many normals, where the weight per pixel must leave the photo fitted; tuned at the prior's own order."""
+    k = np.arange(count) + 0.5
+    z = 1.0 - 2.0 * k / count
+    r = np.sqrt(1.0 - z * z)
+    phi = k * math.pi * (3.0 - math.sqrt(5.0))
+    n = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    return n[z > 0.05]
+
+
+#: at most this many held-out probes tune the inverse data weight (each costs a nonlinear solve per β and photo)
 INVERSE_TUNING_PROBES = 4
 
 
 def _inverse_beta(data: list[_ProbeData], order: int, components: int) -> tuple[float, list]:
-    """The inverse photo fit's β: the grid value with the smallest geometric-mean full-sphere irradiance error
-    over simulated photos (a white box corner, :data:`BOX_CORNER_NORMALS`, 1 % noise) of held-out training
-    probes (:data:`INVERSE_TUNING_PROBES` of them, evenly spread)."""
+    """The inverse photo fit's β per pixel: the grid value with the smallest geometric-mean full-sphere irradiance
+    error over simulated photos (1 % noise) of held-out training probes (:data:`INVERSE_TUNING_PROBES` of them,
+    evenly spread), each photographed twice: a white box's corner (:data:`BOX_CORNER_NORMALS`, order-2 lighting)
+    and a white ball's front half (:func:`_ball_normals`, lighting at the prior's order)."""
     from .lighting import irradiance_error, normal_grid
     from .sh import eval_sh, irradiance_sh
 
-    normals = BOX_CORNER_NORMALS
+    photos = ((BOX_CORNER_NORMALS, 2), (_ball_normals(), order))
     grid_normals = normal_grid()
     _, omega, _, _ = _grid_tables(order)
     dirs = probe.directions(*LEARN_SHAPE, "equirect").reshape(-1, 3)
@@ -907,17 +937,18 @@ def _inverse_beta(data: list[_ProbeData], order: int, components: int) -> tuple[
         mu, cov = _ppca_covariance(rest, components)
         prior = LightingPrior(order, mu.reshape(-1, CHANNELS), cov, 1.0)
         radiance = held.image.reshape(-1, 3)
-        photo = (np.maximum(normals @ dirs.T, 0.0) * omega) @ radiance / math.pi
-        photo = photo * (1.0 + INVERSE_NOISE * rng.standard_normal(photo.shape))
         truth = (np.maximum(grid_normals @ dirs.T, 0.0) * omega) @ radiance
-        for b, beta in enumerate(INVERSE_BETA_GRID):
-            try:
-                coeffs, _, _, _ = inverse_lighting_with_prior(normals, photo, 2, prior, beta=beta)
-            except InputError:
-                log_errors[b] += math.log(10.0)   # a failed solve counts as a 1000 % error
-                continue
-            model = eval_sh(irradiance_sh(coeffs), grid_normals.astype(np.float32))
-            log_errors[b] += math.log(max(irradiance_error(model, truth)["mean"], 1e-12))
-    table = np.exp(log_errors / len(chosen))
+        for normals, fit_order in photos:
+            photo = (np.maximum(normals @ dirs.T, 0.0) * omega) @ radiance / math.pi
+            photo = photo * (1.0 + INVERSE_NOISE * rng.standard_normal(photo.shape))
+            for b, beta in enumerate(INVERSE_BETA_GRID):
+                try:
+                    coeffs, _, _, _ = inverse_lighting_with_prior(normals, photo, fit_order, prior, beta=beta)
+                except InputError:
+                    log_errors[b] += math.log(10.0)   # a failed solve counts as a 1000 % error
+                    continue
+                model = eval_sh(irradiance_sh(coeffs), grid_normals.astype(np.float32))
+                log_errors[b] += math.log(max(irradiance_error(model, truth)["mean"], 1e-12))
+    table = np.exp(log_errors / (len(chosen) * len(photos)))
     best = int(np.argmin(table))
     return INVERSE_BETA_GRID[best], [{"beta": b, "mean_error": float(e)} for b, e in zip(INVERSE_BETA_GRID, table)]

@@ -1338,7 +1338,9 @@ def inverse_lighting(normals, pixel_values, order: int, *, visibility=None, albe
     ``prior`` (``"default"``, a :class:`fitting.LightingPrior` or a path): the MAP lighting under
     the learned prior instead (:func:`fitting._lighting_prior.inverse_lighting_with_prior`: a
     nonlinear least squares, BFGS), for a photo that sees only part of the
-    normals; every band is filled, and ``covariance`` holds the posterior.
+    normals; every band is filled, and ``covariance`` holds the posterior. The photo is
+    modelled with the prior field's whole irradiance (to its order, 6 for the bundled prior), so
+    ``order`` only sets how many coefficients come back; the data weight is per pixel.
     """
     order = _check_order(order)
     n = np.asarray(normals, np.float64)

@@ -199,6 +199,41 @@ def test_inverse_lighting_from_a_box_corner_with_the_prior(small_prior):
         fitting.inverse_lighting(faces, 0 * photo, 2, prior=small_prior)
 
 
+def _ball_photo(image, noise=0.01):
+    normals = lp._ball_normals()
+    h, w = image.shape[:2]
+    dirs = probe.directions(h, w, "equirect").reshape(-1, 3)
+    omega = probe.solid_angle(h, w, "equirect").reshape(-1)
+    photo = (np.maximum(normals @ dirs.T, 0) * omega) @ image.reshape(-1, 3).astype(np.float64) / np.pi
+    return normals, photo * (1.0 + noise * np.random.default_rng(3).standard_normal(photo.shape))
+
+
+def test_inverse_lighting_with_the_prior_weighs_each_pixel(small_prior):
+    # β is per pixel: a photo with every pixel twice is the photo with β doubled (a weight per photo, as before,
+    # made the two photos alike and the doubled β a different fit)
+    normals, photo = _ball_photo(_read(HELD_OUT))
+    normals, photo = normals[::4], photo[::4]
+    twice = lp.inverse_lighting_with_prior(np.repeat(normals, 2, axis=0), np.repeat(photo, 2, axis=0), 2,
+                                           small_prior, beta=300.0)[0]
+    doubled = lp.inverse_lighting_with_prior(normals, photo, 2, small_prior, beta=600.0)[0]
+    once = lp.inverse_lighting_with_prior(normals, photo, 2, small_prior, beta=300.0)[0]
+    np.testing.assert_allclose(twice, doubled, rtol=1e-4, atol=1e-6 * np.abs(doubled).max())
+    assert np.abs(once - doubled).max() > 100 * np.abs(twice - doubled).max()
+
+
+def test_inverse_lighting_with_the_prior_fits_a_photo_of_many_normals(small_prior):
+    # a white ball's front half (243 normals, 1 % noise) under a probe the prior never saw: at the prior's own order
+    # the photo is fitted to its noise and the irradiance of the whole sphere follows
+    image = _read(HELD_OUT)
+    normals, photo = _ball_photo(image)
+    fit = fitting.inverse_lighting(normals, photo, small_prior.order, prior=small_prior)
+    noise = 0.01 * np.sqrt(np.mean(photo ** 2))
+    assert fit.residual_rms < 1.15 * noise, (fit.residual_rms, noise)
+    truth = fitting.brute_force_irradiance(image)
+    model = fitting.eval_sh(fitting.irradiance_sh(fit.coefficients), fitting.normal_grid().astype(np.float32))
+    assert fitting.irradiance_error(model, truth)["mean"] < 0.01
+
+
 def test_bad_observations_are_refused(small_prior):
     image = _read(HELD_OUT)
     with pytest.raises(InputError, match="no observed pixel"):
@@ -246,6 +281,14 @@ def test_save_load_round_trip_and_bad_files(tmp_path, small_prior):
     truncated.write_bytes(path.read_bytes()[:500])
     with pytest.raises(InputError, match="truncated.npz"):
         fitting.LightingPrior.load(truncated)
+    # a version-1 file weighed inverse lighting per photo: refused with the way out, not misread
+    with np.load(path, allow_pickle=False) as npz:
+        arrays = dict(npz)
+    header = json.loads(arrays.pop("header").tobytes().decode())
+    old_version = tmp_path / "v1.npz"
+    np.savez(old_version, **arrays, header=np.frombuffer(json.dumps({**header, "version": 1}).encode(), np.uint8))
+    with pytest.raises(InputError, match="version 1 .*relearn it"):
+        fitting.LightingPrior.load(old_version)
     with pytest.raises(InputError, match="positive definite"):
         lp.LightingPrior(small_prior.order, small_prior.mean, -small_prior.covariance, 1.0)
     with pytest.raises(InputError, match="beta"):
@@ -301,7 +344,7 @@ def test_cli_learns_a_prior_and_light_uses_it(tmp_path):
         (folder / f"{name}.hdr").write_bytes((PROBES / f"{name}.hdr").read_bytes())
     res = _cli("learn-lighting-prior", folder, "--out", tmp_path / "lab.npz", "--order", "4")
     assert res.returncode == 0, res.stderr
-    assert "learned a lighting prior" in res.stdout and "4 probes" in res.stdout
+    assert "learned a lighting prior" in res.stdout and "4 probes" in res.stdout and "per pixel" in res.stdout
     prior = fitting.LightingPrior.load(tmp_path / "lab.npz")
     assert prior.order == 4 and len(prior.info["cross_validation"]) > 1
     assert (tmp_path / "lab.png").stat().st_size > 10_000
