@@ -782,17 +782,31 @@ INVERSE_NOISE = 0.01
 #: BFGS's tolerances on the log field (log units: 1e-6 is far below what the photo determines)
 INVERSE_RTOL = 1e-6
 INVERSE_ATOL = 1e-8
-#: BFGS takes 1000–1500 cheap steps along the prior's flat valley (0.1 s); the budget leaves room
+#: BFGS takes 1000–4500 cheap steps along the prior's flat valley; the budget leaves room
 INVERSE_MAX_STEPS = 8192
 
 
+def _photo_root(design: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(R (K, K), t (K, 3))`` with ``‖ρ_c R x − t_c‖² = ‖ρ_c D x − v_c‖² − const`` for every ``x``.
+
+    ``D (N, K)`` maps radiance SH to pixels, ``v (N, 3)``. With ``DᵀD = U S Uᵀ``, ``R = S^½ Uᵀ`` and
+    ``t = S^-½ Uᵀ Dᵀ v`` (rows of null eigenvalues zero): the photo's sum of squares in ``K`` numbers per
+    channel, so the solve costs the same for 12 pixels or 100 000, with the same optimum and the same
+    Gauss–Newton Hessian as the per-pixel residual."""
+    gram = design.T @ design
+    s, u = np.linalg.eigh(0.5 * (gram + gram.T))
+    keep = s > 1e-12 * max(float(s.max()), 1e-300)
+    root_s = np.sqrt(np.where(keep, s, 0.0))
+    inv_root_s = np.where(keep, 1.0 / np.where(keep, root_s, 1.0), 0.0)
+    return (u * root_s).T, inv_root_s[:, None] * (u.T @ (design.T @ values))
+
+
 def _inverse_residual(a, data):
-    """Residuals of the MAP photo fit: per pixel ``√w_i (model_i − B_i) / B̄`` (``w_i``: β, 0 for padding) and the
-    prior ``R (a − μ)``."""
-    design, values, weights, quadrature, field_basis, mean, root, scale = data
-    radiance_coeffs = quadrature @ jnp.exp(field_basis @ a.reshape(-1, CHANNELS))     # (K_out, 3)
-    model = jnp.einsum("nkc,kc->nc", design, radiance_coeffs)
-    data_part = (jnp.sqrt(weights)[:, None] * (model - values) / scale).reshape(-1)
+    """Residuals of the MAP photo fit: the photo's, reduced by :func:`_photo_root`,
+    ``√β (ρ_c R L_c(a) − t_c) / B̄``, and the prior's ``R_P (a − μ)``."""
+    photo_root, target, rho, sqrt_beta, quadrature, field_basis, mean, root, scale = data
+    radiance_coeffs = quadrature @ jnp.exp(field_basis @ a.reshape(-1, CHANNELS))     # (K_render, 3)
+    data_part = (sqrt_beta * (rho[None, :] * (photo_root @ radiance_coeffs) - target) / scale).reshape(-1)
     return jnp.concatenate([data_part, root @ (a - mean)])
 
 
@@ -804,11 +818,23 @@ def _inverse_objective(a, data):
 @jax.jit
 def _inverse_solve(a0, data):
     # BFGS on ½‖r‖²: a photo of a few normals leaves a long, nearly flat valley to the prior, where
-    # Levenberg–Marquardt took 300–1000 steps (up to 80 s) and BFGS takes 0.2–2 s to the same optimum
+    # Levenberg–Marquardt took 300–1000 steps (up to 80 s) and BFGS takes 0.1–0.3 s to the same optimum
     sol = optx.minimise(_inverse_objective, optx.BFGS(rtol=INVERSE_RTOL, atol=INVERSE_ATOL), a0, data,
                         max_steps=INVERSE_MAX_STEPS, throw=False)
-    jac = jax.jacfwd(_inverse_residual)(sol.value, data)
-    return sol.value, sol.result == optx.RESULTS.successful, jac
+    return sol.value, sol.result == optx.RESULTS.successful
+
+
+@jax.jit
+def _inverse_refine(a, data):
+    # a photo of tens of thousands of pixels outweighs the prior by 10⁸ and leaves BFGS short of the optimum
+    # (50 000 normals: ½‖r‖² 1658.9 after 8192 steps against 1603.5); the dogleg's Gauss–Newton steps finish
+    # from where BFGS stopped
+    sol = optx.least_squares(_inverse_residual, optx.Dogleg(rtol=INVERSE_RTOL, atol=INVERSE_ATOL), a, data,
+                             max_steps=INVERSE_MAX_STEPS, throw=False)
+    return sol.value, sol.result == optx.RESULTS.successful
+
+
+_inverse_jacobian = jax.jit(jax.jacfwd(_inverse_residual))
 
 
 @functools.lru_cache(maxsize=8)
@@ -867,26 +893,24 @@ def inverse_lighting_with_prior(normals, pixel_values, order: int, prior, *, vis
     a_l = clamped_cosine_coefficients(render_order)[band_of_index(render_order)]
     vis = np.ones(n.shape[0]) if visibility is None else np.asarray(visibility, np.float64)
     rho = np.broadcast_to(np.asarray(albedo, np.float64), (CHANNELS,))
-    basis = np.asarray(sh_basis(n.astype(np.float32), render_order), np.float64) * a_l[None, :] / math.pi
-    design = (basis * vis[:, None])[:, :, None] * rho[None, None, :]          # (N, K_out, 3)
-    size = 1 << max(8, math.ceil(math.log2(n.shape[0])))                      # bucketed: one compilation
-    pad = size - n.shape[0]
-    design = np.concatenate([design, np.zeros((pad,) + design.shape[1:])])
-    values = np.concatenate([v, np.zeros((pad, CHANNELS))])
-    weights = np.concatenate([np.ones(n.shape[0]), np.zeros(pad)]) * beta
+    design = np.asarray(sh_basis(n.astype(np.float32), render_order), np.float64) * (a_l / math.pi)[None, :] \
+        * vis[:, None]                                                          # (N, K_render): radiance SH → pixel / ρ
+    photo_root, target = _photo_root(design, v)
     mean = prior.mean.reshape(-1)
     # start: the prior mean at the photo's exposure (one shift of the three a₀₀)
-    start_model = np.einsum("nkc,kc->nc", design[: n.shape[0]], quadrature @ np.exp(field @ prior.mean))
+    start_model = (design @ (quadrature @ np.exp(field @ prior.mean))) * rho[None, :]
     shift = math.log(scale / max(float(np.mean(start_model)), 1e-300))
     a0 = mean + math.sqrt(CHANNELS) * math.sqrt(4 * math.pi) * shift * _exposure_direction(mean.size // CHANNELS)
     root = _root(prior.precision)
     with jax.enable_x64(True):
-        data = tuple(jnp.asarray(x) for x in (design, values, weights, quadrature, field, mean, root)) + \
-            (jnp.asarray(scale),)
-        a, ok, jac = _inverse_solve(jnp.asarray(a0), data)
-        a, ok, jac = np.asarray(a), bool(ok), np.asarray(jac)
+        data = tuple(jnp.asarray(x) for x in (photo_root, target, np.asarray(rho, np.float64), math.sqrt(beta),
+                                              quadrature, field, mean, root, scale))
+        a, ok = _inverse_solve(jnp.asarray(a0), data)
+        if not bool(ok):
+            a, ok = _inverse_refine(a, data)
+        a, ok, jac = np.asarray(a), bool(ok), np.asarray(_inverse_jacobian(a, data))
     if not ok or not np.all(np.isfinite(a)):
-        raise InputError("inverse lighting with the prior did not converge (optimistix BFGS): "
+        raise InputError("inverse lighting with the prior did not converge (optimistix BFGS, then dogleg): "
                          "check the normals and pixel values, or fit without the prior")
     cov_a = np.linalg.pinv(jac.T @ jac, hermitian=True)
     radiance = np.exp(field @ a.reshape(-1, CHANNELS))                          # (G, 3)

@@ -234,6 +234,17 @@ def test_inverse_lighting_with_the_prior_fits_a_photo_of_many_normals(small_prio
     assert fitting.irradiance_error(model, truth)["mean"] < 0.01
 
 
+def test_inverse_lighting_with_the_prior_finishes_where_bfgs_stops_short(small_prior, monkeypatch):
+    # a photo of tens of thousands of pixels leaves BFGS short of the optimum; the dogleg then finishes.
+    # Forced here from the very start, it must land where BFGS lands on a photo BFGS can solve.
+    normals, photo = _ball_photo(_read(HELD_OUT))
+    by_bfgs = lp.inverse_lighting_with_prior(normals, photo, 2, small_prior)
+    monkeypatch.setattr(lp, "_inverse_solve", lambda a0, data: (a0, np.asarray(False)))
+    by_dogleg = lp.inverse_lighting_with_prior(normals, photo, 2, small_prior)
+    np.testing.assert_allclose(by_dogleg[0], by_bfgs[0], rtol=1e-4, atol=1e-6 * np.abs(by_bfgs[0]).max())
+    np.testing.assert_allclose(by_dogleg[1], by_bfgs[1], rtol=1e-3, atol=1e-6 * np.abs(by_bfgs[1]).max())
+
+
 def test_bad_observations_are_refused(small_prior):
     image = _read(HELD_OUT)
     with pytest.raises(InputError, match="no observed pixel"):
