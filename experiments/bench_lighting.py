@@ -1,7 +1,9 @@
 """Speed of SH projection and brute-force irradiance: JAX (jitted, warm) against plain NumPy.
 
 Run: ``python -m experiments.bench_lighting [--probe PATH] [--repeats N]``; with ``--fits``, the warm
-``fit_lighting`` time of every family on each 1k sample probe instead (the README's 1k fit times).
+``fit_lighting`` time of every family on each 1k sample probe instead (the README's 1k fit times);
+with ``--inverse``, the time of ``inverse_lighting`` with the bundled prior against the pixel count
+of the photo (a box corner, a ball, the bunny, 47 622 random normals).
 
 Both sides get the same precomputed pixel directions and solid-angle weights
 ``L·Ω`` of a 1024×512 lat-long and do the same quadrature ``c_k = Σ_i Y_k(ω_i) L_i Ω_i``
@@ -112,6 +114,39 @@ def fit_times(repeats: int) -> None:
         print(f"{label:<28}" + "".join(f"{t:22.1f}" for t in ms))
 
 
+def inverse_times(repeats: int) -> None:
+    """Warm ``inverse_lighting(..., prior="default")`` against the photo's pixel count: white objects under
+    royal_esplanade (1 % noise), order 6, with the residual over the noise and the irradiance error."""
+    from fitting import _lighting_prior as lp
+    from fitting import brute_force_irradiance, eval_sh, inverse_lighting, irradiance_error, irradiance_sh, normal_grid
+    from render.mesh import load_mesh
+
+    image = irradiance.read_hdr(irradiance.sample_data("lighting_probes", "royal_esplanade.hdr"))
+    h, w = image.shape[:2]
+    dirs = probe.directions(h, w, "equirect").reshape(-1, 3)
+    omega = probe.solid_angle(h, w, "equirect").reshape(-1)
+    rng = np.random.default_rng(0)
+    mesh = load_mesh(irradiance.sample_data("meshes", "bunny.obj"), materials=False)
+    bunny = np.asarray(mesh.normals, np.float64)
+    bunny = bunny / np.linalg.norm(bunny, axis=1, keepdims=True)
+    scattered = rng.standard_normal((100_000, 3))
+    scattered /= np.linalg.norm(scattered, axis=1, keepdims=True)
+    photos = (("box corner (3 faces x 4)", np.repeat(np.eye(3), 4, axis=0)), ("ball, front half", lp._ball_normals()),
+              ("bunny, front-facing", bunny[bunny[:, 2] > 0.05]), ("random, front half", scattered[scattered[:, 2] > 0.05]))
+    truth = brute_force_irradiance(image)
+    grid = normal_grid().astype(np.float32)
+    print(f"inverse_lighting(prior='default', order 6) under royal_esplanade, 1 % noise; "
+          f"median of {repeats} after a warm-up call")
+    print(f"{'photo':<26} {'pixels':>7} {'1st s':>7} {'warm s':>7} {'residual/noise':>15} {'E error':>8}")
+    for label, normals in photos:
+        photo = (np.maximum(normals @ dirs.T, 0.0) * omega) @ image.reshape(-1, 3).astype(np.float64) / math.pi
+        photo = photo * (1.0 + 0.01 * rng.standard_normal(photo.shape))
+        fit, first, warm = timed(lambda: inverse_lighting(normals, photo, 6, prior="default"), repeats)
+        noise = 0.01 * math.sqrt(float(np.mean(photo ** 2)))
+        error = irradiance_error(eval_sh(irradiance_sh(fit.coefficients), grid), truth)["mean"]
+        print(f"{label:<26} {len(normals):7d} {first:7.2f} {warm:7.2f} {fit.residual_rms / noise:15.2f} {error:8.4f}")
+
+
 def main(argv=None) -> int:
     from fitting import lighting, sh
 
@@ -120,7 +155,12 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--fits", action="store_true",
                         help="time fit_lighting of every family on the 1k sample probes instead")
+    parser.add_argument("--inverse", action="store_true",
+                        help="time inverse_lighting with the bundled prior against the photo's pixel count instead")
     args = parser.parse_args(argv)
+    if args.inverse:
+        inverse_times(max(1, args.repeats))
+        return 0
     if args.fits:
         fit_times(max(1, args.repeats))
         return 0
