@@ -119,20 +119,17 @@ def inverse_times(repeats: int) -> None:
     royal_esplanade (1 % noise), order 6, with the residual over the noise and the irradiance error."""
     from fitting import _lighting_prior as lp
     from fitting import brute_force_irradiance, eval_sh, inverse_lighting, irradiance_error, irradiance_sh, normal_grid
-    from render.mesh import load_mesh
+    from .lighting_prior import _bunny_normals
 
     image = irradiance.read_hdr(irradiance.sample_data("lighting_probes", "royal_esplanade.hdr"))
     h, w = image.shape[:2]
     dirs = probe.directions(h, w, "equirect").reshape(-1, 3)
     omega = probe.solid_angle(h, w, "equirect").reshape(-1)
     rng = np.random.default_rng(0)
-    mesh = load_mesh(irradiance.sample_data("meshes", "bunny.obj"), materials=False)
-    bunny = np.asarray(mesh.normals, np.float64)
-    bunny = bunny / np.linalg.norm(bunny, axis=1, keepdims=True)
     scattered = rng.standard_normal((100_000, 3))
     scattered /= np.linalg.norm(scattered, axis=1, keepdims=True)
     photos = (("box corner (3 faces x 4)", np.repeat(np.eye(3), 4, axis=0)), ("ball, front half", lp._ball_normals()),
-              ("bunny, front-facing", bunny[bunny[:, 2] > 0.05]), ("random, front half", scattered[scattered[:, 2] > 0.05]))
+              ("bunny, front-facing", _bunny_normals()), ("random, front half", scattered[scattered[:, 2] > 0.05]))
     truth = brute_force_irradiance(image)
     grid = normal_grid().astype(np.float32)
     print(f"inverse_lighting(prior='default', order 6) under royal_esplanade, 1 % noise; "
