@@ -1259,7 +1259,9 @@ def _result(cand, order, coefficients, irradiance, lights, window, model, tolera
 class InverseLighting:
     """Radiance SH ``coefficients ((L+1)², C)`` (bands with ``Â_l = 0`` are 0: a
     diffuse object does not see them, unless a prior fills them), the ``albedo`` used or
-    found (C,), and the RMS residual of the fit in pixel units."""
+    found (C,), and ``residual_rms``: the RMS residual, in pixel units, of the photo rendered from
+    ``coefficients`` (with a prior the fit itself used the field's whole irradiance, so at a lower
+    order this includes the truncation)."""
 
     coefficients: np.ndarray
     albedo: np.ndarray
