@@ -2,7 +2,7 @@
 
 Run: ``python -m experiments.bench_lighting [--probe PATH] [--repeats N]``; with ``--fits``, the warm
 ``fit_lighting`` time of every family on each 1k sample probe instead (the README's 1k fit times);
-with ``--inverse``, the time of ``inverse_lighting`` with the bundled prior against the pixel count
+with ``--inverse``, the time of ``inverse_lighting`` with a prior against the pixel count
 of the photo (a box corner, a ball, the bunny, 47 622 random normals).
 
 Both sides get the same precomputed pixel directions and solid-angle weights
@@ -115,13 +115,21 @@ def fit_times(repeats: int) -> None:
 
 
 def inverse_times(repeats: int) -> None:
-    """Warm ``inverse_lighting(..., prior="default")`` against the photo's pixel count: white objects under
-    royal_esplanade (1 % noise), order 6, with the residual over the noise and the irradiance error."""
+    """Warm ``inverse_lighting(..., prior=...)`` against the photo's pixel count: white objects under
+    royal_esplanade (1 % noise), order 6, with the residual over the noise and the irradiance error. The prior
+    is the bundled one's set-up (components, β, inverse β) learned without royal_esplanade, so the error is
+    held out; the time is the bundled prior's (the same shapes)."""
+    from fitting import LightingPrior, learn_lighting_prior
     from fitting import _lighting_prior as lp
     from fitting import brute_force_irradiance, eval_sh, inverse_lighting, irradiance_error, irradiance_sh, normal_grid
     from .lighting_prior import _bunny_normals
 
-    image = irradiance.read_hdr(irradiance.sample_data("lighting_probes", "royal_esplanade.hdr"))
+    held_out = "royal_esplanade"
+    bundled = LightingPrior.default()
+    prior = learn_lighting_prior(irradiance.sample_data("lighting_probes"), exclude=[held_out],
+                                 components=bundled.components, beta=bundled.beta,
+                                 inverse_beta=bundled.info["inverse_beta"])
+    image = irradiance.read_hdr(irradiance.sample_data("lighting_probes", f"{held_out}.hdr"))
     h, w = image.shape[:2]
     dirs = probe.directions(h, w, "equirect").reshape(-1, 3)
     omega = probe.solid_angle(h, w, "equirect").reshape(-1)
@@ -132,13 +140,13 @@ def inverse_times(repeats: int) -> None:
               ("bunny, front-facing", _bunny_normals()), ("random, front half", scattered[scattered[:, 2] > 0.05]))
     truth = brute_force_irradiance(image)
     grid = normal_grid().astype(np.float32)
-    print(f"inverse_lighting(prior='default', order 6) under royal_esplanade, 1 % noise; "
+    print(f"inverse_lighting(prior=bundled set-up without {held_out}, order 6) under {held_out}, 1 % noise; "
           f"median of {repeats} after a warm-up call")
     print(f"{'photo':<26} {'pixels':>7} {'1st s':>7} {'warm s':>7} {'residual/noise':>15} {'E error':>8}")
     for label, normals in photos:
         photo = (np.maximum(normals @ dirs.T, 0.0) * omega) @ image.reshape(-1, 3).astype(np.float64) / math.pi
         photo = photo * (1.0 + 0.01 * rng.standard_normal(photo.shape))
-        fit, first, warm = timed(lambda: inverse_lighting(normals, photo, 6, prior="default"), repeats)
+        fit, first, warm = timed(lambda: inverse_lighting(normals, photo, 6, prior=prior), repeats)
         noise = 0.01 * math.sqrt(float(np.mean(photo ** 2)))
         error = irradiance_error(eval_sh(irradiance_sh(fit.coefficients), grid), truth)["mean"]
         print(f"{label:<26} {len(normals):7d} {first:7.2f} {warm:7.2f} {fit.residual_rms / noise:15.2f} {error:8.4f}")
@@ -153,7 +161,7 @@ def main(argv=None) -> int:
     parser.add_argument("--fits", action="store_true",
                         help="time fit_lighting of every family on the 1k sample probes instead")
     parser.add_argument("--inverse", action="store_true",
-                        help="time inverse_lighting with the bundled prior against the photo's pixel count instead")
+                        help="time inverse_lighting with a held-out prior against the photo's pixel count instead")
     args = parser.parse_args(argv)
     if args.inverse:
         inverse_times(max(1, args.repeats))

@@ -24,8 +24,11 @@ What is and is not held out: every number the prior learns (its mean, covariance
 data weights and posterior scale) comes from the other 20 probes. The model's design was not: the
 log field, its order 6 and the geometric-mean cross-validation score were chosen while looking at
 leave-one-out figures on these same 21 probes (a radiance-SH prior, order 4 and an arithmetic score
-were tried and read worse), and no probe outside them has tested the choice. Read the figures as
-cross-validated, not as a fresh test set's.
+were tried and read worse), and no probe outside them has tested the choice. The same holds for
+inverse lighting: its data weight per pixel, the photo rendered from the field's whole irradiance and
+the ball among the tuning photos were chosen while looking at the bunny's and the box's
+leave-one-out figures here (the weight's value is tuned on held-out training probes only). Read the
+figures as cross-validated, not as a fresh test set's.
 
 Inverse lighting: a photo of a white object under each held-out probe (1 % noise), order-2
 lighting by :func:`fitting.inverse_lighting` with the held-out prior (its data weight per pixel

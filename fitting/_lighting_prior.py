@@ -790,15 +790,11 @@ def _photo_root(design: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.
     """``(R (K, K), t (K, 3))`` with ``‖ρ_c R x − t_c‖² = ‖ρ_c D x − v_c‖² − const`` for every ``x``.
 
     ``D (N, K)`` maps radiance SH to pixels, ``v (N, 3)``. With ``DᵀD = U S Uᵀ``, ``R = S^½ Uᵀ`` and
-    ``t = S^-½ Uᵀ Dᵀ v`` (rows of null eigenvalues zero): the photo's sum of squares in ``K`` numbers per
+    ``t = S^-½ Uᵀ Dᵀ v`` (zero along eigenvalues under 10⁻¹² of the largest): the photo's sum of squares in ``K`` numbers per
     channel, so the solve costs the same for 12 pixels or 100 000, with the same optimum and the same
     Gauss–Newton Hessian as the per-pixel residual."""
-    gram = design.T @ design
-    s, u = np.linalg.eigh(0.5 * (gram + gram.T))
-    keep = s > 1e-12 * max(float(s.max()), 1e-300)
-    root_s = np.sqrt(np.where(keep, s, 0.0))
-    inv_root_s = np.where(keep, 1.0 / np.where(keep, root_s, 1.0), 0.0)
-    return (u * root_s).T, inv_root_s[:, None] * (u.T @ (design.T @ values))
+    root = _root(design.T @ design)
+    return root, np.linalg.pinv(root.T, rcond=1e-6) @ (design.T @ values)
 
 
 def _inverse_residual(a, data):
@@ -827,7 +823,7 @@ def _inverse_solve(a0, data):
 @jax.jit
 def _inverse_refine(a, data):
     # a photo of tens of thousands of pixels outweighs the prior by 10⁸ and leaves BFGS short of the optimum
-    # (50 000 normals: ½‖r‖² 1658.9 after 8192 steps against 1603.5); the dogleg's Gauss–Newton steps finish
+    # (47 622 normals: ½‖r‖² 1658.9 after 8192 steps against 1603.5); the dogleg's Gauss–Newton steps finish
     # from where BFGS stopped
     sol = optx.least_squares(_inverse_residual, optx.Dogleg(rtol=INVERSE_RTOL, atol=INVERSE_ATOL), a, data,
                              max_steps=INVERSE_MAX_STEPS, throw=False)
@@ -848,7 +844,7 @@ def _inverse_tables(field_order: int, order: int):
 
 
 def _root(precision: np.ndarray) -> np.ndarray:
-    """``R`` with ``RᵀR = P`` (P is positive semi-definite: flat along exposure)."""
+    """``R`` with ``RᵀR = P`` for a positive semi-definite ``P`` (the prior's precision is flat along exposure)."""
     lam, vec = np.linalg.eigh(precision)
     return (vec * np.sqrt(np.maximum(lam, 0.0))).T
 
